@@ -1,0 +1,1 @@
+"""Clients of the NeuroStudio engine: example worlds, action spaces and baselines."""

@@ -1,0 +1,266 @@
+"""The Python client of the learning engine: what a Python game or simulation imports.
+
+    async with EngineClient("http://127.0.0.1:3000") as engine:
+        prediction = await engine.call_learning_engine(
+            agent="NPC", last_action=0, action_selected=3, reward=0.0,
+            observations="1011", previous_observations="1011", max_actions=8,
+        )
+        print(prediction.action)
+
+Every answer comes back typed with the ``protocol`` models; an engine refusal raises
+``EngineError`` carrying the ``ReceiveError`` payload. Reconnection is on by default, as in
+the Unreal SocketIO Client plugin: brains live in the engine, not in the connection.
+"""
+
+import asyncio
+import threading
+from collections.abc import Callable, Coroutine
+from typing import Any, TypeVar
+
+import socketio
+
+from protocol import events
+from protocol.hyperparameters import HYPERPARAMETER_KEYS, Hyperparameters
+from protocol.inbound import DEFAULT_AGENT
+from protocol.keys import key_index, normalise_key
+from protocol.outbound import EngineInfo, ErrorReply, Log, Loss, Prediction, Status
+
+T = TypeVar("T")
+DEFAULT_URL = "http://127.0.0.1:3000"
+_HYPERPARAMETER_INDEX = key_index(HYPERPARAMETER_KEYS)
+
+
+class EngineError(Exception):
+    """The engine refused a request; ``reply`` names each bad field."""
+
+    def __init__(self, reply: ErrorReply):
+        problems = "; ".join(f"{p.field}: {p.problem}" for p in reply.errors)
+        super().__init__(f"{reply.event} refused: {problems or reply.message}")
+        self.reply = reply
+
+
+def hyperparameter_payload(
+    hyperparameters: Hyperparameters | dict[str, Any] | None = None, **more: Any
+) -> dict[str, Any]:
+    """PascalCase hyperparameter keys from a model, a dict, or keyword arguments in any case."""
+    given = hyperparameters.to_wire() if isinstance(hyperparameters, Hyperparameters) else {}
+    if isinstance(hyperparameters, dict):
+        given = dict(hyperparameters)
+    given.update(more)
+    payload = {}
+    for key, value in given.items():
+        canonical = _HYPERPARAMETER_INDEX.get(normalise_key(key))
+        if canonical is None:
+            raise TypeError(f"{key!r} is not a hyperparameter (known: {HYPERPARAMETER_KEYS})")
+        payload[canonical] = value.value if hasattr(value, "value") else value
+    return payload
+
+
+class EngineClient:
+    """Async client for the whole protocol. Use ``async with`` or connect()/disconnect()."""
+
+    def __init__(
+        self,
+        url: str = DEFAULT_URL,
+        *,
+        token: str | None = None,
+        reconnection: bool = True,
+        transports: list[str] | None = None,
+        timeout: float = 30.0,
+    ):
+        self.url = url
+        self.token = token
+        self.transports = transports
+        self.timeout = timeout
+        self.engine_info: EngineInfo | None = None
+        self._sio = socketio.AsyncClient(reconnection=reconnection)
+        self._info_received = asyncio.Event()
+        self._versions: dict[str, int] = {}  # newest ModelVersion seen per agent
+        self._trained = asyncio.Condition()
+        self._loss_handlers: list[Callable[[Loss], Any]] = []
+        self._log_handlers: list[Callable[[Log], Any]] = []
+        self._error_handlers: list[Callable[[ErrorReply], Any]] = []
+        self._sio.on(events.RECEIVE_ENGINE_INFO, self._on_engine_info)
+        self._sio.on(events.RECEIVE_LOSS, self._on_loss)
+        self._sio.on(events.RECEIVE_LOG, self._dispatch(Log, self._log_handlers))
+        self._sio.on(events.RECEIVE_ERROR, self._dispatch(ErrorReply, self._error_handlers))
+
+    # -- connection -----------------------------------------------------------------------
+
+    async def connect(self) -> "EngineClient":
+        auth = {"Token": self.token} if self.token else None
+        await self._sio.connect(
+            self.url, auth=auth, transports=self.transports, wait_timeout=self.timeout
+        )
+        await asyncio.wait_for(self._info_received.wait(), self.timeout)
+        return self
+
+    async def disconnect(self) -> None:
+        await self._sio.disconnect()
+
+    async def __aenter__(self) -> "EngineClient":
+        return await self.connect()
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.disconnect()
+
+    @property
+    def connected(self) -> bool:
+        return self._sio.connected
+
+    # -- handlers -------------------------------------------------------------------------
+
+    def on_loss(self, handler: Callable[[Loss], Any]) -> None:
+        """Call ``handler(Loss)`` after each training round of an agent this client drives."""
+        self._loss_handlers.append(handler)
+
+    def on_log(self, handler: Callable[[Log], Any]) -> None:
+        self._log_handlers.append(handler)
+
+    def on_error(self, handler: Callable[[ErrorReply], Any]) -> None:
+        self._error_handlers.append(handler)
+
+    # -- requests -------------------------------------------------------------------------
+
+    async def call_learning_engine(
+        self,
+        *,
+        action_selected: int,
+        reward: float,
+        observations: str | list[float],
+        agent: str = DEFAULT_AGENT,
+        last_action: int = 0,
+        previous_observations: str | list[float] | None = None,
+        done: bool = False,
+        truncated: bool = False,
+        hyperparameters: Hyperparameters | dict[str, Any] | None = None,
+        **more_hyperparameters: Any,
+    ) -> Prediction:
+        """Send one transition (and any hyperparameters); returns the next action's prediction."""
+        payload = {
+            "Agent": agent,
+            "LastAction": last_action,
+            "ActionSelected": action_selected,
+            "Reward": reward,
+            "Done": done,
+            "Truncated": truncated,
+            "Observations": observations,
+            **hyperparameter_payload(hyperparameters, **more_hyperparameters),
+        }
+        if previous_observations is not None:
+            payload["PreviousObservations"] = previous_observations
+        return self._seen(await self._call(events.CALL_LEARNING_ENGINE, payload, Prediction))
+
+    async def predict(
+        self, observations: str | list[float], *, agent: str = DEFAULT_AGENT, last_action: int = 0
+    ) -> Prediction:
+        payload = {"Agent": agent, "Observations": observations, "LastAction": last_action}
+        return self._seen(await self._call(events.PREDICT, payload, Prediction))
+
+    async def status(self, agent: str | None = None) -> Status:
+        return await self._call(events.GET_STATUS, {"Agent": agent} if agent else {}, Status)
+
+    async def reset(self, agent: str = DEFAULT_AGENT) -> Log:
+        return await self._call(events.RESET_BRAIN, {"Agent": agent}, Log)
+
+    async def emit_raw(self, event: str, payload: Any) -> Any:
+        """Send any payload and return the raw ack: for tests and unusual clients."""
+        return await self._sio.call(event, payload, timeout=self.timeout)
+
+    async def wait_for_training(self, prediction: Prediction, timeout: float | None = None) -> None:
+        """Wait until the rounds that were pending at ``prediction`` have finished.
+
+        For simulations that run faster than real time and want each step to see the
+        training a slower game would have given it ("lockstep"). The engine's answers never
+        wait for training; this waits on the client's side, for ``ReceiveLoss`` events.
+        """
+        target = prediction.model_version + prediction.pending_rounds
+        deadline = asyncio.get_running_loop().time() + (timeout or self.timeout)
+        async with self._trained:
+            while self._versions.get(prediction.agent, 0) < target:
+                left = deadline - asyncio.get_running_loop().time()
+                if left <= 0:
+                    raise TimeoutError(f"training of '{prediction.agent}' did not catch up")
+                try:
+                    await asyncio.wait_for(self._trained.wait(), min(left, 0.5))
+                except TimeoutError:
+                    # Rounds can be dropped (a reset, a rebuild): ask the engine directly.
+                    brains = (await self.status(prediction.agent)).brains
+                    if brains and brains[0].pending_rounds == 0:
+                        return
+
+    # -- internals ------------------------------------------------------------------------
+
+    async def _call(self, event: str, payload: dict, model: type[T]) -> T:
+        reply = await self._sio.call(event, payload, timeout=self.timeout)
+        if isinstance(reply, dict) and "Errors" in reply and "Event" in reply:
+            raise EngineError(ErrorReply.model_validate(reply))
+        return model.model_validate(reply)
+
+    def _seen(self, prediction: Prediction) -> Prediction:
+        agent = prediction.agent
+        self._versions[agent] = max(self._versions.get(agent, 0), prediction.model_version)
+        return prediction
+
+    async def _on_engine_info(self, data: dict) -> None:
+        self.engine_info = EngineInfo.model_validate(data)
+        self._info_received.set()
+
+    async def _on_loss(self, data: dict) -> None:
+        loss = Loss.model_validate(data)
+        async with self._trained:
+            self._versions[loss.agent] = max(self._versions.get(loss.agent, 0), loss.model_version)
+            self._trained.notify_all()
+        for handler in self._loss_handlers:
+            await _maybe_await(handler(loss))
+
+    def _dispatch(self, model: type, handlers: list) -> Callable[[dict], Coroutine]:
+        async def receive(data: dict) -> None:
+            message = model.model_validate(data)
+            for handler in handlers:
+                await _maybe_await(handler(message))
+
+        return receive
+
+
+async def _maybe_await(value: Any) -> None:
+    if asyncio.iscoroutine(value):
+        await value
+
+
+class SyncEngineClient:
+    """Blocking wrapper for scripts: the async client on an event loop in a thread of its own.
+
+    ``SyncEngineClient(url).call_learning_engine(...)`` takes the same arguments as the async
+    method and returns its result; handlers run on the client's thread.
+    """
+
+    def __init__(self, url: str = DEFAULT_URL, **options: Any):
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, daemon=True)
+        self._thread.start()
+        self._client: EngineClient = self._run(self._make(url, options))
+        self._run(self._client.connect())
+
+    async def _make(self, url: str, options: dict) -> EngineClient:
+        return EngineClient(url, **options)
+
+    def _run(self, coroutine: Coroutine[Any, Any, T]) -> T:
+        return asyncio.run_coroutine_threadsafe(coroutine, self._loop).result()
+
+    def __getattr__(self, name: str) -> Any:
+        attribute = getattr(self._client, name)
+        if not asyncio.iscoroutinefunction(attribute):
+            return attribute
+        return lambda *args, **kwargs: self._run(attribute(*args, **kwargs))
+
+    def close(self) -> None:
+        self._run(self._client.disconnect())
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(5)
+
+    def __enter__(self) -> "SyncEngineClient":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,79 @@
+"""Start an engine for convenience, through its public entry point: ``python -m server``.
+
+Used by the demo commands and the tests. The engine runs as a child process on a free port;
+``url`` is known once it prints its "listening on" line.
+"""
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+from collections.abc import Sequence
+
+_LISTENING = re.compile(r"listening on (http://\S+)")
+
+
+class EmbeddedEngine:
+    """``with EmbeddedEngine() as engine: ... engine.url ...``; stopped with SIGTERM on exit."""
+
+    def __init__(self, args: Sequence[str] = (), *, echo: bool = False, timeout: float = 60.0):
+        self.args = ["--host", "127.0.0.1", "--port", "0", *args]
+        self.echo = echo
+        self.timeout = timeout
+        self.url: str | None = None
+        self.output: list[str] = []
+        self.process: subprocess.Popen | None = None
+        self._ready = threading.Event()
+        self._reader: threading.Thread | None = None
+
+    def start(self) -> str:
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "server", *self.args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+        )
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        if not self._ready.wait(self.timeout) or self.url is None:
+            self.stop()
+            raise RuntimeError("the engine did not start:\n" + "".join(self.output[-20:]))
+        return self.url
+
+    def _read(self) -> None:
+        assert self.process is not None and self.process.stdout is not None
+        for line in self.process.stdout:
+            self.output.append(line)
+            if self.echo:
+                sys.stdout.write(line)
+            match = _LISTENING.search(line)
+            if match and self.url is None:
+                self.url = match.group(1)
+                self._ready.set()
+        self._ready.set()  # the process ended: wake start() instead of letting it time out
+
+    def stop(self, timeout: float = 10.0) -> int:
+        """SIGTERM, then wait; returns the exit code (kills after ``timeout``)."""
+        if self.process is None:
+            return 0
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+        try:
+            code = self.process.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            code = self.process.wait()
+        if self._reader:
+            self._reader.join(2)
+        return code
+
+    def __enter__(self) -> "EmbeddedEngine":
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()

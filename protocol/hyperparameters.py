@@ -1,0 +1,107 @@
+"""A brain's hyperparameters: the single source of every default and every range.
+
+NeuroStudio's blueprint sent these with every CallLearningEngine; its fixed values are the
+defaults. The engine, the docs (``docs/PROTOCOL.md`` tables are generated from the field
+descriptions) and the error messages all read them from here.
+"""
+
+from enum import StrEnum
+from typing import Any
+
+from pydantic import Field, ValidationError
+
+from protocol.limits import Limits
+from protocol.wire import FieldProblem, ProtocolError, WireModel, protocol_error_from
+
+
+class ObsEncoding(StrEnum):
+    """How a digit-string observation becomes network input (numeric lists are used as given)."""
+
+    DIGITS = "digits"  # one input per digit, its value 0..9
+    REDUCED = "reduced"  # NeuroStudio's: int(Observations) / ObsReducer, one input
+
+
+class ActionEncoding(StrEnum):
+    """How the last action (the action part of the state) becomes network input."""
+
+    ONEHOT = "onehot"  # MaxActions + 1 inputs, slot 0 meaning "no action yet"
+    SCALAR = "scalar"  # one input, LastAction / MaxActions
+
+
+class Hyperparameters(WireModel):
+    """Everything a game may tune per brain. Omitted keys keep the brain's current value."""
+
+    obs_reducer: float = Field(
+        10000.0, gt=0, description="NeuroStudio's divisor for the reduced encoding"
+    )
+    gamma: float = Field(0.8, ge=0, le=1, description="discount rate")
+    buffer_size: int = Field(200, ge=1, description="replay buffer capacity (>= BatchSize)")
+    batch_size: int = Field(32, ge=1, description="transitions sampled per training round")
+    epochs: int = Field(5, ge=1, description="passes over the sampled batch per training round")
+    learning_rate: float = Field(0.001, gt=0, le=1, description="Adam learning rate")
+    nodes: int = Field(64, ge=1, description="units in every hidden layer")
+    layers: int = Field(2, ge=0, description="hidden layers")
+    max_actions: int = Field(8, ge=1, description="size of the action space (keys 1..MaxActions)")
+    obs_encoding: ObsEncoding = Field(
+        ObsEncoding.DIGITS,
+        description="digit-string encoding: `digits` (one input per digit) or `reduced`",
+    )
+    action_encoding: ActionEncoding = Field(
+        ActionEncoding.ONEHOT,
+        description="last-action encoding: `onehot` (MaxActions+1 inputs) or `scalar`",
+    )
+
+    def architecture(self) -> tuple:
+        """The fields whose change means a new network (the rest apply from the next round)."""
+        return (self.layers, self.nodes, self.max_actions, self.obs_encoding, self.action_encoding)
+
+
+HYPERPARAMETER_KEYS = Hyperparameters.wire_keys()
+DEFAULT_HYPERPARAMETERS = Hyperparameters()
+
+_LIMITED = {
+    "Layers": "max_layers",
+    "Nodes": "max_nodes",
+    "BufferSize": "max_buffer_size",
+    "MaxActions": "max_actions",
+}
+
+
+def resolve_hyperparameters(
+    current: Hyperparameters, given: dict[str, Any], limits: Limits
+) -> Hyperparameters:
+    """The brain's hyperparameters after a message: ``current`` updated by ``given`` keys.
+
+    Raises ProtocolError naming every bad key; ``current`` is never changed.
+    """
+    if not given:
+        return current
+    merged = {**current.to_wire(), **given}
+    try:
+        resolved = Hyperparameters.model_validate(merged)
+    except ValidationError as error:
+        raise protocol_error_from(error, "bad hyperparameters") from None
+    problems = []
+    for key, limit_name in _LIMITED.items():
+        value, bound = getattr(resolved, _field_name(key)), getattr(limits, limit_name)
+        if value > bound:
+            problems.append(
+                FieldProblem(field=key, problem=f"{value} is above this engine's limit of {bound}")
+            )
+    if resolved.buffer_size < resolved.batch_size:
+        problems.append(
+            FieldProblem(
+                field="BufferSize" if "BufferSize" in given else "BatchSize",
+                problem=(
+                    f"BufferSize {resolved.buffer_size} is smaller than BatchSize "
+                    f"{resolved.batch_size}: the buffer must hold at least one batch"
+                ),
+            )
+        )
+    if problems:
+        raise ProtocolError("bad hyperparameters", problems)
+    return resolved
+
+
+def _field_name(key: str) -> str:
+    return next(n for n, f in Hyperparameters.model_fields.items() if f.alias == key)

@@ -1,0 +1,251 @@
+"""Client-to-engine payloads, and the one function that turns raw payloads into them."""
+
+import json
+import math
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+from pydantic import Field, StringConstraints, ValidationError, field_validator
+
+from protocol.hyperparameters import HYPERPARAMETER_KEYS, Hyperparameters, ObsEncoding
+from protocol.keys import key_index, normalise_key
+from protocol.limits import Limits
+from protocol.wire import FieldProblem, ProtocolError, WireModel, protocol_error_from
+
+AgentName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9 _.\-]{1,64}$")]
+DEFAULT_AGENT = "default"
+
+# A digit string ("1011", NeuroStudio's form) or a tuple of finite numbers.
+Observation = str | tuple[float, ...]
+
+# Python floats hold integers up to ~1e308: the reduced encoding's int(digits) must fit.
+MAX_REDUCED_DIGITS = 300
+
+
+def _parse_observation(value: Any) -> Observation:
+    problem = 'must be a string of digits (like "1011") or a non-empty list of numbers'
+    if isinstance(value, str):
+        digits = value.strip()
+        if digits and digits.isascii() and digits.isdigit():
+            return digits
+        raise ValueError(problem)
+    if isinstance(value, (list, tuple)) and value:
+        numbers = []
+        for item in value:
+            if isinstance(item, bool):
+                raise ValueError(problem)
+            try:
+                number = float(item)
+            except (TypeError, ValueError):
+                raise ValueError(problem) from None
+            if not math.isfinite(number):
+                raise ValueError("every number must be finite (no NaN or infinity)")
+            numbers.append(number)
+        return tuple(numbers)
+    raise ValueError(problem)
+
+
+class CallLearningEngine(WireModel):
+    """One transition of NeuroStudio's CallLearningEngine blueprint (hyperparameters apart)."""
+
+    agent: AgentName = Field(DEFAULT_AGENT, description="the brain this transition trains")
+    last_action: int = Field(0, ge=0, description="action before ActionSelected; 0 = none yet")
+    action_selected: int = Field(ge=1, description="the action just taken, 1..MaxActions")
+    reward: float = Field(description="reward earned by ActionSelected (finite)")
+    done: bool = Field(False, description="the episode ended with this action (no bootstrap)")
+    truncated: bool = Field(False, description="cut by a time limit (bootstrap, then afresh)")
+    observations: Observation = Field(description="what the agent observes after the action")
+    previous_observations: Observation | None = Field(
+        None, description="what it observed before; remembered from the last call if omitted"
+    )
+
+    _observations = field_validator("observations", "previous_observations", mode="before")(
+        lambda value: None if value is None else _parse_observation(value)
+    )
+
+
+class Predict(WireModel):
+    """Ask for the best action in a state, without learning."""
+
+    agent: AgentName = DEFAULT_AGENT
+    observations: Observation
+    last_action: int = Field(0, ge=0)
+
+    _observations = field_validator("observations", mode="before")(_parse_observation)
+
+
+class AgentRequest(WireModel):
+    """SaveBrain, LoadBrain and ResetBrain: which brain."""
+
+    agent: AgentName = DEFAULT_AGENT
+
+
+class GetStatus(WireModel):
+    """Status of the engine, or of one brain when ``Agent`` is given."""
+
+    agent: AgentName | None = None
+
+
+@dataclass(frozen=True)
+class Decoded:
+    """A validated payload, the hyperparameter keys it carried, and the keys nobody knows."""
+
+    message: WireModel
+    hyperparameters: dict[str, Any]
+    unknown_keys: tuple[str, ...]
+
+
+_HYPERPARAMETER_INDEX = key_index(HYPERPARAMETER_KEYS)
+
+
+def decode(model: type[WireModel], payload: Any, limits: Limits) -> Decoded:
+    """Validate a raw event payload into ``model``. Raises ProtocolError naming each bad field.
+
+    Accepts a dict or a JSON string holding one; keys in any of the spellings of
+    ``protocol.keys``. CallLearningEngine's hyperparameter keys are returned apart, raw, for
+    ``resolve_hyperparameters`` to check against the brain's current values.
+    """
+    payload = _as_object(payload, limits)
+    index = key_index(model.wire_keys())
+    takes_hyperparameters = model is CallLearningEngine
+    fields: dict[str, Any] = {}
+    hyperparameters: dict[str, Any] = {}
+    unknown: list[str] = []
+    problems: list[FieldProblem] = []
+    for key, value in payload.items():
+        if not isinstance(key, str):
+            unknown.append(repr(key))
+            continue
+        norm = normalise_key(key)
+        if norm in index:
+            target, canonical = fields, index[norm]
+        elif takes_hyperparameters and norm in _HYPERPARAMETER_INDEX:
+            target, canonical = hyperparameters, _HYPERPARAMETER_INDEX[norm]
+        else:
+            unknown.append(key)
+            continue
+        if canonical in target:
+            problems.append(FieldProblem(field=canonical, problem="given twice (as two spellings)"))
+        target[canonical] = value
+    try:
+        message = model.model_validate(fields)
+    except ValidationError as error:
+        problems.extend(protocol_error_from(error, "").problems)
+    if problems:
+        names = ", ".join(p.field for p in problems)
+        raise ProtocolError(f"bad {model.__name__} payload: {names}", problems)
+    return Decoded(message, hyperparameters, tuple(unknown))
+
+
+def _as_object(payload: Any, limits: Limits) -> dict:
+    if payload is None:
+        return {}
+    if isinstance(payload, str):
+        size = len(payload.encode())
+    else:
+        try:
+            size = len(json.dumps(payload, separators=(",", ":")).encode())
+        except (TypeError, ValueError):
+            raise ProtocolError.single("(payload)", "is not JSON") from None
+    if size > limits.max_payload_bytes:
+        raise ProtocolError.single(
+            "(payload)", f"{size} bytes is above this engine's limit of {limits.max_payload_bytes}"
+        )
+    if isinstance(payload, str):
+        try:
+            payload = json.loads(payload)
+        except json.JSONDecodeError as error:
+            raise ProtocolError.single(
+                "(payload)", f"is a string but not a JSON object: {error.msg} at {error.pos}"
+            ) from None
+    if not isinstance(payload, dict):
+        raise ProtocolError.single(
+            "(payload)", f"must be a JSON object (or a string holding one), not {_kind(payload)}"
+        )
+    return payload
+
+
+def _kind(value: Any) -> str:
+    return {list: "a list", int: "a number", float: "a number", bool: "a boolean"}.get(
+        type(value), type(value).__name__
+    )
+
+
+def check_transition(
+    call: CallLearningEngine | Predict,
+    hp: Hyperparameters,
+    limits: Limits,
+    remembered: Observation | None = None,
+) -> None:
+    """Checks that need the brain: action keys, observation sizes and the old state.
+
+    ``remembered`` is the agent's last Observations, which stand in for an omitted
+    PreviousObservations.
+    """
+    problems = []
+    actions = [("LastAction", call.last_action)]
+    if isinstance(call, CallLearningEngine):
+        actions.append(("ActionSelected", call.action_selected))
+    for key, value in actions:
+        if value > hp.max_actions:
+            problems.append(
+                FieldProblem(
+                    field=key,
+                    problem=f"{value} is above MaxActions {hp.max_actions} "
+                    "(keys are 1..MaxActions)",
+                )
+            )
+    observed = [("Observations", call.observations)]
+    if isinstance(call, CallLearningEngine) and call.previous_observations is not None:
+        observed.append(("PreviousObservations", call.previous_observations))
+    for key, obs in observed:
+        problem = _size_problem(obs, hp, limits)
+        if problem:
+            problems.append(FieldProblem(field=key, problem=problem))
+    if isinstance(call, CallLearningEngine):
+        problem = _previous_problem(call, hp, remembered)
+        if problem:
+            problems.append(FieldProblem(field="PreviousObservations", problem=problem))
+    if problems:
+        names = ", ".join(p.field for p in problems)
+        raise ProtocolError(f"bad {type(call).__name__} payload: {names}", problems)
+
+
+def _size_problem(obs: Observation, hp: Hyperparameters, limits: Limits) -> str | None:
+    if len(obs) > limits.max_observation_length:
+        return (
+            f"has {len(obs)} entries, above this engine's limit of {limits.max_observation_length}"
+        )
+    reduced = isinstance(obs, str) and hp.obs_encoding is ObsEncoding.REDUCED
+    if reduced and len(obs) > MAX_REDUCED_DIGITS:
+        return (
+            f"has {len(obs)} digits; the reduced encoding reads at most "
+            f'{MAX_REDUCED_DIGITS} (use ObsEncoding "digits")'
+        )
+    return None
+
+
+def _previous_problem(
+    call: CallLearningEngine, hp: Hyperparameters, remembered: Observation | None
+) -> str | None:
+    if call.previous_observations is not None:
+        return _shape_mismatch(call.previous_observations, call.observations, hp)
+    if remembered is None:
+        return (
+            "is required on an agent's first call and after Done or Truncated "
+            "(there is no last observation to remember)"
+        )
+    mismatch = _shape_mismatch(remembered, call.observations, hp)
+    if mismatch:
+        return f"was omitted, and the remembered last observation {mismatch}"
+    return None
+
+
+def _shape_mismatch(old: Observation, new: Observation, hp: Hyperparameters) -> str | None:
+    if isinstance(old, str) != isinstance(new, str):
+        return "must have the same form as Observations (both digit strings or both lists)"
+    if isinstance(new, str) and hp.obs_encoding is ObsEncoding.REDUCED:
+        return None
+    if len(old) != len(new):
+        return f"has {len(old)} entries but Observations has {len(new)}: they must match"
+    return None

@@ -1,0 +1,23 @@
+"""Key normalisation: the many spellings games use for one PascalCase key.
+
+The Unreal SocketIO Client plugin trims struct keys at underscores, blueprint users type
+keys by hand, and untrimmed Unreal structs carry a ``_<n>_<32 hex>`` member suffix. All of
+``LearningRate``, ``learningRate``, ``learning_rate``, ``Learning Rate`` and
+``LearningRate_7_9F3C...`` must name the same field.
+"""
+
+import re
+
+# Unreal's generated struct member names: <Name>_<index>_<GUID as 32 hex digits>.
+_UNREAL_SUFFIX = re.compile(r"_\d+_[0-9A-Fa-f]{32}$")
+
+
+def normalise_key(key: str) -> str:
+    """A key's comparison form: no Unreal suffix, no spaces or underscores, lowercase."""
+    key = _UNREAL_SUFFIX.sub("", key.strip())
+    return key.replace(" ", "").replace("_", "").lower()
+
+
+def key_index(canonical_keys: list[str]) -> dict[str, str]:
+    """Map each key's comparison form to its canonical PascalCase spelling."""
+    return {normalise_key(key): key for key in canonical_keys}

@@ -1,0 +1,88 @@
+"""Engine-to-client payloads."""
+
+from typing import Literal
+
+from pydantic import Field
+
+from protocol.hyperparameters import Hyperparameters
+from protocol.limits import Limits
+from protocol.wire import FieldProblem, WireModel
+
+
+class Prediction(WireModel):
+    """``ReceivePrediction``: the best next action, and where the brain stands."""
+
+    agent: str
+    action: int = Field(description="int key, 1..MaxActions")
+    q_values: list[float] = Field(description="Q-value of every action, key 1 first")
+    explored: bool = Field(False, description="true when an exploration schedule chose at random")
+    model_version: int = Field(description="training rounds completed so far")
+    step: int = Field(description="transitions seen")
+    pending_rounds: int = Field(0, description="training rounds waiting behind this answer")
+
+
+class Loss(WireModel):
+    """``ReceiveLoss``: after each training round, to the clients that drive the agent."""
+
+    agent: str
+    loss: float = Field(description="mean loss over the round's epochs")
+    train_step: int = Field(description="gradient steps so far")
+    epochs: int
+    buffer_fill: int = Field(description="transitions in the replay buffer")
+    model_version: int
+    pending_rounds: int = 0
+
+
+class Log(WireModel):
+    """``ReceiveLog``: information and warnings a designer should read."""
+
+    level: Literal["info", "warning"]
+    message: str
+    agent: str | None = None
+
+
+class ErrorReply(WireModel):
+    """``ReceiveError``: a refused payload. The connection stays open; nothing was stored."""
+
+    event: str
+    message: str
+    errors: list[FieldProblem]
+
+
+class BrainStatus(WireModel):
+    """One brain's counters, in ``ReceiveStatus``."""
+
+    agent: str
+    step: int = Field(description="transitions seen")
+    train_step: int = Field(description="gradient steps")
+    model_version: int = Field(description="training rounds completed")
+    last_loss: float | None
+    buffer_fill: int
+    pending_rounds: int
+    rounds_skipped: int = Field(description="rounds dropped because training fell behind")
+    clients: int = Field(description="connected clients driving this brain")
+    observation_width: int | None = Field(description="network inputs from the observation")
+    hyperparameters: Hyperparameters
+
+
+class Status(WireModel):
+    """``ReceiveStatus``: the engine's counters and each brain's."""
+
+    engine: str
+    version: str
+    uptime_s: float
+    connections: int
+    transitions: int
+    train_rounds: int
+    brains: list[BrainStatus]
+
+
+class EngineInfo(WireModel):
+    """``ReceiveEngineInfo``: sent on connect."""
+
+    engine: str
+    version: str
+    protocol_version: int
+    device: str
+    defaults: Hyperparameters
+    limits: Limits

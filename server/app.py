@@ -1,0 +1,300 @@
+"""The aiohttp app with python-socketio: one thin handler per event, and the lifecycle.
+
+Handlers validate with ``protocol``, hand the model to the registry, and answer twice: the
+ack's return value and the matching event, as PROTOCOL.md says. A ProtocolError becomes one
+``ReceiveError``; any other failure is logged and answered the same way, and the engine goes on
+serving everyone else.
+"""
+
+import asyncio
+import logging
+import signal
+import time
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+import socketio
+import torch
+from aiohttp import web
+
+from protocol import events
+from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS
+from protocol.inbound import AgentRequest, CallLearningEngine, GetStatus, Predict, decode
+from protocol.outbound import EngineInfo, ErrorReply, Loss, Status
+from protocol.wire import FieldProblem, ProtocolError, WireModel
+from server import ENGINE_NAME, __version__
+from server.brain import Brain, RoundResult
+from server.registry import BrainRegistry, Observed
+from server.settings import EngineSettings
+from server.worker import TrainingWorker
+
+log = logging.getLogger("neurostudio.engine")
+
+Handler = Callable[[str, Any], Awaitable[WireModel]]
+
+SHUTDOWN_TIMEOUT_S = 3.0  # the whole stop must stay under 5 s
+
+
+def _room(agent: str) -> str:
+    return f"agent:{agent}"
+
+
+class Engine:
+    """The engine's parts and their wiring. ``app`` is what aiohttp serves."""
+
+    def __init__(self, settings: EngineSettings):
+        self.settings = settings
+        self.device = _resolve_device(settings.device)
+        self.started = time.monotonic()
+        self.sio = socketio.AsyncServer(
+            async_mode="aiohttp",
+            cors_allowed_origins="*",
+            # Engine.IO drops a connection whose packet is over its buffer; keep that well
+            # above our own payload limit so oversized payloads get a ReceiveError instead.
+            max_http_buffer_size=max(4 * settings.limits.max_payload_bytes, 1_000_000),
+        )
+        self.app = web.Application()
+        self.sio.attach(self.app)
+        self.worker = TrainingWorker(self._round_done, settings.limits.max_pending_rounds)
+        self.registry = BrainRegistry(settings.limits, self.device, self.worker, settings.seed)
+        self.connections = 0
+        self._agents_of: dict[str, set[str]] = {}  # sid -> agents it drives
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._losses: asyncio.Queue[tuple[Brain, RoundResult]] = asyncio.Queue()
+        self._publisher: asyncio.Task | None = None
+        self.app.on_startup.append(self._start)
+        self.app.on_shutdown.append(self._stop)
+        self.sio.on("connect", self._connect)
+        self.sio.on("disconnect", self._disconnect)
+        for event, handler in {
+            events.CALL_LEARNING_ENGINE: self._call_learning_engine,
+            events.PREDICT: self._predict,
+            events.GET_STATUS: self._get_status,
+            events.RESET_BRAIN: self._reset_brain,
+            events.SAVE_BRAIN: self._not_yet,
+            events.LOAD_BRAIN: self._not_yet,
+        }.items():
+            self.sio.on(event, self._guarded(event, handler))
+
+    # -- lifecycle ------------------------------------------------------------------------
+
+    async def _start(self, _app: web.Application) -> None:
+        torch.set_num_threads(self.settings.torch_threads)
+        self._loop = asyncio.get_running_loop()
+        self.worker.start()
+        self._publisher = asyncio.create_task(self._publish_losses(), name="loss-publisher")
+
+    async def _stop(self, _app: web.Application) -> None:
+        await self.sio.shutdown()
+        if self._publisher:
+            self._publisher.cancel()
+            await asyncio.gather(self._publisher, return_exceptions=True)
+        ended = await asyncio.to_thread(self.worker.stop, SHUTDOWN_TIMEOUT_S)
+        if not ended:
+            log.warning(
+                "training thread still in a round after %.0f s; exiting anyway", SHUTDOWN_TIMEOUT_S
+            )
+
+    # -- connections ----------------------------------------------------------------------
+
+    async def _connect(self, sid: str, environ: dict, auth: Any = None) -> None:
+        self.connections += 1
+        self._agents_of[sid] = set()
+        peer = environ.get("REMOTE_ADDR") or environ.get("aiohttp.request").remote
+        log.info("client %s connected from %s (%d connected)", sid, peer, self.connections)
+        await self.sio.emit(events.RECEIVE_ENGINE_INFO, self.engine_info().to_wire(), to=sid)
+
+    async def _disconnect(self, sid: str, reason: Any = None) -> None:
+        self.connections -= 1
+        agents = self._agents_of.pop(sid, set())
+        log.info(
+            "client %s disconnected (%s); its brains stay: %s",
+            sid,
+            reason,
+            ", ".join(sorted(agents)) or "none",
+        )
+
+    def engine_info(self) -> EngineInfo:
+        return EngineInfo(
+            engine=ENGINE_NAME,
+            version=__version__,
+            protocol_version=events.PROTOCOL_VERSION,
+            device=str(self.device),
+            defaults=DEFAULT_HYPERPARAMETERS,
+            limits=self.settings.limits,
+        )
+
+    # -- events ---------------------------------------------------------------------------
+
+    def _guarded(self, event: str, handler: Handler):
+        async def handle(sid: str, *args: Any) -> dict:
+            try:
+                if len(args) > 1:
+                    raise ProtocolError.single("(payload)", f"send one payload, not {len(args)}")
+                return (await handler(sid, args[0] if args else None)).to_wire()
+            except ProtocolError as error:
+                reply = ErrorReply(event=event, message=error.message, errors=error.problems)
+                log.warning("%s from %s refused: %s", event, sid, error.message)
+            except Exception:
+                log.exception("%s from %s failed inside the engine", event, sid)
+                reply = ErrorReply(
+                    event=event,
+                    message="internal engine error (logged by the engine); nothing was stored",
+                    errors=[FieldProblem(field="(engine)", problem="internal error")],
+                )
+            await self.sio.emit(events.RECEIVE_ERROR, reply.to_wire(), to=sid)
+            return reply.to_wire()
+
+        return handle
+
+    async def _call_learning_engine(self, sid: str, payload: Any) -> WireModel:
+        observed = await self.registry.observe(
+            decode(CallLearningEngine, payload, self.settings.limits)
+        )
+        agent = observed.prediction.agent
+        if agent not in self._agents_of.setdefault(sid, set()):
+            self._agents_of[sid].add(agent)
+            await self.sio.enter_room(sid, _room(agent))
+        if self.settings.verbose:
+            p = observed.prediction
+            log.info(
+                "%s step %d: predict %d (q max %.4f, model v%d)",
+                agent,
+                p.step,
+                p.action,
+                max(p.q_values),
+                p.model_version,
+            )
+        return await self._answer(sid, observed)
+
+    async def _predict(self, sid: str, payload: Any) -> WireModel:
+        observed = await self.registry.predict(decode(Predict, payload, self.settings.limits))
+        return await self._answer(sid, observed)
+
+    async def _answer(self, sid: str, observed: Observed) -> WireModel:
+        for entry in observed.logs:
+            await self.sio.emit(events.RECEIVE_LOG, entry.to_wire(), to=sid)
+        await self.sio.emit(events.RECEIVE_PREDICTION, observed.prediction.to_wire(), to=sid)
+        return observed.prediction
+
+    async def _get_status(self, sid: str, payload: Any) -> WireModel:
+        request = decode(GetStatus, payload, self.settings.limits).message
+        clients: dict[str, int] = {}
+        for agents in self._agents_of.values():
+            for agent in agents:
+                clients[agent] = clients.get(agent, 0) + 1
+        status = Status(
+            engine=ENGINE_NAME,
+            version=__version__,
+            uptime_s=round(time.monotonic() - self.started, 3),
+            connections=self.connections,
+            transitions=self.registry.transitions,
+            train_rounds=self.worker.rounds,
+            brains=await self.registry.status(request.agent, clients),
+        )
+        await self.sio.emit(events.RECEIVE_STATUS, status.to_wire(), to=sid)
+        return status
+
+    async def _reset_brain(self, sid: str, payload: Any) -> WireModel:
+        request = decode(AgentRequest, payload, self.settings.limits).message
+        entry = await self.registry.reset(request.agent)
+        await self.sio.emit(events.RECEIVE_LOG, entry.to_wire(), to=sid)
+        return entry
+
+    async def _not_yet(self, sid: str, payload: Any) -> WireModel:
+        raise ProtocolError.single(
+            "(event)",
+            "saving and loading brains is not available in this engine version yet; "
+            "brains live in memory until the engine stops",
+        )
+
+    # -- training results -----------------------------------------------------------------
+
+    def _round_done(self, brain: Brain, result: RoundResult) -> None:
+        """Called on the training thread: hand the result to the event loop."""
+        if self._loop is not None and not self._loop.is_closed():
+            self._loop.call_soon_threadsafe(self._losses.put_nowait, (brain, result))
+
+    async def _publish_losses(self) -> None:
+        while True:
+            brain, result = await self._losses.get()
+            loss = Loss(
+                agent=brain.name,
+                loss=result.loss,
+                train_step=result.train_step,
+                epochs=result.epochs,
+                buffer_fill=result.buffer_fill,
+                model_version=result.model_version,
+                pending_rounds=brain.pending_rounds,
+            )
+            if self.settings.verbose:
+                log.info(
+                    "%s round %d: loss %.6f (%d epochs, buffer %d, %.2f ms)",
+                    brain.name,
+                    result.model_version,
+                    result.loss,
+                    result.epochs,
+                    result.buffer_fill,
+                    result.seconds * 1000,
+                )
+            try:
+                await self.sio.emit(events.RECEIVE_LOSS, loss.to_wire(), room=_room(brain.name))
+            except Exception:  # one failed emit must not end the publisher
+                log.exception("could not send ReceiveLoss for brain '%s'", brain.name)
+
+
+def _resolve_device(name: str) -> torch.device:
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ValueError(f"--device {name!r} is not a device (use cpu, cuda or cuda:N)") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: CUDA is not available here (use --device cpu)")
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device {name!r}: only cpu and cuda are supported")
+    return device
+
+
+async def serve(settings: EngineSettings, stop: asyncio.Event) -> None:
+    """Run the engine until ``stop`` is set. Prints the address once it is listening."""
+    engine = Engine(settings)
+    runner = web.AppRunner(engine.app, handle_signals=False, shutdown_timeout=SHUTDOWN_TIMEOUT_S)
+    await runner.setup()
+    site = web.TCPSite(runner, settings.host, settings.port)
+    await site.start()
+    port = runner.addresses[0][1] if runner.addresses else settings.port
+    log.info(
+        "%s %s listening on http://%s:%d (device %s)",
+        ENGINE_NAME,
+        __version__,
+        settings.host,
+        port,
+        engine.device,
+    )
+    try:
+        await stop.wait()
+    finally:
+        log.info("stopping")
+        await runner.cleanup()
+        log.info("stopped")
+
+
+def run(settings: EngineSettings) -> int:
+    """Serve until SIGINT or SIGTERM; exit code 0 on a clean stop."""
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        await serve(settings, stop)
+
+    try:
+        asyncio.run(main())
+    except ValueError as error:
+        log.error("%s", error)
+        return 2
+    except OSError as error:
+        log.error("cannot listen on %s:%d: %s", settings.host, settings.port, error)
+        return 1
+    return 0

@@ -1,0 +1,63 @@
+"""``neurostudio-engine`` / ``python -m server``: flags from EngineSettings and Limits."""
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from pydantic import BaseModel
+
+from protocol.limits import Limits
+from server import ENGINE_NAME, __version__
+from server.settings import EngineSettings
+
+
+def _add_fields(parser: argparse.ArgumentParser, model: type[BaseModel], skip=()) -> None:
+    for name, field in model.model_fields.items():
+        if name in skip:
+            continue
+        flag = "--" + name.replace("_", "-")
+        help_text = f"{field.description} (default: {field.default})"
+        if field.annotation is bool:
+            parser.add_argument(flag, action="store_true", help=field.description)
+        else:
+            kind = field.annotation if field.annotation in (int, float, str) else str
+            kind = Path if field.annotation is Path else kind
+            parser.add_argument(flag, type=kind, default=field.default, help=help_text)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=ENGINE_NAME,
+        description="The NeuroStudio learning engine: a Socket.IO server that trains a DQN "
+        "brain per named agent. Games connect to http://HOST:PORT and emit CallLearningEngine.",
+    )
+    parser.add_argument("--version", action="version", version=f"{ENGINE_NAME} {__version__}")
+    _add_fields(parser, EngineSettings, skip={"limits"})
+    limits = parser.add_argument_group("limits (safe bounds on what a client may ask)")
+    _add_fields(limits, Limits)
+    return parser
+
+
+def parse_settings(argv: Sequence[str] | None = None) -> EngineSettings:
+    args = vars(build_parser().parse_args(argv))
+    limits = {name: args.pop(name) for name in Limits.model_fields}
+    return EngineSettings(**args, limits=Limits(**limits))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        settings = parse_settings(argv)
+    except ValueError as error:  # pydantic's ValidationError is a ValueError
+        print(f"{ENGINE_NAME}: {error}", file=sys.stderr)
+        return 2
+    logging.basicConfig(
+        level=logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        datefmt="%H:%M:%S",
+        stream=sys.stdout,
+    )
+    from server.app import run  # imports torch: after --help has had its chance to be fast
+
+    return run(settings)

@@ -1,0 +1,46 @@
+"""State encodings: (observation, last action) -> network input.
+
+NeuroStudio fed its network ``int(Observations) / ObsReducer`` and the last action. Turning a
+digit string into one number packs every light into one input at magnitudes 0.1, 0.01, ...,
+which a small MLP separates badly; ``digits`` gives each digit an input of its own. The
+default is chosen by measurement (``benchmarks/encodings.py``, figures in the README).
+"""
+
+import numpy as np
+
+from protocol.hyperparameters import ActionEncoding, Hyperparameters, ObsEncoding
+from protocol.inbound import Observation
+
+
+def observation_width(obs: Observation, hp: Hyperparameters) -> int:
+    """Network inputs that encode one observation."""
+    if isinstance(obs, str) and hp.obs_encoding is ObsEncoding.REDUCED:
+        return 1
+    return len(obs)
+
+
+def observation_features(obs: Observation, hp: Hyperparameters) -> np.ndarray:
+    """The observation part of the state, as float32 (numeric lists pass through)."""
+    if not isinstance(obs, str):
+        return np.asarray(obs, dtype=np.float32)
+    if hp.obs_encoding is ObsEncoding.REDUCED:
+        return np.array([int(obs) / hp.obs_reducer], dtype=np.float32)
+    return np.frombuffer(obs.encode("ascii"), dtype=np.uint8).astype(np.float32) - ord("0")
+
+
+def action_width(hp: Hyperparameters) -> int:
+    """Network inputs that encode the last action."""
+    return hp.max_actions + 1 if hp.action_encoding is ActionEncoding.ONEHOT else 1
+
+
+def encode_states(
+    features: np.ndarray, last_actions: np.ndarray, hp: Hyperparameters
+) -> np.ndarray:
+    """Batch of states: observation features (n, W) joined with the encoded last actions (n,)."""
+    n = features.shape[0]
+    if hp.action_encoding is ActionEncoding.ONEHOT:
+        actions = np.zeros((n, hp.max_actions + 1), dtype=np.float32)
+        actions[np.arange(n), last_actions] = 1.0
+    else:
+        actions = (last_actions.astype(np.float32) / hp.max_actions).reshape(n, 1)
+    return np.concatenate([features.reshape(n, -1), actions], axis=1)
