@@ -23,7 +23,7 @@ from protocol.inbound import AgentRequest, CallLearningEngine, GetStatus, Predic
 from protocol.outbound import EngineInfo, ErrorReply, Loss, Status
 from protocol.wire import FieldProblem, ProtocolError, WireModel
 from server import ENGINE_NAME, __version__
-from server.brain import Brain, RoundResult
+from server.brain import Brain, RoundResult, warm_up
 from server.registry import BrainRegistry, Observed
 from server.settings import EngineSettings
 from server.worker import TrainingWorker
@@ -80,6 +80,9 @@ class Engine:
 
     async def _start(self, _app: web.Application) -> None:
         torch.set_num_threads(self.settings.torch_threads)
+        # PyTorch's first network and first backward pass cost ~2 s of lazy set-up: pay it
+        # here, not in the game's first CallLearningEngine.
+        await asyncio.to_thread(warm_up, self.device)
         self._loop = asyncio.get_running_loop()
         self.worker.start()
         self._publisher = asyncio.create_task(self._publish_losses(), name="loss-publisher")
@@ -258,7 +261,9 @@ def _resolve_device(name: str) -> torch.device:
 async def serve(settings: EngineSettings, stop: asyncio.Event) -> None:
     """Run the engine until ``stop`` is set. Prints the address once it is listening."""
     engine = Engine(settings)
-    runner = web.AppRunner(engine.app, handle_signals=False, shutdown_timeout=SHUTDOWN_TIMEOUT_S)
+    runner = web.AppRunner(
+        engine.app, handle_signals=False, shutdown_timeout=SHUTDOWN_TIMEOUT_S, access_log=None
+    )
     await runner.setup()
     site = web.TCPSite(runner, settings.host, settings.port)
     await site.start()

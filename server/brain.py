@@ -232,3 +232,16 @@ class Brain:
                 buffer_fill=len(learner.buffer),
                 seconds=time.perf_counter() - started,
             )
+
+
+def warm_up(device: torch.device) -> None:
+    """Build and train a throwaway brain once, so PyTorch's lazy set-up happens at start."""
+    hp = Hyperparameters(batch_size=2, buffer_size=2, epochs=1)
+    brain = Brain("warm-up", hp, 4, device, seed=0)
+    for _ in range(2):
+        call = CallLearningEngine(
+            action_selected=1, reward=0.0, observations="1011", previous_observations="1011"
+        )
+        brain.observe(call, hp)
+    brain.train_round()
+    brain.predict("1011", 1)
