@@ -1,0 +1,118 @@
+"""The match-to-sample bar: does the engine learn NeuroStudio's example within 304 explorations?
+
+Prints three tables (one run, one machine, one engine):
+  1. the bar: per seed, rewards in the 30 exploitation steps after 304 random explorations,
+     with the engine's defaults and blueprint-style messages (every hyperparameter, every call);
+  2. the success rate (seeds earning >= 14 of 15 rewards) and the mean fraction of the optimal
+     rate against the exploration budget, for the engine and the tabular Q-learning baseline;
+  3. with --encodings: the same bar for each observation x action encoding.
+
+    python benchmarks/match_to_sample.py              # the README's figures (about 3 minutes)
+    python benchmarks/match_to_sample.py --seeds 2 --budgets 20 --no-curve   # smoke test
+"""
+
+import argparse
+import asyncio
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from clients.client import EngineClient  # noqa: E402
+from clients.embedded import EmbeddedEngine  # noqa: E402
+from clients.match_to_sample_demo import (  # noqa: E402
+    EXPLOIT_STEPS,
+    EXPLORE_STEPS,
+    blueprint_hyperparameters,
+    run_match_to_sample,
+)
+from clients.tabular import run_tabular  # noqa: E402
+from protocol.hyperparameters import ActionEncoding, ObsEncoding  # noqa: E402
+
+SUCCESS = 14  # of the 15 rewards 30 exploitation steps can earn
+
+
+async def engine_seeds(url: str, seeds: range, explore: int, label: str, **hp_changes) -> list[int]:
+    """Exploitation rewards per seed; the seeds play at once, each with a brain of its own."""
+    hp = blueprint_hyperparameters().model_copy(update=hp_changes)
+    async with EngineClient(url, timeout=120) as engine:
+        results = await asyncio.gather(
+            *(
+                run_match_to_sample(
+                    engine,
+                    seed=seed,
+                    explore_steps=explore,
+                    agent=f"{label}-e{explore}-s{seed}",
+                    hyperparameters=hp,
+                )
+                for seed in seeds
+            )
+        )
+    return [r.exploit.rewards for r in results]
+
+
+def tabular_seeds(seeds: range, explore: int) -> list[int]:
+    return [run_tabular(seed, explore_steps=explore).exploit_rewards for seed in seeds]
+
+
+def summary(rewards: list[int]) -> str:
+    ok = sum(r >= SUCCESS for r in rewards)
+    mean = statistics.mean(rewards) / (EXPLOIT_STEPS / 2)
+    return f"{ok:2d}/{len(rewards)} seeds >= {SUCCESS}/15, mean {mean:4.0%} of optimal"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--budgets", type=int, nargs="+", default=[50, 100, 150, 200, 304])
+    parser.add_argument("--no-curve", action="store_true", help="only the bar at 304")
+    parser.add_argument("--encodings", action="store_true", help="also compare the encodings")
+    parser.add_argument("--tabular-seeds", type=int, default=100)
+    args = parser.parse_args()
+    seeds = range(args.seeds)
+    started = time.perf_counter()
+    with EmbeddedEngine() as engine:
+        bar = asyncio.run(engine_seeds(engine.url, seeds, EXPLORE_STEPS, "bar"))
+        print(f"# The bar: {EXPLORE_STEPS} explorations, then {EXPLOIT_STEPS} exploitation steps")
+        print("seed | exploitation rewards (of 15)")
+        for seed, rewards in zip(seeds, bar, strict=True):
+            print(f"{seed:4d} | {rewards}")
+        print(f"engine defaults: {summary(bar)}")
+        passed = sum(r >= SUCCESS for r in bar) >= 0.9 * len(bar)
+        print(f"bar (>= 90% of seeds at >= {SUCCESS}/15): {'MET' if passed else 'NOT MET'}\n")
+
+        if not args.no_curve:
+            print("# Success rate against the exploration budget")
+            print(
+                f"explorations | engine ({args.seeds} seeds) | tabular ({args.tabular_seeds} seeds)"
+            )
+            for budget in args.budgets:
+                ours = bar if budget == EXPLORE_STEPS else None
+                ours = ours or asyncio.run(engine_seeds(engine.url, seeds, budget, "curve"))
+                theirs = tabular_seeds(range(args.tabular_seeds), budget)
+                print(f"{budget:12d} | {summary(ours)} | {summary(theirs)}")
+            print()
+
+        if args.encodings:
+            print(f"# Encodings, {EXPLORE_STEPS} explorations, {args.seeds} seeds")
+            for obs in ObsEncoding:
+                for action in ActionEncoding:
+                    rewards = asyncio.run(
+                        engine_seeds(
+                            engine.url,
+                            seeds,
+                            EXPLORE_STEPS,
+                            f"enc-{obs}-{action}",
+                            obs_encoding=obs,
+                            action_encoding=action,
+                        )
+                    )
+                    print(f"ObsEncoding {obs:<8} ActionEncoding {action:<7}: {summary(rewards)}")
+    print(f"\n(wall time {time.perf_counter() - started:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,94 @@
+"""Render the protocol's tables from the models, so the docs cannot drift from the code.
+
+    python -m protocol.docs > docs/generated-tables.md
+
+``tests/test_docs.py`` checks that docs/PROTOCOL.md holds exactly these tables.
+"""
+
+from enum import Enum
+
+from annotated_types import Ge, Gt, Le, Lt
+from pydantic.fields import FieldInfo
+
+from protocol.hyperparameters import Hyperparameters
+from protocol.inbound import CallLearningEngine
+from protocol.limits import Limits
+from protocol.outbound import BrainStatus, ErrorReply, Log, Loss, Prediction
+from protocol.wire import WireModel
+
+
+def _range(field: FieldInfo) -> str:
+    parts = []
+    for item in field.metadata:
+        if isinstance(item, Ge):
+            parts.append(f">= {item.ge}")
+        elif isinstance(item, Gt):
+            parts.append(f"> {item.gt}")
+        elif isinstance(item, Le):
+            parts.append(f"<= {item.le}")
+        elif isinstance(item, Lt):
+            parts.append(f"< {item.lt}")
+    annotation = field.annotation
+    if isinstance(annotation, type) and issubclass(annotation, Enum):
+        parts.append(" or ".join(f"`{member.value}`" for member in annotation))
+    return ", ".join(parts)
+
+
+def _default(field: FieldInfo) -> str:
+    if field.is_required():
+        return "required"
+    value = field.default
+    return f"`{value.value if isinstance(value, Enum) else value}`"
+
+
+def _type(field: FieldInfo) -> str:
+    annotation = field.annotation
+    if isinstance(annotation, type) and issubclass(annotation, Enum):
+        return "string"
+    return {int: "int", float: "number", bool: "bool", str: "string"}.get(annotation, "see below")
+
+
+def hyperparameter_table() -> str:
+    rows = ["| key | type | default | allowed | meaning |", "| --- | --- | --- | --- | --- |"]
+    for field in Hyperparameters.model_fields.values():
+        rows.append(
+            f"| `{field.alias}` | {_type(field)} | {_default(field)} | {_range(field)} | "
+            f"{field.description} |"
+        )
+    return "\n".join(rows)
+
+
+def limits_table() -> str:
+    rows = ["| flag | reported as | default | meaning |", "| --- | --- | --- | --- |"]
+    for name, field in Limits.model_fields.items():
+        flag = "--" + name.replace("_", "-")
+        rows.append(f"| `{flag}` | `{field.alias}` | {_default(field)} | {field.description} |")
+    return "\n".join(rows)
+
+
+def fields_table(model: type[WireModel]) -> str:
+    rows = ["| key | default | meaning |", "| --- | --- | --- |"]
+    for field in model.model_fields.values():
+        rows.append(f"| `{field.alias}` | {_default(field)} | {field.description or ''} |")
+    return "\n".join(rows)
+
+
+SECTIONS = {
+    "hyperparameters": hyperparameter_table,
+    "limits": limits_table,
+    "call-learning-engine": lambda: fields_table(CallLearningEngine),
+    "receive-prediction": lambda: fields_table(Prediction),
+    "receive-loss": lambda: fields_table(Loss),
+    "receive-log": lambda: fields_table(Log),
+    "receive-error": lambda: fields_table(ErrorReply),
+    "brain-status": lambda: fields_table(BrainStatus),
+}
+
+
+def render(name: str) -> str:
+    """One table between its markers, as it stands in docs/PROTOCOL.md."""
+    return f"<!-- table:{name} -->\n{SECTIONS[name]()}\n<!-- /table:{name} -->"
+
+
+if __name__ == "__main__":
+    print("\n\n".join(render(name) for name in SECTIONS))

@@ -1,0 +1,51 @@
+"""The official JavaScript client (socket.io-client@4, Node) against the real engine."""
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+GAME = Path(__file__).parent / "js" / "game.mjs"
+CLIENT_INSTALLED = (Path(__file__).parent / "js" / "node_modules" / "socket.io-client").exists()
+
+pytestmark = pytest.mark.skipif(
+    shutil.which("node") is None or not CLIENT_INSTALLED,
+    reason="needs Node and `npm install` in tests/js (scripts/setup.sh does both)",
+)
+
+
+def test_js_client_trains_predicts_and_gets_clear_errors(engine_url):
+    run = subprocess.run(
+        ["node", str(GAME), engine_url, "js-npc-test"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert run.returncode == 0, run.stderr
+    lines = run.stdout.splitlines()
+    assert lines[-1] == "done"
+    received = [json.loads(line) for line in lines[:-1]]
+    kinds = [r["event"] for r in received]
+
+    info = next(r["payload"] for r in received if r["event"] == "ReceiveEngineInfo")
+    assert info["ProtocolVersion"] == 1
+
+    acks = [r["payload"] for r in received if r["event"] == "ack:CallLearningEngine"]
+    assert len(acks) == 8
+    assert [a["Step"] for a in acks] == list(range(1, 9))
+    assert all(1 <= a["Action"] <= 4 and len(a["QValues"]) == 4 for a in acks)
+    assert kinds.count("ReceivePrediction") == 9  # 8 calls and one Predict
+    assert "ReceiveLoss" in kinds  # BatchSize 4: rounds started from the 4th transition
+
+    predicted = next(r["payload"] for r in received if r["event"] == "ack:Predict")
+    assert predicted["Agent"] == "js-npc-test" and predicted["Step"] == 8
+
+    bad = next(r["payload"] for r in received if r["event"] == "ack:bad")
+    assert bad["Event"] == "CallLearningEngine"
+    assert [e["Field"] for e in bad["Errors"]] == ["ActionSelected"]
+    assert any(r["event"] == "ReceiveError" for r in received)
+
+    status = next(r["payload"] for r in received if r["event"] == "ack:GetStatus")
+    assert status["Brains"][0]["Step"] == 8  # the bad call stored nothing
