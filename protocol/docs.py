@@ -1,11 +1,15 @@
 """Render the protocol's tables from the models, so the docs cannot drift from the code.
 
-    python -m protocol.docs > docs/generated-tables.md
+    python -m protocol.docs                          # print every table
+    python -m protocol.docs --update docs/PROTOCOL.md  # rewrite the tables in place
 
 ``tests/test_docs.py`` checks that docs/PROTOCOL.md holds exactly these tables.
 """
 
+import re
+import sys
 from enum import Enum
+from pathlib import Path
 
 from annotated_types import Ge, Gt, Le, Lt
 from pydantic.fields import FieldInfo
@@ -90,5 +94,17 @@ def render(name: str) -> str:
     return f"<!-- table:{name} -->\n{SECTIONS[name]()}\n<!-- /table:{name} -->"
 
 
+def update(text: str) -> str:
+    """``text`` with every marked table replaced by its current rendering."""
+    for name in SECTIONS:
+        pattern = re.compile(rf"<!-- table:{name} -->.*?<!-- /table:{name} -->", re.DOTALL)
+        text = pattern.sub(lambda _match, name=name: render(name), text)
+    return text
+
+
 if __name__ == "__main__":
-    print("\n\n".join(render(name) for name in SECTIONS))
+    if sys.argv[1:2] == ["--update"]:
+        path = Path(sys.argv[2])
+        path.write_text(update(path.read_text()))
+    else:
+        print("\n\n".join(render(name) for name in SECTIONS))
