@@ -1,0 +1,62 @@
+"""Fixtures of the real-server harness: one shared engine, connected clients, recorders.
+
+Starting an engine costs ~3 s (torch import and warm-up), so the protocol tests share one
+(``engine_url``) and keep apart by giving every test its own agent names
+(``harness.unique_agent``). Tests that need special flags start their own ``EmbeddedEngine``.
+"""
+
+from collections.abc import AsyncIterator, Iterator
+
+import pytest
+from harness import EVENT_TIMEOUT_S, Recorder, stop_cleanly, unique_agent
+
+from clients.client import EngineClient
+from clients.embedded import EmbeddedEngine
+
+
+@pytest.fixture(scope="session")
+def shared_engine() -> Iterator[EmbeddedEngine]:
+    engine = EmbeddedEngine(["--max-pending-rounds", "8"])
+    engine.start()
+    yield engine
+    stop_cleanly(engine)
+
+
+@pytest.fixture(scope="session")
+def engine_url(shared_engine: EmbeddedEngine) -> str:
+    assert shared_engine.url is not None
+    return shared_engine.url
+
+
+@pytest.fixture
+async def client(engine_url: str) -> AsyncIterator[EngineClient]:
+    engine = EngineClient(engine_url, reconnection=False, timeout=EVENT_TIMEOUT_S)
+    await engine.connect()
+    yield engine
+    await engine.disconnect()
+
+
+@pytest.fixture
+def agent() -> str:
+    return unique_agent()
+
+
+@pytest.fixture
+async def recorder_factory() -> AsyncIterator:
+    """``await recorder_factory(url)``: connected Recorders, all disconnected after the test."""
+    made: list[Recorder] = []
+
+    async def make(url: str) -> Recorder:
+        recorder = Recorder(url)
+        made.append(recorder)
+        return await recorder.connect()
+
+    yield make
+    for recorder in made:
+        await recorder.disconnect()
+
+
+@pytest.fixture
+async def rec(engine_url: str, recorder_factory) -> Recorder:
+    """A Recorder connected to the shared engine."""
+    return await recorder_factory(engine_url)

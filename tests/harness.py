@@ -1,0 +1,174 @@
+"""Helpers of the real-server tests: an event recorder, payload builders, error checks.
+
+Ordering, which the absence checks rely on: the engine emits a request's events (ReceiveLog,
+ReceivePrediction, ...) before it returns the ack, one connection delivers packets in order,
+and python-socketio hands each received packet to a task of its own, started in arrival
+order. ``Recorder`` files events synchronously in its handler, so once an ack has arrived,
+every event the engine sent to that connection before it is already in the recorder.
+"""
+
+import asyncio
+import json
+import uuid
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import socketio
+
+from clients.embedded import EmbeddedEngine
+
+FIXTURES = Path(__file__).parent / "fixtures"
+EVENT_TIMEOUT_S = 10.0
+# Lines an engine must never print while it serves the tests: its handlers log unexpected
+# failures with a traceback and answer them with a generic error, which a test could miss.
+FAILURE_MARKERS = ("Traceback", "internal engine error", " ERROR ")
+
+
+def load_fixture(name: str) -> Any:
+    """A payload games really send (tests/fixtures, copied unchanged from shared/fixtures)."""
+    return json.loads((FIXTURES / name).read_text())
+
+
+def unique_agent(prefix: str = "t") -> str:
+    """An agent name no other test uses (valid: letters, digits, '-')."""
+    return f"{prefix}-{uuid.uuid4().hex[:16]}"
+
+
+def engine_failures(engine: EmbeddedEngine) -> list[str]:
+    return [line for line in engine.output if any(m in line for m in FAILURE_MARKERS)]
+
+
+def release_pipe(engine: EmbeddedEngine) -> None:
+    """Close the engine's stdout pipe once its reader is done.
+
+    Works around EmbeddedEngine.stop() leaving the pipe open (test_lifecycle has the xfail):
+    the ResourceWarning of its garbage collection would fail whichever test it lands in.
+    """
+    reader, process = engine._reader, engine.process
+    if process is not None and process.stdout is not None and not (reader and reader.is_alive()):
+        process.stdout.close()
+
+
+def stop_engine(engine: EmbeddedEngine, timeout: float = 10.0) -> int:
+    code = engine.stop(timeout)
+    release_pipe(engine)
+    return code
+
+
+def stop_cleanly(engine: EmbeddedEngine) -> None:
+    """Stop an engine a test started; it must exit 0 and have logged no internal failure."""
+    code = stop_engine(engine)
+    assert code == 0, "".join(engine.output[-30:])
+    assert engine_failures(engine) == []
+
+
+def transition(agent: str, **fields: Any) -> dict:
+    """A valid CallLearningEngine payload for a small brain; ``fields`` override keys."""
+    payload = {
+        "Agent": agent,
+        "LastAction": 0,
+        "ActionSelected": 1,
+        "Reward": 0.0,
+        "Observations": "1011",
+        "PreviousObservations": "1011",
+        "MaxActions": 8,
+        "BatchSize": 32,
+        "BufferSize": 200,
+    }
+    payload.update(fields)
+    return payload
+
+
+class Recorder:
+    """A raw python-socketio client, as a game would have, that files every event it receives.
+
+    ``await rec.call(event, payload)`` returns the ack; ``await rec.next(event)`` waits (with a
+    timeout, never a fixed sleep) for the next event of that name; ``rec.pending(event)``
+    takes the events already received without waiting.
+    """
+
+    def __init__(self, url: str):
+        self.url = url
+        self.sio = socketio.AsyncClient(reconnection=False)
+        self.queues: defaultdict[str, asyncio.Queue] = defaultdict(asyncio.Queue)
+        self.disconnected = asyncio.Event()
+        self.sio.on("*", self._record)
+        self.sio.on("disconnect", self._on_disconnect)
+
+    def _record(self, event: str, *args: Any) -> None:
+        self.queues[event].put_nowait(args[0] if len(args) == 1 else args)
+
+    def _on_disconnect(self, *reason: Any) -> None:
+        self.disconnected.set()
+
+    async def connect(self) -> "Recorder":
+        await self.sio.connect(self.url, wait_timeout=EVENT_TIMEOUT_S)
+        return self
+
+    async def disconnect(self) -> None:
+        if self.sio.connected:
+            await self.sio.disconnect()
+
+    @property
+    def connected(self) -> bool:
+        return self.sio.connected
+
+    async def call(self, event: str, payload: Any, timeout: float = EVENT_TIMEOUT_S) -> Any:
+        return await self.sio.call(event, payload, timeout=timeout)
+
+    async def next(self, event: str, timeout: float = EVENT_TIMEOUT_S) -> Any:
+        try:
+            return await asyncio.wait_for(self.queues[event].get(), timeout)
+        except TimeoutError:
+            raise AssertionError(f"no {event} within {timeout} s") from None
+
+    def pending(self, event: str) -> list[Any]:
+        queue, items = self.queues[event], []
+        while not queue.empty():
+            items.append(queue.get_nowait())
+        return items
+
+    async def learn(self, payload: Any) -> dict:
+        """A CallLearningEngine that must succeed: returns the ack, checked against the event."""
+        ack = await self.call("CallLearningEngine", payload)
+        assert "Errors" not in ack, ack
+        assert await self.next("ReceivePrediction") == ack
+        return ack
+
+    async def status(self, agent: str | None = None) -> dict:
+        """GetStatus through the raw socket; fails the test on a refusal."""
+        ack = await self.call("GetStatus", {"Agent": agent} if agent else {})
+        assert "Errors" not in ack, ack
+        assert await self.next("ReceiveStatus") == ack
+        return ack
+
+    async def brain(self, agent: str) -> dict | None:
+        """One brain's status entry, or None when the engine holds no brain of that name."""
+        brains = (await self.status())["Brains"]
+        return next((b for b in brains if b["Agent"] == agent), None)
+
+    async def refused(self, event: str, payload: Any, *fields: str) -> dict:
+        """Send a payload the engine must refuse; checks ack and ReceiveError, returns it."""
+        ack = await self.call(event, payload)
+        emitted = await self.next("ReceiveError")
+        assert ack == emitted, (ack, emitted)
+        assert set(ack) == {"Event", "Message", "Errors"}, ack
+        assert ack["Event"] == event
+        assert ack["Message"], ack
+        named = [e["Field"] for e in ack["Errors"]]
+        for field in fields:
+            assert field in named, ack
+        assert all(e["Problem"] for e in ack["Errors"]), ack
+        # Nothing else answered it: no prediction, no status.
+        assert self.pending("ReceivePrediction") == []
+        assert self.connected
+        return ack
+
+
+def fields_of(error: dict) -> list[str]:
+    return [e["Field"] for e in error["Errors"]]
+
+
+def problem_of(error: dict, field: str) -> str:
+    return next(e["Problem"] for e in error["Errors"] if e["Field"] == field)

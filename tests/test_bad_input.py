@@ -1,0 +1,388 @@
+"""Bad input, as PROTOCOL.md's "Bad input" section says: every malformed, out-of-range,
+oversized or non-finite payload gets a ReceiveError and an ack carrying the same error, naming
+each bad field; nothing of it is stored; the connection keeps working; other brains are
+undisturbed.
+"""
+
+import json
+import math
+from collections.abc import Iterator
+
+import pytest
+from harness import (
+    Recorder,
+    fields_of,
+    problem_of,
+    stop_cleanly,
+    stop_engine,
+    transition,
+    unique_agent,
+)
+
+from clients.embedded import EmbeddedEngine
+
+BAD_CALLS = {
+    # id: (payload builder for the agent, the field the error must name)
+    "list": (lambda a: [1, 2, 3], "(payload)"),
+    "number": (lambda a: 42, "(payload)"),
+    "boolean": (lambda a: True, "(payload)"),
+    "string-not-json": (lambda a: "Agent=" + a + "&Reward=1", "(payload)"),
+    "json-string-of-a-list": (lambda a: "[1, 2]", "(payload)"),
+    "missing-ActionSelected": (
+        lambda a: {k: v for k, v in transition(a).items() if k != "ActionSelected"},
+        "ActionSelected",
+    ),
+    "missing-Reward": (
+        lambda a: {k: v for k, v in transition(a).items() if k != "Reward"},
+        "Reward",
+    ),
+    "missing-Observations": (
+        lambda a: {k: v for k, v in transition(a).items() if k != "Observations"},
+        "Observations",
+    ),
+    "ActionSelected-0": (lambda a: transition(a, ActionSelected=0), "ActionSelected"),
+    "ActionSelected-above-MaxActions": (
+        lambda a: transition(a, ActionSelected=9),
+        "ActionSelected",
+    ),
+    "ActionSelected-not-a-number": (
+        lambda a: transition(a, ActionSelected="jump"),
+        "ActionSelected",
+    ),
+    "ActionSelected-fraction": (lambda a: transition(a, ActionSelected=2.5), "ActionSelected"),
+    "LastAction-above-MaxActions": (lambda a: transition(a, LastAction=9), "LastAction"),
+    "LastAction-negative": (lambda a: transition(a, LastAction=-1), "LastAction"),
+    "ActionSelected-above-a-new-MaxActions": (
+        lambda a: transition(a, ActionSelected=6, MaxActions=5),
+        "ActionSelected",
+    ),
+    "Reward-nan-string": (lambda a: transition(a, Reward="nan"), "Reward"),
+    "Reward-inf-string": (lambda a: transition(a, Reward="inf"), "Reward"),
+    "Reward-minus-infinity-string": (lambda a: transition(a, Reward="-Infinity"), "Reward"),
+    "Reward-1e999": (
+        lambda a: json.dumps(transition(a, Reward=0.0)).replace('"Reward": 0.0', '"Reward": 1e999'),
+        "Reward",
+    ),
+    "Reward-not-a-number": (lambda a: transition(a, Reward="lots"), "Reward"),
+    "Done-not-a-boolean": (lambda a: transition(a, Done="maybe"), "Done"),
+    "Gamma-2": (lambda a: transition(a, Gamma=2), "Gamma"),
+    "Gamma-negative": (lambda a: transition(a, Gamma=-0.1), "Gamma"),
+    "LearningRate-0": (lambda a: transition(a, LearningRate=0), "LearningRate"),
+    "LearningRate-nan": (lambda a: transition(a, LearningRate="nan"), "LearningRate"),
+    "ObsReducer-0": (lambda a: transition(a, ObsReducer=0), "ObsReducer"),
+    "ObsReducer-inf": (lambda a: transition(a, ObsReducer="inf"), "ObsReducer"),
+    "BatchSize-0": (lambda a: transition(a, BatchSize=0), "BatchSize"),
+    "Epochs-0": (lambda a: transition(a, Epochs=0), "Epochs"),
+    "Nodes-0": (lambda a: transition(a, Nodes=0), "Nodes"),
+    "Layers-negative": (lambda a: transition(a, Layers=-1), "Layers"),
+    "MaxActions-0": (lambda a: transition(a, MaxActions=0), "MaxActions"),
+    "BatchSize-above-BufferSize": (
+        lambda a: {k: v for k, v in transition(a, BatchSize=300).items() if k != "BufferSize"},
+        "BatchSize",
+    ),
+    "BufferSize-below-BatchSize": (lambda a: transition(a, BufferSize=16), "BufferSize"),
+    "Layers-above-limit": (lambda a: transition(a, Layers=9), "Layers"),
+    "Nodes-above-limit": (lambda a: transition(a, Nodes=1025), "Nodes"),
+    "MaxActions-above-limit": (lambda a: transition(a, MaxActions=1025), "MaxActions"),
+    "BufferSize-above-limit": (lambda a: transition(a, BufferSize=1_000_001), "BufferSize"),
+    "ObsEncoding-unknown": (lambda a: transition(a, ObsEncoding="pixels"), "ObsEncoding"),
+    "Observations-10a1": (lambda a: transition(a, Observations="10a1"), "Observations"),
+    "Observations-empty-string": (lambda a: transition(a, Observations=""), "Observations"),
+    "Observations-empty-list": (lambda a: transition(a, Observations=[]), "Observations"),
+    "Observations-list-of-words": (lambda a: transition(a, Observations=["x"]), "Observations"),
+    "Observations-list-with-boolean": (
+        lambda a: transition(a, Observations=[1, True, 0, 1]),
+        "Observations",
+    ),
+    "Observations-a-number": (lambda a: transition(a, Observations=1011), "Observations"),
+    "Observations-above-limit": (
+        lambda a: transition(a, Observations="1" * 1025, PreviousObservations="1" * 1025),
+        "Observations",
+    ),
+    "PreviousObservations-shorter": (
+        lambda a: transition(a, PreviousObservations="101"),
+        "PreviousObservations",
+    ),
+    "PreviousObservations-other-form": (
+        lambda a: transition(a, PreviousObservations=[1, 0, 1, 1]),
+        "PreviousObservations",
+    ),
+    "Observations-width-changed-with-remembered-previous": (
+        lambda a: {**transition(a, Observations="10110"), "PreviousObservations": None},
+        "PreviousObservations",
+    ),
+    "Reward-twice": (lambda a: {**transition(a), "reward": 1.0}, "Reward"),
+    "LearningRate-twice": (
+        lambda a: {**transition(a), "LearningRate": 0.01, "learning_rate": 0.02},
+        "LearningRate",
+    ),
+    "Agent-bad-characters": (lambda a: transition("npc/dog!?"), "Agent"),
+    "Agent-65-characters": (lambda a: transition("a" * 65), "Agent"),
+    "Agent-empty": (lambda a: transition(""), "Agent"),
+    "Agent-not-a-string": (lambda a: transition(a, Agent=["dog"]), "Agent"),
+}
+
+
+async def settled(rec: Recorder, agent: str) -> dict:
+    """A brain of ``agent`` after two calls (so the last observation is remembered)."""
+    await rec.learn(transition(agent, Reward=1.0))
+    await rec.learn(transition(agent, ActionSelected=2, PreviousObservations=None))
+    brain = await rec.brain(agent)
+    assert brain is not None and brain["Step"] == 2 and brain["BufferFill"] == 2
+    rec.pending("ReceiveLog")  # the "new brain" info
+    return brain
+
+
+def unchanged(before: dict, after: dict | None) -> None:
+    assert after is not None
+    for key in ("Step", "BufferFill", "ModelVersion", "ObservationWidth", "Hyperparameters"):
+        assert after[key] == before[key], key
+
+
+@pytest.mark.parametrize("case", list(BAD_CALLS), ids=list(BAD_CALLS))
+async def test_bad_call_is_refused_and_stores_nothing(rec, recorder_factory, case) -> None:
+    build, field = BAD_CALLS[case]
+    agent, bystander = unique_agent("victim"), unique_agent("bystander")
+    other = await recorder_factory(rec.url)
+    before = await settled(rec, agent)
+    other_before = await settled(other, bystander)
+    engine_before = await rec.status()
+
+    error = await rec.refused("CallLearningEngine", build(agent), field)
+
+    engine_after = await rec.status()
+    assert engine_after["Transitions"] == engine_before["Transitions"]
+    assert len(engine_after["Brains"]) == len(engine_before["Brains"])  # no brain was created
+    unchanged(before, await rec.brain(agent))
+    unchanged(other_before, await other.brain(bystander))
+    # No prediction and no log came with the refusal.
+    assert rec.pending("ReceiveLog") == [] and other.pending("ReceiveError") == []
+    # The same connection keeps working, and so does the other client's.
+    ack = await rec.learn(transition(agent, ActionSelected=3, PreviousObservations=None))
+    assert ack["Step"] == 3
+    ack = await other.learn(transition(bystander, PreviousObservations=None))
+    assert ack["Step"] == 3
+    assert error["Errors"], error
+
+
+@pytest.mark.parametrize("named", ["BufferSize", "BatchSize"])
+async def test_batch_larger_than_buffer_message_names_both(rec, agent, named) -> None:
+    payload = transition(agent, BatchSize=64, BufferSize=50)
+    if named == "BatchSize":  # only BatchSize sent: the default BufferSize 200 stands
+        payload["BatchSize"] = 250
+        del payload["BufferSize"]
+    error = await rec.refused("CallLearningEngine", payload, named)
+    problem = problem_of(error, named)
+    assert "BufferSize" in problem and "BatchSize" in problem, problem
+    assert str(payload["BatchSize"]) in problem
+    assert "at least one batch" in problem
+    assert await rec.brain(agent) is None
+
+
+async def test_limit_errors_name_the_limit(rec, agent) -> None:
+    error = await rec.refused("CallLearningEngine", transition(agent, Layers=9), "Layers")
+    assert "9" in problem_of(error, "Layers") and "8" in problem_of(error, "Layers")
+
+
+async def test_every_bad_field_is_named_at_once(rec, agent) -> None:
+    payload = transition(agent, ActionSelected=0, Reward="nan", Observations="x1")
+    error = await rec.refused(
+        "CallLearningEngine", payload, "ActionSelected", "Reward", "Observations"
+    )
+    assert "ActionSelected" in error["Message"] and "Reward" in error["Message"]
+
+
+async def test_problem_shows_the_value_sent(rec, agent) -> None:
+    error = await rec.refused("CallLearningEngine", transition(agent, Gamma=2.5), "Gamma")
+    assert "2.5" in problem_of(error, "Gamma")
+
+
+async def test_two_payloads_in_one_event_are_refused(rec, agent) -> None:
+    await rec.sio.emit("CallLearningEngine", (transition(agent), transition(agent)))
+    error = await rec.next("ReceiveError")
+    assert error["Event"] == "CallLearningEngine"
+    assert [e["Field"] for e in error["Errors"]] == ["(payload)"]
+    assert await rec.brain(agent) is None
+
+
+BAD_OTHER_EVENTS = [
+    ("Predict", lambda a: [1], "(payload)"),
+    ("Predict", lambda a: {"Agent": a, "Observations": "10a1"}, "Observations"),
+    ("Predict", lambda a: {"Agent": a, "Observations": "1011", "LastAction": 9}, "LastAction"),
+    ("Predict", lambda a: {"Agent": a, "Observations": "10110"}, "Observations"),
+    ("Predict", lambda a: {"Agent": a}, "Observations"),
+    ("Predict", lambda a: {"Agent": "bad/name", "Observations": "1011"}, "Agent"),
+    ("GetStatus", lambda a: [a], "(payload)"),
+    ("GetStatus", lambda a: {"Agent": "x" * 65}, "Agent"),
+    ("ResetBrain", lambda a: "not json", "(payload)"),
+    ("ResetBrain", lambda a: {"Agent": "bad/name"}, "Agent"),
+]
+
+
+@pytest.mark.parametrize(
+    ("event", "build", "field"),
+    BAD_OTHER_EVENTS,
+    ids=[f"{event}-{i}" for i, (event, _, _) in enumerate(BAD_OTHER_EVENTS)],
+)
+async def test_bad_payload_of_other_events(rec, agent, event, build, field) -> None:
+    before = await settled(rec, agent)
+    await rec.refused(event, build(agent), field)
+    assert rec.pending("ReceiveStatus") == [] and rec.pending("ReceiveLog") == []
+    unchanged(before, await rec.brain(agent))
+    ack = await rec.call("Predict", {"Agent": agent, "Observations": "1011"})
+    assert ack["Step"] == 2
+
+
+# -- limits of an engine started with small ones --------------------------------------------
+
+MAX_PAYLOAD = 1024
+KEEPERS = ("keeper-1", "keeper-2")
+
+
+@pytest.fixture(scope="module")
+def small_engine() -> Iterator[EmbeddedEngine]:
+    engine = EmbeddedEngine(["--max-payload-bytes", str(MAX_PAYLOAD), "--max-brains", "2"])
+    engine.start()
+    yield engine
+    stop_cleanly(engine)
+
+
+@pytest.fixture
+async def small(small_engine, recorder_factory) -> Recorder:
+    """A client of the small engine, which holds exactly its two brains, KEEPERS."""
+    rec = await recorder_factory(small_engine.url)
+    for name in KEEPERS:
+        if await rec.brain(name) is None:
+            await rec.learn(transition(name))
+    rec.pending("ReceiveLog")
+    return rec
+
+
+async def test_oversized_payload_is_refused(small) -> None:
+    info = await small.next("ReceiveEngineInfo")
+    assert info["Limits"]["MaxPayloadBytes"] == MAX_PAYLOAD
+    before = await small.brain(KEEPERS[0])
+    payload = transition(KEEPERS[0], PreviousObservations=None, Padding="x" * MAX_PAYLOAD)
+    error = await small.refused("CallLearningEngine", payload, "(payload)")
+    assert str(MAX_PAYLOAD) in error["Errors"][0]["Problem"]
+    # The same size as a JSON string is refused too.
+    await small.refused("CallLearningEngine", json.dumps(payload), "(payload)")
+    unchanged(before, await small.brain(KEEPERS[0]))
+    assert small.pending("ReceiveLog") == []  # the unknown key was never looked at
+    # Just under the limit is fine.
+    ack = await small.learn(transition(KEEPERS[0], PreviousObservations=None))
+    assert ack["Step"] == before["Step"] + 1
+
+
+async def test_too_many_brains(small) -> None:
+    name = unique_agent("third")
+    error = await small.refused("CallLearningEngine", transition(name), "Agent")
+    assert "2" in error["Errors"][0]["Problem"]
+    status = await small.status()
+    assert sorted(b["Agent"] for b in status["Brains"]) == sorted(KEEPERS)
+    # The existing brains keep learning.
+    for keeper in KEEPERS:
+        before = await small.brain(keeper)
+        ack = await small.learn(transition(keeper, PreviousObservations=None))
+        assert ack["Step"] == before["Step"] + 1
+
+
+# -- finite on the wire, not finite in the engine -------------------------------------------
+#
+# JSON numbers like 1e39 or 1e300 are finite, so they pass the "finite number" checks, but
+# the engine keeps transitions as float32 (max ~3.4e38). Such a value must be refused (naming
+# the field, storing nothing) or handled; it must never break the brain, the engine's status,
+# or another client's brain. These run on an engine of their own, because today they make the
+# engine log internal errors.
+
+
+@pytest.fixture(scope="module")
+def scratch_engine() -> Iterator[EmbeddedEngine]:
+    engine = EmbeddedEngine([])
+    engine.start()
+    yield engine
+    assert stop_engine(engine) == 0
+
+
+async def refused_or_harmless(rec: Recorder, payload: dict, field: str) -> None:
+    """The call is refused naming ``field`` with nothing stored, or it was fine to accept."""
+    agent = payload["Agent"]
+    ack = await rec.call("CallLearningEngine", payload)
+    if "Errors" in ack:
+        assert await rec.next("ReceiveError") == ack
+        assert fields_of(ack) == [field], ack
+        assert await rec.brain(agent) is None
+    else:
+        assert all(math.isfinite(q) for q in ack["QValues"]), ack
+        assert await rec.brain(agent) is not None
+
+
+@pytest.mark.xfail(
+    reason="BUG: protocol/inbound.py _parse_observation accepts any finite float, but "
+    "server/encoding.py observation_features casts to float32, so 1e300 becomes inf; "
+    "registry.observe stores the transition and then Brain.predict fails building a "
+    "Prediction with NaN QValues: an 'internal engine error' that says nothing was stored, "
+    "while Step and BufferFill went up",
+    strict=True,
+)
+async def test_observation_beyond_float32_is_refused_or_harmless(
+    scratch_engine, recorder_factory
+) -> None:
+    rec = await recorder_factory(scratch_engine.url)
+    payload = transition(unique_agent(), Observations=[1e300, 1.0], PreviousObservations=[1.0, 1.0])
+    await refused_or_harmless(rec, payload, "Observations")
+
+
+@pytest.mark.xfail(
+    reason="BUG: the reduced encoding int(Observations) / ObsReducer overflows float32 "
+    "(e.g. 300 nines with ObsReducer 1e-10): stored, then an internal engine error",
+    strict=True,
+)
+async def test_reduced_observation_beyond_float32_is_refused_or_harmless(
+    scratch_engine, recorder_factory
+) -> None:
+    rec = await recorder_factory(scratch_engine.url)
+    digits = "9" * 300
+    payload = transition(
+        unique_agent(),
+        Observations=digits,
+        PreviousObservations=digits,
+        ObsEncoding="reduced",
+        ObsReducer=1e-10,
+    )
+    await refused_or_harmless(rec, payload, "Observations")
+
+
+@pytest.mark.xfail(
+    reason="BUG: a finite Reward of 1e39 is accepted and stored as inf in the float32 replay "
+    "buffer (server/replay.py add); its training round gives a NaN loss, and "
+    "server/app.py _publish_losses builds Loss(loss=nan) outside its try, so the pydantic "
+    "error ends the loss-publisher task: no client of the engine gets ReceiveLoss again. "
+    "The NaN weights then make that brain's answers and every GetStatus without Agent fail "
+    "with an internal engine error",
+    strict=True,
+)
+async def test_huge_reward_never_breaks_the_brain_or_the_engine(
+    scratch_engine, recorder_factory
+) -> None:
+    rec = await recorder_factory(scratch_engine.url)
+    other = await recorder_factory(scratch_engine.url)
+    agent, bystander = unique_agent(), unique_agent("bystander")
+    await other.learn(transition(bystander, BatchSize=2, Epochs=1))
+    # A buffer of one: the round that follows trains on this transition for sure.
+    single = {"BatchSize": 1, "BufferSize": 1, "Epochs": 1}
+    ack = await rec.call("CallLearningEngine", transition(agent, Reward=1e39, **single))
+    if "Errors" in ack:
+        assert fields_of(ack) == ["Reward"], ack
+        assert await rec.brain(agent) is None
+        return
+    # Accepted, and its round is due. The bystander's round is due after it (one training
+    # thread, rounds in turn): its loss still reaches the bystander's client.
+    await other.learn(transition(bystander, BatchSize=2, Epochs=1, PreviousObservations=None))
+    loss = await other.next("ReceiveLoss", timeout=3)  # a round of ms: 3 s is ample
+    assert loss["Agent"] == bystander
+    status = await other.call("GetStatus", {})
+    assert "Errors" not in status, status
+    ack = await rec.call("CallLearningEngine", transition(agent, **single))
+    assert "Errors" not in ack, ack
+    assert all(math.isfinite(q) for q in ack["QValues"])

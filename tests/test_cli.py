@@ -1,0 +1,89 @@
+"""server/cli.py: flags into EngineSettings and Limits."""
+
+from pathlib import Path
+
+import pytest
+
+from protocol.limits import Limits
+from server.cli import build_parser, main, parse_settings
+from server.settings import EngineSettings
+
+
+def test_defaults() -> None:
+    settings = parse_settings([])
+    assert isinstance(settings, EngineSettings)
+    assert (settings.host, settings.port, settings.device) == ("127.0.0.1", 3000, "cpu")
+    assert settings.verbose is False
+    assert settings.state_dir == Path("neurostudio-state")
+    assert settings.seed == 0 and settings.torch_threads == 1
+    assert settings.limits == Limits()
+
+
+def test_flags_map_into_settings() -> None:
+    settings = parse_settings(
+        [
+            "--host",
+            "0.0.0.0",
+            "--port",
+            "0",
+            "--device",
+            "cuda:1",
+            "--verbose",
+            "--state-dir",
+            "/tmp/brains",
+            "--seed",
+            "7",
+            "--torch-threads",
+            "2",
+        ]
+    )
+    assert (settings.host, settings.port, settings.device) == ("0.0.0.0", 0, "cuda:1")
+    assert settings.verbose is True
+    assert settings.state_dir == Path("/tmp/brains")
+    assert (settings.seed, settings.torch_threads) == (7, 2)
+
+
+def test_limit_flags_map_into_limits() -> None:
+    values = {
+        "max_payload_bytes": 1024,
+        "max_layers": 3,
+        "max_nodes": 128,
+        "max_buffer_size": 5000,
+        "max_actions": 16,
+        "max_observation_length": 32,
+        "max_brains": 2,
+        "max_pending_rounds": 4,
+    }
+    assert set(values) == set(Limits.model_fields)
+    argv = [part for name, v in values.items() for part in ("--" + name.replace("_", "-"), str(v))]
+    limits = parse_settings(argv).limits
+    assert limits.model_dump() == values
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["--port", "70000"], ["--max-payload-bytes", "10"], ["--torch-threads", "0"]],
+)
+def test_out_of_range_values_exit_2_with_the_reason(argv, capsys) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("neurostudio-engine: ")
+    assert argv[0].removeprefix("--").replace("-", "_") in err
+
+
+def test_a_value_of_the_wrong_type_is_an_argparse_error(capsys) -> None:
+    with pytest.raises(SystemExit) as caught:
+        parse_settings(["--port", "three"])
+    assert caught.value.code == 2
+    assert "--port" in capsys.readouterr().err
+
+
+def test_help_text_comes_from_the_field_descriptions(capsys) -> None:
+    with pytest.raises(SystemExit) as caught:
+        build_parser().parse_args(["--help"])
+    assert caught.value.code == 0
+    out = capsys.readouterr().out
+    for name, field in {**EngineSettings.model_fields, **Limits.model_fields}.items():
+        if name != "limits":
+            assert field.description.split()[0] in out, name
+    assert "(default: 65536)" in out and "(default: 3000)" in out

@@ -1,0 +1,268 @@
+"""The engine process: start, stop on signals, survive clients, its flags. Engines of their own."""
+
+import asyncio
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+from harness import (
+    Recorder,
+    release_pipe,
+    stop_cleanly,
+    stop_engine,
+    transition,
+    unique_agent,
+)
+
+from clients.client import EngineClient
+from clients.embedded import EmbeddedEngine
+from protocol.limits import Limits
+
+ROOT = Path(__file__).resolve().parent.parent
+STOP_WITHIN_S = 5.0
+# A round of many seconds: a stop that waited for it would miss STOP_WITHIN_S.
+VERY_HEAVY = {"Nodes": 1024, "Layers": 8, "BatchSize": 32, "BufferSize": 32, "Epochs": 400}
+
+
+async def wait_until(condition: Callable[[], bool], timeout: float, what: str) -> None:
+    """Poll ``condition`` until true; fail after ``timeout`` s (a deadline, not a fixed sleep)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{what}: not within {timeout} s")
+        await asyncio.sleep(0.02)
+
+
+def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "server", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+# -- signals --------------------------------------------------------------------------------
+
+
+SLOW_STOP_BUG = (
+    "BUG: stopping with a client connected takes ~6 s, not < 5 s: server/app.py Engine._stop "
+    "(line 91) calls sio.shutdown(), which only stops Socket.IO's background tasks and "
+    "disconnects nobody, so aiohttp's runner.cleanup() -> Server.shutdown(shutdown_timeout=3) "
+    "waits 3 s for the open websocket handler and up to 3 s more after cancelling it (the log "
+    "shows the client leave only after 'stopped'); Engine._stop should disconnect every client"
+)
+ABORT_BUG = (
+    "BUG: stopping while a round trains waits the full 3 s (TrainingWorker.stop cannot "
+    "interrupt a round: server/worker.py) and then the process dies with SIGABRT, exit code "
+    "-6, 'terminate called without an active exception': the daemon training thread is still "
+    "inside torch when the interpreter exits; a round should check a stop flag between epochs"
+)
+
+
+@pytest.mark.xfail(reason=SLOW_STOP_BUG + "; and " + ABORT_BUG, strict=True)
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+async def test_signal_stops_the_engine_promptly_while_it_trains(recorder_factory, sig) -> None:
+    engine = EmbeddedEngine([])
+    engine.start()
+    try:
+        rec: Recorder = await recorder_factory(engine.url)
+        agent = unique_agent("heavy")
+        for i in range(VERY_HEAVY["BatchSize"]):
+            previous = None if i else "1011"
+            await rec.learn(transition(agent, PreviousObservations=previous, **VERY_HEAVY))
+        brain = await rec.brain(agent)
+        assert (brain["PendingRounds"], brain["ModelVersion"]) == (1, 0)  # its round is on
+        assert rec.connected
+        started = time.monotonic()
+        engine.process.send_signal(sig)
+        code = await asyncio.to_thread(engine.process.wait, 30)
+        took = time.monotonic() - started
+        assert code == 0, "".join(engine.output[-20:])
+        assert took < STOP_WITHIN_S, f"stopping took {took:.2f} s"
+        await asyncio.wait_for(rec.disconnected.wait(), 5)  # the client was let go
+    finally:
+        stop_engine(engine)
+    assert any("stopped" in line for line in engine.output), engine.output[-5:]
+    assert not any("Traceback" in line for line in engine.output), "".join(engine.output)
+
+
+@pytest.mark.xfail(reason=SLOW_STOP_BUG, strict=True)
+async def test_sigterm_with_an_idle_client_connected_is_prompt() -> None:
+    """The first of the two stop bugs alone: no training, one client connected."""
+    engine = EmbeddedEngine([])
+    engine.start()
+    try:
+        async with EngineClient(engine.url, reconnection=False) as client:
+            await client.status()
+            started = time.monotonic()
+            engine.process.send_signal(signal.SIGTERM)
+            code = await asyncio.to_thread(engine.process.wait, 30)
+            took = time.monotonic() - started
+    finally:
+        stop_engine(engine)
+    assert code == 0
+    assert took < STOP_WITHIN_S, f"stopping took {took:.2f} s"
+
+
+@pytest.mark.xfail(reason=ABORT_BUG, strict=True)
+async def test_sigterm_while_a_round_trains_without_clients_exits_0_promptly() -> None:
+    """The second of the two stop bugs alone: a round is training, no client connected."""
+    engine = EmbeddedEngine([])
+    engine.start()
+    try:
+        async with EngineClient(engine.url, reconnection=False) as client:
+            agent = unique_agent("heavy")
+            for i in range(VERY_HEAVY["BatchSize"]):
+                await client.call_learning_engine(
+                    agent=agent,
+                    action_selected=1,
+                    reward=0.0,
+                    observations="1011",
+                    previous_observations=None if i else "1011",
+                    **VERY_HEAVY,
+                )
+            brain = (await client.status(agent)).brains[0]
+            assert (brain.pending_rounds, brain.model_version) == (1, 0)
+        started = time.monotonic()
+        engine.process.send_signal(signal.SIGTERM)
+        code = await asyncio.to_thread(engine.process.wait, 30)
+        took = time.monotonic() - started
+    finally:
+        stop_engine(engine)
+    assert code == 0, "".join(engine.output[-5:])
+    assert took < STOP_WITHIN_S, f"stopping took {took:.2f} s"
+
+
+# -- clients come and go ----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def verbose_engine() -> Iterator[EmbeddedEngine]:
+    engine = EmbeddedEngine(["--verbose"])
+    engine.start()
+    yield engine
+    # With its clients gone and nothing training, a stop is quick and clean.
+    started = time.monotonic()
+    stop_cleanly(engine)
+    assert time.monotonic() - started < STOP_WITHIN_S
+
+
+async def test_a_client_that_disconnects_leaves_engine_and_brain(
+    verbose_engine, recorder_factory
+) -> None:
+    agent = unique_agent("returning")
+    first = await recorder_factory(verbose_engine.url)
+    for i in range(5):
+        await first.learn(transition(agent, ActionSelected=i + 1, BatchSize=4, Epochs=1))
+    await first.next("ReceiveLoss")
+    await first.disconnect()
+    await asyncio.wait_for(first.disconnected.wait(), 5)
+
+    again = await recorder_factory(verbose_engine.url)
+    assert verbose_engine.process.poll() is None
+    brain = await again.brain(agent)
+    assert brain is not None
+    assert brain["Step"] == 5 and brain["BufferFill"] == 5
+    assert brain["ModelVersion"] >= 1
+    assert brain["Clients"] == 0  # nobody drives it now
+    # The game picks up where it left: the last observation is still remembered.
+    ack = await again.learn(transition(agent, BatchSize=4, Epochs=1, PreviousObservations=None))
+    assert ack["Step"] == 6
+    # Its training now reaches the new connection.
+    assert (await again.next("ReceiveLoss"))["Agent"] == agent
+    assert (await again.brain(agent))["Clients"] == 1
+
+
+async def test_verbose_prints_a_line_per_transition_and_per_round(verbose_engine) -> None:
+    agent = unique_agent("chatty")
+    rounds = []
+    async with EngineClient(verbose_engine.url, reconnection=False) as client:
+        client.on_loss(lambda loss: rounds.append(loss) if loss.agent == agent else None)
+        for i in range(12):
+            prediction = await client.call_learning_engine(
+                agent=agent,
+                action_selected=i % 8 + 1,
+                reward=1.0,
+                observations="1011",
+                previous_observations="1011",
+                batch_size=4,
+                epochs=1,
+            )
+            await client.wait_for_training(prediction)
+    assert len(rounds) == 12 - 3
+
+    def lines(marker: str) -> list[str]:
+        return [line for line in verbose_engine.output if f"{agent} {marker} " in line]
+
+    await wait_until(
+        lambda: len(lines("step")) >= 12 and len(lines("round")) >= 9, 5, "verbose lines"
+    )
+    assert len(lines("step")) == 12, lines("step")
+    assert len(lines("round")) == len(rounds), lines("round")
+    assert "step 12: predict" in lines("step")[-1]
+    assert "loss" in lines("round")[-1]
+
+
+# -- the command line -------------------------------------------------------------------------
+
+FLAGS = ["--host", "--port", "--device", "--verbose", "--state-dir", "--seed", "--torch-threads"]
+LIMIT_FLAGS = ["--" + name.replace("_", "-") for name in Limits.model_fields]
+
+
+def test_help_lists_every_flag() -> None:
+    result = run_cli("--help")
+    assert result.returncode == 0, result.stderr
+    for flag in FLAGS + LIMIT_FLAGS:
+        assert flag in result.stdout, flag
+    assert "--max-payload-bytes" in LIMIT_FLAGS and "--max-brains" in LIMIT_FLAGS
+    assert "--max-pending-rounds" in LIMIT_FLAGS and len(LIMIT_FLAGS) == 8
+    assert "(default: 3000)" in result.stdout
+
+
+def test_version_flag() -> None:
+    result = run_cli("--version")
+    assert result.returncode == 0
+    assert "neurostudio-engine" in result.stdout
+
+
+def test_device_cuda_without_cuda_exits_nonzero_with_a_clear_message() -> None:
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    result = run_cli("--port", "0", "--device", "cuda")
+    assert result.returncode != 0
+    output = result.stdout + result.stderr
+    assert "CUDA is not available" in output and "--device cpu" in output, output
+    assert "Traceback" not in output
+    assert "listening" not in output
+
+
+def test_bad_flag_value_exits_2_without_starting() -> None:
+    result = run_cli("--port", "0", "--max-payload-bytes", "10")
+    assert result.returncode == 2
+    assert "max_payload_bytes" in result.stderr or "MaxPayloadBytes" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+@pytest.mark.xfail(
+    reason="BUG: clients/embedded.py EmbeddedEngine.stop() never closes process.stdout, so "
+    "each engine leaves an open pipe whose ResourceWarning fails whatever test is running "
+    "when it is collected (filterwarnings=error); tests/harness.py release_pipe works round it",
+    strict=True,
+)
+def test_embedded_engine_stop_closes_its_pipe() -> None:
+    engine = EmbeddedEngine(["--port", "-1"])  # refused at once, before torch is imported
+    try:
+        with pytest.raises(RuntimeError, match="did not start"):
+            engine.start()
+        assert engine.stop() == 2
+        assert engine.process.stdout.closed
+    finally:
+        release_pipe(engine)
