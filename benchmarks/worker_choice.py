@@ -5,6 +5,7 @@ with a NumPy prediction, as the engine does, while training rounds of the defaul
 (2 x 64, batch 32, 5 epochs) run back to back:
   none     no training (the floor)
   thread   rounds in a thread of the server process (shares the GIL with the event loop)
+  thread-si  the same, with sys.setswitchinterval(0.0005): the loop gets the GIL back sooner
   process  rounds in a child process, weights sent back after each round
 A client in another process sends calls one after another and times each answer; inside the
 server a probe measures event-loop lag (how late a 1 ms sleep wakes up).
@@ -80,9 +81,11 @@ async def _serve(mode: str, port_out, done, args) -> None:
     torch.set_num_threads(1)
     state = {"weights": qnet.snapshot(qnet.build_q_network(13, args.nodes, args.layers, 8))}
     rounds = {"n": 0}
-    stop = threading.Event() if mode == "thread" else mp.Event()
+    stop = threading.Event() if mode.startswith("thread") else mp.Event()
     train_args = (args.nodes, args.layers, args.batch, args.epochs)
-    if mode == "thread":
+    if mode.startswith("thread"):
+        if mode == "thread-si":
+            sys.setswitchinterval(0.0005)
 
         def publish(weights):
             state["weights"] = weights
@@ -205,9 +208,11 @@ def main() -> int:
         f"{args.calls} sequential calls per run, median of {args.repeats} runs, "
         f"net {args.layers} x {args.nodes}, batch {args.batch}, {args.epochs} epochs"
     )
-    print("mode    | answer p50 ms | answer p99 ms | loop lag p50 ms | p99 ms | max ms | rounds/s")
+    print(
+        "mode      | answer p50 ms | answer p99 ms | loop lag p50 ms | p99 ms | max ms | rounds/s"
+    )
     base = None
-    for mode in ("none", "thread", "process"):
+    for mode in ("none", "thread", "thread-si", "process"):
         runs = [measure(mode, args) for _ in range(args.repeats)]
         med = {k: statistics.median(r[k] for r in runs) for k in runs[0] if k != "mode"}
         base = base or med

@@ -258,6 +258,7 @@ class SyncEngineClient:
         self._run(self._client.disconnect())
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(5)
+        self._loop.close()
 
     def __enter__(self) -> "SyncEngineClient":
         return self

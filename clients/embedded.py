@@ -45,7 +45,6 @@ class EmbeddedEngine:
         return self.url
 
     def _read(self) -> None:
-        assert self.process is not None and self.process.stdout is not None
         for line in self.process.stdout:
             self.output.append(line)
             if self.echo:
@@ -69,6 +68,8 @@ class EmbeddedEngine:
             code = self.process.wait()
         if self._reader:
             self._reader.join(2)
+        if self.process.stdout:
+            self.process.stdout.close()
         return code
 
     def __enter__(self) -> "EmbeddedEngine":

@@ -20,6 +20,9 @@ Observation = str | tuple[float, ...]
 
 # Python floats hold integers up to ~1e308: the reduced encoding's int(digits) must fit.
 MAX_REDUCED_DIGITS = 300
+# Networks train in float32 (max ~3.4e38) and square their errors: far larger inputs or
+# rewards overflow to infinity. Anything this large is a bug or wants scaling anyway.
+MAX_MAGNITUDE = 1e9
 
 
 def _parse_observation(value: Any) -> Observation:
@@ -40,6 +43,10 @@ def _parse_observation(value: Any) -> Observation:
                 raise ValueError(problem) from None
             if not math.isfinite(number):
                 raise ValueError("every number must be finite (no NaN or infinity)")
+            if abs(number) > MAX_MAGNITUDE:
+                raise ValueError(
+                    f"every number must be within -{MAX_MAGNITUDE:g}..{MAX_MAGNITUDE:g}"
+                )
             numbers.append(number)
         return tuple(numbers)
     raise ValueError(problem)
@@ -51,7 +58,11 @@ class CallLearningEngine(WireModel):
     agent: AgentName = Field(DEFAULT_AGENT, description="the brain this transition trains")
     last_action: int = Field(0, ge=0, description="action before ActionSelected; 0 = none yet")
     action_selected: int = Field(ge=1, description="the action just taken, 1..MaxActions")
-    reward: float = Field(description="reward earned by ActionSelected (finite)")
+    reward: float = Field(
+        ge=-MAX_MAGNITUDE,
+        le=MAX_MAGNITUDE,
+        description="reward earned by ActionSelected (finite; best scaled to about -1..1)",
+    )
     done: bool = Field(False, description="the episode ended with this action (no bootstrap)")
     truncated: bool = Field(False, description="cut by a time limit (bootstrap, then afresh)")
     observations: Observation = Field(description="what the agent observes after the action")
@@ -216,11 +227,17 @@ def _size_problem(obs: Observation, hp: Hyperparameters, limits: Limits) -> str 
         return (
             f"has {len(obs)} entries, above this engine's limit of {limits.max_observation_length}"
         )
-    reduced = isinstance(obs, str) and hp.obs_encoding is ObsEncoding.REDUCED
-    if reduced and len(obs) > MAX_REDUCED_DIGITS:
+    if not (isinstance(obs, str) and hp.obs_encoding is ObsEncoding.REDUCED):
+        return None
+    if len(obs) > MAX_REDUCED_DIGITS:
         return (
             f"has {len(obs)} digits; the reduced encoding reads at most "
             f'{MAX_REDUCED_DIGITS} (use ObsEncoding "digits")'
+        )
+    if int(obs) / hp.obs_reducer > MAX_MAGNITUDE:
+        return (
+            f"int(Observations) / ObsReducer is above {MAX_MAGNITUDE:g}: "
+            "raise ObsReducer (NeuroStudio used 10 to the number of digits)"
         )
     return None
 

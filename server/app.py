@@ -8,7 +8,9 @@ serving everyone else.
 
 import asyncio
 import logging
+import os
 import signal
+import threading
 import time
 from collections.abc import Awaitable, Callable
 from typing import Any
@@ -20,19 +22,21 @@ from aiohttp import web
 from protocol import events
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS
 from protocol.inbound import AgentRequest, CallLearningEngine, GetStatus, Predict, decode
-from protocol.outbound import EngineInfo, ErrorReply, Loss, Status
+from protocol.outbound import EngineInfo, ErrorReply, Log, Loss, Status
 from protocol.wire import FieldProblem, ProtocolError, WireModel
 from server import ENGINE_NAME, __version__
 from server.brain import Brain, RoundResult, warm_up
 from server.registry import BrainRegistry, Observed
 from server.settings import EngineSettings
-from server.worker import TrainingWorker
+from server.worker import TRAINING_THREAD, TrainingWorker
 
 log = logging.getLogger("neurostudio.engine")
 
 Handler = Callable[[str, Any], Awaitable[WireModel]]
 
-SHUTDOWN_TIMEOUT_S = 3.0  # the whole stop must stay under 5 s
+# The whole stop must stay under 5 s: aiohttp gets this long for open requests (websockets we
+# have already disconnected can linger until the peer answers), the trainer as long again.
+SHUTDOWN_TIMEOUT_S = 1.5
 
 
 def _room(agent: str) -> str:
@@ -60,7 +64,7 @@ class Engine:
         self.connections = 0
         self._agents_of: dict[str, set[str]] = {}  # sid -> agents it drives
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._losses: asyncio.Queue[tuple[Brain, RoundResult]] = asyncio.Queue()
+        self._losses: asyncio.Queue[tuple[Brain, RoundResult | Exception]] = asyncio.Queue()
         self._publisher: asyncio.Task | None = None
         self.app.on_startup.append(self._start)
         self.app.on_shutdown.append(self._stop)
@@ -88,6 +92,10 @@ class Engine:
         self._publisher = asyncio.create_task(self._publish_losses(), name="loss-publisher")
 
     async def _stop(self, _app: web.Application) -> None:
+        # Close every connection ourselves: aiohttp would otherwise wait out its shutdown
+        # timeout on each open websocket.
+        for sid in list(self._agents_of):
+            await self.sio.disconnect(sid)
         await self.sio.shutdown()
         if self._publisher:
             self._publisher.cancel()
@@ -213,7 +221,7 @@ class Engine:
 
     # -- training results -----------------------------------------------------------------
 
-    def _round_done(self, brain: Brain, result: RoundResult) -> None:
+    def _round_done(self, brain: Brain, result: RoundResult | Exception) -> None:
         """Called on the training thread: hand the result to the event loop."""
         if self._loop is not None and not self._loop.is_closed():
             self._loop.call_soon_threadsafe(self._losses.put_nowait, (brain, result))
@@ -221,29 +229,38 @@ class Engine:
     async def _publish_losses(self) -> None:
         while True:
             brain, result = await self._losses.get()
-            loss = Loss(
-                agent=brain.name,
-                loss=result.loss,
-                train_step=result.train_step,
-                epochs=result.epochs,
-                buffer_fill=result.buffer_fill,
-                model_version=result.model_version,
-                pending_rounds=brain.pending_rounds,
-            )
-            if self.settings.verbose:
-                log.info(
-                    "%s round %d: loss %.6f (%d epochs, buffer %d, %.2f ms)",
-                    brain.name,
-                    result.model_version,
-                    result.loss,
-                    result.epochs,
-                    result.buffer_fill,
-                    result.seconds * 1000,
-                )
             try:
-                await self.sio.emit(events.RECEIVE_LOSS, loss.to_wire(), room=_room(brain.name))
-            except Exception:  # one failed emit must not end the publisher
-                log.exception("could not send ReceiveLoss for brain '%s'", brain.name)
+                event, payload = self._round_message(brain, result)
+                await self.sio.emit(event, payload.to_wire(), room=_room(brain.name))
+            except Exception:  # one bad round report must not end the publisher
+                log.exception("could not report a training round of brain '%s'", brain.name)
+
+    def _round_message(
+        self, brain: Brain, result: RoundResult | Exception
+    ) -> tuple[str, WireModel]:
+        if isinstance(result, Exception):
+            message = f"brain '{brain.name}': a training round failed and was not applied: {result}"
+            return events.RECEIVE_LOG, Log(level="warning", message=message, agent=brain.name)
+        if self.settings.verbose:
+            log.info(
+                "%s round %d: loss %.6f (%d epochs, buffer %d, %.2f ms)",
+                brain.name,
+                result.model_version,
+                result.loss,
+                result.epochs,
+                result.buffer_fill,
+                result.seconds * 1000,
+            )
+        loss = Loss(
+            agent=brain.name,
+            loss=result.loss,
+            train_step=result.train_step,
+            epochs=result.epochs,
+            buffer_fill=result.buffer_fill,
+            model_version=result.model_version,
+            pending_rounds=brain.pending_rounds,
+        )
+        return events.RECEIVE_LOSS, loss
 
 
 def _resolve_device(name: str) -> torch.device:
@@ -302,4 +319,9 @@ def run(settings: EngineSettings) -> int:
     except OSError as error:
         log.error("cannot listen on %s:%d: %s", settings.host, settings.port, error)
         return 1
+    if any(t.name == TRAINING_THREAD and t.is_alive() for t in threading.enumerate()):
+        # A single gradient step outlasted the shutdown timeout. Exiting normally would let
+        # the interpreter tear down under a thread inside PyTorch (an abort, exit code -6).
+        logging.shutdown()
+        os._exit(0)
     return 0

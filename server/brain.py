@@ -8,7 +8,9 @@ swaps in a new ``Learner``; a round that was running on the old one is thrown aw
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -31,6 +33,13 @@ _APPLIED_NEXT_ROUND = {
     "BufferSize": "buffer_size",
     "ObsReducer": "obs_reducer",
 }
+
+
+class Note(NamedTuple):
+    """Something the game should read in a ReceiveLog: level ``info`` or ``warning``."""
+
+    level: str
+    message: str
 
 
 @dataclass(frozen=True)
@@ -97,8 +106,8 @@ class Brain:
 
     # -- the event loop's side ------------------------------------------------------------
 
-    def observe(self, call: CallLearningEngine, hp: Hyperparameters) -> list[str]:
-        """Store a validated transition under ``hp``. Returns warnings and notes for the game."""
+    def observe(self, call: CallLearningEngine, hp: Hyperparameters) -> list[Note]:
+        """Store a validated transition under ``hp``. Returns what the game should be told."""
         notes = self._apply(hp, observation_width(call.observations, hp))
         previous = call.previous_observations
         if previous is None:
@@ -165,7 +174,7 @@ class Brain:
             hyperparameters=self.hp,
         )
 
-    def _apply(self, hp: Hyperparameters, obs_width: int) -> list[str]:
+    def _apply(self, hp: Hyperparameters, obs_width: int) -> list[Note]:
         old = self.hp
         if hp == old and obs_width == self.learner.obs_width:
             return []
@@ -187,13 +196,20 @@ class Brain:
             dropped = len(self.learner.buffer)
             self._new_learner(obs_width)
             notes.append(
-                f"brain '{self.name}' rebuilt ({', '.join(rebuilt)}): new network with fresh "
-                f"weights and an empty replay buffer ({dropped} transitions dropped)"
+                Note(
+                    "warning",
+                    f"brain '{self.name}' rebuilt ({', '.join(rebuilt)}): new network with "
+                    f"fresh weights and an empty replay buffer ({dropped} transitions dropped)",
+                )
             )
         elif hp.buffer_size != old.buffer_size:
             self.learner.buffer.resize(hp.buffer_size)
         if tuned:
-            notes.append(f"brain '{self.name}': {', '.join(tuned)}, applied from the next round")
+            notes.append(
+                Note(
+                    "info", f"brain '{self.name}': {', '.join(tuned)}, applied from the next round"
+                )
+            )
         return notes
 
     def _new_learner(self, obs_width: int) -> None:
@@ -205,8 +221,11 @@ class Brain:
 
     # -- the training worker's side -------------------------------------------------------
 
-    def train_round(self) -> RoundResult | None:
-        """One round: Epochs passes over one random BatchSize sample. None if nothing to do."""
+    def train_round(self, stopping: Callable[[], bool] = lambda: False) -> RoundResult | None:
+        """One round: Epochs passes over one random BatchSize sample. None if nothing to do.
+
+        Raises qnet.TrainingDiverged if the loss overflowed; nothing is published then.
+        """
         learner, hp = self.learner, self.hp
         if len(learner.buffer) < hp.batch_size:
             return None
@@ -214,7 +233,7 @@ class Brain:
         for group in learner.optimizer.param_groups:
             group["lr"] = hp.learning_rate
         loss = qnet.train_round(
-            learner.net, learner.optimizer, learner.tensors(hp), hp.gamma, hp.epochs
+            learner.net, learner.optimizer, learner.tensors(hp), hp.gamma, hp.epochs, stopping
         )
         weights = qnet.snapshot(learner.net)
         with self._publish:

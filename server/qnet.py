@@ -6,6 +6,7 @@ per sampled batch, then ``Epochs`` passes: the targets stay fixed during a round
 round from chasing its own updates.
 """
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
@@ -41,20 +42,41 @@ def td_targets(net: nn.Module, batch: TensorBatch, gamma: float) -> torch.Tensor
         return batch.reward + gamma * next_q * (1.0 - batch.done)
 
 
+class TrainingDiverged(ArithmeticError):
+    """A loss was not finite (rewards far too large?): that step was not applied."""
+
+
 def train_round(
-    net: nn.Module, optimizer: torch.optim.Optimizer, batch: TensorBatch, gamma: float, epochs: int
+    net: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    batch: TensorBatch,
+    gamma: float,
+    epochs: int,
+    stopping: Callable[[], bool] = lambda: False,
 ) -> float:
-    """One NeuroStudio training round: targets once, then ``epochs`` steps. Mean loss."""
+    """One NeuroStudio training round: targets once, then ``epochs`` steps. Mean loss.
+
+    ``stopping`` is checked between epochs, so an engine that is shutting down does not wait
+    for the rest of a long round.
+    """
     targets = td_targets(net, batch, gamma)
     total = 0.0
+    done = 0
     for _ in range(epochs):
+        if done and stopping():
+            break
         q_taken = net(batch.state).gather(1, batch.action.unsqueeze(1)).squeeze(1)
         loss = nn.functional.mse_loss(q_taken, targets)
+        if not torch.isfinite(loss):
+            raise TrainingDiverged(
+                f"loss {loss.item()} is not finite; keep rewards within about -1e6..1e6"
+            )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         total += loss.item()
-    return total / epochs
+        done += 1
+    return total / done
 
 
 class Weights(NamedTuple):

@@ -52,8 +52,8 @@ class BrainRegistry:
             brain = self._create(call.agent, hp, observation_width(call.observations, hp))
             logs.append(Log(level="info", message=_describe_new(brain), agent=brain.name))
         for note in brain.observe(call, hp):
-            log.warning("%s", note)
-            logs.append(Log(level="warning", message=note, agent=brain.name))
+            log.log(logging.WARNING if note.level == "warning" else logging.INFO, note.message)
+            logs.append(Log(level=note.level, message=note.message, agent=brain.name))
         logs += self._unknown_keys(brain, decoded.unknown_keys)
         self.transitions += 1
         if brain.ready_to_train():

@@ -17,7 +17,10 @@ from server.brain import Brain, RoundResult
 
 log = logging.getLogger("neurostudio.worker")
 
-RoundDone = Callable[[Brain, RoundResult], None]
+# Called on the training thread with what a round gave: its result, or why it failed.
+TRAINING_THREAD = "neurostudio-trainer"
+
+RoundDone = Callable[[Brain, RoundResult | Exception], None]
 
 
 class TrainingWorker:
@@ -33,7 +36,7 @@ class TrainingWorker:
         self.rounds = 0
 
     def start(self) -> None:
-        self._thread = threading.Thread(target=self._run, name="neurostudio-trainer", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=TRAINING_THREAD, daemon=True)
         self._thread.start()
 
     def stop(self, timeout: float) -> bool:
@@ -74,15 +77,16 @@ class TrainingWorker:
                     return
                 brain = self._due.popleft()
             try:
-                result = brain.train_round()
-            except Exception:  # a failing round must not end training for every other brain
-                log.exception("training round of brain '%s' failed", brain.name)
-                result = None
+                result = brain.train_round(stopping=lambda: self._stopping)
+            except Exception as error:  # a failing round must not end training for the others
+                log.warning("training round of brain '%s' failed: %r", brain.name, error)
+                result = error
             with self._wake:
                 if brain.pending_rounds > 0:
                     brain.pending_rounds -= 1
                 if brain.pending_rounds > 0:
                     self._due.append(brain)
-            if result is not None:
+            if isinstance(result, RoundResult):
                 self.rounds += 1
+            if result is not None:
                 self._on_round(brain, result)

@@ -39,21 +39,8 @@ def engine_failures(engine: EmbeddedEngine) -> list[str]:
     return [line for line in engine.output if any(m in line for m in FAILURE_MARKERS)]
 
 
-def release_pipe(engine: EmbeddedEngine) -> None:
-    """Close the engine's stdout pipe once its reader is done.
-
-    Works around EmbeddedEngine.stop() leaving the pipe open (test_lifecycle has the xfail):
-    the ResourceWarning of its garbage collection would fail whichever test it lands in.
-    """
-    reader, process = engine._reader, engine.process
-    if process is not None and process.stdout is not None and not (reader and reader.is_alive()):
-        process.stdout.close()
-
-
 def stop_engine(engine: EmbeddedEngine, timeout: float = 10.0) -> int:
-    code = engine.stop(timeout)
-    release_pipe(engine)
-    return code
+    return engine.stop(timeout)
 
 
 def stop_cleanly(engine: EmbeddedEngine) -> None:

@@ -317,14 +317,6 @@ async def refused_or_harmless(rec: Recorder, payload: dict, field: str) -> None:
         assert await rec.brain(agent) is not None
 
 
-@pytest.mark.xfail(
-    reason="BUG: protocol/inbound.py _parse_observation accepts any finite float, but "
-    "server/encoding.py observation_features casts to float32, so 1e300 becomes inf; "
-    "registry.observe stores the transition and then Brain.predict fails building a "
-    "Prediction with NaN QValues: an 'internal engine error' that says nothing was stored, "
-    "while Step and BufferFill went up",
-    strict=True,
-)
 async def test_observation_beyond_float32_is_refused_or_harmless(
     scratch_engine, recorder_factory
 ) -> None:
@@ -333,11 +325,6 @@ async def test_observation_beyond_float32_is_refused_or_harmless(
     await refused_or_harmless(rec, payload, "Observations")
 
 
-@pytest.mark.xfail(
-    reason="BUG: the reduced encoding int(Observations) / ObsReducer overflows float32 "
-    "(e.g. 300 nines with ObsReducer 1e-10): stored, then an internal engine error",
-    strict=True,
-)
 async def test_reduced_observation_beyond_float32_is_refused_or_harmless(
     scratch_engine, recorder_factory
 ) -> None:
@@ -346,22 +333,13 @@ async def test_reduced_observation_beyond_float32_is_refused_or_harmless(
     payload = transition(
         unique_agent(),
         Observations=digits,
-        PreviousObservations=digits,
+        PreviousObservations="0",
         ObsEncoding="reduced",
         ObsReducer=1e-10,
     )
     await refused_or_harmless(rec, payload, "Observations")
 
 
-@pytest.mark.xfail(
-    reason="BUG: a finite Reward of 1e39 is accepted and stored as inf in the float32 replay "
-    "buffer (server/replay.py add); its training round gives a NaN loss, and "
-    "server/app.py _publish_losses builds Loss(loss=nan) outside its try, so the pydantic "
-    "error ends the loss-publisher task: no client of the engine gets ReceiveLoss again. "
-    "The NaN weights then make that brain's answers and every GetStatus without Agent fail "
-    "with an internal engine error",
-    strict=True,
-)
 async def test_huge_reward_never_breaks_the_brain_or_the_engine(
     scratch_engine, recorder_factory
 ) -> None:

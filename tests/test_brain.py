@@ -84,11 +84,12 @@ def test_architecture_change_rebuilds_and_tuning_does_not() -> None:
     for _ in range(3):
         b.observe(call(previous_observations="1011"), HP)
     notes = b.observe(call(previous_observations="1011"), HP.model_copy(update={"gamma": 0.5}))
-    assert notes == ["brain 'b': Gamma 0.8 -> 0.5, applied from the next round"]
+    assert notes == [("info", "brain 'b': Gamma 0.8 -> 0.5, applied from the next round")]
     assert len(b.learner.buffer) == 4
     notes = b.observe(call(previous_observations="1011"), b.hp.model_copy(update={"layers": 1}))
-    assert len(notes) == 1 and "rebuilt (Layers 2 -> 1)" in notes[0]
-    assert "4 transitions dropped" in notes[0]
+    assert len(notes) == 1 and notes[0].level == "warning"
+    assert "rebuilt (Layers 2 -> 1)" in notes[0].message
+    assert "4 transitions dropped" in notes[0].message
     assert len(b.learner.buffer) == 1 and len(b.learner.net) == 3
 
 

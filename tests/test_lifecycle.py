@@ -11,7 +11,6 @@ from pathlib import Path
 import pytest
 from harness import (
     Recorder,
-    release_pipe,
     stop_cleanly,
     stop_engine,
     transition,
@@ -50,22 +49,6 @@ def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
 # -- signals --------------------------------------------------------------------------------
 
 
-SLOW_STOP_BUG = (
-    "BUG: stopping with a client connected takes ~6 s, not < 5 s: server/app.py Engine._stop "
-    "(line 91) calls sio.shutdown(), which only stops Socket.IO's background tasks and "
-    "disconnects nobody, so aiohttp's runner.cleanup() -> Server.shutdown(shutdown_timeout=3) "
-    "waits 3 s for the open websocket handler and up to 3 s more after cancelling it (the log "
-    "shows the client leave only after 'stopped'); Engine._stop should disconnect every client"
-)
-ABORT_BUG = (
-    "BUG: stopping while a round trains waits the full 3 s (TrainingWorker.stop cannot "
-    "interrupt a round: server/worker.py) and then the process dies with SIGABRT, exit code "
-    "-6, 'terminate called without an active exception': the daemon training thread is still "
-    "inside torch when the interpreter exits; a round should check a stop flag between epochs"
-)
-
-
-@pytest.mark.xfail(reason=SLOW_STOP_BUG + "; and " + ABORT_BUG, strict=True)
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 async def test_signal_stops_the_engine_promptly_while_it_trains(recorder_factory, sig) -> None:
     engine = EmbeddedEngine([])
@@ -92,7 +75,6 @@ async def test_signal_stops_the_engine_promptly_while_it_trains(recorder_factory
     assert not any("Traceback" in line for line in engine.output), "".join(engine.output)
 
 
-@pytest.mark.xfail(reason=SLOW_STOP_BUG, strict=True)
 async def test_sigterm_with_an_idle_client_connected_is_prompt() -> None:
     """The first of the two stop bugs alone: no training, one client connected."""
     engine = EmbeddedEngine([])
@@ -110,7 +92,6 @@ async def test_sigterm_with_an_idle_client_connected_is_prompt() -> None:
     assert took < STOP_WITHIN_S, f"stopping took {took:.2f} s"
 
 
-@pytest.mark.xfail(reason=ABORT_BUG, strict=True)
 async def test_sigterm_while_a_round_trains_without_clients_exits_0_promptly() -> None:
     """The second of the two stop bugs alone: a round is training, no client connected."""
     engine = EmbeddedEngine([])
@@ -251,18 +232,9 @@ def test_bad_flag_value_exits_2_without_starting() -> None:
     assert "Traceback" not in result.stderr
 
 
-@pytest.mark.xfail(
-    reason="BUG: clients/embedded.py EmbeddedEngine.stop() never closes process.stdout, so "
-    "each engine leaves an open pipe whose ResourceWarning fails whatever test is running "
-    "when it is collected (filterwarnings=error); tests/harness.py release_pipe works round it",
-    strict=True,
-)
 def test_embedded_engine_stop_closes_its_pipe() -> None:
     engine = EmbeddedEngine(["--port", "-1"])  # refused at once, before torch is imported
-    try:
-        with pytest.raises(RuntimeError, match="did not start"):
-            engine.start()
-        assert engine.stop() == 2
-        assert engine.process.stdout.closed
-    finally:
-        release_pipe(engine)
+    with pytest.raises(RuntimeError, match="did not start"):
+        engine.start()
+    assert engine.stop() == 2
+    assert engine.process.stdout.closed

@@ -397,12 +397,6 @@ async def test_previous_observations_required_after_the_episode_ends(rec, agent,
 # -- hyperparameter changes ----------------------------------------------------------------
 
 
-@pytest.mark.xfail(
-    reason="BUG: server/registry.py observe() sends every note of Brain.observe as a "
-    "'warning' ReceiveLog, so a LearningRate change (applied from the next round, no "
-    "rebuild) is reported with Level 'warning' instead of 'info'",
-    strict=True,
-)
 async def test_learning_rate_change_is_an_info_and_keeps_the_brain(rec, agent) -> None:
     for _ in range(3):
         await rec.learn(transition(agent, BatchSize=2, Epochs=1))
@@ -518,12 +512,6 @@ async def test_async_client_raises_engine_error_on_a_refusal(client, agent) -> N
     assert prediction.step == 1 and len(prediction.q_values) == 4
 
 
-def close_sync_loop(engine: SyncEngineClient) -> None:
-    """Close the loop SyncEngineClient.close() leaves open (see the xfail below)."""
-    if not engine._thread.is_alive() and not engine._loop.is_closed():
-        engine._loop.close()
-
-
 def test_sync_client_smoke(engine_url) -> None:
     agent = unique_agent("sync")
     engine = SyncEngineClient(engine_url, reconnection=False)
@@ -545,20 +533,10 @@ def test_sync_client_smoke(engine_url) -> None:
         assert [p.field for p in caught.value.reply.errors] == ["Observations"]
     finally:
         engine.close()
-        close_sync_loop(engine)
 
 
-@pytest.mark.xfail(
-    reason="BUG: clients/client.py SyncEngineClient.close() (line 257) stops its event loop "
-    "but never closes it: the loop and its self-pipe sockets leak, and their "
-    "ResourceWarnings fail whatever test runs when they are collected (filterwarnings=error)",
-    strict=True,
-)
 def test_sync_client_close_releases_its_event_loop(engine_url) -> None:
     engine = SyncEngineClient(engine_url, reconnection=False)
-    try:
-        engine.close()
-        assert not engine._thread.is_alive()
-        assert engine._loop.is_closed()
-    finally:
-        close_sync_loop(engine)
+    engine.close()
+    assert not engine._thread.is_alive()
+    assert engine._loop.is_closed()

@@ -447,11 +447,19 @@ def test_check_transition_observation_length_limit() -> None:
 
 
 def test_check_transition_reduced_digit_limit() -> None:
-    reduced = Hyperparameters(obs_encoding="reduced")
+    # A huge ObsReducer keeps int(digits) / ObsReducer in range: only the length is wrong.
+    reduced = Hyperparameters(obs_encoding="reduced", obs_reducer=1e300)
     digits = "1" * 301
     found = refused(call(Observations=digits, PreviousObservations="1"), reduced)
     assert list(found) == ["Observations"] and "at most 300" in found["Observations"]
     check_transition(call(Observations="1" * 300, PreviousObservations="1"), reduced, LIMITS)
+
+
+def test_check_transition_reduced_value_limit() -> None:
+    reduced = Hyperparameters(obs_encoding="reduced", obs_reducer=10)
+    found = refused(call(Observations="9" * 11, PreviousObservations="1"), reduced)
+    assert list(found) == ["Observations"] and "raise ObsReducer" in found["Observations"]
+    check_transition(call(Observations="9" * 10, PreviousObservations="1"), reduced, LIMITS)
 
 
 def test_check_transition_for_predict() -> None:
