@@ -15,6 +15,7 @@ server a probe measures event-loop lag (how late a 1 ms sleep wakes up).
 
 import argparse
 import asyncio
+import contextlib
 import multiprocessing as mp
 import queue
 import statistics
@@ -56,6 +57,7 @@ def _trainer(stop, publish, nodes: int, layers: int, batch: int, epochs: int) ->
             torch.rand(batch, generator=g),
             torch.rand(batch, width, generator=g),
             torch.zeros(batch),
+            torch.ones(batch),
         )
         qnet.train_round(net, optimizer, b, 0.8, epochs)
         publish(qnet.snapshot(net))
@@ -63,10 +65,9 @@ def _trainer(stop, publish, nodes: int, layers: int, batch: int, epochs: int) ->
 
 def _process_trainer(stop, out: mp.Queue, *args) -> None:
     def publish(weights):
-        try:
+        # Full: the server has not taken the last one yet; it will get a newer one.
+        with contextlib.suppress(queue.Full):
             out.put_nowait(weights)
-        except queue.Full:
-            pass  # the server has not taken the last one yet: it will get a newer one
 
     _trainer(stop, publish, *args)
 

@@ -28,20 +28,55 @@ class ActionEncoding(StrEnum):
     SCALAR = "scalar"  # one input, LastAction / MaxActions
 
 
+class Activation(StrEnum):
+    """The hidden layers' nonlinearity. NeuroStudio's network used ReLU."""
+
+    ELU = "elu"
+    RELU = "relu"
+    TANH = "tanh"
+
+
 class Hyperparameters(WireModel):
-    """Everything a game may tune per brain. Omitted keys keep the brain's current value."""
+    """Everything a game may tune per brain. Omitted keys keep the brain's current value.
+
+    Defaults are chosen by measurement (benchmarks/match_to_sample.py, README "Design"):
+    NeuroStudio's own values are the "NeuroStudio profile" the README lists, one message away.
+    """
 
     obs_reducer: float = Field(
         10000.0, gt=0, description="NeuroStudio's divisor for the reduced encoding"
     )
     gamma: float = Field(0.8, ge=0, le=1, description="discount rate")
-    buffer_size: int = Field(200, ge=1, description="replay buffer capacity (>= BatchSize)")
-    batch_size: int = Field(32, ge=1, description="transitions sampled per training round")
-    epochs: int = Field(5, ge=1, description="passes over the sampled batch per training round")
+    buffer_size: int = Field(
+        10000, ge=1, description="replay buffer capacity (>= BatchSize); NeuroStudio used 200"
+    )
+    batch_size: int = Field(
+        64, ge=1, description="transitions sampled per training round; NeuroStudio used 32"
+    )
+    epochs: int = Field(
+        10,
+        ge=1,
+        description="gradient steps on the sampled batch per training round; NeuroStudio used 5",
+    )
     learning_rate: float = Field(0.001, gt=0, le=1, description="Adam learning rate")
     nodes: int = Field(64, ge=1, description="units in every hidden layer")
     layers: int = Field(2, ge=0, description="hidden layers")
     max_actions: int = Field(8, ge=1, description="size of the action space (keys 1..MaxActions)")
+    activation: Activation = Field(
+        Activation.ELU,
+        description="hidden-layer nonlinearity: `elu`, `relu` (NeuroStudio's) or `tanh`",
+    )
+    prioritized_replay: bool = Field(
+        True,
+        description="sample transitions in proportion to their TD error (false: uniformly, as "
+        "NeuroStudio did)",
+    )
+    priority_alpha: float = Field(
+        0.6, ge=0, le=1, description="how strongly priorities shape sampling (0 = uniform)"
+    )
+    priority_beta: float = Field(
+        0.4, ge=0, le=1, description="importance-weight correction of prioritized sampling"
+    )
     obs_encoding: ObsEncoding = Field(
         ObsEncoding.DIGITS,
         description="digit-string encoding: `digits` (one input per digit) or `reduced`",
@@ -51,13 +86,20 @@ class Hyperparameters(WireModel):
         description="last-action encoding: `onehot` (MaxActions+1 inputs) or `scalar`",
     )
 
-    def architecture(self) -> tuple:
-        """The fields whose change means a new network (the rest apply from the next round)."""
-        return (self.layers, self.nodes, self.max_actions, self.obs_encoding, self.action_encoding)
-
 
 HYPERPARAMETER_KEYS = Hyperparameters.wire_keys()
 DEFAULT_HYPERPARAMETERS = Hyperparameters()
+
+# NeuroStudio's own learner (2019): send these keys to get it instead of the defaults above.
+NEUROSTUDIO_PROFILE = {
+    "BufferSize": 200,
+    "BatchSize": 32,
+    "Epochs": 5,
+    "Activation": "relu",
+    "PrioritizedReplay": False,
+    "ObsEncoding": "reduced",
+    "ActionEncoding": "scalar",
+}
 
 _LIMITED = {
     "Layers": "max_layers",

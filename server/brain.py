@@ -23,8 +23,16 @@ from server import qnet
 from server.encoding import action_width, encode_states, observation_features, observation_width
 from server.replay import ReplayBuffer
 
-_REBUILT_BY = {"Layers": "layers", "Nodes": "nodes", "MaxActions": "max_actions"}
-_REBUILT_BY |= {"ObsEncoding": "obs_encoding", "ActionEncoding": "action_encoding"}
+# Which hyperparameters change the network itself (a rebuild), and which a running brain
+# takes from its next round. Every Hyperparameters field is in exactly one of the two.
+_REBUILT_BY = {
+    "Layers": "layers",
+    "Nodes": "nodes",
+    "MaxActions": "max_actions",
+    "Activation": "activation",
+    "ObsEncoding": "obs_encoding",
+    "ActionEncoding": "action_encoding",
+}
 _APPLIED_NEXT_ROUND = {
     "LearningRate": "learning_rate",
     "Gamma": "gamma",
@@ -32,6 +40,9 @@ _APPLIED_NEXT_ROUND = {
     "Epochs": "epochs",
     "BufferSize": "buffer_size",
     "ObsReducer": "obs_reducer",
+    "PrioritizedReplay": "prioritized_replay",
+    "PriorityAlpha": "priority_alpha",
+    "PriorityBeta": "priority_beta",
 }
 
 
@@ -65,21 +76,25 @@ class Learner:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.net = qnet.build_q_network(
-                obs_width + action_width(hp), hp.nodes, hp.layers, hp.max_actions
+                obs_width + action_width(hp), hp.nodes, hp.layers, hp.max_actions, hp.activation
             ).to(device)
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=hp.learning_rate)
 
-    def tensors(self, hp: Hyperparameters) -> qnet.TensorBatch:
-        """A random BatchSize sample, encoded, as tensors on the device."""
-        b = self.buffer.sample(hp.batch_size, self.rng)
+    def sample(self, hp: Hyperparameters) -> tuple[qnet.TensorBatch, np.ndarray]:
+        """A BatchSize sample, encoded, as tensors on the device; and where it came from."""
+        alpha = hp.priority_alpha if hp.prioritized_replay else None
+        drawn = self.buffer.sample(hp.batch_size, self.rng, alpha, hp.priority_beta)
+        b = drawn.batch
         parts = (
             encode_states(b.obs, b.last_action, hp),
             b.action.astype(np.int64) - 1,
             b.reward,
             encode_states(b.next_obs, b.action, hp),
             b.done.astype(np.float32),
+            drawn.weight,
         )
-        return qnet.TensorBatch(*(torch.from_numpy(p).to(self.device) for p in parts))
+        tensors = qnet.TensorBatch(*(torch.from_numpy(p).to(self.device) for p in parts))
+        return tensors, drawn.index
 
 
 class Brain:
@@ -232,9 +247,12 @@ class Brain:
         started = time.perf_counter()
         for group in learner.optimizer.param_groups:
             group["lr"] = hp.learning_rate
-        loss = qnet.train_round(
-            learner.net, learner.optimizer, learner.tensors(hp), hp.gamma, hp.epochs, stopping
+        batch, index = learner.sample(hp)
+        loss, td_error = qnet.train_round(
+            learner.net, learner.optimizer, batch, hp.gamma, hp.epochs, stopping
         )
+        if hp.prioritized_replay:
+            learner.buffer.update_priorities(index, td_error)
         weights = qnet.snapshot(learner.net)
         with self._publish:
             if learner is not self.learner:

@@ -13,26 +13,34 @@ import numpy as np
 import torch
 from torch import nn
 
+_ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
-def build_q_network(input_width: int, nodes: int, layers: int, actions: int) -> nn.Sequential:
-    """MLP: input -> ``layers`` x (Linear(nodes), ReLU) -> Linear(actions)."""
+
+def build_q_network(
+    input_width: int, nodes: int, layers: int, actions: int, activation: str = "relu"
+) -> nn.Sequential:
+    """MLP: input -> ``layers`` x (Linear(nodes), activation) -> Linear(actions)."""
     modules: list[nn.Module] = []
     width = input_width
     for _ in range(layers):
-        modules += [nn.Linear(width, nodes), nn.ReLU()]
+        modules += [nn.Linear(width, nodes), _ACTIVATIONS[activation]()]
         width = nodes
     modules.append(nn.Linear(width, actions))
     return nn.Sequential(*modules)
 
 
 class TensorBatch(NamedTuple):
-    """A sampled batch on the network's device; ``action`` is 0-based here."""
+    """A sampled batch on the network's device; ``action`` is 0-based here.
+
+    ``weight``: each transition's importance weight (ones for uniform sampling).
+    """
 
     state: torch.Tensor
     action: torch.Tensor
     reward: torch.Tensor
     next_state: torch.Tensor
     done: torch.Tensor
+    weight: torch.Tensor
 
 
 def td_targets(net: nn.Module, batch: TensorBatch, gamma: float) -> torch.Tensor:
@@ -53,20 +61,24 @@ def train_round(
     gamma: float,
     epochs: int,
     stopping: Callable[[], bool] = lambda: False,
-) -> float:
-    """One NeuroStudio training round: targets once, then ``epochs`` steps. Mean loss.
+) -> tuple[float, np.ndarray]:
+    """One NeuroStudio training round: targets once, then ``epochs`` steps of weighted MSE.
 
-    ``stopping`` is checked between epochs, so an engine that is shutting down does not wait
-    for the rest of a long round.
+    Returns the mean loss and the TD errors Q(s, a) - y before the first step (the new
+    priorities of prioritized replay). ``stopping`` is checked between epochs, so an engine
+    that is shutting down does not wait for the rest of a long round.
     """
     targets = td_targets(net, batch, gamma)
     total = 0.0
     done = 0
+    td_error = np.zeros(0, dtype=np.float32)
     for _ in range(epochs):
         if done and stopping():
             break
         q_taken = net(batch.state).gather(1, batch.action.unsqueeze(1)).squeeze(1)
-        loss = nn.functional.mse_loss(q_taken, targets)
+        if done == 0:
+            td_error = (q_taken - targets).detach().cpu().numpy()
+        loss = (batch.weight * (q_taken - targets) ** 2).mean()
         if not torch.isfinite(loss):
             raise TrainingDiverged(
                 f"loss {loss.item()} is not finite; keep rewards within about -1e6..1e6"
@@ -76,7 +88,7 @@ def train_round(
         optimizer.step()
         total += loss.item()
         done += 1
-    return total / done
+    return total / done, td_error
 
 
 class Weights(NamedTuple):
@@ -84,15 +96,20 @@ class Weights(NamedTuple):
 
     matrices: tuple[np.ndarray, ...]
     biases: tuple[np.ndarray, ...]
+    activation: str = "relu"
 
 
 def snapshot(net: nn.Sequential) -> Weights:
     """Copy the weights out of torch, for predictions that never touch a training network."""
     linears = [m for m in net if isinstance(m, nn.Linear)]
+    activation = next(
+        (name for name, kind in _ACTIVATIONS.items() for m in net if isinstance(m, kind)), "relu"
+    )
     with torch.no_grad():
         return Weights(
             tuple(m.weight.detach().cpu().numpy().T.copy() for m in linears),
             tuple(m.bias.detach().cpu().numpy().copy() for m in linears),
+            activation,
         )
 
 
@@ -100,8 +117,16 @@ def q_values(weights: Weights, states: np.ndarray) -> np.ndarray:
     """Forward pass in NumPy: about 5 us for one state, against about 30 us in PyTorch."""
     x = states
     last = len(weights.matrices) - 1
+    activate = _NUMPY_ACTIVATIONS[weights.activation]
     for i, (w, b) in enumerate(zip(weights.matrices, weights.biases, strict=True)):
         x = x @ w + b
         if i < last:
-            np.maximum(x, 0.0, out=x)
+            x = activate(x)
     return x
+
+
+_NUMPY_ACTIVATIONS = {
+    "relu": lambda x: np.maximum(x, 0.0, out=x),
+    "elu": lambda x: np.where(x > 0.0, x, np.expm1(np.minimum(x, 0.0))),
+    "tanh": lambda x: np.tanh(x, out=x),
+}

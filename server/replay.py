@@ -1,15 +1,26 @@
-"""Experience replay: a fixed-capacity NumPy ring of transitions.
+"""Experience replay: a fixed-capacity NumPy ring of transitions, uniform or prioritized.
 
 Observations are stored as encoded features (float32), actions as ints; the action part of
-the state is encoded at sample time, so a transition costs 8 * width + 13 bytes. The
-arrays are allocated zeroed at full capacity; the OS maps their pages on first write, so
-resident memory grows with the transitions stored, not with the capacity.
+the state is encoded at sample time, so a transition costs 8 * width + 13 bytes, plus 8 for
+its priority and up to 16 for the sum tree. The arrays are allocated zeroed at full capacity;
+the OS maps their pages on first write, so resident memory grows with the transitions stored,
+not with the capacity.
+
+Prioritized replay (Schaul et al., 2016, proportional variant): a new transition gets the
+largest priority seen so far, a sampled one gets |TD error| + PRIORITY_EPSILON; transition i
+is drawn with probability p_i^alpha / sum p^alpha and its update weighted by
+(N * P(i))^-beta / max w. On match-to-sample it is what lets a DQN learn from the one or two
+rewarded transitions random exploration finds (benchmarks/match_to_sample.py).
 """
 
 import threading
 from typing import NamedTuple
 
 import numpy as np
+
+from server.sumtree import SumTree
+
+PRIORITY_EPSILON = 0.01  # keeps every transition drawable once its TD error is ~0
 
 
 class Batch(NamedTuple):
@@ -23,6 +34,14 @@ class Batch(NamedTuple):
     done: np.ndarray
 
 
+class Sample(NamedTuple):
+    """A drawn batch, where it came from, and its importance weights (ones when uniform)."""
+
+    batch: Batch
+    index: np.ndarray
+    weight: np.ndarray
+
+
 class ReplayBuffer:
     """Ring buffer; the oldest transition is overwritten once full. Safe across two threads."""
 
@@ -33,6 +52,10 @@ class ReplayBuffer:
         self.obs_width = obs_width
         self._lock = threading.Lock()
         self._arrays = _allocate(capacity, obs_width)
+        self._priority = np.zeros(capacity, dtype=np.float64)
+        self._tree = SumTree(capacity)
+        self._alpha: float | None = None  # the alpha the tree holds p**alpha for
+        self._max_priority = 1.0
         self._next = 0  # where the next transition goes
         self._size = 0
 
@@ -57,16 +80,44 @@ class ReplayBuffer:
             a = self._arrays
             a.obs[i], a.last_action[i], a.action[i] = obs, last_action, action
             a.reward[i], a.next_obs[i], a.done[i] = reward, next_obs, done
+            self._priority[i] = self._max_priority
+            if self._alpha is not None:
+                self._tree.set(np.array([i]), np.array([self._max_priority**self._alpha]))
             self._next = (i + 1) % self.capacity
             self._size = min(self._size + 1, self.capacity)
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
-        """``batch_size`` transitions drawn uniformly, with replacement (copies)."""
+    def sample(
+        self,
+        batch_size: int,
+        rng: np.random.Generator,
+        alpha: float | None = None,
+        beta: float = 0.0,
+    ) -> Sample:
+        """``batch_size`` transitions with replacement: uniform, or prioritized with ``alpha``."""
         with self._lock:
             if self._size == 0:
                 raise ValueError("cannot sample from an empty replay buffer")
-            idx = rng.integers(0, self._size, size=batch_size)
-            return Batch(*(array[idx] for array in self._arrays))
+            if alpha is None:
+                index = rng.integers(0, self._size, size=batch_size)
+                weight = np.ones(batch_size, dtype=np.float32)
+            else:
+                if alpha != self._alpha:
+                    self._retree(alpha)
+                total = self._tree.total
+                index = self._tree.find(rng.random(batch_size) * total, self._size)
+                probability = self._tree.values(index) / total
+                weight = (self._size * probability) ** -beta
+                weight = (weight / weight.max()).astype(np.float32)
+            return Sample(Batch(*(array[index] for array in self._arrays)), index, weight)
+
+    def update_priorities(self, index: np.ndarray, td_error: np.ndarray) -> None:
+        """After a prioritized round: sampled transitions get |TD error| + epsilon."""
+        priority = np.abs(td_error).astype(np.float64) + PRIORITY_EPSILON
+        with self._lock:
+            self._priority[index] = priority
+            self._max_priority = max(self._max_priority, float(priority.max()))
+            if self._alpha is not None:
+                self._tree.set(index, priority**self._alpha)
 
     def resize(self, capacity: int) -> None:
         """Change capacity, keeping the newest transitions that fit."""
@@ -78,8 +129,19 @@ class ReplayBuffer:
             fresh = _allocate(capacity, self.obs_width)
             for old, new in zip(self._arrays, fresh, strict=True):
                 new[:keep] = old[order]
-            self._arrays, self.capacity = fresh, capacity
+            priority = np.zeros(capacity, dtype=np.float64)
+            priority[:keep] = self._priority[order]
+            self._arrays, self._priority, self.capacity = fresh, priority, capacity
+            self._tree = SumTree(capacity)
             self._size, self._next = keep, keep % capacity
+            if self._alpha is not None:
+                self._retree(self._alpha)
+
+    def _retree(self, alpha: float) -> None:
+        """Rebuild the sum tree for ``alpha`` (first prioritized draw, or alpha changed)."""
+        self._alpha = alpha
+        filled = np.arange(self._size)
+        self._tree.set(filled, self._priority[: self._size] ** alpha)
 
 
 def _allocate(capacity: int, width: int) -> Batch:

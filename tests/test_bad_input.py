@@ -20,6 +20,7 @@ from harness import (
 )
 
 from clients.embedded import EmbeddedEngine
+from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS
 
 BAD_CALLS = {
     # id: (payload builder for the agent, the field the error must name)
@@ -168,8 +169,8 @@ async def test_bad_call_is_refused_and_stores_nothing(rec, recorder_factory, cas
 @pytest.mark.parametrize("named", ["BufferSize", "BatchSize"])
 async def test_batch_larger_than_buffer_message_names_both(rec, agent, named) -> None:
     payload = transition(agent, BatchSize=64, BufferSize=50)
-    if named == "BatchSize":  # only BatchSize sent: the default BufferSize 200 stands
-        payload["BatchSize"] = 250
+    if named == "BatchSize":  # only BatchSize sent: the default BufferSize stands
+        payload["BatchSize"] = DEFAULT_HYPERPARAMETERS.buffer_size + 50
         del payload["BufferSize"]
     error = await rec.refused("CallLearningEngine", payload, named)
     problem = problem_of(error, named)

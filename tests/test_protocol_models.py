@@ -8,6 +8,7 @@ from harness import load_fixture
 from protocol.hyperparameters import (
     DEFAULT_HYPERPARAMETERS,
     HYPERPARAMETER_KEYS,
+    NEUROSTUDIO_PROFILE,
     ActionEncoding,
     Hyperparameters,
     ObsEncoding,
@@ -292,12 +293,25 @@ def test_hyperparameter_keys_and_defaults() -> None:
         "MaxActions",
         "ObsEncoding",
         "ActionEncoding",
+        "Activation",
+        "PrioritizedReplay",
+        "PriorityAlpha",
+        "PriorityBeta",
     }
     hp = DEFAULT_HYPERPARAMETERS
-    assert (hp.gamma, hp.buffer_size, hp.batch_size, hp.epochs) == (0.8, 200, 32, 5)
+    assert (hp.gamma, hp.buffer_size, hp.batch_size, hp.epochs) == (0.8, 10000, 64, 10)
     assert (hp.learning_rate, hp.nodes, hp.layers, hp.max_actions) == (0.001, 64, 2, 8)
     assert hp.obs_reducer == 10000
     assert (hp.obs_encoding, hp.action_encoding) == (ObsEncoding.DIGITS, ActionEncoding.ONEHOT)
+    assert (hp.activation, hp.prioritized_replay) == ("elu", True)
+    assert (hp.priority_alpha, hp.priority_beta) == (0.6, 0.4)
+
+
+def test_neurostudio_profile_is_neurostudios_learner() -> None:
+    hp = resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, NEUROSTUDIO_PROFILE, LIMITS)
+    assert (hp.buffer_size, hp.batch_size, hp.epochs, hp.learning_rate) == (200, 32, 5, 0.001)
+    assert (hp.activation, hp.prioritized_replay) == ("relu", False)
+    assert (hp.obs_encoding, hp.action_encoding) == ("reduced", "scalar")
 
 
 def test_resolve_merges_given_keys_over_current_values() -> None:
@@ -315,7 +329,6 @@ def test_resolve_encodings() -> None:
     )
     assert resolved.obs_encoding is ObsEncoding.REDUCED
     assert resolved.action_encoding is ActionEncoding.SCALAR
-    assert resolved.architecture() != DEFAULT_HYPERPARAMETERS.architecture()
 
 
 @pytest.mark.parametrize(
@@ -370,17 +383,17 @@ def test_resolve_batch_larger_than_buffer() -> None:
     with pytest.raises(ProtocolError) as caught:
         resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, {"BufferSize": 16}, LIMITS)
     assert problems(caught.value) == {
-        "BufferSize": "BufferSize 16 is smaller than BatchSize 32: "
+        "BufferSize": "BufferSize 16 is smaller than BatchSize 64: "
         "the buffer must hold at least one batch"
     }
     with pytest.raises(ProtocolError) as caught:
-        resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, {"BatchSize": 300}, LIMITS)
+        resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, {"BatchSize": 10001}, LIMITS)
     assert problems(caught.value) == {
-        "BatchSize": "BufferSize 200 is smaller than BatchSize 300: "
+        "BatchSize": "BufferSize 10000 is smaller than BatchSize 10001: "
         "the buffer must hold at least one batch"
     }
-    ok = resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, {"BatchSize": 200}, LIMITS)
-    assert ok.batch_size == ok.buffer_size == 200
+    ok = resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, {"BatchSize": 10000}, LIMITS)
+    assert ok.batch_size == ok.buffer_size == 10000
 
 
 def test_resolve_names_every_bad_key_at_once() -> None:

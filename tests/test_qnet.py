@@ -26,6 +26,7 @@ def hand_batch() -> qnet.TensorBatch:
         reward=torch.tensor([1.0, -2.0]),
         next_state=torch.tensor([[1.0, 1.0], [2.0, 3.0]]),
         done=torch.tensor([0.0, 1.0]),
+        weight=torch.ones(2),
     )
 
 
@@ -59,8 +60,9 @@ def test_train_round_loss_is_the_mse_of_the_taken_actions() -> None:
     net = hand_net()
     before = [p.detach().clone() for p in net.parameters()]
     optimizer = torch.optim.SGD(net.parameters(), lr=0.0)
-    loss = qnet.train_round(net, optimizer, hand_batch(), gamma=0.5, epochs=1)
+    loss, td_error = qnet.train_round(net, optimizer, hand_batch(), gamma=0.5, epochs=1)
     assert loss == 4.53125
+    assert td_error.tolist() == [-0.25, 3.0]  # Q(s, a) - y, the new priorities' source
     assert all(torch.equal(a, b) for a, b in zip(before, net.parameters(), strict=True))
 
 
@@ -68,7 +70,7 @@ def test_train_round_keeps_its_targets_fixed_for_all_epochs() -> None:
     """Targets once per round (NeuroStudio's fit on fixed targets), then Epochs steps."""
     net, reference = hand_net(), hand_net()
     batch = hand_batch()
-    loss = qnet.train_round(
+    loss, _ = qnet.train_round(
         net, torch.optim.SGD(net.parameters(), lr=0.05), batch, gamma=0.5, epochs=3
     )
     # The same round written out: targets from the starting weights, three SGD steps.
@@ -97,9 +99,10 @@ def test_train_round_reduces_the_loss_on_a_fixed_batch() -> None:
         reward=torch.rand(64, generator=generator),
         next_state=torch.rand(64, 6, generator=generator),
         done=torch.ones(64),  # no bootstrap: a fixed regression target
+        weight=torch.ones(64),
     )
     optimizer = torch.optim.Adam(net.parameters(), lr=0.01)
-    losses = [qnet.train_round(net, optimizer, batch, gamma=0.9, epochs=5) for _ in range(40)]
+    losses = [qnet.train_round(net, optimizer, batch, gamma=0.9, epochs=5)[0] for _ in range(40)]
     assert losses[-1] < losses[0] / 5, (losses[0], losses[-1])
 
 
@@ -129,3 +132,22 @@ def test_snapshot_is_a_copy() -> None:
         np.testing.assert_array_equal(a, b)
     assert weights.matrices[0].shape == (2, 2)  # stored as (in, out)
     assert weights.matrices[0].tolist() == [[1.0, 0.0], [0.0, 2.0]]
+
+
+def test_importance_weights_scale_each_transitions_squared_error() -> None:
+    # Errors -0.25 and 3 (see above); weights 1 and 0.5: (0.0625 * 1 + 9 * 0.5) / 2.
+    batch = hand_batch()._replace(weight=torch.tensor([1.0, 0.5]))
+    optimizer = torch.optim.SGD(hand_net().parameters(), lr=0.0)
+    loss, _ = qnet.train_round(hand_net(), optimizer, batch, gamma=0.5, epochs=1)
+    assert loss == pytest.approx((0.0625 + 4.5) / 2)
+
+
+@pytest.mark.parametrize("activation", ["relu", "elu", "tanh"])
+def test_numpy_forward_matches_torch_for_each_activation(activation) -> None:
+    torch.manual_seed(4)
+    net = qnet.build_q_network(6, nodes=16, layers=2, actions=3, activation=activation)
+    states = np.random.default_rng(1).normal(size=(10, 6)).astype(np.float32)
+    expected = net(torch.from_numpy(states)).detach().numpy()
+    weights = qnet.snapshot(net)
+    assert weights.activation == activation
+    np.testing.assert_allclose(qnet.q_values(weights, states), expected, atol=1e-5)

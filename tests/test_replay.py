@@ -50,7 +50,7 @@ def test_sample_shapes_and_dtypes() -> None:
     buffer = ReplayBuffer(10, WIDTH)
     for k in range(6):
         add(buffer, k)
-    batch = buffer.sample(32, np.random.default_rng(0))
+    batch = buffer.sample(32, np.random.default_rng(0)).batch
     assert batch.obs.shape == (32, WIDTH) and batch.next_obs.shape == (32, WIDTH)
     for name in ("last_action", "action", "reward", "done"):
         assert getattr(batch, name).shape == (32,), name
@@ -62,7 +62,7 @@ def test_sample_draws_only_stored_transitions_whole() -> None:
     buffer = ReplayBuffer(100, WIDTH)
     for k in range(1, 6):  # 5 of 100 slots used; the zeroed rest must never be drawn
         add(buffer, k)
-    batch = buffer.sample(2000, np.random.default_rng(1))
+    batch = buffer.sample(2000, np.random.default_rng(1)).batch
     ks = batch.obs[:, 0].astype(int)
     assert set(ks) == {1, 2, 3, 4, 5}  # all drawn (uniformly enough), nothing else
     # Each sampled row is one transition, its fields together.
@@ -74,7 +74,7 @@ def test_sample_draws_only_stored_transitions_whole() -> None:
 def test_sample_returns_copies() -> None:
     buffer = ReplayBuffer(4, WIDTH)
     add(buffer, 1)
-    batch = buffer.sample(3, np.random.default_rng(0))
+    batch = buffer.sample(3, np.random.default_rng(0)).batch
     batch.obs[:] = 99
     assert stored(buffer) == [1]
 
@@ -138,3 +138,52 @@ def test_bytes_per_transition() -> None:
     assert ReplayBuffer.bytes_per_transition(1) == 21
     assert ReplayBuffer.bytes_per_transition(4) == 45
     assert ReplayBuffer.bytes_per_transition(100) == 813
+
+
+# -- prioritized replay ---------------------------------------------------------------------
+
+
+def test_sum_tree_sums_and_finds_by_cumulative_mass() -> None:
+    from server.sumtree import SumTree
+
+    tree = SumTree(5)
+    tree.set(np.arange(5), np.array([1.0, 0.0, 3.0, 2.0, 4.0]))
+    assert tree.total == 10.0
+    # Cumulative: [0,1) -> 0, [1,4) -> 2, [4,6) -> 3, [6,10) -> 4; leaf 1 has no mass.
+    found = tree.find(np.array([0.0, 0.99, 1.0, 3.99, 4.0, 5.5, 6.0, 9.99]), size=5)
+    assert found.tolist() == [0, 0, 2, 2, 3, 3, 4, 4]
+    tree.set(np.array([4, 4]), np.array([9.0, 0.5]))  # a repeated index keeps its last value
+    assert tree.total == 6.5
+
+
+def test_prioritized_sampling_follows_priority_to_the_alpha() -> None:
+    buffer = ReplayBuffer(4, 1)
+    for i in range(4):
+        buffer.add(np.array([i], np.float32), 0, 1, 0.0, np.array([i], np.float32), False)
+    # Priorities |td| + 0.01: 0.99 + 0.01 = 1, 3.99 + 0.01 = 4 ... with alpha 0.5: sqrt.
+    buffer.update_priorities(np.arange(4), np.array([0.99, 3.99, 8.99, 15.99]))
+    drawn = buffer.sample(40_000, np.random.default_rng(0), alpha=0.5, beta=1.0)
+    shares = np.bincount(drawn.index, minlength=4) / 40_000
+    expected = np.sqrt([1, 4, 9, 16]) / np.sqrt([1, 4, 9, 16]).sum()  # [0.1, 0.2, 0.3, 0.4]
+    np.testing.assert_allclose(shares, expected, atol=0.01)
+    # Importance weights (N * P)^-beta / max: P = 0.1 -> 2.5^-1 = 0.4 is the max (1).
+    by_index = {int(i): float(w) for i, w in zip(drawn.index, drawn.weight, strict=True)}
+    np.testing.assert_allclose([by_index[i] for i in range(4)], [1.0, 0.5, 1 / 3, 0.25], rtol=1e-5)
+    # Each batch row is the transition its index names.
+    assert np.array_equal(drawn.batch.obs[:, 0], drawn.index.astype(np.float32))
+
+
+def test_new_transitions_get_the_largest_priority_so_far() -> None:
+    buffer = ReplayBuffer(3, 1)
+    buffer.add(np.zeros(1, np.float32), 0, 1, 0.0, np.zeros(1, np.float32), False)
+    buffer.update_priorities(np.array([0]), np.array([6.99]))  # priority 7
+    buffer.add(np.ones(1, np.float32), 0, 1, 0.0, np.ones(1, np.float32), False)
+    drawn = buffer.sample(20_000, np.random.default_rng(1), alpha=1.0)
+    assert abs(np.mean(drawn.index == 1) - 0.5) < 0.02  # both at priority 7
+
+
+def test_uniform_sampling_has_unit_weights() -> None:
+    buffer = ReplayBuffer(3, 1)
+    buffer.add(np.zeros(1, np.float32), 0, 1, 0.0, np.zeros(1, np.float32), False)
+    drawn = buffer.sample(8, np.random.default_rng(2))
+    assert drawn.weight.tolist() == [1.0] * 8
