@@ -8,9 +8,7 @@ serving everyone else.
 
 import asyncio
 import logging
-import os
 import signal
-import threading
 import time
 from collections.abc import Awaitable, Callable
 from typing import Any
@@ -25,10 +23,11 @@ from protocol.inbound import AgentRequest, CallLearningEngine, GetStatus, Predic
 from protocol.outbound import EngineInfo, ErrorReply, Log, Loss, Status
 from protocol.wire import FieldProblem, ProtocolError, WireModel
 from server import ENGINE_NAME, __version__
-from server.brain import Brain, RoundResult, warm_up
+from server.brain import Brain, RoundResult
+from server.learner import build_network
 from server.registry import BrainRegistry, Observed
 from server.settings import EngineSettings
-from server.worker import TRAINING_THREAD, TrainingWorker
+from server.trainer import Trainer
 
 log = logging.getLogger("neurostudio.engine")
 
@@ -59,12 +58,11 @@ class Engine:
         )
         self.app = web.Application()
         self.sio.attach(self.app)
-        self.worker = TrainingWorker(self._round_done, settings.limits.max_pending_rounds)
-        self.registry = BrainRegistry(settings.limits, self.device, self.worker, settings.seed)
+        self.trainer = Trainer(self._trainer_answered, str(self.device), settings.torch_threads)
+        self.registry = BrainRegistry(settings.limits, self.trainer.send, settings.seed)
         self.connections = 0
         self._agents_of: dict[str, set[str]] = {}  # sid -> agents it drives
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._losses: asyncio.Queue[tuple[Brain, RoundResult | Exception]] = asyncio.Queue()
+        self._losses: asyncio.Queue[tuple[Brain, RoundResult | str]] = asyncio.Queue()
         self._publisher: asyncio.Task | None = None
         self.app.on_startup.append(self._start)
         self.app.on_shutdown.append(self._stop)
@@ -83,12 +81,11 @@ class Engine:
     # -- lifecycle ------------------------------------------------------------------------
 
     async def _start(self, _app: web.Application) -> None:
-        torch.set_num_threads(self.settings.torch_threads)
-        # PyTorch's first network and first backward pass cost ~2 s of lazy set-up: pay it
-        # here, not in the game's first CallLearningEngine.
-        await asyncio.to_thread(warm_up, self.device)
-        self._loop = asyncio.get_running_loop()
-        self.worker.start()
+        # The event loop builds each new brain's initial weights: one thread, and PyTorch's
+        # lazy set-up paid here rather than in the game's first CallLearningEngine.
+        torch.set_num_threads(1)
+        build_network(DEFAULT_HYPERPARAMETERS, 4, seed=0)
+        await self.trainer.start()
         self._publisher = asyncio.create_task(self._publish_losses(), name="loss-publisher")
 
     async def _stop(self, _app: web.Application) -> None:
@@ -100,10 +97,10 @@ class Engine:
         if self._publisher:
             self._publisher.cancel()
             await asyncio.gather(self._publisher, return_exceptions=True)
-        ended = await asyncio.to_thread(self.worker.stop, SHUTDOWN_TIMEOUT_S)
+        ended = await asyncio.to_thread(self.trainer.stop, SHUTDOWN_TIMEOUT_S)
         if not ended:
             log.warning(
-                "training thread still in a round after %.0f s; exiting anyway", SHUTDOWN_TIMEOUT_S
+                "the training process outlasted %.1f s in a round: killed it", SHUTDOWN_TIMEOUT_S
             )
 
     # -- connections ----------------------------------------------------------------------
@@ -200,7 +197,7 @@ class Engine:
             uptime_s=round(time.monotonic() - self.started, 3),
             connections=self.connections,
             transitions=self.registry.transitions,
-            train_rounds=self.worker.rounds,
+            train_rounds=self.registry.train_rounds,
             brains=await self.registry.status(request.agent, clients),
         )
         await self.sio.emit(events.RECEIVE_STATUS, status.to_wire(), to=sid)
@@ -221,10 +218,11 @@ class Engine:
 
     # -- training results -----------------------------------------------------------------
 
-    def _round_done(self, brain: Brain, result: RoundResult | Exception) -> None:
-        """Called on the training thread: hand the result to the event loop."""
-        if self._loop is not None and not self._loop.is_closed():
-            self._loop.call_soon_threadsafe(self._losses.put_nowait, (brain, result))
+    def _trainer_answered(self, message: tuple) -> None:
+        """On the event loop: apply a trainer answer; queue what the clients should hear."""
+        heard = self.registry.trainer_answered(message)
+        if heard is not None:
+            self._losses.put_nowait(heard)
 
     async def _publish_losses(self) -> None:
         while True:
@@ -235,10 +233,8 @@ class Engine:
             except Exception:  # one bad round report must not end the publisher
                 log.exception("could not report a training round of brain '%s'", brain.name)
 
-    def _round_message(
-        self, brain: Brain, result: RoundResult | Exception
-    ) -> tuple[str, WireModel]:
-        if isinstance(result, Exception):
+    def _round_message(self, brain: Brain, result: RoundResult | str) -> tuple[str, WireModel]:
+        if isinstance(result, str):
             message = f"brain '{brain.name}': a training round failed and was not applied: {result}"
             return events.RECEIVE_LOG, Log(level="warning", message=message, agent=brain.name)
         if self.settings.verbose:
@@ -319,9 +315,4 @@ def run(settings: EngineSettings) -> int:
     except OSError as error:
         log.error("cannot listen on %s:%d: %s", settings.host, settings.port, error)
         return 1
-    if any(t.name == TRAINING_THREAD and t.is_alive() for t in threading.enumerate()):
-        # A single gradient step outlasted the shutdown timeout. Exiting normally would let
-        # the interpreter tear down under a thread inside PyTorch (an abort, exit code -6).
-        logging.shutdown()
-        os._exit(0)
     return 0

@@ -1,27 +1,25 @@
-"""One agent's learner: encoder, replay buffer, Q-network, optimizer and counters.
+"""One agent's brain, as the event loop holds it: hyperparameters, counters, weights.
 
-Two threads touch a brain: the event loop (``observe``, ``predict``, hyperparameter changes)
-and the training worker (``train_round``). The loop never waits for a round: it reads
-``weights``, a NumPy snapshot the worker replaces whole after each round. A rebuild or reset
-swaps in a new ``Learner``; a round that was running on the old one is thrown away.
+The other half, the ``Learner`` (replay buffer, network, optimizer), lives in the training
+process (``server/trainer.py``). This half encodes transitions, answers predictions from the
+newest weights snapshot (a NumPy forward pass, no lock, no waiting for a round), decides
+between tuning and rebuilding, and turns everything the learner must know into messages.
+A rebuild or reset starts a new ``generation``; whatever the trainer still does for an older
+one is ignored when it comes back.
 """
 
-import threading
-import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
-import torch
 
 from protocol.hyperparameters import Hyperparameters
 from protocol.inbound import CallLearningEngine, Observation
 from protocol.outbound import BrainStatus, Prediction
 from protocol.wire import ProtocolError
 from server import qnet
-from server.encoding import action_width, encode_states, observation_features, observation_width
-from server.replay import ReplayBuffer
+from server.encoding import encode_states, observation_features, observation_width
+from server.learner import RoundOutcome, Transition, build_network
 
 # Which hyperparameters change the network itself (a rebuild), and which a running brain
 # takes from its next round. Every Hyperparameters field is in exactly one of the two.
@@ -55,7 +53,7 @@ class Note(NamedTuple):
 
 @dataclass(frozen=True)
 class RoundResult:
-    """What one training round did, for ``ReceiveLoss``."""
+    """A round applied to the brain, for ``ReceiveLoss``."""
 
     loss: float
     epochs: int
@@ -65,61 +63,27 @@ class RoundResult:
     seconds: float
 
 
-class Learner:
-    """The part of a brain that a change of architecture replaces whole."""
-
-    def __init__(self, hp: Hyperparameters, obs_width: int, device: torch.device, seed: int):
-        self.obs_width = obs_width
-        self.device = device
-        self.buffer = ReplayBuffer(hp.buffer_size, obs_width)
-        self.rng = np.random.default_rng(seed)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            self.net = qnet.build_q_network(
-                obs_width + action_width(hp), hp.nodes, hp.layers, hp.max_actions, hp.activation
-            ).to(device)
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=hp.learning_rate)
-
-    def sample(self, hp: Hyperparameters) -> tuple[qnet.TensorBatch, np.ndarray]:
-        """A BatchSize sample, encoded, as tensors on the device; and where it came from."""
-        alpha = hp.priority_alpha if hp.prioritized_replay else None
-        drawn = self.buffer.sample(hp.batch_size, self.rng, alpha, hp.priority_beta)
-        b = drawn.batch
-        parts = (
-            encode_states(b.obs, b.last_action, hp),
-            b.action.astype(np.int64) - 1,
-            b.reward,
-            encode_states(b.next_obs, b.action, hp),
-            b.done.astype(np.float32),
-            drawn.weight,
-        )
-        tensors = qnet.TensorBatch(*(torch.from_numpy(p).to(self.device) for p in parts))
-        return tensors, drawn.index
-
-
 class Brain:
-    """A named DQN brain. Exposes observe, predict, train_round, reset and status."""
+    """A named DQN brain. ``messages`` collects what the trainer must be sent."""
 
-    def __init__(
-        self, name: str, hp: Hyperparameters, obs_width: int, device: torch.device, seed: int
-    ):
+    def __init__(self, name: str, hp: Hyperparameters, obs_width: int, seed: int):
         self.name = name
         self.hp = hp
-        self.device = device
-        self._seed = seed
-        self._generation = 0
-        self._publish = threading.Lock()  # a finished round and a rebuild never interleave
+        self.seed = seed
+        self.generation = 0
         self.step = 0
         self.train_step = 0
         self.model_version = 0
         self.last_loss: float | None = None
-        self.pending_rounds = 0  # guarded by the training worker's lock
+        self.pending_rounds = 0
         self.rounds_skipped = 0
+        self.buffer_fill = 0  # mirrors the learner's buffer, which fills the same way
         self.last_observations: Observation | None = None
         self.reported_unknown: set[str] = set()
+        self.messages: list[tuple] = []
         self._new_learner(obs_width)
 
-    # -- the event loop's side ------------------------------------------------------------
+    # -- transitions and predictions ------------------------------------------------------
 
     def observe(self, call: CallLearningEngine, hp: Hyperparameters) -> list[Note]:
         """Store a validated transition under ``hp``. Returns what the game should be told."""
@@ -127,7 +91,7 @@ class Brain:
         previous = call.previous_observations
         if previous is None:
             previous = self.last_observations
-        self.learner.buffer.add(
+        transition = Transition(
             observation_features(previous, self.hp),
             call.last_action,
             call.action_selected,
@@ -135,6 +99,8 @@ class Brain:
             observation_features(call.observations, self.hp),
             call.done,
         )
+        self.messages.append(("add", self.name, self.generation, transition))
+        self.buffer_fill = min(self.buffer_fill + 1, self.hp.buffer_size)
         self.step += 1
         # After an episode ends, nothing carries over: the next call must say where it starts.
         self.last_observations = None if call.done or call.truncated else call.observations
@@ -143,11 +109,11 @@ class Brain:
     def check_observation(self, obs: Observation, field: str = "Observations") -> None:
         """Refuse an observation this brain's network cannot take."""
         width = observation_width(obs, self.hp)
-        if width != self.learner.obs_width:
+        if width != self.obs_width:
             raise ProtocolError.single(
                 field,
                 f"encodes to {width} inputs but brain '{self.name}' takes "
-                f"{self.learner.obs_width} (send CallLearningEngine to change its shape)",
+                f"{self.obs_width} (send CallLearningEngine to change its shape)",
             )
 
     def predict(self, obs: Observation, last_action: int) -> Prediction:
@@ -165,11 +131,42 @@ class Brain:
         )
 
     def ready_to_train(self) -> bool:
-        return len(self.learner.buffer) >= self.hp.batch_size
+        return self.buffer_fill >= self.hp.batch_size
+
+    # -- training results -----------------------------------------------------------------
+
+    def round_done(self, generation: int, outcome: RoundOutcome | None) -> RoundResult | None:
+        """The trainer answered one "train". Returns the applied round, None if none applied."""
+        if generation != self.generation:
+            return None  # rebuilt or reset since: those rounds were already forgotten
+        self.pending_rounds = max(0, self.pending_rounds - 1)
+        if outcome is None:
+            return None
+        self.weights = outcome.weights
+        self.model_version += 1
+        self.train_step += outcome.epochs
+        self.last_loss = outcome.loss
+        return RoundResult(
+            loss=outcome.loss,
+            epochs=outcome.epochs,
+            train_step=self.train_step,
+            model_version=self.model_version,
+            buffer_fill=outcome.buffer_fill,
+            seconds=outcome.seconds,
+        )
+
+    def round_failed(self, generation: int) -> bool:
+        """A round failed in the trainer. True if it was this generation's."""
+        if generation != self.generation:
+            return False
+        self.pending_rounds = max(0, self.pending_rounds - 1)
+        return True
+
+    # -- lifecycle ------------------------------------------------------------------------
 
     def reset(self) -> None:
         """Fresh weights, empty buffer, counters at zero; same name and hyperparameters."""
-        self._new_learner(self.learner.obs_width)
+        self._new_learner(self.obs_width)
         self.step = self.train_step = self.model_version = self.rounds_skipped = 0
         self.last_loss = None
         self.last_observations = None
@@ -181,25 +178,25 @@ class Brain:
             train_step=self.train_step,
             model_version=self.model_version,
             last_loss=self.last_loss,
-            buffer_fill=len(self.learner.buffer),
+            buffer_fill=self.buffer_fill,
             pending_rounds=self.pending_rounds,
             rounds_skipped=self.rounds_skipped,
             clients=clients,
-            observation_width=self.learner.obs_width,
+            observation_width=self.obs_width,
             hyperparameters=self.hp,
         )
 
     def _apply(self, hp: Hyperparameters, obs_width: int) -> list[Note]:
         old = self.hp
-        if hp == old and obs_width == self.learner.obs_width:
+        if hp == old and obs_width == self.obs_width:
             return []
         rebuilt = [
             f"{key} {getattr(old, name)} -> {getattr(hp, name)}"
             for key, name in _REBUILT_BY.items()
             if getattr(old, name) != getattr(hp, name)
         ]
-        if obs_width != self.learner.obs_width:
-            rebuilt.append(f"observation width {self.learner.obs_width} -> {obs_width}")
+        if obs_width != self.obs_width:
+            rebuilt.append(f"observation width {self.obs_width} -> {obs_width}")
         tuned = [
             f"{key} {getattr(old, name)} -> {getattr(hp, name)}"
             for key, name in _APPLIED_NEXT_ROUND.items()
@@ -208,7 +205,7 @@ class Brain:
         self.hp = hp
         notes = []
         if rebuilt:
-            dropped = len(self.learner.buffer)
+            dropped = self.buffer_fill
             self._new_learner(obs_width)
             notes.append(
                 Note(
@@ -217,8 +214,9 @@ class Brain:
                     f"fresh weights and an empty replay buffer ({dropped} transitions dropped)",
                 )
             )
-        elif hp.buffer_size != old.buffer_size:
-            self.learner.buffer.resize(hp.buffer_size)
+        else:
+            self.buffer_fill = min(self.buffer_fill, hp.buffer_size)
+            self.messages.append(("configure", self.name, self.generation, hp.to_wire()))
         if tuned:
             notes.append(
                 Note(
@@ -228,57 +226,13 @@ class Brain:
         return notes
 
     def _new_learner(self, obs_width: int) -> None:
-        learner = Learner(self.hp, obs_width, self.device, self._seed + self._generation)
-        weights = qnet.snapshot(learner.net)
-        with self._publish:
-            self._generation += 1
-            self.learner, self.weights = learner, weights
-
-    # -- the training worker's side -------------------------------------------------------
-
-    def train_round(self, stopping: Callable[[], bool] = lambda: False) -> RoundResult | None:
-        """One round: Epochs passes over one random BatchSize sample. None if nothing to do.
-
-        Raises qnet.TrainingDiverged if the loss overflowed; nothing is published then.
-        """
-        learner, hp = self.learner, self.hp
-        if len(learner.buffer) < hp.batch_size:
-            return None
-        started = time.perf_counter()
-        for group in learner.optimizer.param_groups:
-            group["lr"] = hp.learning_rate
-        batch, index = learner.sample(hp)
-        loss, td_error = qnet.train_round(
-            learner.net, learner.optimizer, batch, hp.gamma, hp.epochs, stopping
+        """A new generation: fresh initial weights here, and a learner built from them there."""
+        self.generation += 1
+        self.obs_width = obs_width
+        self.buffer_fill = 0
+        self.pending_rounds = 0
+        seed = self.seed + self.generation
+        self.weights = qnet.snapshot(build_network(self.hp, obs_width, seed))
+        self.messages.append(
+            ("create", self.name, self.generation, self.hp.to_wire(), obs_width, seed, self.weights)
         )
-        if hp.prioritized_replay:
-            learner.buffer.update_priorities(index, td_error)
-        weights = qnet.snapshot(learner.net)
-        with self._publish:
-            if learner is not self.learner:
-                return None  # rebuilt or reset while this round ran: its weights are stale
-            self.weights = weights
-            self.model_version += 1
-            self.train_step += hp.epochs
-            self.last_loss = loss
-            return RoundResult(
-                loss=loss,
-                epochs=hp.epochs,
-                train_step=self.train_step,
-                model_version=self.model_version,
-                buffer_fill=len(learner.buffer),
-                seconds=time.perf_counter() - started,
-            )
-
-
-def warm_up(device: torch.device) -> None:
-    """Build and train a throwaway brain once, so PyTorch's lazy set-up happens at start."""
-    hp = Hyperparameters(batch_size=2, buffer_size=2, epochs=1)
-    brain = Brain("warm-up", hp, 4, device, seed=0)
-    for _ in range(2):
-        call = CallLearningEngine(
-            action_selected=1, reward=0.0, observations="1011", previous_observations="1011"
-        )
-        brain.observe(call, hp)
-    brain.train_round()
-    brain.predict("1011", 1)

@@ -130,3 +130,12 @@ _NUMPY_ACTIVATIONS = {
     "elu": lambda x: np.where(x > 0.0, x, np.expm1(np.minimum(x, 0.0))),
     "tanh": lambda x: np.tanh(x, out=x),
 }
+
+
+def load(net: nn.Sequential, weights: Weights) -> None:
+    """Copy a snapshot back into a network of the same shape (the inverse of ``snapshot``)."""
+    linears = [m for m in net if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        for m, w, b in zip(linears, weights.matrices, weights.biases, strict=True):
+            m.weight.copy_(torch.from_numpy(w.T))
+            m.bias.copy_(torch.from_numpy(b))

@@ -7,18 +7,16 @@ later live elsewhere (another process, a GPU box) without the handlers changing.
 
 import logging
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
-
-import torch
 
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS, resolve_hyperparameters
 from protocol.inbound import CallLearningEngine, Decoded, Predict, check_transition
 from protocol.limits import Limits
 from protocol.outbound import BrainStatus, Log, Prediction
 from protocol.wire import ProtocolError
-from server.brain import Brain
+from server.brain import Brain, RoundResult
 from server.encoding import observation_width
-from server.worker import TrainingWorker
 
 log = logging.getLogger("neurostudio.registry")
 
@@ -32,13 +30,15 @@ class Observed:
 
 
 class BrainRegistry:
-    def __init__(self, limits: Limits, device: torch.device, worker: TrainingWorker, seed: int):
+    """``send`` delivers a message to the trainer (``server/trainer.py`` lists them)."""
+
+    def __init__(self, limits: Limits, send: Callable[..., None], seed: int):
         self.limits = limits
-        self.device = device
-        self.worker = worker
+        self.send = send
         self.seed = seed
         self.brains: dict[str, Brain] = {}
         self.transitions = 0
+        self.train_rounds = 0
 
     async def observe(self, decoded: Decoded) -> Observed:
         """Validate a CallLearningEngine against its brain, store it, schedule training, answer."""
@@ -57,9 +57,39 @@ class BrainRegistry:
         logs += self._unknown_keys(brain, decoded.unknown_keys)
         self.transitions += 1
         if brain.ready_to_train():
-            self.worker.schedule(brain)
+            self._schedule(brain)
+        self._flush(brain)
         prediction = brain.predict(call.observations, call.action_selected)
         return Observed(prediction, logs)
+
+    def _schedule(self, brain: Brain) -> None:
+        """One more round is due, unless the brain's backlog is full (then it is skipped)."""
+        if brain.pending_rounds >= self.limits.max_pending_rounds:
+            brain.rounds_skipped += 1
+            return
+        brain.pending_rounds += 1
+        brain.messages.append(("train", brain.name, brain.generation))
+
+    def _flush(self, brain: Brain) -> None:
+        for message in brain.messages:
+            self.send(*message)
+        brain.messages.clear()
+
+    def trainer_answered(self, message: tuple) -> tuple[Brain, RoundResult | str] | None:
+        """Apply one trainer answer. Returns what the brain's clients should hear, if any."""
+        kind, *rest = message
+        brain = self.brains.get(rest[0]) if rest else None
+        if brain is None:
+            return None
+        if kind == "failed":
+            _, generation, problem = rest
+            return (brain, problem) if brain.round_failed(generation) else None
+        _, generation, *outcome = rest
+        result = brain.round_done(generation, outcome[0] if kind == "round" else None)
+        if result is None:
+            return None
+        self.train_rounds += 1
+        return brain, result
 
     async def predict(self, decoded: Decoded) -> Observed:
         request: Predict = decoded.message
@@ -71,8 +101,8 @@ class BrainRegistry:
 
     async def reset(self, agent: str) -> Log:
         brain = self.get(agent)
-        self.worker.forget(brain)
         brain.reset()
+        self._flush(brain)
         log.info("brain '%s' reset", agent)
         return Log(
             level="info",
@@ -103,7 +133,7 @@ class BrainRegistry:
             )
         # A per-name seed: the same engine seed gives each agent the same first weights.
         seed = zlib.crc32(f"{self.seed}:{name}".encode())
-        brain = Brain(name, hp, obs_width, self.device, seed)
+        brain = Brain(name, hp, obs_width, seed)
         self.brains[name] = brain
         log.info("%s", _describe_new(brain))
         return brain
@@ -124,8 +154,9 @@ class BrainRegistry:
 def _describe_new(brain: Brain) -> str:
     hp = brain.hp
     return (
-        f"new brain '{brain.name}': {hp.layers} x {hp.nodes} ReLU -> {hp.max_actions} actions, "
-        f"observation width {brain.learner.obs_width} ({hp.obs_encoding.value}), "
+        f"new brain '{brain.name}': {hp.layers} x {hp.nodes} {hp.activation.upper()} -> "
+        f"{hp.max_actions} actions, "
+        f"observation width {brain.obs_width} ({hp.obs_encoding.value}), "
         f"buffer {hp.buffer_size}, batch {hp.batch_size}, {hp.epochs} epochs, "
         f"lr {hp.learning_rate}, gamma {hp.gamma}"
     )

@@ -1,4 +1,4 @@
-"""server/brain.py: one agent's learner, driven directly (no sockets, no worker thread)."""
+"""server/brain.py (the event loop's half) and server/learner.py (the trainer's half)."""
 
 import numpy as np
 import pytest
@@ -7,8 +7,8 @@ import torch
 from protocol.hyperparameters import Hyperparameters
 from protocol.inbound import CallLearningEngine
 from protocol.wire import ProtocolError
-from server import qnet
 from server.brain import Brain
+from server.learner import Learner, Transition
 
 CPU = torch.device("cpu")
 HP = Hyperparameters(batch_size=2, buffer_size=10, epochs=1, max_actions=4)
@@ -20,7 +20,19 @@ def call(**fields) -> CallLearningEngine:
 
 
 def brain(hp: Hyperparameters = HP) -> Brain:
-    return Brain("b", hp, 4, CPU, seed=0)
+    b = Brain("b", hp, 4, seed=0)
+    b.messages.clear()  # the "create" of the first generation
+    return b
+
+
+def sent(b: Brain, kind: str) -> list[tuple]:
+    return [m for m in b.messages if m[0] == kind]
+
+
+def learner_of(b: Brain, hp: Hyperparameters = HP) -> Learner:
+    """The learner the trainer builds from the brain's latest "create"."""
+    _, _, generation, wire_hp, width, seed, weights = sent(b, "create")[-1]
+    return Learner(Hyperparameters.model_validate(wire_hp), width, CPU, seed, weights)
 
 
 @pytest.mark.parametrize(
@@ -30,9 +42,10 @@ def brain(hp: Hyperparameters = HP) -> Brain:
 def test_done_ends_bootstrap_but_truncated_does_not(done, truncated, stored_done) -> None:
     b = brain()
     b.observe(call(previous_observations="0000", done=done, truncated=truncated), HP)
-    assert bool(b.learner.buffer._arrays.done[0]) is stored_done
-    assert b.learner.buffer._arrays.obs[0].tolist() == [0, 0, 0, 0]
-    assert b.learner.buffer._arrays.next_obs[0].tolist() == [1, 0, 1, 1]
+    [(_, agent, generation, t)] = sent(b, "add")
+    assert (agent, generation) == ("b", 1)
+    assert t.done is stored_done
+    assert t.obs.tolist() == [0, 0, 0, 0] and t.next_obs.tolist() == [1, 0, 1, 1]
     # Either end of an episode forgets the last observation; otherwise it is remembered.
     assert b.last_observations == (None if done or truncated else "1011")
 
@@ -41,10 +54,10 @@ def test_an_omitted_previous_observation_is_the_remembered_one() -> None:
     b = brain()
     b.observe(call(previous_observations="0000", observations="0110"), HP)
     b.observe(call(observations="1111", last_action=1, action_selected=3, reward=2.0), HP)
-    a = b.learner.buffer._arrays
-    assert a.obs[1].tolist() == [0, 1, 1, 0] and a.next_obs[1].tolist() == [1, 1, 1, 1]
-    assert (a.last_action[1], a.action[1], a.reward[1]) == (1, 3, 2.0)
-    assert b.step == 2
+    t = sent(b, "add")[1][3]
+    assert t.obs.tolist() == [0, 1, 1, 0] and t.next_obs.tolist() == [1, 1, 1, 1]
+    assert (t.last_action, t.action, t.reward) == (1, 3, 2.0)
+    assert b.step == 2 and b.buffer_fill == 2
 
 
 def test_predict_uses_the_snapshot_and_the_new_state() -> None:
@@ -56,17 +69,29 @@ def test_predict_uses_the_snapshot_and_the_new_state() -> None:
     assert b.predict("1011", 3).q_values != p.q_values  # the last action is part of the state
 
 
-def test_train_round_publishes_new_weights_and_counts() -> None:
+def test_the_trainer_starts_from_the_brains_initial_weights() -> None:
+    b = Brain("b", HP, 4, seed=5)
+    learner = learner_of(b)
+    state = torch.zeros(1, 4 + HP.max_actions + 1)
+    state[0, 4] = 1.0  # observation "0000", last action 0 (one-hot slot 0)
+    expected = learner.net(state).detach().numpy()[0]
+    np.testing.assert_allclose(b.predict("0000", 0).q_values, expected, atol=1e-6)
+
+
+def test_a_round_applies_new_weights_and_counts() -> None:
     b = brain()
-    assert b.train_round() is None  # nothing to do below a batch
+    learner = learner_of(Brain("b", HP, 4, seed=0))
+    assert learner.train_round() is None  # nothing to do below a batch
     for _ in range(2):
         b.observe(call(previous_observations="1011", reward=1.0), HP)
+    for _, _, _, transition in sent(b, "add"):
+        learner.add(transition)
     before = b.predict("1011", 1).q_values
-    result = b.train_round()
-    assert result is not None
+    b.pending_rounds = 1
+    result = b.round_done(b.generation, learner.train_round())
     assert (result.model_version, result.train_step, result.epochs) == (1, 1, 1)
     assert result.buffer_fill == 2 and np.isfinite(result.loss)
-    assert b.last_loss == result.loss and b.model_version == 1
+    assert (b.model_version, b.train_step, b.last_loss, b.pending_rounds) == (1, 1, result.loss, 0)
     assert b.predict("1011", 1).q_values != before
 
 
@@ -85,31 +110,30 @@ def test_architecture_change_rebuilds_and_tuning_does_not() -> None:
         b.observe(call(previous_observations="1011"), HP)
     notes = b.observe(call(previous_observations="1011"), HP.model_copy(update={"gamma": 0.5}))
     assert notes == [("info", "brain 'b': Gamma 0.8 -> 0.5, applied from the next round")]
-    assert len(b.learner.buffer) == 4
+    assert b.buffer_fill == 4 and b.generation == 1
+    assert [m[3]["Gamma"] for m in sent(b, "configure")] == [0.5]
     notes = b.observe(call(previous_observations="1011"), b.hp.model_copy(update={"layers": 1}))
     assert len(notes) == 1 and notes[0].level == "warning"
     assert "rebuilt (Layers 2 -> 1)" in notes[0].message
     assert "4 transitions dropped" in notes[0].message
-    assert len(b.learner.buffer) == 1 and len(b.learner.net) == 3
+    assert b.buffer_fill == 1 and b.generation == 2
+    assert len(learner_of(b).net) == 3  # the trainer is told to build the new shape
 
 
-def test_a_round_running_across_a_reset_is_thrown_away(monkeypatch) -> None:
+def test_answers_for_an_older_generation_are_ignored() -> None:
     b = brain()
-    for _ in range(2):
-        b.observe(call(previous_observations="1011"), HP)
-    real_round = qnet.train_round
-    fresh = []
-
-    def reset_midway(*args, **kwargs):
-        loss = real_round(*args, **kwargs)
-        b.reset()  # what the event loop may do while the worker trains
-        fresh.append(b.weights)
-        return loss
-
-    monkeypatch.setattr(qnet, "train_round", reset_midway)
-    assert b.train_round() is None
-    assert b.model_version == 0 and b.last_loss is None
-    assert b.weights is fresh[0]  # the reset's fresh weights, not the round's
+    b.observe(call(previous_observations="1011"), HP)
+    b.pending_rounds = 1
+    old = b.generation
+    b.reset()  # what the game may do while the trainer runs a round
+    fresh = b.weights
+    learner = learner_of(b)
+    learner.add(Transition(np.ones(4, np.float32), 0, 1, 1.0, np.ones(4, np.float32), False))
+    learner.add(Transition(np.ones(4, np.float32), 0, 1, 1.0, np.ones(4, np.float32), False))
+    assert b.round_done(old, learner.train_round()) is None
+    assert b.round_failed(old) is False
+    assert b.model_version == 0 and b.last_loss is None and b.pending_rounds == 0
+    assert b.weights is fresh  # the reset's fresh weights, not the stale round's
 
 
 def test_reset_keeps_name_and_hyperparameters() -> None:
@@ -118,5 +142,18 @@ def test_reset_keeps_name_and_hyperparameters() -> None:
     b.reported_unknown.add("X")
     b.reset()
     assert (b.step, b.model_version, b.train_step, b.last_loss) == (0, 0, 0, None)
-    assert len(b.learner.buffer) == 0 and b.last_observations is None
+    assert b.buffer_fill == 0 and b.last_observations is None
     assert b.hp.gamma == 0.3 and b.name == "b"
+    assert sent(b, "create")[-1][2] == b.generation == 2
+
+
+def test_learner_configure_resizes_and_retunes() -> None:
+    learner = learner_of(Brain("b", HP, 4, seed=0))
+    for i in range(6):
+        f = np.full(4, i, np.float32)
+        learner.add(Transition(f, 0, 1, 0.0, f, False))
+    learner.configure(HP.model_copy(update={"buffer_size": 3, "learning_rate": 0.01}))
+    assert len(learner.buffer) == 3 and learner.hp.learning_rate == 0.01
+    outcome = learner.train_round()
+    assert outcome.buffer_fill == 3
+    assert learner.optimizer.param_groups[0]["lr"] == 0.01

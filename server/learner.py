@@ -1,0 +1,128 @@
+"""The training half of a brain: replay buffer, Q-network, optimizer. Lives in the trainer.
+
+A ``Learner`` is only ever touched by the training process (``server/trainer.py``); the
+engine's event loop keeps the other half (``server/brain.py``) and sees the learner's work
+as weight snapshots. A change of architecture or a reset replaces the learner whole.
+"""
+
+import time
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+from protocol.hyperparameters import Hyperparameters
+from server import qnet
+from server.encoding import action_width, encode_states
+from server.replay import ReplayBuffer
+
+
+class Transition(NamedTuple):
+    """One stored transition, encoded: s = (obs, last_action), a, r, s' = (next_obs, a)."""
+
+    obs: np.ndarray
+    last_action: int
+    action: int
+    reward: float
+    next_obs: np.ndarray
+    done: bool
+
+
+class RoundOutcome(NamedTuple):
+    """What one training round did, as the trainer reports it."""
+
+    loss: float
+    epochs: int
+    buffer_fill: int
+    seconds: float
+    weights: qnet.Weights
+
+
+def build_network(hp: Hyperparameters, obs_width: int, seed: int) -> torch.nn.Sequential:
+    """A brain's network with the initial weights that ``seed`` gives, on the CPU."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return qnet.build_q_network(
+            obs_width + action_width(hp), hp.nodes, hp.layers, hp.max_actions, hp.activation
+        )
+
+
+class Learner:
+    def __init__(
+        self,
+        hp: Hyperparameters,
+        obs_width: int,
+        device: torch.device,
+        seed: int,
+        weights: qnet.Weights | None = None,
+    ):
+        self.hp = hp
+        self.device = device
+        self.buffer = ReplayBuffer(hp.buffer_size, obs_width)
+        self.rng = np.random.default_rng(seed)
+        self.net = build_network(hp, obs_width, seed)
+        if weights is not None:
+            qnet.load(self.net, weights)
+        self.net.to(device)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=hp.learning_rate)
+
+    def configure(self, hp: Hyperparameters) -> None:
+        """New tuning (never a new architecture): applies from the next round."""
+        if hp.buffer_size != self.buffer.capacity:
+            self.buffer.resize(hp.buffer_size)
+        self.hp = hp
+
+    def add(self, transition: Transition) -> None:
+        self.buffer.add(*transition)
+
+    def train_round(self, stopping: Callable[[], bool] = lambda: False) -> RoundOutcome | None:
+        """Epochs gradient steps on one BatchSize sample. None if the buffer holds too few.
+
+        Raises qnet.TrainingDiverged if the loss overflowed (that step is not applied).
+        """
+        hp = self.hp
+        if len(self.buffer) < hp.batch_size:
+            return None
+        started = time.perf_counter()
+        for group in self.optimizer.param_groups:
+            group["lr"] = hp.learning_rate
+        batch, index = self._sample()
+        loss, td_error = qnet.train_round(
+            self.net, self.optimizer, batch, hp.gamma, hp.epochs, stopping
+        )
+        if hp.prioritized_replay:
+            self.buffer.update_priorities(index, td_error)
+        return RoundOutcome(
+            loss=loss,
+            epochs=hp.epochs,
+            buffer_fill=len(self.buffer),
+            seconds=time.perf_counter() - started,
+            weights=qnet.snapshot(self.net),
+        )
+
+    def _sample(self) -> tuple[qnet.TensorBatch, np.ndarray]:
+        hp = self.hp
+        alpha = hp.priority_alpha if hp.prioritized_replay else None
+        drawn = self.buffer.sample(hp.batch_size, self.rng, alpha, hp.priority_beta)
+        b = drawn.batch
+        parts = (
+            encode_states(b.obs, b.last_action, hp),
+            b.action.astype(np.int64) - 1,
+            b.reward,
+            encode_states(b.next_obs, b.action, hp),
+            b.done.astype(np.float32),
+            drawn.weight,
+        )
+        tensors = qnet.TensorBatch(*(torch.from_numpy(p).to(self.device) for p in parts))
+        return tensors, drawn.index
+
+
+def warm_up(device: torch.device) -> None:
+    """Train a throwaway learner once, so PyTorch's lazy set-up (~2 s) happens at start."""
+    hp = Hyperparameters(batch_size=2, buffer_size=2, epochs=1)
+    learner = Learner(hp, 4, device, seed=0)
+    features = np.ones(4, dtype=np.float32)
+    for _ in range(2):
+        learner.add(Transition(features, 0, 1, 0.0, features, False))
+    learner.train_round()
