@@ -5,10 +5,11 @@ Prints three tables (one run, one machine, one engine):
      with the engine's defaults and blueprint-style messages (every hyperparameter, every call);
   2. the success rate (seeds earning >= 14 of 15 rewards) and the mean fraction of the optimal
      rate against the exploration budget, for the engine and the tabular Q-learning baseline;
-  3. with --encodings: the same bar for each observation x action encoding.
+  3. with --encodings: the same bar for each observation x action encoding, and for
+     NeuroStudio's own learner (NEUROSTUDIO_PROFILE) with its encodings and with ours.
 
     python benchmarks/match_to_sample.py              # the README's figures (about 3 minutes)
-    python benchmarks/match_to_sample.py --seeds 2 --budgets 20 --no-curve   # smoke test
+    python benchmarks/match_to_sample.py --seeds 2 --explore 70 --budgets 70 --tabular-seeds 5
 """
 
 import argparse
@@ -29,7 +30,12 @@ from clients.match_to_sample_demo import (  # noqa: E402
     run_match_to_sample,
 )
 from clients.tabular import run_tabular  # noqa: E402
-from protocol.hyperparameters import ActionEncoding, ObsEncoding  # noqa: E402
+from protocol.hyperparameters import (  # noqa: E402
+    NEUROSTUDIO_PROFILE,
+    ActionEncoding,
+    Hyperparameters,
+    ObsEncoding,
+)
 
 SUCCESS = 14  # of the 15 rewards 30 exploitation steps can earn
 
@@ -66,6 +72,9 @@ def summary(rewards: list[int]) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument(
+        "--explore", type=int, default=EXPLORE_STEPS, help="the bar's exploration budget"
+    )
     parser.add_argument("--budgets", type=int, nargs="+", default=[50, 100, 150, 200, 304])
     parser.add_argument("--no-curve", action="store_true", help="only the bar at 304")
     parser.add_argument("--encodings", action="store_true", help="also compare the encodings")
@@ -74,8 +83,8 @@ def main() -> int:
     seeds = range(args.seeds)
     started = time.perf_counter()
     with EmbeddedEngine() as engine:
-        bar = asyncio.run(engine_seeds(engine.url, seeds, EXPLORE_STEPS, "bar"))
-        print(f"# The bar: {EXPLORE_STEPS} explorations, then {EXPLOIT_STEPS} exploitation steps")
+        bar = asyncio.run(engine_seeds(engine.url, seeds, args.explore, "bar"))
+        print(f"# The bar: {args.explore} explorations, then {EXPLOIT_STEPS} exploitation steps")
         print("seed | exploitation rewards (of 15)")
         for seed, rewards in zip(seeds, bar, strict=True):
             print(f"{seed:4d} | {rewards}")
@@ -89,27 +98,38 @@ def main() -> int:
                 f"explorations | engine ({args.seeds} seeds) | tabular ({args.tabular_seeds} seeds)"
             )
             for budget in args.budgets:
-                ours = bar if budget == EXPLORE_STEPS else None
+                ours = bar if budget == args.explore else None
                 ours = ours or asyncio.run(engine_seeds(engine.url, seeds, budget, "curve"))
                 theirs = tabular_seeds(range(args.tabular_seeds), budget)
                 print(f"{budget:12d} | {summary(ours)} | {summary(theirs)}")
             print()
 
         if args.encodings:
-            print(f"# Encodings, {EXPLORE_STEPS} explorations, {args.seeds} seeds")
+            print(f"# Encodings, {args.explore} explorations, {args.seeds} seeds")
             for obs in ObsEncoding:
                 for action in ActionEncoding:
                     rewards = asyncio.run(
                         engine_seeds(
                             engine.url,
                             seeds,
-                            EXPLORE_STEPS,
+                            args.explore,
                             f"enc-{obs}-{action}",
                             obs_encoding=obs,
                             action_encoding=action,
                         )
                     )
                     print(f"ObsEncoding {obs:<8} ActionEncoding {action:<7}: {summary(rewards)}")
+            neurostudio = Hyperparameters.model_validate(NEUROSTUDIO_PROFILE)
+            profile = {name: getattr(neurostudio, name) for name in neurostudio.model_fields_set}
+            ours = {"obs_encoding": ObsEncoding.DIGITS, "action_encoding": ActionEncoding.ONEHOT}
+            for name, label, changes in (
+                ("ns-own", "NeuroStudio's learner, its encodings", profile),
+                ("ns-ours", "NeuroStudio's learner, our encodings", {**profile, **ours}),
+            ):
+                rewards = asyncio.run(
+                    engine_seeds(engine.url, seeds, args.explore, name, **changes)
+                )
+                print(f"{label:<41}: {summary(rewards)}")
     print(f"\n(wall time {time.perf_counter() - started:.0f} s)")
     return 0
 

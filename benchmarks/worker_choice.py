@@ -218,7 +218,7 @@ def main() -> int:
         med = {k: statistics.median(r[k] for r in runs) for k in runs[0] if k != "mode"}
         base = base or med
         print(
-            f"{mode:<7} | {med['rtt_p50']:13.3f} | {med['rtt_p99']:13.3f} | "
+            f"{mode:<9} | {med['rtt_p50']:13.3f} | {med['rtt_p99']:13.3f} | "
             f"{med['lag_p50']:15.3f} | {med['lag_p99']:6.3f} | {med['lag_max']:6.2f} | "
             f"{med['rounds_s']:8.0f}"
         )

@@ -17,6 +17,8 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import socketio
+
 from clients.client import EngineClient
 from clients.embedded import EmbeddedEngine
 from clients.match_to_sample import (
@@ -173,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
                 results = asyncio.run(_play(engine.url, args))
         else:
             results = asyncio.run(_play(args.url, args))
-    except (ConnectionError, OSError) as error:
+    except (socketio.exceptions.ConnectionError, OSError) as error:
         print(f"cannot reach the engine at {args.url}: {error} (start it, or use --embedded)")
         return 1
     if len(results) > 1:

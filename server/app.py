@@ -33,9 +33,9 @@ log = logging.getLogger("neurostudio.engine")
 
 Handler = Callable[[str, Any], Awaitable[WireModel]]
 
-# The whole stop must stay under 5 s: aiohttp gets this long for open requests (websockets we
-# have already disconnected can linger until the peer answers), the trainer as long again.
-SHUTDOWN_TIMEOUT_S = 1.5
+# The whole stop must stay under 5 s: the trainer gets this long to finish its gradient step,
+# and aiohttp this long for open connections (then as long again to cancel their handlers).
+SHUTDOWN_TIMEOUT_S = 1.0
 
 
 def _room(agent: str) -> str:
@@ -89,10 +89,9 @@ class Engine:
         self._publisher = asyncio.create_task(self._publish_losses(), name="loss-publisher")
 
     async def _stop(self, _app: web.Application) -> None:
-        # Close every connection ourselves: aiohttp would otherwise wait out its shutdown
-        # timeout on each open websocket.
-        for sid in list(self._agents_of):
-            await self.sio.disconnect(sid)
+        # Connections are not disconnected one by one: a Socket.IO disconnect tells clients
+        # not to reconnect, and games should find the engine again when it restarts. aiohttp
+        # drops them when its shutdown timeout ends.
         await self.sio.shutdown()
         if self._publisher:
             self._publisher.cancel()

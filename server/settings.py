@@ -21,12 +21,13 @@ class EngineSettings(BaseModel):
         False, description="NeuroStudio's verbose mode: a line per transition and training round"
     )
     state_dir: Path = Field(
-        Path("neurostudio-state"), description="folder for saved brains (used by SaveBrain)"
+        Path("neurostudio-state"),
+        description="folder for saved brains (accepted now; SaveBrain/LoadBrain will use it)",
     )
     seed: int = Field(0, description="seed of every brain's initial weights and sampling")
     torch_threads: int = Field(
         1,
         ge=1,
-        description="PyTorch intra-op threads for training; more fight the event loop for cores",
+        description="PyTorch intra-op threads of the training process (small nets: 1 is fastest)",
     )
     limits: Limits = Field(default_factory=Limits)

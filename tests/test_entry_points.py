@@ -1,0 +1,126 @@
+"""Every runnable entry point, run as a user would, on a tiny budget (smoke tests)."""
+
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    result = subprocess.run(
+        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    return result
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_my_game_example_learns_to_open_the_gate(engine_url) -> None:
+    out = run("examples/my_game.py", engine_url).stdout
+    assert "[engine info] new brain 'Guard'" in out
+    earned = int(out.split("the guard earned ")[1].split()[0])
+    assert 0 <= earned <= 100  # learning quality is the benchmarks' job; this runs the loop
+
+
+def test_match_to_sample_command_against_a_running_engine(engine_url) -> None:
+    out = run(
+        "-m",
+        "clients.match_to_sample_demo",
+        "--url",
+        engine_url,
+        "--explore",
+        "70",
+        "--exploit",
+        "6",
+        "--display",
+        "--verbose",
+        "--first-seed",
+        "7",
+    ).stdout
+    assert out.count("explore ") >= 70 and out.count("exploit ") >= 6
+    assert "round 1: loss" in out  # --verbose prints the loss of every round
+    assert "seed 7: explore" in out and "of optimal" in out
+
+
+def test_match_to_sample_command_with_an_embedded_engine() -> None:
+    out = run(
+        "-m",
+        "clients.match_to_sample_demo",
+        "--embedded",
+        "--seeds",
+        "2",
+        "--explore",
+        "40",
+        "--exploit",
+        "4",
+    ).stdout
+    assert "seed 0:" in out and "seed 1:" in out
+    assert "mean exploitation reward rate" in out
+
+
+def test_match_to_sample_command_says_when_no_engine_is_there() -> None:
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "clients.match_to_sample_demo",
+            "--url",
+            f"http://127.0.0.1:{free_port()}",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 1
+    assert "cannot reach the engine" in result.stdout and "--embedded" in result.stdout
+
+
+def test_match_to_sample_benchmark_smoke() -> None:
+    out = run(
+        "benchmarks/match_to_sample.py",
+        "--seeds",
+        "2",
+        "--explore",
+        "70",
+        "--budgets",
+        "40",
+        "70",
+        "--tabular-seeds",
+        "5",
+        "--encodings",
+    ).stdout
+    assert "# The bar: 70 explorations" in out
+    assert "# Success rate against the exploration budget" in out
+    # One summary for the bar, two per budget (engine, tabular), six for the encodings.
+    assert out.count("seeds >= 14/15") == 1 + 2 * 2 + 6
+    assert "NeuroStudio's learner, its encodings" in out
+
+
+@pytest.mark.parametrize(
+    "script",
+    [
+        ["benchmarks/worker_choice.py", "--calls", "30", "--repeats", "1"],
+        ["benchmarks/answer_latency.py", "--calls", "30", "--port", "PORT"],
+    ],
+    ids=["worker_choice", "answer_latency"],
+)
+def test_speed_benchmarks_smoke(script) -> None:
+    args = [str(free_port()) if a == "PORT" else a for a in script]
+    out = run(*args).stdout
+    assert "p50" in out and "p99" in out
+    assert len([line for line in out.splitlines() if line.count("|") >= 4]) >= 3
+
+
+def test_tabular_baseline_table() -> None:
+    out = run("-m", "clients.tabular").stdout
+    assert "304" in out and "1200" in out
