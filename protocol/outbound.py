@@ -31,6 +31,7 @@ class Loss(WireModel):
     buffer_fill: int = Field(description="transitions in the replay buffer")
     model_version: int
     pending_rounds: int = 0
+    round_ms: float = Field(0.0, description="how long the round took in the trainer")
 
 
 class Log(WireModel):

@@ -23,7 +23,7 @@ from protocol.inbound import AgentRequest, CallLearningEngine, GetStatus, Predic
 from protocol.outbound import EngineInfo, ErrorReply, Log, Loss, Status
 from protocol.wire import FieldProblem, ProtocolError, WireModel
 from server import ENGINE_NAME, __version__
-from server.brain import Brain, RoundResult
+from server.brain import Brain
 from server.learner import build_network
 from server.registry import BrainRegistry, Observed
 from server.settings import EngineSettings
@@ -62,7 +62,7 @@ class Engine:
         self.registry = BrainRegistry(settings.limits, self.trainer.send, settings.seed)
         self.connections = 0
         self._agents_of: dict[str, set[str]] = {}  # sid -> agents it drives
-        self._losses: asyncio.Queue[tuple[Brain, RoundResult | str]] = asyncio.Queue()
+        self._losses: asyncio.Queue[tuple[Brain, Loss | str]] = asyncio.Queue()
         self._publisher: asyncio.Task | None = None
         self.app.on_startup.append(self._start)
         self.app.on_shutdown.append(self._stop)
@@ -232,7 +232,7 @@ class Engine:
             except Exception:  # one bad round report must not end the publisher
                 log.exception("could not report a training round of brain '%s'", brain.name)
 
-    def _round_message(self, brain: Brain, result: RoundResult | str) -> tuple[str, WireModel]:
+    def _round_message(self, brain: Brain, result: Loss | str) -> tuple[str, WireModel]:
         if isinstance(result, str):
             message = f"brain '{brain.name}': a training round failed and was not applied: {result}"
             return events.RECEIVE_LOG, Log(level="warning", message=message, agent=brain.name)
@@ -244,18 +244,9 @@ class Engine:
                 result.loss,
                 result.epochs,
                 result.buffer_fill,
-                result.seconds * 1000,
+                result.round_ms,
             )
-        loss = Loss(
-            agent=brain.name,
-            loss=result.loss,
-            train_step=result.train_step,
-            epochs=result.epochs,
-            buffer_fill=result.buffer_fill,
-            model_version=result.model_version,
-            pending_rounds=brain.pending_rounds,
-        )
-        return events.RECEIVE_LOSS, loss
+        return events.RECEIVE_LOSS, result
 
 
 def _resolve_device(name: str) -> torch.device:

@@ -8,14 +8,13 @@ A rebuild or reset starts a new ``generation``; whatever the trainer still does 
 one is ignored when it comes back.
 """
 
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
 from protocol.hyperparameters import Hyperparameters
 from protocol.inbound import CallLearningEngine, Observation
-from protocol.outbound import BrainStatus, Prediction
+from protocol.outbound import BrainStatus, Loss, Prediction
 from protocol.wire import ProtocolError
 from server import qnet
 from server.encoding import encode_states, observation_features, observation_width
@@ -49,18 +48,6 @@ class Note(NamedTuple):
 
     level: str
     message: str
-
-
-@dataclass(frozen=True)
-class RoundResult:
-    """A round applied to the brain, for ``ReceiveLoss``."""
-
-    loss: float
-    epochs: int
-    train_step: int
-    model_version: int
-    buffer_fill: int
-    seconds: float
 
 
 class Brain:
@@ -135,8 +122,8 @@ class Brain:
 
     # -- training results -----------------------------------------------------------------
 
-    def round_done(self, generation: int, outcome: RoundOutcome | None) -> RoundResult | None:
-        """The trainer answered one "train". Returns the applied round, None if none applied."""
+    def round_done(self, generation: int, outcome: RoundOutcome | None) -> Loss | None:
+        """The trainer answered one "train". Returns the round's ReceiveLoss, if one applied."""
         if generation != self.generation:
             return None  # rebuilt or reset since: those rounds were already forgotten
         self.pending_rounds = max(0, self.pending_rounds - 1)
@@ -146,13 +133,15 @@ class Brain:
         self.model_version += 1
         self.train_step += outcome.epochs
         self.last_loss = outcome.loss
-        return RoundResult(
+        return Loss(
+            agent=self.name,
             loss=outcome.loss,
-            epochs=outcome.epochs,
             train_step=self.train_step,
-            model_version=self.model_version,
+            epochs=outcome.epochs,
             buffer_fill=outcome.buffer_fill,
-            seconds=outcome.seconds,
+            model_version=self.model_version,
+            pending_rounds=self.pending_rounds,
+            round_ms=round(outcome.seconds * 1000, 3),
         )
 
     def round_failed(self, generation: int) -> bool:

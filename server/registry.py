@@ -13,9 +13,9 @@ from dataclasses import dataclass
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS, resolve_hyperparameters
 from protocol.inbound import CallLearningEngine, Decoded, Predict, check_transition
 from protocol.limits import Limits
-from protocol.outbound import BrainStatus, Log, Prediction
+from protocol.outbound import BrainStatus, Log, Loss, Prediction
 from protocol.wire import ProtocolError
-from server.brain import Brain, RoundResult
+from server.brain import Brain
 from server.encoding import observation_width
 
 log = logging.getLogger("neurostudio.registry")
@@ -75,7 +75,7 @@ class BrainRegistry:
             self.send(*message)
         brain.messages.clear()
 
-    def trainer_answered(self, message: tuple) -> tuple[Brain, RoundResult | str] | None:
+    def trainer_answered(self, message: tuple) -> tuple[Brain, Loss | str] | None:
         """Apply one trainer answer. Returns what the brain's clients should hear, if any."""
         kind, *rest = message
         brain = self.brains.get(rest[0]) if rest else None

@@ -90,6 +90,7 @@ def test_a_round_applies_new_weights_and_counts() -> None:
     b.pending_rounds = 1
     result = b.round_done(b.generation, learner.train_round())
     assert (result.model_version, result.train_step, result.epochs) == (1, 1, 1)
+    assert result.agent == "b" and result.round_ms > 0
     assert result.buffer_fill == 2 and np.isfinite(result.loss)
     assert (b.model_version, b.train_step, b.last_loss, b.pending_rounds) == (1, 1, result.loss, 0)
     assert b.predict("1011", 1).q_values != before
