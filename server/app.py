@@ -178,14 +178,18 @@ class Engine:
         observed = await self.registry.predict(decode(Predict, payload, self.settings.limits))
         return await self._answer(sid, observed)
 
-    async def _answer(self, sid: str, observed: Observed) -> WireModel:
-        for entry in observed.logs:
+    async def _tell(self, sid: str, logs: list[Log]) -> None:
+        for entry in logs:
             await self.sio.emit(events.RECEIVE_LOG, entry.to_wire(), to=sid)
+
+    async def _answer(self, sid: str, observed: Observed) -> WireModel:
+        await self._tell(sid, observed.logs)
         await self.sio.emit(events.RECEIVE_PREDICTION, observed.prediction.to_wire(), to=sid)
         return observed.prediction
 
     async def _get_status(self, sid: str, payload: Any) -> WireModel:
-        request = decode(GetStatus, payload, self.settings.limits).message
+        decoded = decode(GetStatus, payload, self.settings.limits)
+        request = decoded.message
         clients: dict[str, int] = {}
         for agents in self._agents_of.values():
             for agent in agents:
@@ -199,13 +203,16 @@ class Engine:
             train_rounds=self.registry.train_rounds,
             brains=await self.registry.status(request.agent, clients),
         )
+        await self._tell(sid, self.registry.unknown_keys(request.agent, decoded.unknown_keys))
         await self.sio.emit(events.RECEIVE_STATUS, status.to_wire(), to=sid)
         return status
 
     async def _reset_brain(self, sid: str, payload: Any) -> WireModel:
-        request = decode(AgentRequest, payload, self.settings.limits).message
-        entry = await self.registry.reset(request.agent)
-        await self.sio.emit(events.RECEIVE_LOG, entry.to_wire(), to=sid)
+        decoded = decode(AgentRequest, payload, self.settings.limits)
+        entry = await self.registry.reset(decoded.message.agent)
+        await self._tell(
+            sid, [entry, *self.registry.unknown_keys(entry.agent, decoded.unknown_keys)]
+        )
         return entry
 
     async def _not_yet(self, sid: str, payload: Any) -> WireModel:

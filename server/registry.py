@@ -20,6 +20,8 @@ from server.encoding import observation_width
 
 log = logging.getLogger("neurostudio.registry")
 
+MAX_REMEMBERED_UNKNOWN_KEYS = 256
+
 
 @dataclass(frozen=True)
 class Observed:
@@ -39,6 +41,7 @@ class BrainRegistry:
         self.brains: dict[str, Brain] = {}
         self.transitions = 0
         self.train_rounds = 0
+        self._reported_unknown: set[str] = set()
 
     async def observe(self, decoded: Decoded) -> Observed:
         """Validate a CallLearningEngine against its brain, store it, schedule training, answer."""
@@ -54,7 +57,7 @@ class BrainRegistry:
         for note in brain.observe(call, hp):
             log.log(logging.WARNING if note.level == "warning" else logging.INFO, note.message)
             logs.append(Log(level=note.level, message=note.message, agent=brain.name))
-        logs += self._unknown_keys(brain, decoded.unknown_keys)
+        logs += self.unknown_keys(brain.name, decoded.unknown_keys)
         self.transitions += 1
         if brain.ready_to_train():
             self._schedule(brain)
@@ -96,7 +99,7 @@ class BrainRegistry:
         brain = self.get(request.agent)
         check_transition(request, brain.hp, self.limits)
         brain.check_observation(request.observations)
-        logs = self._unknown_keys(brain, decoded.unknown_keys)
+        logs = self.unknown_keys(brain.name, decoded.unknown_keys)
         return Observed(brain.predict(request.observations, request.last_action), logs)
 
     async def reset(self, agent: str) -> Log:
@@ -138,17 +141,22 @@ class BrainRegistry:
         log.info("%s", _describe_new(brain))
         return brain
 
-    def _unknown_keys(self, brain: Brain, keys: tuple[str, ...]) -> list[Log]:
-        new = [k for k in keys if k not in brain.reported_unknown]
+    def unknown_keys(self, agent: str | None, keys: tuple[str, ...]) -> list[Log]:
+        """A warning naming keys nobody knows, once per agent (once per engine without one)."""
+        brain = self.brains.get(agent) if agent is not None else None
+        reported = brain.reported_unknown if brain else self._reported_unknown
+        new = [k for k in keys if k not in reported]
         if not new:
             return []
-        brain.reported_unknown.update(new)
+        if len(reported) < MAX_REMEMBERED_UNKNOWN_KEYS:  # bounded, whatever clients send
+            reported.update(new)
+        where = f"for brain '{agent}'" if brain else "in an engine-wide request"
         message = (
-            f"unknown keys ignored for brain '{brain.name}': {', '.join(new)} "
-            "(reported once per agent; see docs/PROTOCOL.md for the keys)"
+            f"unknown keys ignored {where}: {', '.join(new)} "
+            "(reported once; see docs/PROTOCOL.md for the keys)"
         )
         log.warning("%s", message)
-        return [Log(level="warning", message=message, agent=brain.name)]
+        return [Log(level="warning", message=message, agent=agent if brain else None)]
 
 
 def _describe_new(brain: Brain) -> str:

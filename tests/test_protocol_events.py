@@ -243,6 +243,20 @@ async def test_unknown_keys_warned_once_per_agent_and_not_fatal(rec, agent) -> N
     assert (await rec.brain(agent))["Step"] == 3
 
 
+async def test_unknown_keys_of_status_and_reset_are_reported_too(rec, agent) -> None:
+    await rec.learn(transition(agent))
+    rec.pending("ReceiveLog")
+    await rec.call("ResetBrain", {"Agent": agent, "Hard": True})
+    found = warnings(rec.pending("ReceiveLog"))
+    assert len(found) == 1 and "Hard" in found[0]["Message"] and found[0]["Agent"] == agent
+    await rec.call("GetStatus", {"Agent": agent, "Hard": True})  # once per agent
+    assert warnings(rec.pending("ReceiveLog")) == []
+    key = unique_agent("Verbosity")  # engine-wide requests: once per engine, per key
+    await rec.call("GetStatus", {key: 1})
+    found = warnings(rec.pending("ReceiveLog"))
+    assert len(found) == 1 and key in found[0]["Message"] and found[0]["Agent"] is None
+
+
 # -- Predict and GetStatus -----------------------------------------------------------------
 
 
