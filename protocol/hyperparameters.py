@@ -36,6 +36,13 @@ class Activation(StrEnum):
     TANH = "tanh"
 
 
+class LossFunction(StrEnum):
+    """The TD regression loss."""
+
+    MSE = "mse"  # NeuroStudio's
+    HUBER = "huber"  # quadratic within 1 of the target, linear beyond (less hurt by outliers)
+
+
 class Hyperparameters(WireModel):
     """Everything a game may tune per brain. Omitted keys keep the brain's current value.
 
@@ -76,6 +83,45 @@ class Hyperparameters(WireModel):
     )
     priority_beta: float = Field(
         0.4, ge=0, le=1, description="importance-weight correction of prioritized sampling"
+    )
+    target_update: int = Field(
+        0,
+        ge=0,
+        description="rounds between hard copies into a target network that gives the TD "
+        "targets; 0 = none (targets from the online network, fixed for the round)",
+    )
+    tau: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="Polyak rate of a target network, applied after every round; above 0 it "
+        "replaces TargetUpdate's hard copies",
+    )
+    double_dqn: bool = Field(
+        False,
+        description="Double DQN: the online network picks the next action, the target "
+        "network (or the round's frozen copy) values it",
+    )
+    loss_function: LossFunction = Field(LossFunction.MSE, description="`mse` or `huber`")
+    grad_clip: float = Field(
+        0.0, ge=0, description="largest gradient norm per step; 0 = no clipping"
+    )
+    learning_rate_decay: float = Field(
+        1.0,
+        gt=0,
+        le=1,
+        description="factor on LearningRate after every round (1 = constant)",
+    )
+    epsilon_start: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="engine-side exploration: chance that a CallLearningEngine answer is a "
+        "random action, at the first transition (0 with EpsilonEnd 0 = off, as NeuroStudio)",
+    )
+    epsilon_end: float = Field(0.0, ge=0, le=1, description="that chance after the decay")
+    epsilon_decay_steps: int = Field(
+        10000, ge=1, description="transitions over which the chance falls linearly"
     )
     obs_encoding: ObsEncoding = Field(
         ObsEncoding.DIGITS,

@@ -40,6 +40,15 @@ _APPLIED_NEXT_ROUND = {
     "PrioritizedReplay": "prioritized_replay",
     "PriorityAlpha": "priority_alpha",
     "PriorityBeta": "priority_beta",
+    "TargetUpdate": "target_update",
+    "Tau": "tau",
+    "DoubleDqn": "double_dqn",
+    "LossFunction": "loss_function",
+    "GradClip": "grad_clip",
+    "LearningRateDecay": "learning_rate_decay",
+    "EpsilonStart": "epsilon_start",
+    "EpsilonEnd": "epsilon_end",
+    "EpsilonDecaySteps": "epsilon_decay_steps",
 }
 
 
@@ -68,6 +77,7 @@ class Brain:
         self.last_observations: Observation | None = None
         self.reported_unknown: set[str] = set()
         self.messages: list[tuple] = []
+        self._explore_rng = np.random.default_rng(seed)
         self._new_learner(obs_width)
 
     # -- transitions and predictions ------------------------------------------------------
@@ -116,6 +126,20 @@ class Brain:
             step=self.step,
             pending_rounds=self.pending_rounds,
         )
+
+    def epsilon(self) -> float:
+        """The exploration schedule's chance of a random answer now (linear in transitions)."""
+        hp = self.hp
+        fraction = min(1.0, self.step / hp.epsilon_decay_steps)
+        return hp.epsilon_start + (hp.epsilon_end - hp.epsilon_start) * fraction
+
+    def explore(self, prediction: Prediction) -> Prediction:
+        """With the schedule's chance, answer a uniformly random action instead (Explored)."""
+        chance = self.epsilon()
+        if chance <= 0 or self._explore_rng.random() >= chance:
+            return prediction
+        action = int(self._explore_rng.integers(1, self.hp.max_actions + 1))
+        return prediction.model_copy(update={"action": action, "explored": True})
 
     def ready_to_train(self) -> bool:
         return self.buffer_fill >= self.hp.batch_size

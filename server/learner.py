@@ -5,6 +5,7 @@ engine's event loop keeps the other half (``server/brain.py``) and sees the lear
 as weight snapshots. A change of architecture or a reset replaces the learner whole.
 """
 
+import copy
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -66,12 +67,24 @@ class Learner:
             qnet.load(self.net, weights)
         self.net.to(device)
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=hp.learning_rate)
+        self.rounds = 0
+        self.target_net: torch.nn.Sequential | None = None
+        self._sync_target_network()
 
     def configure(self, hp: Hyperparameters) -> None:
         """New tuning (never a new architecture): applies from the next round."""
         if hp.buffer_size != self.buffer.capacity:
             self.buffer.resize(hp.buffer_size)
         self.hp = hp
+        self._sync_target_network()
+
+    def _sync_target_network(self) -> None:
+        """Keep a target network exactly when TargetUpdate or Tau asks for one."""
+        wanted = self.hp.target_update > 0 or self.hp.tau > 0
+        if wanted and self.target_net is None:
+            self.target_net = copy.deepcopy(self.net)
+        elif not wanted:
+            self.target_net = None
 
     def add(self, transition: Transition) -> None:
         self.buffer.add(*transition)
@@ -86,13 +99,28 @@ class Learner:
             return None
         started = time.perf_counter()
         for group in self.optimizer.param_groups:
-            group["lr"] = hp.learning_rate
+            group["lr"] = hp.learning_rate * hp.learning_rate_decay**self.rounds
         batch, index = self._sample()
         loss, td_error = qnet.train_round(
-            self.net, self.optimizer, batch, hp.gamma, hp.epochs, stopping
+            self.net,
+            self.optimizer,
+            batch,
+            hp.gamma,
+            hp.epochs,
+            stopping,
+            target_net=self.target_net,
+            double=hp.double_dqn,
+            huber=hp.loss_function == "huber",
+            grad_clip=hp.grad_clip,
         )
+        self.rounds += 1
         if hp.prioritized_replay:
             self.buffer.update_priorities(index, td_error)
+        if self.target_net is not None:
+            if hp.tau > 0:
+                qnet.polyak(self.target_net, self.net, hp.tau)
+            elif self.rounds % hp.target_update == 0:
+                self.target_net.load_state_dict(self.net.state_dict())
         return RoundOutcome(
             loss=loss,
             epochs=hp.epochs,

@@ -43,10 +43,27 @@ class TensorBatch(NamedTuple):
     weight: torch.Tensor
 
 
-def td_targets(net: nn.Module, batch: TensorBatch, gamma: float) -> torch.Tensor:
-    """y = r + gamma * max_a' Q(s', a'), with no bootstrap where the episode ended."""
+def td_targets(
+    net: nn.Module,
+    batch: TensorBatch,
+    gamma: float,
+    target_net: nn.Module | None = None,
+    double: bool = False,
+) -> torch.Tensor:
+    """y = r + gamma * Q_target(s', a*), with no bootstrap where the episode ended.
+
+    a* = argmax Q_target(s', .) for DQN; a* = argmax Q_online(s', .) for Double DQN (van
+    Hasselt et al., 2016), which removes the max's overestimation. Without a target network
+    the online network values s' (its weights as the round starts).
+    """
+    evaluator = target_net if target_net is not None else net
     with torch.no_grad():
-        next_q = net(batch.next_state).max(dim=1).values
+        next_q_all = evaluator(batch.next_state)
+        if double:
+            best = net(batch.next_state).argmax(dim=1, keepdim=True)
+            next_q = next_q_all.gather(1, best).squeeze(1)
+        else:
+            next_q = next_q_all.max(dim=1).values
         return batch.reward + gamma * next_q * (1.0 - batch.done)
 
 
@@ -61,6 +78,11 @@ def train_round(
     gamma: float,
     epochs: int,
     stopping: Callable[[], bool] = lambda: False,
+    *,
+    target_net: nn.Module | None = None,
+    double: bool = False,
+    huber: bool = False,
+    grad_clip: float = 0.0,
 ) -> tuple[float, np.ndarray]:
     """One NeuroStudio training round: targets once, then ``epochs`` steps of weighted MSE.
 
@@ -68,7 +90,7 @@ def train_round(
     priorities of prioritized replay). ``stopping`` is checked between epochs, so an engine
     that is shutting down does not wait for the rest of a long round.
     """
-    targets = td_targets(net, batch, gamma)
+    targets = td_targets(net, batch, gamma, target_net, double)
     total = 0.0
     done = 0
     td_error = np.zeros(0, dtype=np.float32)
@@ -78,13 +100,19 @@ def train_round(
         q_taken = net(batch.state).gather(1, batch.action.unsqueeze(1)).squeeze(1)
         if done == 0:
             td_error = (q_taken - targets).detach().cpu().numpy()
-        loss = (batch.weight * (q_taken - targets) ** 2).mean()
+        if huber:
+            per_item = nn.functional.smooth_l1_loss(q_taken, targets, reduction="none")
+        else:
+            per_item = (q_taken - targets) ** 2
+        loss = (batch.weight * per_item).mean()
         if not torch.isfinite(loss):
             raise TrainingDiverged(
                 f"loss {loss.item()} is not finite; keep rewards within about -1e6..1e6"
             )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        if grad_clip > 0:
+            nn.utils.clip_grad_norm_(net.parameters(), grad_clip)
         optimizer.step()
         total += loss.item()
         done += 1
@@ -139,3 +167,10 @@ def load(net: nn.Sequential, weights: Weights) -> None:
         for m, w, b in zip(linears, weights.matrices, weights.biases, strict=True):
             m.weight.copy_(torch.from_numpy(w.T))
             m.bias.copy_(torch.from_numpy(b))
+
+
+def polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """target <- tau * online + (1 - tau) * target, parameter by parameter."""
+    with torch.no_grad():
+        for t, o in zip(target.parameters(), online.parameters(), strict=True):
+            t.mul_(1.0 - tau).add_(o, alpha=tau)

@@ -62,7 +62,7 @@ class BrainRegistry:
         if brain.ready_to_train():
             self._schedule(brain)
         self._flush(brain)
-        prediction = brain.predict(call.observations, call.action_selected)
+        prediction = brain.explore(brain.predict(call.observations, call.action_selected))
         return Observed(prediction, logs)
 
     def _schedule(self, brain: Brain) -> None:

@@ -297,6 +297,15 @@ def test_hyperparameter_keys_and_defaults() -> None:
         "PrioritizedReplay",
         "PriorityAlpha",
         "PriorityBeta",
+        "TargetUpdate",
+        "Tau",
+        "DoubleDqn",
+        "LossFunction",
+        "GradClip",
+        "LearningRateDecay",
+        "EpsilonStart",
+        "EpsilonEnd",
+        "EpsilonDecaySteps",
     }
     hp = DEFAULT_HYPERPARAMETERS
     assert (hp.gamma, hp.buffer_size, hp.batch_size, hp.epochs) == (0.8, 10000, 64, 10)

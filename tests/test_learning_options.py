@@ -1,0 +1,154 @@
+"""The optional learning keys: each one's arithmetic pinned on a tiny hand-computed case."""
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS, Hyperparameters
+from protocol.inbound import CallLearningEngine
+from server import qnet
+from server.brain import Brain
+from server.learner import Learner, Transition
+
+CPU = torch.device("cpu")
+
+
+def linear_net(weight: list[list[float]], bias: list[float]) -> nn.Sequential:
+    net = qnet.build_q_network(2, nodes=1, layers=0, actions=2)
+    with torch.no_grad():
+        net[0].weight.copy_(torch.tensor(weight))
+        net[0].bias.copy_(torch.tensor(bias))
+    return net
+
+
+def one_transition(reward: float = 1.0, done: float = 0.0) -> qnet.TensorBatch:
+    return qnet.TensorBatch(
+        state=torch.tensor([[1.0, 0.0]]),
+        action=torch.tensor([0]),
+        reward=torch.tensor([reward]),
+        next_state=torch.tensor([[1.0, 1.0]]),
+        done=torch.tensor([done]),
+        weight=torch.ones(1),
+    )
+
+
+def test_double_dqn_picks_with_the_online_net_and_values_with_the_target() -> None:
+    online = linear_net([[1.0, 0.0], [0.0, 3.0]], [0.0, 0.0])  # Q_online(s') = [1, 3]
+    target = linear_net([[5.0, 0.0], [0.0, 2.0]], [0.0, 0.0])  # Q_target(s') = [5, 2]
+    batch = one_transition(reward=1.0)
+    # DQN with a target network: 1 + 0.5 * max(5, 2) = 3.5.
+    assert qnet.td_targets(online, batch, 0.5, target).item() == 3.5
+    # Double DQN: the online net picks action 2 (3 > 1), the target values it at 2: 1 + 1 = 2.
+    assert qnet.td_targets(online, batch, 0.5, target, double=True).item() == 2.0
+    # Double without a target network: picked and valued by the online net: 1 + 1.5 = 2.5.
+    assert qnet.td_targets(online, batch, 0.5, None, double=True).item() == 2.5
+    # And no bootstrap at all after Done.
+    assert qnet.td_targets(online, one_transition(1.0, 1.0), 0.5, target, True).item() == 1.0
+
+
+def test_polyak_update() -> None:
+    target = linear_net([[0.0, 0.0], [0.0, 0.0]], [1.0, 1.0])
+    online = linear_net([[4.0, 0.0], [0.0, 4.0]], [5.0, -3.0])
+    qnet.polyak(target, online, tau=0.25)
+    assert target[0].weight.tolist() == [[1.0, 0.0], [0.0, 1.0]]
+    assert target[0].bias.tolist() == [2.0, 0.0]  # 0.75 * 1 + 0.25 * 5, 0.75 * 1 - 0.75
+
+
+def test_huber_loss_is_linear_beyond_one() -> None:
+    # Q(s, a=0) = 1 against the target 1 + 0 (gamma 0): error 0 -> loss 0; reward 4 -> error 3.
+    net = linear_net([[1.0, 0.0], [0.0, 1.0]], [0.0, 0.0])
+    sgd = torch.optim.SGD(net.parameters(), lr=0.0)
+    batch = one_transition(reward=4.0)
+    huber, _ = qnet.train_round(net, sgd, batch, 0.0, 1, huber=True)
+    mse, _ = qnet.train_round(net, sgd, batch, 0.0, 1)
+    assert (huber, mse) == (2.5, 9.0)  # |3| - 0.5, and 3 squared
+
+
+def test_gradient_clipping_bounds_the_step() -> None:
+    net = linear_net([[1.0, 0.0], [0.0, 1.0]], [0.0, 0.0])
+    before = [p.detach().clone() for p in net.parameters()]
+    sgd = torch.optim.SGD(net.parameters(), lr=1.0)
+    qnet.train_round(net, sgd, one_transition(reward=101.0), 0.0, 1, grad_clip=0.5)
+    moved = torch.sqrt(
+        sum(((p - b) ** 2).sum() for p, b in zip(net.parameters(), before, strict=True))
+    )
+    assert moved.item() == pytest.approx(0.5, rel=1e-5)  # lr 1 x a gradient clipped to norm 0.5
+
+
+def learner(**changes) -> Learner:
+    hp = Hyperparameters(batch_size=1, buffer_size=4, epochs=1, nodes=4, layers=1, **changes)
+    made = Learner(hp, 2, CPU, seed=0)
+    f = np.ones(2, np.float32)
+    made.add(Transition(f, 0, 1, 1.0, f, False))
+    return made
+
+
+def same(a: nn.Module, b: nn.Module) -> bool:
+    return all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters(), strict=True))
+
+
+def test_a_hard_target_update_every_n_rounds() -> None:
+    made = learner(target_update=3)
+    start = [p.detach().clone() for p in made.target_net.parameters()]
+    for _ in range(2):
+        made.train_round()
+    assert all(torch.equal(p, s) for p, s in zip(made.target_net.parameters(), start, strict=True))
+    assert not same(made.target_net, made.net)
+    made.train_round()  # the third round copies the online network
+    assert same(made.target_net, made.net)
+
+
+def test_tau_moves_the_target_a_little_every_round() -> None:
+    made = learner(tau=0.5)
+    before = [p.detach().clone() for p in made.target_net.parameters()]
+    made.train_round()
+    for t, b, o in zip(made.target_net.parameters(), before, made.net.parameters(), strict=True):
+        torch.testing.assert_close(t, 0.5 * b + 0.5 * o)
+
+
+def test_no_target_network_unless_asked_and_one_when_asked_later() -> None:
+    made = learner()
+    assert made.target_net is None
+    made.configure(made.hp.model_copy(update={"target_update": 10}))
+    assert made.target_net is not None and same(made.target_net, made.net)
+    made.configure(made.hp.model_copy(update={"target_update": 0}))
+    assert made.target_net is None
+
+
+def test_learning_rate_decays_every_round() -> None:
+    made = learner(learning_rate=0.1, learning_rate_decay=0.5)
+    rates = []
+    for _ in range(3):
+        made.train_round()
+        rates.append(made.optimizer.param_groups[0]["lr"])
+    assert rates == [0.1, 0.05, 0.025]
+
+
+def test_epsilon_schedule_is_linear_then_flat() -> None:
+    hp = DEFAULT_HYPERPARAMETERS.model_copy(
+        update={"epsilon_start": 1.0, "epsilon_end": 0.1, "epsilon_decay_steps": 10}
+    )
+    brain = Brain("e", hp, 4, seed=0)
+    seen = []
+    for step in (0, 5, 10, 50):
+        brain.step = step
+        seen.append(round(brain.epsilon(), 6))
+    assert seen == [1.0, 0.55, 0.1, 0.1]
+    assert Brain("off", DEFAULT_HYPERPARAMETERS, 4, seed=0).epsilon() == 0.0  # off by default
+
+
+def test_explored_answers_are_random_and_say_so() -> None:
+    hp = DEFAULT_HYPERPARAMETERS.model_copy(update={"epsilon_start": 1.0, "epsilon_end": 1.0})
+    brain = Brain("e", hp, 4, seed=0)
+    call = CallLearningEngine(
+        action_selected=1, reward=0.0, observations="1011", previous_observations="1011"
+    )
+    brain.observe(call, hp)
+    greedy = brain.predict("1011", 1)
+    answers = [brain.explore(greedy) for _ in range(200)]
+    assert all(a.explored for a in answers)
+    assert {a.action for a in answers} == set(range(1, hp.max_actions + 1))
+    assert all(a.q_values == greedy.q_values for a in answers)  # the net's values, unchanged
+    calm = Brain("c", DEFAULT_HYPERPARAMETERS, 4, seed=0)
+    assert calm.explore(greedy) is greedy and not greedy.explored
