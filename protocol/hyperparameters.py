@@ -73,6 +73,10 @@ class Hyperparameters(WireModel):
         Activation.ELU,
         description="hidden-layer nonlinearity: `elu`, `relu` (NeuroStudio's) or `tanh`",
     )
+    dueling: bool = Field(
+        False,
+        description="dueling head: Q = V(s) + A(s, a) - mean A(s, .) (Wang et al., 2016)",
+    )
     prioritized_replay: bool = Field(
         True,
         description="sample transitions in proportion to their TD error (false: uniformly, as "
@@ -83,6 +87,11 @@ class Hyperparameters(WireModel):
     )
     priority_beta: float = Field(
         0.4, ge=0, le=1, description="importance-weight correction of prioritized sampling"
+    )
+    priority_beta_rounds: int = Field(
+        0,
+        ge=0,
+        description="rounds over which PriorityBeta rises linearly to 1 (0 = it stays)",
     )
     target_update: int = Field(
         0,

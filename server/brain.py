@@ -27,6 +27,7 @@ _REBUILT_BY = {
     "Nodes": "nodes",
     "MaxActions": "max_actions",
     "Activation": "activation",
+    "Dueling": "dueling",
     "ObsEncoding": "obs_encoding",
     "ActionEncoding": "action_encoding",
 }
@@ -40,6 +41,7 @@ _APPLIED_NEXT_ROUND = {
     "PrioritizedReplay": "prioritized_replay",
     "PriorityAlpha": "priority_alpha",
     "PriorityBeta": "priority_beta",
+    "PriorityBetaRounds": "priority_beta_rounds",
     "TargetUpdate": "target_update",
     "Tau": "tau",
     "DoubleDqn": "double_dqn",
@@ -247,5 +249,5 @@ class Brain:
         seed = self.seed + self.generation
         self.weights = qnet.snapshot(build_network(self.hp, obs_width, seed))
         self.messages.append(
-            ("create", self.name, self.generation, self.hp.to_wire(), obs_width, seed, self.weights)
+            ("create", self.name, self.generation, self.hp.to_wire(), obs_width, seed)
         )

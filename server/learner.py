@@ -45,7 +45,12 @@ def build_network(hp: Hyperparameters, obs_width: int, seed: int) -> torch.nn.Se
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         return qnet.build_q_network(
-            obs_width + action_width(hp), hp.nodes, hp.layers, hp.max_actions, hp.activation
+            obs_width + action_width(hp),
+            hp.nodes,
+            hp.layers,
+            hp.max_actions,
+            hp.activation,
+            dueling=hp.dueling,
         )
 
 
@@ -56,16 +61,14 @@ class Learner:
         obs_width: int,
         device: torch.device,
         seed: int,
-        weights: qnet.Weights | None = None,
     ):
         self.hp = hp
         self.device = device
         self.buffer = ReplayBuffer(hp.buffer_size, obs_width)
         self.rng = np.random.default_rng(seed)
-        self.net = build_network(hp, obs_width, seed)
-        if weights is not None:
-            qnet.load(self.net, weights)
-        self.net.to(device)
+        # The same seed builds the same weights here and on the event loop's side (brain.py),
+        # so both start from one network without sending it.
+        self.net = build_network(hp, obs_width, seed).to(device)
         self.optimizer = torch.optim.Adam(self.net.parameters(), lr=hp.learning_rate)
         self.rounds = 0
         self.target_net: torch.nn.Sequential | None = None
@@ -129,10 +132,18 @@ class Learner:
             weights=qnet.snapshot(self.net),
         )
 
+    def priority_beta(self) -> float:
+        """PriorityBeta, annealed linearly to 1 over PriorityBetaRounds (Schaul et al.)."""
+        hp = self.hp
+        if hp.priority_beta_rounds == 0:
+            return hp.priority_beta
+        fraction = min(1.0, self.rounds / hp.priority_beta_rounds)
+        return hp.priority_beta + (1.0 - hp.priority_beta) * fraction
+
     def _sample(self) -> tuple[qnet.TensorBatch, np.ndarray]:
         hp = self.hp
         alpha = hp.priority_alpha if hp.prioritized_replay else None
-        drawn = self.buffer.sample(hp.batch_size, self.rng, alpha, hp.priority_beta)
+        drawn = self.buffer.sample(hp.batch_size, self.rng, alpha, self.priority_beta())
         b = drawn.batch
         parts = (
             encode_states(b.obs, b.last_action, hp),

@@ -16,16 +16,40 @@ from torch import nn
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
+class DuelingHead(nn.Module):
+    """Q = V + A - mean(A) from one hidden representation (Wang et al., 2016)."""
+
+    def __init__(self, width: int, actions: int):
+        super().__init__()
+        self.value = nn.Linear(width, 1)
+        self.advantage = nn.Linear(width, actions)
+
+    def forward(self, hidden: torch.Tensor) -> torch.Tensor:
+        advantage = self.advantage(hidden)
+        return self.value(hidden) + advantage - advantage.mean(dim=1, keepdim=True)
+
+    def folded(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The single linear layer this head equals: Q is linear in the hidden units."""
+        weight = self.advantage.weight - self.advantage.weight.mean(dim=0) + self.value.weight
+        bias = self.advantage.bias - self.advantage.bias.mean() + self.value.bias
+        return weight, bias
+
+
 def build_q_network(
-    input_width: int, nodes: int, layers: int, actions: int, activation: str = "relu"
+    input_width: int,
+    nodes: int,
+    layers: int,
+    actions: int,
+    activation: str = "relu",
+    dueling: bool = False,
 ) -> nn.Sequential:
-    """MLP: input -> ``layers`` x (Linear(nodes), activation) -> Linear(actions)."""
+    """MLP: input -> ``layers`` x (Linear(nodes), activation) -> Linear(actions) or dueling."""
     modules: list[nn.Module] = []
     width = input_width
     for _ in range(layers):
         modules += [nn.Linear(width, nodes), _ACTIVATIONS[activation]()]
         width = nodes
-    modules.append(nn.Linear(width, actions))
+    modules.append(DuelingHead(width, actions) if dueling else nn.Linear(width, actions))
     return nn.Sequential(*modules)
 
 
@@ -129,14 +153,18 @@ class Weights(NamedTuple):
 
 def snapshot(net: nn.Sequential) -> Weights:
     """Copy the weights out of torch, for predictions that never touch a training network."""
-    linears = [m for m in net if isinstance(m, nn.Linear)]
     activation = next(
         (name for name, kind in _ACTIVATIONS.items() for m in net if isinstance(m, kind)), "relu"
     )
     with torch.no_grad():
+        layers = [
+            m.folded() if isinstance(m, DuelingHead) else (m.weight, m.bias)
+            for m in net
+            if isinstance(m, nn.Linear | DuelingHead)
+        ]
         return Weights(
-            tuple(m.weight.detach().cpu().numpy().T.copy() for m in linears),
-            tuple(m.bias.detach().cpu().numpy().copy() for m in linears),
+            tuple(w.detach().cpu().numpy().T.copy() for w, _ in layers),
+            tuple(b.detach().cpu().numpy().copy() for _, b in layers),
             activation,
         )
 
@@ -158,15 +186,6 @@ _NUMPY_ACTIVATIONS = {
     "elu": lambda x: np.where(x > 0.0, x, np.expm1(np.minimum(x, 0.0))),
     "tanh": lambda x: np.tanh(x, out=x),
 }
-
-
-def load(net: nn.Sequential, weights: Weights) -> None:
-    """Copy a snapshot back into a network of the same shape (the inverse of ``snapshot``)."""
-    linears = [m for m in net if isinstance(m, nn.Linear)]
-    with torch.no_grad():
-        for m, w, b in zip(linears, weights.matrices, weights.biases, strict=True):
-            m.weight.copy_(torch.from_numpy(w.T))
-            m.bias.copy_(torch.from_numpy(b))
 
 
 def polyak(target: nn.Module, online: nn.Module, tau: float) -> None:

@@ -7,7 +7,7 @@ loop answers at the floor.
 
 The engine talks to it through two multiprocessing queues, whose feeder threads do the
 pickling, so the event loop never blocks on a pipe:
-  to the trainer:   ("create", agent, generation, hp, obs_width, seed, weights)
+  to the trainer:   ("create", agent, generation, hp, obs_width, seed)
                     ("add", agent, generation, Transition)  ("configure", agent, generation, hp)
                     ("train", agent, generation)            ("drop", agent)   ("stop",)
   to the engine:    ("ready",)  ("round", agent, generation, RoundOutcome)
@@ -54,9 +54,9 @@ def trainer_main(inbox: mp.Queue, outbox: mp.Queue, stop: Any, device: str, thre
         if kind == "stop":
             return False
         if kind == "create":
-            agent, generation, hp, width, seed, weights = rest
+            agent, generation, hp, width, seed = rest
             hp = Hyperparameters.model_validate(hp)
-            learners[agent] = (generation, Learner(hp, width, torch_device, seed, weights))
+            learners[agent] = (generation, Learner(hp, width, torch_device, seed))
         elif kind == "drop":
             learners.pop(rest[0], None)
         else:

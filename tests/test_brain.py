@@ -31,8 +31,8 @@ def sent(b: Brain, kind: str) -> list[tuple]:
 
 def learner_of(b: Brain, hp: Hyperparameters = HP) -> Learner:
     """The learner the trainer builds from the brain's latest "create"."""
-    _, _, generation, wire_hp, width, seed, weights = sent(b, "create")[-1]
-    return Learner(Hyperparameters.model_validate(wire_hp), width, CPU, seed, weights)
+    _, _, generation, wire_hp, width, seed = sent(b, "create")[-1]
+    return Learner(Hyperparameters.model_validate(wire_hp), width, CPU, seed)
 
 
 @pytest.mark.parametrize(

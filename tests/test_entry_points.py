@@ -124,3 +124,45 @@ def test_speed_benchmarks_smoke(script) -> None:
 def test_tabular_baseline_table() -> None:
     out = run("-m", "clients.tabular").stdout
     assert "304" in out and "1200" in out
+
+
+def test_gym_bridge_command_writes_its_curve(engine_url, tmp_path) -> None:
+    out = run(
+        "-m",
+        "clients.gym_bridge",
+        "CartPole-v1",
+        "--steps",
+        "300",
+        "--eval-every",
+        "150",
+        "--eval-episodes",
+        "2",
+        "--url",
+        engine_url,
+        "--out",
+        str(tmp_path),
+    )
+    assert "CartPole-v1 seed 0: 300 steps" in out.stdout
+    assert "300/300 steps" in out.stderr  # the progress bar
+    rows = (tmp_path / "CartPole-v1-seed0.csv").read_text().splitlines()
+    assert rows[0] == "step,mean_return,std_return,wall_s"
+    assert [row.split(",")[0] for row in rows[1:]] == ["150", "300"]
+    assert (tmp_path / "CartPole-v1-seed0.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_gym_vs_sb3_benchmark_smoke() -> None:
+    out = run(
+        "benchmarks/gym_vs_sb3.py",
+        "--env",
+        "CartPole-v1",
+        "--seeds",
+        "1",
+        "--steps",
+        "400",
+        "--eval-every",
+        "200",
+        "--eval-episodes",
+        "1",
+    ).stdout
+    assert "CartPole-v1 sb3    seed 0" in out and "CartPole-v1 engine seed 0" in out
+    assert "# CartPole-v1, 400 steps, 1 seeds, threshold 475" in out

@@ -152,3 +152,29 @@ def test_explored_answers_are_random_and_say_so() -> None:
     assert all(a.q_values == greedy.q_values for a in answers)  # the net's values, unchanged
     calm = Brain("c", DEFAULT_HYPERPARAMETERS, 4, seed=0)
     assert calm.explore(greedy) is greedy and not greedy.explored
+
+
+def test_dueling_aggregation_and_its_folded_numpy_forward() -> None:
+    head = qnet.DuelingHead(2, 3)
+    with torch.no_grad():
+        head.value.weight.copy_(torch.tensor([[1.0, 0.0]]))
+        head.value.bias.copy_(torch.tensor([0.5]))
+        head.advantage.weight.copy_(torch.tensor([[1.0, 0.0], [0.0, 1.0], [2.0, 2.0]]))
+        head.advantage.bias.copy_(torch.tensor([0.0, 0.0, -3.0]))
+    hidden = torch.tensor([[1.0, 2.0]])
+    # V = 1 + 0.5 = 1.5; A = [1, 2, 6 - 3 = 3], mean 2: Q = 1.5 + [-1, 0, 1].
+    assert head(hidden).tolist() == [[0.5, 1.5, 2.5]]
+    net = qnet.build_q_network(4, nodes=8, layers=2, actions=3, activation="elu", dueling=True)
+    states = np.random.default_rng(2).normal(size=(6, 4)).astype(np.float32)
+    expected = net(torch.from_numpy(states)).detach().numpy()
+    np.testing.assert_allclose(qnet.q_values(qnet.snapshot(net), states), expected, atol=1e-5)
+
+
+def test_priority_beta_anneals_to_one() -> None:
+    made = learner(priority_beta=0.4, priority_beta_rounds=4)
+    betas = []
+    for _ in range(6):
+        betas.append(round(made.priority_beta(), 6))
+        made.train_round()
+    assert betas == [0.4, 0.55, 0.7, 0.85, 1.0, 1.0]
+    assert learner().priority_beta() == DEFAULT_HYPERPARAMETERS.priority_beta  # no annealing

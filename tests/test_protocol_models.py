@@ -297,6 +297,8 @@ def test_hyperparameter_keys_and_defaults() -> None:
         "PrioritizedReplay",
         "PriorityAlpha",
         "PriorityBeta",
+        "PriorityBetaRounds",
+        "Dueling",
         "TargetUpdate",
         "Tau",
         "DoubleDqn",

@@ -1,0 +1,294 @@
+"""Train any Gymnasium environment with a discrete action space through the engine.
+
+    neurostudio-gym CartPole-v1 --steps 50000 --seed 0 --embedded
+
+The environment is the game: each step is one CallLearningEngine (keys 1..n are the
+environment's actions 0..n-1; observations are sent as lists of numbers), episodes end with
+``Done`` (terminated) or ``Truncated`` (time limit), and every ``--eval-every`` steps a few
+greedy episodes on a separate copy of the environment are played through ``Predict``. The
+learning curve is written as CSV and, where matplotlib is installed, as a PNG plot.
+Gymnasium is a dev/benchmark extra (``pip install -e ".[bench]"``), never an engine dependency.
+"""
+
+import argparse
+import asyncio
+import csv
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clients.client import EngineClient, hyperparameter_payload
+from clients.embedded import EmbeddedEngine
+
+# rl-baselines3-zoo's DQN settings for these tasks, in the engine's keys. SB3's
+# train_freq 256 / gradient_steps 128 is half a gradient step per environment step; the engine
+# trains once per transition (Epochs 1), and TargetUpdate counts rounds, i.e. steps.
+ZOO_SETTINGS: dict[str, dict[str, Any]] = {
+    "CartPole-v1": {
+        "LearningRate": 2.3e-3,
+        "BatchSize": 64,
+        "BufferSize": 100_000,
+        "Gamma": 0.99,
+        "TargetUpdate": 10,
+        "Epochs": 1,
+        "EpsilonStart": 0.16,
+        "EpsilonEnd": 0.04,
+        "EpsilonDecaySteps": 8_000,  # exploration_fraction 0.16 of 50k steps
+        "Nodes": 256,
+        "Layers": 2,
+    },
+    "Acrobot-v1": {
+        "LearningRate": 6.3e-4,
+        "BatchSize": 128,
+        "BufferSize": 50_000,
+        "Gamma": 0.99,
+        "TargetUpdate": 250,
+        "Epochs": 1,
+        "EpsilonStart": 0.12,
+        "EpsilonEnd": 0.1,
+        "EpsilonDecaySteps": 12_000,  # exploration_fraction 0.12 of 100k steps
+        "Nodes": 256,
+        "Layers": 2,
+    },
+}
+DEFAULT_SETTINGS = {"EpsilonStart": 1.0, "EpsilonEnd": 0.05, "EpsilonDecaySteps": 10_000}
+
+
+@dataclass(frozen=True)
+class EvalPoint:
+    step: int
+    mean_return: float
+    std_return: float
+    wall_s: float
+
+
+@dataclass
+class GymResult:
+    env_id: str
+    seed: int
+    steps: int
+    curve: list[EvalPoint] = field(default_factory=list)
+    wall_s: float = 0.0
+    eval_s: float = 0.0
+    episodes: int = 0
+
+    @property
+    def training_s(self) -> float:
+        """Wall time less the greedy evaluations."""
+        return self.wall_s - self.eval_s
+
+    def first_step_reaching(self, threshold: float) -> int | None:
+        return next((p.step for p in self.curve if p.mean_return >= threshold), None)
+
+    @property
+    def final_return(self) -> float:
+        return self.curve[-1].mean_return if self.curve else float("nan")
+
+
+def _observation(obs: Any) -> list[float]:
+    return np.asarray(obs, dtype=np.float64).reshape(-1).tolist()
+
+
+async def evaluate(engine: EngineClient, env: Any, agent: str, episodes: int, seed: int) -> list:
+    """Greedy episodes through Predict (no learning, no exploration)."""
+    returns = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        last_action, total, finished = 0, 0.0, False
+        while not finished:
+            prediction = await engine.predict(
+                _observation(obs), agent=agent, last_action=last_action
+            )
+            obs, reward, terminated, truncated, _ = env.step(prediction.action - 1)
+            total += float(reward)
+            last_action = prediction.action
+            finished = terminated or truncated
+        returns.append(total)
+    return returns
+
+
+async def train_gym(
+    engine: EngineClient,
+    env_id: str,
+    *,
+    steps: int,
+    seed: int = 0,
+    eval_every: int = 5_000,
+    eval_episodes: int = 5,
+    settings: dict[str, Any] | None = None,
+    agent: str | None = None,
+    lockstep: bool = True,
+    progress: Callable[[int, GymResult], None] | None = None,
+) -> GymResult:
+    """Train ``env_id`` for ``steps`` environment steps; evaluate greedily along the way."""
+    import gymnasium as gym
+
+    env, eval_env = gym.make(env_id), gym.make(env_id)
+    if not isinstance(env.action_space, gym.spaces.Discrete):
+        raise ValueError(f"{env_id} has a {env.action_space} action space: only Discrete works")
+    agent = agent or f"gym-{env_id}-s{seed}"
+    hp = hyperparameter_payload(
+        {**DEFAULT_SETTINGS, **(settings or ZOO_SETTINGS.get(env_id, {}))},
+        MaxActions=int(env.action_space.n),
+    )
+    rng = np.random.default_rng(seed)
+    result = GymResult(env_id, seed, steps)
+    started = time.perf_counter()
+    obs, _ = env.reset(seed=seed)
+    action, last_action = int(rng.integers(1, env.action_space.n + 1)), 0
+    for step in range(1, steps + 1):
+        new_obs, reward, terminated, truncated, _ = env.step(action - 1)
+        prediction = await engine.call_learning_engine(
+            agent=agent,
+            last_action=last_action,
+            action_selected=action,
+            reward=float(reward),
+            done=bool(terminated),
+            truncated=bool(truncated),
+            observations=_observation(new_obs),
+            previous_observations=_observation(obs),
+            hyperparameters=hp,
+        )
+        if lockstep:
+            await engine.wait_for_training(prediction)
+        if terminated or truncated:
+            result.episodes += 1
+            obs, _ = env.reset()
+            last_action = 0
+            # The first action of an episode: the engine's choice for the new start state.
+            action = (await engine.predict(_observation(obs), agent=agent)).action
+            if rng.random() < 0.05:  # exploration at episode starts too
+                action = int(rng.integers(1, env.action_space.n + 1))
+        else:
+            obs, last_action, action = new_obs, action, prediction.action
+        if step % eval_every == 0 or step == steps:
+            eval_started = time.perf_counter()
+            returns = await evaluate(engine, eval_env, agent, eval_episodes, seed + 10_000)
+            result.eval_s += time.perf_counter() - eval_started
+            std = statistics.pstdev(returns) if len(returns) > 1 else 0.0
+            wall = time.perf_counter() - started
+            result.curve.append(EvalPoint(step, statistics.mean(returns), std, wall))
+        if progress:
+            progress(step, result)
+    result.wall_s = time.perf_counter() - started
+    env.close()
+    eval_env.close()
+    return result
+
+
+def write_curve(result: GymResult, csv_path: Path, png_path: Path | None) -> list[Path]:
+    """The learning curve as CSV, and as a PNG where matplotlib is installed."""
+    written = [csv_path]
+    with csv_path.open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["step", "mean_return", "std_return", "wall_s"])
+        for p in result.curve:
+            writer.writerow(
+                [p.step, f"{p.mean_return:.3f}", f"{p.std_return:.3f}", f"{p.wall_s:.2f}"]
+            )
+    if png_path is not None:
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+        except ImportError:
+            print("matplotlib is not installed: no PNG written", file=sys.stderr)
+            return written
+        steps = [p.step for p in result.curve]
+        means = np.array([p.mean_return for p in result.curve])
+        stds = np.array([p.std_return for p in result.curve])
+        figure, axes = plt.subplots(figsize=(7, 4))
+        axes.plot(steps, means, marker="o")
+        axes.fill_between(steps, means - stds, means + stds, alpha=0.2)
+        axes.set_xlabel("environment steps")
+        axes.set_ylabel("greedy evaluation return")
+        axes.set_title(f"{result.env_id}, seed {result.seed}, through neurostudio-engine")
+        axes.grid(alpha=0.3)
+        figure.tight_layout()
+        figure.savefig(png_path, dpi=100)
+        plt.close(figure)
+        written.append(png_path)
+    return written
+
+
+def progress_bar(total: int, out=sys.stderr) -> Callable[[int, GymResult], None]:
+    """A one-line terminal progress bar: steps done, last evaluation, time."""
+    started = time.perf_counter()
+
+    def show(step: int, result: GymResult) -> None:
+        if step % 200 and step != total:
+            return
+        done = int(30 * step / total)
+        last = f"{result.curve[-1].mean_return:8.1f}" if result.curve else "       -"
+        elapsed = time.perf_counter() - started
+        out.write(
+            f"\r[{'#' * done}{'.' * (30 - done)}] {step}/{total} steps, "
+            f"last eval {last}, {elapsed:5.0f} s"
+        )
+        if step == total:
+            out.write("\n")
+        out.flush()
+
+    return show
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="neurostudio-gym",
+        description="Train a Gymnasium environment (discrete actions) through the engine.",
+    )
+    parser.add_argument("env_id", help="e.g. CartPole-v1, Acrobot-v1, LunarLander-v3")
+    parser.add_argument("--steps", type=int, default=50_000)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-every", type=int, default=5_000)
+    parser.add_argument("--eval-episodes", type=int, default=5)
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--url", default="http://127.0.0.1:3000", help="a running engine")
+    where.add_argument("--embedded", action="store_true", help="start an engine of our own")
+    parser.add_argument("--out", type=Path, default=Path("."), help="folder for CSV and PNG")
+    parser.add_argument("--no-lockstep", action="store_true", help="do not wait for training")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+async def _run(url: str, args: argparse.Namespace) -> GymResult:
+    async with EngineClient(url, timeout=120) as engine:
+        return await train_gym(
+            engine,
+            args.env_id,
+            steps=args.steps,
+            seed=args.seed,
+            eval_every=args.eval_every,
+            eval_episodes=args.eval_episodes,
+            lockstep=not args.no_lockstep,
+            progress=None if args.quiet else progress_bar(args.steps),
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.embedded:
+        with EmbeddedEngine() as engine:
+            result = asyncio.run(_run(engine.url, args))
+    else:
+        result = asyncio.run(_run(args.url, args))
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = args.out / f"{args.env_id}-seed{args.seed}"
+    written = write_curve(result, stem.with_suffix(".csv"), stem.with_suffix(".png"))
+    print(
+        f"{args.env_id} seed {args.seed}: {result.steps} steps, {result.episodes} episodes, "
+        f"final greedy return {result.final_return:.1f}, {result.wall_s:.0f} s; "
+        f"wrote {', '.join(str(p) for p in written)}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
