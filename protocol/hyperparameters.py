@@ -93,6 +93,13 @@ class Hyperparameters(WireModel):
         ge=0,
         description="rounds over which PriorityBeta rises linearly to 1 (0 = it stays)",
     )
+    n_steps: int = Field(
+        1,
+        ge=1,
+        le=100,
+        description="n-step returns: transitions store the discounted sum of the next n "
+        "rewards and bootstrap n steps later (cut at Done and Truncated)",
+    )
     target_update: int = Field(
         0,
         ge=0,

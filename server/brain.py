@@ -8,6 +8,7 @@ A rebuild or reset starts a new ``generation``; whatever the trainer still does 
 one is ignored when it comes back.
 """
 
+import collections
 from typing import NamedTuple
 
 import numpy as np
@@ -42,6 +43,7 @@ _APPLIED_NEXT_ROUND = {
     "PriorityAlpha": "priority_alpha",
     "PriorityBeta": "priority_beta",
     "PriorityBetaRounds": "priority_beta_rounds",
+    "NSteps": "n_steps",
     "TargetUpdate": "target_update",
     "Tau": "tau",
     "DoubleDqn": "double_dqn",
@@ -80,6 +82,7 @@ class Brain:
         self.reported_unknown: set[str] = set()
         self.messages: list[tuple] = []
         self._explore_rng = np.random.default_rng(seed)
+        self._chain: collections.deque[Transition] = collections.deque()  # for n-step returns
         self._new_learner(obs_width)
 
     # -- transitions and predictions ------------------------------------------------------
@@ -98,12 +101,59 @@ class Brain:
             observation_features(call.observations, self.hp),
             call.done,
         )
-        self.messages.append(("add", self.name, self.generation, transition))
-        self.buffer_fill = min(self.buffer_fill + 1, self.hp.buffer_size)
+        for stored in self._n_step(transition, ends=call.done or call.truncated):
+            self.messages.append(("add", self.name, self.generation, stored))
+            self.buffer_fill = min(self.buffer_fill + 1, self.hp.buffer_size)
         self.step += 1
         # After an episode ends, nothing carries over: the next call must say where it starts.
         self.last_observations = None if call.done or call.truncated else call.observations
         return notes
+
+    def _n_step(self, transition: Transition, ends: bool) -> list[Transition]:
+        """The transitions to store once ``transition`` joins the chain of the last n.
+
+        A chain holds consecutive one-step transitions of one episode; when it holds NSteps of
+        them, its first becomes an n-step transition. When the episode ends (Done: no
+        bootstrap; Truncated: bootstrap) every transition left is stored with the rewards it
+        has. A transition that does not continue the chain (another NPC on the same agent
+        name, a game that jumped) first ends the chain as if truncated.
+        """
+        n = self.hp.n_steps
+        if n == 1:
+            return [transition]
+        chain, stored = self._chain, []
+        if chain and not (
+            transition.last_action == chain[-1].action
+            and np.array_equal(transition.obs, chain[-1].next_obs)
+        ):
+            stored += self._flush_chain()
+        chain.append(transition)
+        if ends:
+            stored += self._flush_chain()
+        elif len(chain) == n:
+            stored.append(self._n_step_transition(list(chain)))
+            chain.popleft()
+        return stored
+
+    def _flush_chain(self) -> list[Transition]:
+        chain = list(self._chain)
+        self._chain.clear()
+        return [self._n_step_transition(chain[i:]) for i in range(len(chain))]
+
+    def _n_step_transition(self, chain: list[Transition]) -> Transition:
+        gamma = self.hp.gamma
+        first, last = chain[0], chain[-1]
+        reward = sum(gamma**k * t.reward for k, t in enumerate(chain))
+        return Transition(
+            first.obs,
+            first.last_action,
+            first.action,
+            reward,
+            last.next_obs,
+            last.done,
+            next_last_action=last.action,
+            steps=len(chain),
+        )
 
     def check_observation(self, obs: Observation, field: str = "Observations") -> None:
         """Refuse an observation this brain's network cannot take."""
@@ -219,6 +269,8 @@ class Brain:
         ]
         self.hp = hp
         notes = []
+        if hp.n_steps != old.n_steps:
+            self._chain.clear()  # partial sums of the old n are not worth storing
         if rebuilt:
             dropped = self.buffer_fill
             self._new_learner(obs_width)
@@ -243,6 +295,7 @@ class Brain:
     def _new_learner(self, obs_width: int) -> None:
         """A new generation: fresh initial weights here, and a learner built from them there."""
         self.generation += 1
+        self._chain.clear()
         self.obs_width = obs_width
         self.buffer_fill = 0
         self.pending_rounds = 0

@@ -20,7 +20,7 @@ from server.replay import ReplayBuffer
 
 
 class Transition(NamedTuple):
-    """One stored transition, encoded: s = (obs, last_action), a, r, s' = (next_obs, a)."""
+    """One stored transition, encoded (the fields of ``replay.Batch``, one row)."""
 
     obs: np.ndarray
     last_action: int
@@ -28,6 +28,8 @@ class Transition(NamedTuple):
     reward: float
     next_obs: np.ndarray
     done: bool
+    next_last_action: int | None = None  # None: the action (a one-step transition)
+    steps: int = 1  # rewards summed in ``reward``: the bootstrap is discounted gamma**steps
 
 
 class RoundOutcome(NamedTuple):
@@ -149,9 +151,10 @@ class Learner:
             encode_states(b.obs, b.last_action, hp),
             b.action.astype(np.int64) - 1,
             b.reward,
-            encode_states(b.next_obs, b.action, hp),
+            encode_states(b.next_obs, b.next_last_action, hp),
             b.done.astype(np.float32),
             drawn.weight,
+            b.steps.astype(np.float32),
         )
         tensors = qnet.TensorBatch(*(torch.from_numpy(p).to(self.device) for p in parts))
         return tensors, drawn.index

@@ -65,6 +65,7 @@ class TensorBatch(NamedTuple):
     next_state: torch.Tensor
     done: torch.Tensor
     weight: torch.Tensor
+    steps: torch.Tensor | None = None  # n of an n-step return; None: all one-step
 
 
 def td_targets(
@@ -74,7 +75,7 @@ def td_targets(
     target_net: nn.Module | None = None,
     double: bool = False,
 ) -> torch.Tensor:
-    """y = r + gamma * Q_target(s', a*), with no bootstrap where the episode ended.
+    """y = r + gamma^n * Q_target(s', a*), with no bootstrap where the episode ended.
 
     a* = argmax Q_target(s', .) for DQN; a* = argmax Q_online(s', .) for Double DQN (van
     Hasselt et al., 2016), which removes the max's overestimation. Without a target network
@@ -88,7 +89,8 @@ def td_targets(
             next_q = next_q_all.gather(1, best).squeeze(1)
         else:
             next_q = next_q_all.max(dim=1).values
-        return batch.reward + gamma * next_q * (1.0 - batch.done)
+        discount = gamma if batch.steps is None else gamma**batch.steps
+        return batch.reward + discount * next_q * (1.0 - batch.done)
 
 
 class TrainingDiverged(ArithmeticError):

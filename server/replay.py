@@ -1,7 +1,7 @@
 """Experience replay: a fixed-capacity NumPy ring of transitions, uniform or prioritized.
 
 Observations are stored as encoded features (float32), actions as ints; the action part of
-the state is encoded at sample time, so a transition costs 8 * width + 13 bytes, plus 8 for
+the state is encoded at sample time, so a transition costs 8 * width + 19 bytes, plus 8 for
 its priority and up to 16 for the sum tree. The arrays are allocated zeroed at full capacity;
 the OS maps their pages on first write, so resident memory grows with the transitions stored,
 not with the capacity.
@@ -24,7 +24,11 @@ PRIORITY_EPSILON = 0.01  # keeps every transition drawable once its TD error is 
 
 
 class Batch(NamedTuple):
-    """Transitions (s, a, r, s', done) with s = (obs, last_action) and s' = (next_obs, action)."""
+    """Transitions (s, a, r, s', done): s = (obs, last_action), s' = (next_obs, next_last_action).
+
+    For one-step transitions next_last_action is the action; an n-step transition sums
+    ``steps`` discounted rewards and bootstraps from the state ``steps`` actions later.
+    """
 
     obs: np.ndarray
     last_action: np.ndarray
@@ -32,6 +36,8 @@ class Batch(NamedTuple):
     reward: np.ndarray
     next_obs: np.ndarray
     done: np.ndarray
+    next_last_action: np.ndarray
+    steps: np.ndarray
 
 
 class Sample(NamedTuple):
@@ -74,12 +80,16 @@ class ReplayBuffer:
         reward: float,
         next_obs: np.ndarray,
         done: bool,
+        next_last_action: int | None = None,
+        steps: int = 1,
     ) -> None:
         with self._lock:
             i = self._next
             a = self._arrays
             a.obs[i], a.last_action[i], a.action[i] = obs, last_action, action
             a.reward[i], a.next_obs[i], a.done[i] = reward, next_obs, done
+            a.next_last_action[i] = action if next_last_action is None else next_last_action
+            a.steps[i] = steps
             self._priority[i] = self._max_priority
             if self._alpha is not None:
                 self._tree.set(np.array([i]), np.array([self._max_priority**self._alpha]))
@@ -152,4 +162,6 @@ def _allocate(capacity: int, width: int) -> Batch:
         reward=np.zeros(capacity, dtype=np.float32),
         next_obs=np.zeros((capacity, width), dtype=np.float32),
         done=np.zeros(capacity, dtype=np.bool_),
+        next_last_action=np.zeros(capacity, dtype=np.int32),
+        steps=np.zeros(capacity, dtype=np.int16),
     )

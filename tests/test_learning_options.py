@@ -178,3 +178,67 @@ def test_priority_beta_anneals_to_one() -> None:
         made.train_round()
     assert betas == [0.4, 0.55, 0.7, 0.85, 1.0, 1.0]
     assert learner().priority_beta() == DEFAULT_HYPERPARAMETERS.priority_beta  # no annealing
+
+
+def n_step_brain(n: int, gamma: float = 0.5) -> Brain:
+    hp = DEFAULT_HYPERPARAMETERS.model_copy(update={"n_steps": n, "gamma": gamma})
+    brain = Brain("n", hp, 1, seed=0)
+    brain.messages.clear()
+    return brain
+
+
+def step(brain: Brain, t: int, reward: float, done=False, truncated=False) -> list[Transition]:
+    """Transition t: observation [t] -> [t + 1], action t + 1 after action t."""
+    before = len(brain.messages)
+    call = CallLearningEngine(
+        last_action=t,
+        action_selected=t + 1,
+        reward=reward,
+        observations=[float(t + 1)],
+        previous_observations=[float(t)],
+        done=done,
+        truncated=truncated,
+    )
+    brain.observe(call, brain.hp)
+    return [m[3] for m in brain.messages[before:] if m[0] == "add"]
+
+
+def summary(t: Transition) -> tuple:
+    return (t.obs[0], t.action, t.reward, t.next_obs[0], t.next_last_action, t.steps, t.done)
+
+
+def test_n_step_returns_are_cut_at_done() -> None:
+    brain = n_step_brain(2, gamma=0.5)
+    assert step(brain, 0, 1.0) == []  # one reward is not yet two
+    # s0 --a1--> (r 1) s1 --a2--> (r 2) s2: R = 1 + 0.5 * 2, bootstrap from (s2, a2), 2 steps.
+    assert [summary(t) for t in step(brain, 1, 2.0)] == [(0, 1, 2.0, 2, 2, 2, False)]
+    # Done at the third: the last two are stored with the rewards they have, no bootstrap.
+    assert [summary(t) for t in step(brain, 2, 4.0, done=True)] == [
+        (1, 2, 2.0 + 0.5 * 4.0, 3, 3, 2, True),
+        (2, 3, 4.0, 3, 3, 1, True),
+    ]
+    assert brain.buffer_fill == 3 and brain.step == 3
+
+
+def test_n_step_returns_bootstrap_after_truncated_and_start_afresh() -> None:
+    brain = n_step_brain(3, gamma=0.5)
+    step(brain, 0, 1.0)
+    stored = step(brain, 1, 1.0, truncated=True)
+    assert [summary(t) for t in stored] == [
+        (0, 1, 1.5, 2, 2, 2, False),  # truncated: still bootstrapped, gamma^2 later
+        (1, 2, 1.0, 2, 2, 1, False),
+    ]
+    assert step(brain, 5, 1.0) == []  # a new chain
+
+
+def test_a_transition_that_breaks_the_chain_ends_it() -> None:
+    brain = n_step_brain(3)
+    step(brain, 0, 1.0)
+    stored = step(brain, 7, 0.0)  # not the state the chain reached
+    assert [summary(t) for t in stored] == [(0, 1, 1.0, 1, 1, 1, False)]
+
+
+def test_n_step_targets_discount_by_gamma_to_the_n() -> None:
+    net = linear_net([[1.0, 0.0], [0.0, 3.0]], [0.0, 0.0])  # max Q(s') = 3
+    batch = one_transition(reward=1.0)._replace(steps=torch.tensor([3.0]))
+    assert qnet.td_targets(net, batch, 0.5).item() == 1.0 + 0.125 * 3.0

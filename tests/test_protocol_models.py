@@ -298,6 +298,7 @@ def test_hyperparameter_keys_and_defaults() -> None:
         "PriorityAlpha",
         "PriorityBeta",
         "PriorityBetaRounds",
+        "NSteps",
         "Dueling",
         "TargetUpdate",
         "Tau",

@@ -133,11 +133,11 @@ def test_resize_of_a_partly_filled_buffer_to_a_larger_one() -> None:
 
 
 def test_bytes_per_transition() -> None:
-    # obs and next_obs float32 (4 bytes each per input), two int32 actions, a float32 reward,
-    # one bool: 8 * width + 13, as the module says.
-    assert ReplayBuffer.bytes_per_transition(1) == 21
-    assert ReplayBuffer.bytes_per_transition(4) == 45
-    assert ReplayBuffer.bytes_per_transition(100) == 813
+    # obs and next_obs float32 (4 bytes each per input), three int32 actions (last, taken,
+    # next last), a float32 reward, one bool, an int16 step count: 8 * width + 19.
+    assert ReplayBuffer.bytes_per_transition(1) == 27
+    assert ReplayBuffer.bytes_per_transition(4) == 51
+    assert ReplayBuffer.bytes_per_transition(100) == 819
 
 
 # -- prioritized replay ---------------------------------------------------------------------
