@@ -93,6 +93,13 @@ class Hyperparameters(WireModel):
         ge=0,
         description="rounds over which PriorityBeta rises linearly to 1 (0 = it stays)",
     )
+    replay_ratio: float = Field(
+        0.0,
+        ge=0,
+        le=64,
+        description="gradient steps per transition, kept to by scheduling a round of Epochs "
+        "steps whenever enough have built up; 0 = one round per transition (NeuroStudio's)",
+    )
     n_steps: int = Field(
         1,
         ge=1,

@@ -44,6 +44,7 @@ _APPLIED_NEXT_ROUND = {
     "PriorityBeta": "priority_beta",
     "PriorityBetaRounds": "priority_beta_rounds",
     "NSteps": "n_steps",
+    "ReplayRatio": "replay_ratio",
     "TargetUpdate": "target_update",
     "Tau": "tau",
     "DoubleDqn": "double_dqn",
@@ -83,6 +84,7 @@ class Brain:
         self.messages: list[tuple] = []
         self._explore_rng = np.random.default_rng(seed)
         self._chain: collections.deque[Transition] = collections.deque()  # for n-step returns
+        self._step_credit = 0.0  # gradient steps owed under ReplayRatio
         self._new_learner(obs_width)
 
     # -- transitions and predictions ------------------------------------------------------
@@ -195,6 +197,16 @@ class Brain:
 
     def ready_to_train(self) -> bool:
         return self.buffer_fill >= self.hp.batch_size
+
+    def rounds_due(self) -> int:
+        """Rounds this transition schedules: one, or as many as ReplayRatio has built up."""
+        hp = self.hp
+        if hp.replay_ratio == 0:
+            return 1
+        self._step_credit += hp.replay_ratio
+        rounds = int(self._step_credit // hp.epochs)
+        self._step_credit -= rounds * hp.epochs
+        return rounds
 
     # -- training results -----------------------------------------------------------------
 

@@ -60,7 +60,8 @@ class BrainRegistry:
         logs += self.unknown_keys(brain.name, decoded.unknown_keys)
         self.transitions += 1
         if brain.ready_to_train():
-            self._schedule(brain)
+            for _ in range(brain.rounds_due()):
+                self._schedule(brain)
         self._flush(brain)
         prediction = brain.explore(brain.predict(call.observations, call.action_selected))
         return Observed(prediction, logs)

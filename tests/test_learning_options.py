@@ -242,3 +242,20 @@ def test_n_step_targets_discount_by_gamma_to_the_n() -> None:
     net = linear_net([[1.0, 0.0], [0.0, 3.0]], [0.0, 0.0])  # max Q(s') = 3
     batch = one_transition(reward=1.0)._replace(steps=torch.tensor([3.0]))
     assert qnet.td_targets(net, batch, 0.5).item() == 1.0 + 0.125 * 3.0
+
+
+@pytest.mark.parametrize(
+    ("ratio", "epochs", "expected"),
+    [
+        (0.0, 5, [1, 1, 1, 1]),
+        (0.5, 1, [0, 1, 0, 1]),
+        (4.0, 2, [2, 2, 2, 2]),
+        (0.75, 1, [0, 1, 1, 1]),
+    ],
+)
+def test_replay_ratio_schedules_rounds_to_keep_gradient_steps_per_transition(
+    ratio, epochs, expected
+) -> None:
+    hp = DEFAULT_HYPERPARAMETERS.model_copy(update={"replay_ratio": ratio, "epochs": epochs})
+    brain = Brain("r", hp, 4, seed=0)
+    assert [brain.rounds_due() for _ in range(4)] == expected

@@ -299,6 +299,7 @@ def test_hyperparameter_keys_and_defaults() -> None:
         "PriorityBeta",
         "PriorityBetaRounds",
         "NSteps",
+        "ReplayRatio",
         "Dueling",
         "TargetUpdate",
         "Tau",
