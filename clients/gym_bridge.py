@@ -161,10 +161,9 @@ async def train_gym(
             result.episodes += 1
             obs, _ = env.reset()
             last_action = 0
-            # The first action of an episode: the engine's choice for the new start state.
+            # The first action of an episode: the engine's greedy choice for the start state
+            # (its exploration schedule applies to CallLearningEngine answers, every step after).
             action = (await engine.predict(_observation(obs), agent=agent)).action
-            if rng.random() < 0.05:  # exploration at episode starts too
-                action = int(rng.integers(1, env.action_space.n + 1))
         else:
             obs, last_action, action = new_obs, action, prediction.action
         if step % eval_every == 0 or step == steps:
