@@ -60,8 +60,7 @@ class Engine:
         self.sio.attach(self.app)
         self.trainer = Trainer(self._trainer_answered, str(self.device), settings.torch_threads)
         self.registry = BrainRegistry(settings.limits, self.trainer.send, settings.seed)
-        self.connections = 0
-        self._agents_of: dict[str, set[str]] = {}  # sid -> agents it drives
+        self._agents_of: dict[str, set[str]] = {}  # connected sid -> agents it drives
         self._losses: asyncio.Queue[tuple[Brain, Loss | str]] = asyncio.Queue()
         self._publisher: asyncio.Task | None = None
         self.app.on_startup.append(self._start)
@@ -104,15 +103,17 @@ class Engine:
 
     # -- connections ----------------------------------------------------------------------
 
+    @property
+    def connections(self) -> int:
+        return len(self._agents_of)
+
     async def _connect(self, sid: str, environ: dict, auth: Any = None) -> None:
-        self.connections += 1
         self._agents_of[sid] = set()
         peer = environ.get("REMOTE_ADDR") or environ.get("aiohttp.request").remote
         log.info("client %s connected from %s (%d connected)", sid, peer, self.connections)
         await self.sio.emit(events.RECEIVE_ENGINE_INFO, self.engine_info().to_wire(), to=sid)
 
     async def _disconnect(self, sid: str, reason: Any = None) -> None:
-        self.connections -= 1
         agents = self._agents_of.pop(sid, set())
         log.info(
             "client %s disconnected (%s); its brains stay: %s",
@@ -159,8 +160,9 @@ class Engine:
             decode(CallLearningEngine, payload, self.settings.limits)
         )
         agent = observed.prediction.agent
-        if agent not in self._agents_of.setdefault(sid, set()):
-            self._agents_of[sid].add(agent)
+        agents = self._agents_of.get(sid)
+        if agents is not None and agent not in agents:  # None: it has just disconnected
+            agents.add(agent)
             await self.sio.enter_room(sid, _room(agent))
         if self.settings.verbose:
             p = observed.prediction
