@@ -170,6 +170,8 @@ NEUROSTUDIO_PROFILE = {
     "ActionEncoding": "scalar",
 }
 
+_MISSING = object()
+
 _LIMITED = {
     "Layers": "max_layers",
     "Nodes": "max_nodes",
@@ -187,7 +189,10 @@ def resolve_hyperparameters(
     """
     if not given:
         return current
-    merged = {**current.to_wire(), **given}
+    current_wire = current.to_wire()
+    if all(current_wire.get(key, _MISSING) == value for key, value in given.items()):
+        return current  # blueprints resend the same values on every call
+    merged = {**current_wire, **given}
     try:
         resolved = Hyperparameters.model_validate(merged)
     except ValidationError as error:

@@ -1,5 +1,6 @@
 """Client-to-engine payloads, and the one function that turns raw payloads into them."""
 
+import functools
 import json
 import math
 from dataclasses import dataclass
@@ -109,6 +110,11 @@ class Decoded:
 _HYPERPARAMETER_INDEX = key_index(HYPERPARAMETER_KEYS)
 
 
+@functools.cache
+def _keys_of(model: type[WireModel]) -> dict[str, str]:
+    return key_index(model.wire_keys())
+
+
 def decode(model: type[WireModel], payload: Any, limits: Limits) -> Decoded:
     """Validate a raw event payload into ``model``. Raises ProtocolError naming each bad field.
 
@@ -117,7 +123,7 @@ def decode(model: type[WireModel], payload: Any, limits: Limits) -> Decoded:
     ``resolve_hyperparameters`` to check against the brain's current values.
     """
     payload = _as_object(payload, limits)
-    index = key_index(model.wire_keys())
+    index = _keys_of(model)
     takes_hyperparameters = model is CallLearningEngine
     fields: dict[str, Any] = {}
     hyperparameters: dict[str, Any] = {}

@@ -6,12 +6,14 @@ keys by hand, and untrimmed Unreal structs carry a ``_<n>_<32 hex>`` member suff
 ``LearningRate_7_9F3C...`` must name the same field.
 """
 
+import functools
 import re
 
 # Unreal's generated struct member names: <Name>_<index>_<GUID as 32 hex digits>.
 _UNREAL_SUFFIX = re.compile(r"_\d+_[0-9A-Fa-f]{32}$")
 
 
+@functools.lru_cache(maxsize=4096)  # games send the same few keys on every call
 def normalise_key(key: str) -> str:
     """A key's comparison form: no Unreal suffix, no spaces or underscores, lowercase."""
     key = _UNREAL_SUFFIX.sub("", key.strip())
