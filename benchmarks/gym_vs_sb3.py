@@ -8,6 +8,7 @@ reaches the threshold, the final greedy return, and the training wall time (eval
 excluded), per seed and as medians. One run, one machine.
 
     python benchmarks/gym_vs_sb3.py --env CartPole-v1 --seeds 5              # 50k steps each
+    python benchmarks/gym_vs_sb3.py --env LunarLander-v3   # needs pip install "gymnasium[box2d]"
     python benchmarks/gym_vs_sb3.py --env CartPole-v1 --seeds 1 --steps 2000 --eval-every 1000
 """
 
@@ -46,6 +47,23 @@ TASKS = {
     "Acrobot-v1": {
         "steps": 100_000,
         "threshold": -100.0,
+        "sb3": {
+            "learning_rate": 6.3e-4,
+            "batch_size": 128,
+            "buffer_size": 50_000,
+            "learning_starts": 0,
+            "gamma": 0.99,
+            "target_update_interval": 250,
+            "train_freq": 4,
+            "gradient_steps": -1,
+            "exploration_fraction": 0.12,
+            "exploration_final_eps": 0.1,
+            "policy_kwargs": {"net_arch": [256, 256]},
+        },
+    },
+    "LunarLander-v3": {
+        "steps": 100_000,
+        "threshold": 200.0,
         "sb3": {
             "learning_rate": 6.3e-4,
             "batch_size": 128,
