@@ -28,12 +28,12 @@ class SumTree:
         """Set leaves ``index`` to ``value`` (a repeated index keeps its last value)."""
         pos = np.asarray(index, dtype=np.int64) + self._leaves
         self._tree[pos] = value
-        pos = np.unique(pos // 2)
+        # Every leaf is at the same depth, so all positions climb a level together. A parent
+        # reached twice is just recomputed twice, from the same children: no need to dedupe.
+        pos = pos // 2
         while pos.size and pos[0] >= 1:
             self._tree[pos] = self._tree[2 * pos] + self._tree[2 * pos + 1]
-            if pos[0] == 1:
-                break
-            pos = np.unique(pos // 2)
+            pos = pos // 2
 
     def find(self, mass: np.ndarray, size: int) -> np.ndarray:
         """The leaf where each cumulative ``mass`` (in [0, total)) falls; never past ``size``."""
