@@ -61,24 +61,9 @@ TASKS = {
             "policy_kwargs": {"net_arch": [256, 256]},
         },
     },
-    "LunarLander-v3": {
-        "steps": 100_000,
-        "threshold": 200.0,
-        "sb3": {
-            "learning_rate": 6.3e-4,
-            "batch_size": 128,
-            "buffer_size": 50_000,
-            "learning_starts": 0,
-            "gamma": 0.99,
-            "target_update_interval": 250,
-            "train_freq": 4,
-            "gradient_steps": -1,
-            "exploration_fraction": 0.12,
-            "exploration_final_eps": 0.1,
-            "policy_kwargs": {"net_arch": [256, 256]},
-        },
-    },
 }
+# The zoo tunes LunarLander with Acrobot's settings; its threshold is the task's "solved".
+TASKS["LunarLander-v3"] = {**TASKS["Acrobot-v1"], "threshold": 200.0}
 
 
 def run_sb3(env_id: str, seed: int, steps: int, eval_every: int, episodes: int) -> dict:

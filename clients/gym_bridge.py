@@ -56,20 +56,8 @@ ZOO_SETTINGS: dict[str, dict[str, Any]] = {
         "Nodes": 256,
         "Layers": 2,
     },
-    "LunarLander-v3": {
-        "LearningRate": 6.3e-4,
-        "BatchSize": 128,
-        "BufferSize": 50_000,
-        "Gamma": 0.99,
-        "TargetUpdate": 250,
-        "Epochs": 1,
-        "EpsilonStart": 0.12,
-        "EpsilonEnd": 0.1,
-        "EpsilonDecaySteps": 12_000,  # the same zoo settings as Acrobot
-        "Nodes": 256,
-        "Layers": 2,
-    },
 }
+ZOO_SETTINGS["LunarLander-v3"] = ZOO_SETTINGS["Acrobot-v1"]  # the zoo tunes both alike
 DEFAULT_SETTINGS = {"EpsilonStart": 1.0, "EpsilonEnd": 0.05, "EpsilonDecaySteps": 10_000}
 
 
