@@ -163,10 +163,6 @@ class EngineClient:
     async def reset(self, agent: str = DEFAULT_AGENT) -> Log:
         return await self._call(events.RESET_BRAIN, {"Agent": agent}, Log)
 
-    async def emit_raw(self, event: str, payload: Any) -> Any:
-        """Send any payload and return the raw ack: for tests and unusual clients."""
-        return await self._sio.call(event, payload, timeout=self.timeout)
-
     async def wait_for_training(self, prediction: Prediction, timeout: float | None = None) -> None:
         """Wait until the rounds that were pending at ``prediction`` have finished.
 
