@@ -42,6 +42,8 @@ def _default(field: FieldInfo) -> str:
     if field.is_required():
         return "required"
     value = field.default
+    if isinstance(value, bool):
+        return f"`{str(value).lower()}`"  # as JSON writes it
     return f"`{value.value if isinstance(value, Enum) else value}`"
 
 

@@ -125,7 +125,10 @@ class Hyperparameters(WireModel):
         description="Double DQN: the online network picks the next action, the target "
         "network (or the round's frozen copy) values it",
     )
-    loss_function: LossFunction = Field(LossFunction.MSE, description="`mse` or `huber`")
+    loss_function: LossFunction = Field(
+        LossFunction.MSE,
+        description="TD regression loss: `mse` (NeuroStudio's) or `huber` (linear beyond 1)",
+    )
     grad_clip: float = Field(
         0.0, ge=0, description="largest gradient norm per step; 0 = no clipping"
     )
