@@ -5,8 +5,8 @@ for one agent, sent one after another over a websocket:
   idle      nothing else happens
   training  a second client keeps another brain training back to back (its rounds are
             never allowed to run dry), so the trainer is always busy
-  bare      the floor: a python-socketio server that answers the same message with a
-            prediction-shaped reply and does nothing else
+  bare      the floor (benchmarks/bare_server.py): a python-socketio server that answers
+            the same message with a prediction-shaped ack and event and does nothing else
 
     python benchmarks/answer_latency.py --calls 3000
 """
@@ -33,20 +33,6 @@ MESSAGE = {
     "Observations": "1011",
     "PreviousObservations": "1011",
 }
-
-BARE_SERVER = """
-import socketio, sys
-from aiohttp import web
-sio = socketio.AsyncServer(async_mode="aiohttp")
-app = web.Application(); sio.attach(app)
-@sio.on("CallLearningEngine")
-async def call(sid, data):
-    return {"Agent": data.get("Agent"), "Action": 1, "QValues": [0.0] * 8, "Explored": False,
-            "ModelVersion": 0, "Step": 0}
-def ready(*_):
-    print("ready", flush=True)
-web.run_app(app, host="127.0.0.1", port=int(sys.argv[1]), print=ready)
-"""
 
 
 async def _busy(url: str, stop: asyncio.Event) -> int:
@@ -86,37 +72,63 @@ async def _measure(url: str, calls: int, training: bool) -> tuple[list[float], f
     return times, rounds / elapsed
 
 
-def _row(name: str, times: list[float], rounds_per_s: float, floor: float | None) -> str:
-    p50, p99 = (float(np.percentile(times, q)) * 1000 for q in (50, 99))
-    ratio = f"{p50 / floor:5.2f}x" if floor else "  1.00x"
-    worst = max(times) * 1000
-    return f"{name:<9} | {p50:8.3f} | {ratio} | {p99:8.3f} | {worst:7.2f} | {rounds_per_s:9.0f}"
+def _figures(runs: list[tuple[list[float], float]]) -> dict[str, float]:
+    """Medians over runs of each run's p50, p99, max (ms) and rounds/s."""
+    per_run = [
+        {
+            "p50": float(np.percentile(times, 50)) * 1000,
+            "p99": float(np.percentile(times, 99)) * 1000,
+            "max": max(times) * 1000,
+            "rounds": rounds,
+        }
+        for times, rounds in runs
+    ]
+    return {key: statistics.median(r[key] for r in per_run) for key in per_run[0]}
+
+
+def _row(name: str, f: dict[str, float], floor: float) -> str:
+    return (
+        f"{name:<9} | {f['p50']:8.3f} | {f['p50'] / floor:5.2f}x | {f['p99']:8.3f} | "
+        f"{f['max']:7.2f} | {f['rounds']:9.0f}"
+    )
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--calls", type=int, default=3000)
+    parser.add_argument("--repeats", type=int, default=3, help="runs per row; medians shown")
     parser.add_argument("--port", type=int, default=3399, help="port of the bare server")
     args = parser.parse_args()
     bare = subprocess.Popen(
-        [sys.executable, "-c", BARE_SERVER, str(args.port)], stdout=subprocess.PIPE, text=True
+        [sys.executable, str(Path(__file__).parent / "bare_server.py"), str(args.port)],
+        stdout=subprocess.PIPE,
+        text=True,
     )
+    url = f"http://127.0.0.1:{args.port}"
     try:
         bare.stdout.readline()
-        floor_times, _ = asyncio.run(_measure(f"http://127.0.0.1:{args.port}", args.calls, False))
+        floor = _figures(
+            [asyncio.run(_measure(url, args.calls, False)) for _ in range(args.repeats)]
+        )
     finally:
         bare.terminate()
         bare.wait()
         bare.stdout.close()
-    floor = statistics.median(floor_times) * 1000
     with EmbeddedEngine() as engine:
-        idle, _ = asyncio.run(_measure(engine.url, args.calls, False))
-        busy, rounds = asyncio.run(_measure(engine.url, args.calls, True))
-    print(f"{args.calls} sequential CallLearningEngine round trips per row (websocket)")
+        rows = {
+            name: _figures(
+                [asyncio.run(_measure(engine.url, args.calls, busy)) for _ in range(args.repeats)]
+            )
+            for name, busy in (("idle", False), ("training", True))
+        }
+    print(
+        f"{args.calls} sequential CallLearningEngine round trips per run (websocket), "
+        f"medians of {args.repeats} runs"
+    )
     print("run       | p50 ms   | vs bare | p99 ms   | max ms  | rounds/s")
-    print(_row("bare", floor_times, 0, None))
-    print(_row("idle", idle, 0, floor))
-    print(_row("training", busy, rounds, floor))
+    print(_row("bare", floor, floor["p50"]))
+    for name, figures in rows.items():
+        print(_row(name, figures, floor["p50"]))
     return 0
 
 
