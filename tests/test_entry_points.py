@@ -110,9 +110,10 @@ def test_match_to_sample_benchmark_smoke() -> None:
     "script",
     [
         ["benchmarks/worker_choice.py", "--calls", "30", "--repeats", "1"],
-        ["benchmarks/answer_latency.py", "--calls", "30", "--port", "PORT"],
+        ["benchmarks/answer_latency.py", "--calls", "30", "--repeats", "1", "--port", "PORT"],
+        ["benchmarks/load.py", "--games", "1", "3", "--seconds", "0.5", "--port", "PORT"],
     ],
-    ids=["worker_choice", "answer_latency"],
+    ids=["worker_choice", "answer_latency", "load"],
 )
 def test_speed_benchmarks_smoke(script) -> None:
     args = [str(free_port()) if a == "PORT" else a for a in script]
