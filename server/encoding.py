@@ -3,7 +3,8 @@
 NeuroStudio fed its network ``int(Observations) / ObsReducer`` and the last action. Turning a
 digit string into one number packs every light into one input at magnitudes 0.1, 0.01, ...,
 which a small MLP separates badly; ``digits`` gives each digit an input of its own. The
-default is chosen by measurement (``benchmarks/encodings.py``, figures in the README).
+default is chosen by measurement (``benchmarks/match_to_sample.py --encodings``, figures in
+the README).
 """
 
 import numpy as np
