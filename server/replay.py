@@ -13,7 +13,6 @@ is drawn with probability p_i^alpha / sum p^alpha and its update weighted by
 rewarded transitions random exploration finds (benchmarks/match_to_sample.py).
 """
 
-import threading
 from typing import NamedTuple
 
 import numpy as np
@@ -49,14 +48,16 @@ class Sample(NamedTuple):
 
 
 class ReplayBuffer:
-    """Ring buffer; the oldest transition is overwritten once full. Safe across two threads."""
+    """Ring buffer; the oldest transition is overwritten once full.
+
+    Only the trainer process touches it, from one thread: no locking.
+    """
 
     def __init__(self, capacity: int, obs_width: int):
         if capacity < 1 or obs_width < 1:
             raise ValueError(f"Invalid replay buffer: capacity {capacity}, width {obs_width}")
         self.capacity = capacity
         self.obs_width = obs_width
-        self._lock = threading.Lock()
         self._arrays = _allocate(capacity, obs_width)
         self._priority = np.zeros(capacity, dtype=np.float64)
         self._tree = SumTree(capacity)
@@ -83,18 +84,17 @@ class ReplayBuffer:
         next_last_action: int | None = None,
         steps: int = 1,
     ) -> None:
-        with self._lock:
-            i = self._next
-            a = self._arrays
-            a.obs[i], a.last_action[i], a.action[i] = obs, last_action, action
-            a.reward[i], a.next_obs[i], a.done[i] = reward, next_obs, done
-            a.next_last_action[i] = action if next_last_action is None else next_last_action
-            a.steps[i] = steps
-            self._priority[i] = self._max_priority
-            if self._alpha is not None:
-                self._tree.set(np.array([i]), np.array([self._max_priority**self._alpha]))
-            self._next = (i + 1) % self.capacity
-            self._size = min(self._size + 1, self.capacity)
+        i = self._next
+        a = self._arrays
+        a.obs[i], a.last_action[i], a.action[i] = obs, last_action, action
+        a.reward[i], a.next_obs[i], a.done[i] = reward, next_obs, done
+        a.next_last_action[i] = action if next_last_action is None else next_last_action
+        a.steps[i] = steps
+        self._priority[i] = self._max_priority
+        if self._alpha is not None:
+            self._tree.set(np.array([i]), np.array([self._max_priority**self._alpha]))
+        self._next = (i + 1) % self.capacity
+        self._size = min(self._size + 1, self.capacity)
 
     def sample(
         self,
@@ -104,48 +104,45 @@ class ReplayBuffer:
         beta: float = 0.0,
     ) -> Sample:
         """``batch_size`` transitions with replacement: uniform, or prioritized with ``alpha``."""
-        with self._lock:
-            if self._size == 0:
-                raise ValueError("cannot sample from an empty replay buffer")
-            if alpha is None:
-                index = rng.integers(0, self._size, size=batch_size)
-                weight = np.ones(batch_size, dtype=np.float32)
-            else:
-                if alpha != self._alpha:
-                    self._retree(alpha)
-                total = self._tree.total
-                index = self._tree.find(rng.random(batch_size) * total, self._size)
-                probability = self._tree.values(index) / total
-                weight = (self._size * probability) ** -beta
-                weight = (weight / weight.max()).astype(np.float32)
-            return Sample(Batch(*(array[index] for array in self._arrays)), index, weight)
+        if self._size == 0:
+            raise ValueError("cannot sample from an empty replay buffer")
+        if alpha is None:
+            index = rng.integers(0, self._size, size=batch_size)
+            weight = np.ones(batch_size, dtype=np.float32)
+        else:
+            if alpha != self._alpha:
+                self._retree(alpha)
+            total = self._tree.total
+            index = self._tree.find(rng.random(batch_size) * total, self._size)
+            probability = self._tree.values(index) / total
+            weight = (self._size * probability) ** -beta
+            weight = (weight / weight.max()).astype(np.float32)
+        return Sample(Batch(*(array[index] for array in self._arrays)), index, weight)
 
     def update_priorities(self, index: np.ndarray, td_error: np.ndarray) -> None:
         """After a prioritized round: sampled transitions get |TD error| + epsilon."""
         priority = np.abs(td_error).astype(np.float64) + PRIORITY_EPSILON
-        with self._lock:
-            self._priority[index] = priority
-            self._max_priority = max(self._max_priority, float(priority.max()))
-            if self._alpha is not None:
-                self._tree.set(index, priority**self._alpha)
+        self._priority[index] = priority
+        self._max_priority = max(self._max_priority, float(priority.max()))
+        if self._alpha is not None:
+            self._tree.set(index, priority**self._alpha)
 
     def resize(self, capacity: int) -> None:
         """Change capacity, keeping the newest transitions that fit."""
-        with self._lock:
-            keep = min(self._size, capacity)
-            order = (np.arange(self._size - keep, self._size) + self._next - self._size) % max(
-                self.capacity, 1
-            )
-            fresh = _allocate(capacity, self.obs_width)
-            for old, new in zip(self._arrays, fresh, strict=True):
-                new[:keep] = old[order]
-            priority = np.zeros(capacity, dtype=np.float64)
-            priority[:keep] = self._priority[order]
-            self._arrays, self._priority, self.capacity = fresh, priority, capacity
-            self._tree = SumTree(capacity)
-            self._size, self._next = keep, keep % capacity
-            if self._alpha is not None:
-                self._retree(self._alpha)
+        keep = min(self._size, capacity)
+        order = (np.arange(self._size - keep, self._size) + self._next - self._size) % max(
+            self.capacity, 1
+        )
+        fresh = _allocate(capacity, self.obs_width)
+        for old, new in zip(self._arrays, fresh, strict=True):
+            new[:keep] = old[order]
+        priority = np.zeros(capacity, dtype=np.float64)
+        priority[:keep] = self._priority[order]
+        self._arrays, self._priority, self.capacity = fresh, priority, capacity
+        self._tree = SumTree(capacity)
+        self._size, self._next = keep, keep % capacity
+        if self._alpha is not None:
+            self._retree(self._alpha)
 
     def _retree(self, alpha: float) -> None:
         """Rebuild the sum tree for ``alpha`` (first prioritized draw, or alpha changed)."""

@@ -49,6 +49,14 @@ def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
 # -- signals --------------------------------------------------------------------------------
 
 
+async def signal_and_time(engine: EmbeddedEngine, sig=signal.SIGTERM) -> tuple[int, float]:
+    """Send ``sig``; the exit code and how long the engine took to end."""
+    started = time.monotonic()
+    engine.process.send_signal(sig)
+    code = await asyncio.to_thread(engine.process.wait, 30)
+    return code, time.monotonic() - started
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 async def test_signal_stops_the_engine_promptly_while_it_trains(recorder_factory, sig) -> None:
     engine = EmbeddedEngine([])
@@ -62,10 +70,7 @@ async def test_signal_stops_the_engine_promptly_while_it_trains(recorder_factory
         brain = await rec.brain(agent)
         assert (brain["PendingRounds"], brain["ModelVersion"]) == (1, 0)  # its round is on
         assert rec.connected
-        started = time.monotonic()
-        engine.process.send_signal(sig)
-        code = await asyncio.to_thread(engine.process.wait, 30)
-        took = time.monotonic() - started
+        code, took = await signal_and_time(engine, sig)
         assert code == 0, "".join(engine.output[-20:])
         assert took < STOP_WITHIN_S, f"stopping took {took:.2f} s"
         await asyncio.wait_for(rec.disconnected.wait(), 5)  # the client was let go
@@ -76,16 +81,13 @@ async def test_signal_stops_the_engine_promptly_while_it_trains(recorder_factory
 
 
 async def test_sigterm_with_an_idle_client_connected_is_prompt() -> None:
-    """The first of the two stop bugs alone: no training, one client connected."""
+    """No training, one client connected: aiohttp must not wait long for its websocket."""
     engine = EmbeddedEngine([])
     engine.start()
     try:
         async with EngineClient(engine.url, reconnection=False) as client:
             await client.status()
-            started = time.monotonic()
-            engine.process.send_signal(signal.SIGTERM)
-            code = await asyncio.to_thread(engine.process.wait, 30)
-            took = time.monotonic() - started
+            code, took = await signal_and_time(engine)
     finally:
         stop_engine(engine)
     assert code == 0
@@ -93,7 +95,7 @@ async def test_sigterm_with_an_idle_client_connected_is_prompt() -> None:
 
 
 async def test_sigterm_while_a_round_trains_without_clients_exits_0_promptly() -> None:
-    """The second of the two stop bugs alone: a round is training, no client connected."""
+    """A round is training, no client connected: the trainer must stop between epochs."""
     engine = EmbeddedEngine([])
     engine.start()
     try:
@@ -110,10 +112,7 @@ async def test_sigterm_while_a_round_trains_without_clients_exits_0_promptly() -
                 )
             brain = (await client.status(agent)).brains[0]
             assert (brain.pending_rounds, brain.model_version) == (1, 0)
-        started = time.monotonic()
-        engine.process.send_signal(signal.SIGTERM)
-        code = await asyncio.to_thread(engine.process.wait, 30)
-        took = time.monotonic() - started
+        code, took = await signal_and_time(engine)
     finally:
         stop_engine(engine)
     assert code == 0, "".join(engine.output[-5:])
