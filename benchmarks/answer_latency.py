@@ -98,6 +98,9 @@ def main() -> int:
     parser.add_argument("--calls", type=int, default=3000)
     parser.add_argument("--repeats", type=int, default=3, help="runs per row; medians shown")
     parser.add_argument("--port", type=int, default=3399, help="port of the bare server")
+    parser.add_argument(
+        "--engine-args", default="", help='flags for the engine, e.g. "--trainer-niceness 10"'
+    )
     args = parser.parse_args()
     bare = subprocess.Popen(
         [sys.executable, str(Path(__file__).parent / "bare_server.py"), str(args.port)],
@@ -114,7 +117,7 @@ def main() -> int:
         bare.terminate()
         bare.wait()
         bare.stdout.close()
-    with EmbeddedEngine() as engine:
+    with EmbeddedEngine(args.engine_args.split()) as engine:
         rows = {
             name: _figures(
                 [asyncio.run(_measure(engine.url, args.calls, busy)) for _ in range(args.repeats)]

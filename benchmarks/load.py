@@ -174,6 +174,9 @@ def main() -> int:
     parser.add_argument("--games", type=int, nargs="+", default=[1, 16, 64, 256])
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--port", type=int, default=3397, help="port of the bare server")
+    parser.add_argument(
+        "--engine-args", default="", help='flags for the engine, e.g. "--trainer-niceness 10"'
+    )
     args = parser.parse_args()
     floor_steps = bare_training_steps_per_s()
     bare = subprocess.Popen(
@@ -185,7 +188,7 @@ def main() -> int:
     try:
         bare.stdout.readline()
         bare_url = f"http://127.0.0.1:{args.port}"
-        with EmbeddedEngine() as engine:
+        with EmbeddedEngine(args.engine_args.split()) as engine:
             pids = _family(engine.process.pid)
             for games in args.games:
                 for mode, hz in (("free", None), ("60 Hz", 60.0)):

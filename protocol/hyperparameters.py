@@ -5,6 +5,7 @@ defaults. The engine, the docs (``docs/PROTOCOL.md`` tables are generated from t
 descriptions) and the error messages all read them from here.
 """
 
+import functools
 from enum import StrEnum
 from typing import Any
 
@@ -158,6 +159,12 @@ class Hyperparameters(WireModel):
         description="last-action encoding: `onehot` (MaxActions+1 inputs) or `scalar`",
     )
 
+    @functools.cached_property
+    def wire(self) -> dict[str, Any]:
+        """``to_wire()``, computed once: every call of a blueprint compares against it.
+        Read it, never change it."""
+        return self.to_wire()
+
 
 HYPERPARAMETER_KEYS = Hyperparameters.wire_keys()
 DEFAULT_HYPERPARAMETERS = Hyperparameters()
@@ -192,7 +199,7 @@ def resolve_hyperparameters(
     """
     if not given:
         return current
-    current_wire = current.to_wire()
+    current_wire = current.wire
     if all(current_wire.get(key, _MISSING) == value for key, value in given.items()):
         return current  # blueprints resend the same values on every call
     merged = {**current_wire, **given}

@@ -8,6 +8,7 @@ from typing import Annotated, Any
 
 from pydantic import Field, StringConstraints, ValidationError, field_validator
 
+from protocol import codec
 from protocol.hyperparameters import HYPERPARAMETER_KEYS, Hyperparameters, ObsEncoding
 from protocol.keys import key_index, normalise_key
 from protocol.limits import Limits
@@ -157,24 +158,23 @@ def decode(model: type[WireModel], payload: Any, limits: Limits) -> Decoded:
 def _as_object(payload: Any, limits: Limits) -> dict:
     if payload is None:
         return {}
-    if isinstance(payload, str):
-        size = len(payload.encode())
-    else:
-        try:
-            size = len(json.dumps(payload, separators=(",", ":")).encode())
-        except (TypeError, ValueError):
-            raise ProtocolError.single("(payload)", "is not JSON") from None
+    try:
+        size = len(payload.encode()) if isinstance(payload, str) else codec.encoded_size(payload)
+    except (TypeError, ValueError):
+        raise ProtocolError.single("(payload)", "is not JSON") from None
     if size > limits.max_payload_bytes:
         raise ProtocolError.single(
             "(payload)", f"{size} bytes is above this engine's limit of {limits.max_payload_bytes}"
         )
     if isinstance(payload, str):
         try:
-            payload = json.loads(payload)
+            payload = codec.loads(payload)
         except json.JSONDecodeError as error:
             raise ProtocolError.single(
                 "(payload)", f"is a string but not a JSON object: {error.msg} at {error.pos}"
             ) from None
+        except ValueError as error:
+            raise ProtocolError.single("(payload)", f"is a string but not JSON: {error}") from None
     if not isinstance(payload, dict):
         raise ProtocolError.single(
             "(payload)", f"must be a JSON object (or a string holding one), not {_kind(payload)}"

@@ -75,6 +75,10 @@ class Status(WireModel):
     connections: int
     transitions: int
     train_rounds: int
+    loop_lag_ms: float = Field(
+        description="the event loop's worst delay over the last 5 s: how late a timer due "
+        "every 50 ms ran (time the engine was busy before it could read your next message)"
+    )
     brains: list[BrainStatus]
 
 

@@ -17,7 +17,7 @@ import socketio
 import torch
 from aiohttp import web
 
-from protocol import events
+from protocol import codec, events
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS
 from protocol.inbound import AgentRequest, CallLearningEngine, GetStatus, Predict, decode
 from protocol.outbound import EngineInfo, ErrorReply, Log, Loss, Status
@@ -25,6 +25,7 @@ from protocol.wire import FieldProblem, ProtocolError, WireModel
 from server import ENGINE_NAME, __version__
 from server.brain import Brain
 from server.learner import build_network
+from server.monitor import LoopLag
 from server.registry import BrainRegistry, Observed
 from server.settings import EngineSettings
 from server.trainer import Trainer
@@ -36,6 +37,16 @@ Handler = Callable[[str, Any], Awaitable[WireModel]]
 # The whole stop must stay under 5 s: the trainer gets this long to finish its gradient step,
 # and aiohttp this long for open connections (then as long again to cancel their handlers).
 SHUTDOWN_TIMEOUT_S = 1.0
+
+
+class _EnginePacket(socketio.packet.Packet):
+    """Socket.IO packets with orjson (``protocol/codec.py``), and never binary: the engine
+    sends no bytes, so encoding skips python-socketio's walk of every payload looking for
+    them. A client's binary packets still decode as before.
+    """
+
+    json = codec
+    uses_binary_events = False
 
 
 def _room(agent: str) -> str:
@@ -52,17 +63,25 @@ class Engine:
         self.sio = socketio.AsyncServer(
             async_mode="aiohttp",
             cors_allowed_origins="*",
+            serializer=_EnginePacket,
             # Engine.IO drops a connection whose packet is over its buffer; keep that well
             # above our own payload limit so oversized payloads get a ReceiveError instead.
             max_http_buffer_size=max(4 * settings.limits.max_payload_bytes, 1_000_000),
         )
         self.app = web.Application()
         self.sio.attach(self.app)
-        self.trainer = Trainer(self._trainer_answered, str(self.device), settings.torch_threads)
+        self.trainer = Trainer(
+            self._trainer_answered,
+            str(self.device),
+            settings.torch_threads,
+            settings.trainer_niceness,
+        )
         self.registry = BrainRegistry(settings.limits, self.trainer.send, settings.seed)
         self._agents_of: dict[str, set[str]] = {}  # connected sid -> agents it drives
         self._losses: asyncio.Queue[tuple[Brain, Loss | str]] = asyncio.Queue()
         self._publisher: asyncio.Task | None = None
+        self.loop_lag = LoopLag()
+        self._monitor: asyncio.Task | None = None
         self.app.on_startup.append(self._start)
         self.app.on_shutdown.append(self._stop)
         self.sio.on("connect", self._connect)
@@ -86,16 +105,18 @@ class Engine:
         build_network(DEFAULT_HYPERPARAMETERS, 4, seed=0)
         await self.trainer.start()
         self._publisher = asyncio.create_task(self._publish_losses(), name="loss-publisher")
+        self._monitor = asyncio.create_task(self.loop_lag.run(), name="loop-lag")
 
     async def _stop(self, _app: web.Application) -> None:
         # Connections are not disconnected one by one: a Socket.IO disconnect tells clients
         # not to reconnect, and games should find the engine again when it restarts. aiohttp
         # drops them when its shutdown timeout ends.
         await self.sio.shutdown()
-        if self._publisher:
-            self._publisher.cancel()
-            await asyncio.gather(self._publisher, return_exceptions=True)
-        ended = await asyncio.to_thread(self.trainer.stop, SHUTDOWN_TIMEOUT_S)
+        tasks = [task for task in (self._publisher, self._monitor) if task]
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        ended = await self.trainer.stop(SHUTDOWN_TIMEOUT_S)
         if not ended:
             log.warning(
                 "the training process outlasted %.1f s in a round: killed it", SHUTDOWN_TIMEOUT_S
@@ -203,6 +224,7 @@ class Engine:
             connections=self.connections,
             transitions=self.registry.transitions,
             train_rounds=self.registry.train_rounds,
+            loop_lag_ms=self.loop_lag.worst_ms(),
             brains=await self.registry.status(request.agent, clients),
         )
         await self._tell(sid, self.registry.unknown_keys(request.agent, decoded.unknown_keys))
@@ -304,10 +326,12 @@ def run(settings: EngineSettings) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
+        log.info("event loop: %s", type(loop).__module__.split(".")[0])
         await serve(settings, stop)
 
     try:
-        asyncio.run(main())
+        with asyncio.Runner(loop_factory=_loop_factory(settings.event_loop)) as runner:
+            runner.run(main())
     except ValueError as error:
         log.error("%s", error)
         return 2
@@ -315,3 +339,16 @@ def run(settings: EngineSettings) -> int:
         log.error("cannot listen on %s:%d: %s", settings.host, settings.port, error)
         return 1
     return 0
+
+
+def _loop_factory(choice: str) -> Callable[[], asyncio.AbstractEventLoop] | None:
+    """uvloop's loop for ``auto`` where it is installed (benchmarks/levers.py measures it)."""
+    if choice == "asyncio":
+        return None
+    try:
+        import uvloop
+    except ImportError:
+        if choice == "uvloop":
+            raise ValueError("--event-loop uvloop: uvloop is not installed") from None
+        return None
+    return uvloop.new_event_loop

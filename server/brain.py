@@ -18,7 +18,7 @@ from protocol.inbound import CallLearningEngine, Observation
 from protocol.outbound import BrainStatus, Loss, Prediction
 from protocol.wire import ProtocolError
 from server import qnet
-from server.encoding import encode_states, observation_features, observation_width
+from server.encoding import encode_state, observation_features, observation_width
 from server.learner import RoundOutcome, Transition, build_network
 
 # Which hyperparameters change the network itself (a rebuild), and which a running brain
@@ -80,6 +80,7 @@ class Brain:
         self.rounds_skipped = 0
         self.buffer_fill = 0  # mirrors the learner's buffer, which fills the same way
         self.last_observations: Observation | None = None
+        self.newest_features = np.zeros(0, np.float32)  # the last observe's new observation
         self.reported_unknown: set[str] = set()
         self.messages: list[tuple] = []
         self._explore_rng = np.random.default_rng(seed)
@@ -95,16 +96,17 @@ class Brain:
         previous = call.previous_observations
         if previous is None:
             previous = self.last_observations
+        self.newest_features = observation_features(call.observations, self.hp)
         transition = Transition(
             observation_features(previous, self.hp),
             call.last_action,
             call.action_selected,
             call.reward,
-            observation_features(call.observations, self.hp),
+            self.newest_features,
             call.done,
         )
         for stored in self._n_step(transition, ends=call.done or call.truncated):
-            self.messages.append(("add", self.name, self.generation, stored))
+            self.messages.append(("add", self.name, self.generation, stored.packed()))
             self.buffer_fill = min(self.buffer_fill + 1, self.hp.buffer_size)
         self.step += 1
         # After an episode ends, nothing carries over: the next call must say where it starts.
@@ -169,9 +171,11 @@ class Brain:
 
     def predict(self, obs: Observation, last_action: int) -> Prediction:
         """Best action for state (obs, last_action) from the newest complete weights."""
-        features = observation_features(obs, self.hp)[None, :]
-        state = encode_states(features, np.array([last_action]), self.hp)
-        q = qnet.q_values(self.weights, state)[0]
+        return self.predict_features(observation_features(obs, self.hp), last_action)
+
+    def predict_features(self, features: np.ndarray, last_action: int) -> Prediction:
+        """``predict`` for an observation already encoded (``newest_features`` after observe)."""
+        q = qnet.q_values(self.weights, encode_state(features, last_action, self.hp))[0]
         return Prediction(
             agent=self.name,
             action=int(np.argmax(q)) + 1,

@@ -31,6 +31,15 @@ class Transition(NamedTuple):
     next_last_action: int | None = None  # None: the action (a one-step transition)
     steps: int = 1  # rewards summed in ``reward``: the bootstrap is discounted gamma**steps
 
+    def packed(self) -> "Transition":
+        """For the pipe to the trainer: the observations as float32 bytes, which pickle in
+        about a tenth of the time that arrays do (the largest cost of a message otherwise)."""
+        return self._replace(obs=self.obs.tobytes(), next_obs=self.next_obs.tobytes())
+
+    def unpacked(self) -> "Transition":
+        obs, next_obs = (np.frombuffer(o, np.float32) for o in (self.obs, self.next_obs))
+        return self._replace(obs=obs, next_obs=next_obs)
+
 
 class RoundOutcome(NamedTuple):
     """What one training round did, as the trainer reports it."""
@@ -92,6 +101,9 @@ class Learner:
             self.target_net = None
 
     def add(self, transition: Transition) -> None:
+        """Store one transition, as ``Transition.packed`` or with arrays."""
+        if isinstance(transition.obs, bytes):
+            transition = transition.unpacked()
         self.buffer.add(*transition)
 
     def train_round(self, stopping: Callable[[], bool] = lambda: False) -> RoundOutcome | None:

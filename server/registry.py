@@ -32,9 +32,9 @@ class Observed:
 
 
 class BrainRegistry:
-    """``send`` delivers a message to the trainer (``server/trainer.py`` lists them)."""
+    """``send`` delivers a batch of messages to the trainer (``server/trainer.py`` lists them)."""
 
-    def __init__(self, limits: Limits, send: Callable[..., None], seed: int):
+    def __init__(self, limits: Limits, send: Callable[[list[tuple]], None], seed: int):
         self.limits = limits
         self.send = send
         self.seed = seed
@@ -63,7 +63,9 @@ class BrainRegistry:
             for _ in range(brain.rounds_due()):
                 self._schedule(brain)
         self._flush(brain)
-        prediction = brain.explore(brain.predict(call.observations, call.action_selected))
+        prediction = brain.explore(
+            brain.predict_features(brain.newest_features, call.action_selected)
+        )
         return Observed(prediction, logs)
 
     def _schedule(self, brain: Brain) -> None:
@@ -75,9 +77,10 @@ class BrainRegistry:
         brain.messages.append(("train", brain.name, brain.generation))
 
     def _flush(self, brain: Brain) -> None:
-        for message in brain.messages:
-            self.send(*message)
-        brain.messages.clear()
+        """Everything this call has for the trainer, in one write."""
+        if brain.messages:
+            self.send(brain.messages)
+            brain.messages = []
 
     def trainer_answered(self, message: tuple) -> tuple[Brain, Loss | str] | None:
         """Apply one trainer answer. Returns what the brain's clients should hear, if any."""

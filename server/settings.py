@@ -30,4 +30,16 @@ class EngineSettings(BaseModel):
         ge=1,
         description="PyTorch intra-op threads of the training process (small nets: 1 is fastest)",
     )
+    trainer_niceness: int = Field(
+        5,
+        ge=0,
+        le=19,
+        description="CPU priority of training below answering, as Unix nice (0: equal; 19: "
+        "answers first). It matters only when games and training want more cores than there are",
+    )
+    event_loop: str = Field(
+        "auto",
+        pattern="^(auto|uvloop|asyncio)$",
+        description="auto (uvloop where it is installed: faster answers), uvloop or asyncio",
+    )
     limits: Limits = Field(default_factory=Limits)

@@ -3,10 +3,10 @@
 Why a process (benchmarks/worker_choice.py, figures in the README): a round of small PyTorch
 kernels holds the GIL most of the time, so a training thread slows the event loop's answers
 and is itself starved by them. In a process of its own, training gets its own core and the
-loop answers at the floor.
+loop answers at the floor. It runs at a lower CPU priority (``--trainer-niceness``), so on a
+machine with few cores the answers win when both want the same core (benchmarks/load.py).
 
-The engine talks to it through two multiprocessing queues, whose feeder threads do the
-pickling, so the event loop never blocks on a pipe:
+The engine talks to it over two pipes (``server/channel.py``), in batches of messages:
   to the trainer:   ("create", agent, generation, hp, obs_width, seed)
                     ("add", agent, generation, Transition)  ("configure", agent, generation, hp)
                     ("train", agent, generation)            ("drop", agent)   ("stop",)
@@ -22,29 +22,36 @@ with rounds due take turns, one round each, so a busy agent cannot starve a quie
 
 import asyncio
 import collections
+import contextlib
 import logging
 import multiprocessing as mp
-import queue
-import threading
+import os
 from collections.abc import Callable
 from typing import Any
+
+from server.channel import BlockingEnd, LoopEnd
 
 log = logging.getLogger("neurostudio.trainer")
 
 READY_TIMEOUT_S = 120.0  # importing torch in a fresh process on a busy machine
 
 
-def trainer_main(inbox: mp.Queue, outbox: mp.Queue, stop: Any, device: str, threads: int) -> None:
+def trainer_main(
+    inbox: Any, outbox: Any, stop: Any, device: str, threads: int, niceness: int
+) -> None:
     """The child process: apply messages, and run one due round at a time."""
     import torch
 
     from protocol.hyperparameters import Hyperparameters
     from server.learner import Learner, warm_up
 
+    with contextlib.suppress(OSError):  # not allowed here: train at the engine's priority
+        os.nice(niceness)
     torch.set_num_threads(threads)
     torch_device = torch.device(device)
     warm_up(torch_device)
-    outbox.put(("ready",))
+    channel = BlockingEnd(inbox.fileno(), outbox.fileno())
+    channel.send([("ready",)])
     learners: dict[str, tuple[int, Learner]] = {}
     due: dict[str, collections.deque[int]] = {}  # per agent, the generation of each round
     turns: collections.deque[str] = collections.deque()  # agents with rounds due, in turn
@@ -75,15 +82,16 @@ def trainer_main(inbox: mp.Queue, outbox: mp.Queue, stop: Any, device: str, thre
         return True
 
     while True:
-        # Drain everything that has arrived, so a round sees every stored transition; wait
+        # Take everything that has arrived, so a round sees every stored transition; wait
         # for messages only when no round is due.
         try:
-            message = inbox.get_nowait() if turns else inbox.get()
-        except queue.Empty:
-            message = None
-        if message is not None:
+            messages = channel.receive(wait=not turns)
+        except EOFError:  # the engine has gone
+            return
+        for message in messages:
             if not handle(message):
                 return
+        if not turns:
             continue
         agent = turns.popleft()
         generation = due[agent].popleft()
@@ -91,85 +99,94 @@ def trainer_main(inbox: mp.Queue, outbox: mp.Queue, stop: Any, device: str, thre
             turns.append(agent)
         current = learners.get(agent)
         if current is None or current[0] != generation:
-            outbox.put(("none", agent, generation))
+            channel.send([("none", agent, generation)])
             continue
         try:
             outcome = current[1].train_round(stopping=stop.is_set)
         except Exception as error:  # one brain's failure must not end training for the rest
-            outbox.put(("failed", agent, generation, str(error)))
+            channel.send([("failed", agent, generation, str(error))])
             continue
-        outbox.put(("round" if outcome else "none", agent, generation, outcome))
+        channel.send([("round" if outcome else "none", agent, generation, outcome)])
         if stop.is_set():
             return
 
 
 class Trainer:
-    """The engine's side of the training process. Call its methods on the event loop only."""
+    """The engine's side of the training process. Call its methods on the event loop only.
+
+    ``on_message`` gets each answer; ``send`` may be used before ``start`` (the process then
+    finds those messages waiting).
+    """
 
     def __init__(
-        self,
-        on_message: Callable[[tuple], None],
-        device: str,
-        threads: int,
+        self, on_message: Callable[[tuple], None], device: str, threads: int, niceness: int = 0
     ):
         self._on_message = on_message
-        self._device = device
-        self._threads = threads
         context = mp.get_context("spawn")  # a clean interpreter: no inherited threads or locks
-        self._inbox: mp.Queue = context.Queue()
-        self._outbox: mp.Queue = context.Queue()
+        self._child_inbox, inbox = context.Pipe(duplex=False)
+        outbox, self._child_outbox = context.Pipe(duplex=False)
+        self._pipes = (inbox, outbox)
+        self._end = LoopEnd(outbox.fileno(), inbox.fileno())
         self._stop = context.Event()
         self._process = context.Process(
             target=trainer_main,
-            args=(self._inbox, self._outbox, self._stop, device, threads),
+            args=(self._child_inbox, self._child_outbox, self._stop, device, threads, niceness),
             name="neurostudio-trainer",
             daemon=True,
         )
-        self._reader: threading.Thread | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
+        self._ready: asyncio.Future | None = None
+        self.alive = False
 
     async def start(self) -> None:
         """Start the process and wait until it has imported torch and warmed up."""
-        self._loop = asyncio.get_running_loop()
+        loop = asyncio.get_running_loop()
+        self._ready = loop.create_future()
         self._process.start()
-        first = await asyncio.to_thread(self._outbox.get, True, READY_TIMEOUT_S)
-        if first != ("ready",):
-            raise RuntimeError(f"the training process did not start: {first!r}")
-        self._reader = threading.Thread(target=self._read, name="trainer-reader", daemon=True)
-        self._reader.start()
+        # The child has its copies now; closing ours lets EOF tell us when it ends.
+        self._child_inbox.close()
+        self._child_outbox.close()
+        self._end.attach(loop, self._arrived, self._ended)
+        try:
+            await asyncio.wait_for(asyncio.shield(self._ready), READY_TIMEOUT_S)
+        except TimeoutError:
+            raise RuntimeError(
+                f"the training process was not ready within {READY_TIMEOUT_S:.0f} s"
+            ) from None
+        self.alive = True
 
-    def send(self, *message: Any) -> None:
-        self._inbox.put(message)
+    def send(self, messages: list[tuple]) -> None:
+        self._end.send(messages)
 
-    def _read(self) -> None:
-        while True:
-            try:
-                message = self._outbox.get()
-            except (EOFError, OSError):
-                return
-            if message is None:
-                return
-            loop = self._loop
-            if loop is None or loop.is_closed():
-                return
-            try:
-                loop.call_soon_threadsafe(self._on_message, message)
-            except RuntimeError:  # the loop closed meanwhile
-                return
+    def _arrived(self, messages: list[tuple]) -> None:
+        for message in messages:
+            if message == ("ready",):
+                if self._ready and not self._ready.done():
+                    self._ready.set_result(None)
+                continue
+            self._on_message(message)
 
-    def stop(self, timeout: float) -> bool:
+    def _ended(self) -> None:
+        if self._ready and not self._ready.done():
+            self._ready.set_exception(RuntimeError("the training process ended while starting"))
+        elif self.alive and not self._stop.is_set():
+            log.error(
+                "the training process ended unexpectedly (exit code %s): brains keep answering "
+                "with their last weights but no longer train; restart the engine",
+                self._process.exitcode,
+            )
+        self.alive = False
+
+    async def stop(self, timeout: float) -> bool:
         """End the process (it finishes at most one gradient step). True if it ended in time."""
         self._stop.set()
-        self._inbox.put(("stop",))
-        self._process.join(timeout)
+        self.send([("stop",)])
+        await asyncio.to_thread(self._process.join, timeout)
         ended = not self._process.is_alive()
         if not ended:
             self._process.kill()
-            self._process.join(1)
-        self._outbox.put(None)  # ends the reader thread
-        if self._reader:
-            self._reader.join(1)
-        for channel in (self._inbox, self._outbox):
-            channel.close()
-            channel.cancel_join_thread()
+            await asyncio.to_thread(self._process.join, 1)
+        self._end.detach()
+        for pipe in self._pipes:
+            pipe.close()
+        self.alive = False
         return ended

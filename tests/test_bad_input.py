@@ -58,6 +58,13 @@ BAD_CALLS = {
         "ActionSelected",
     ),
     "Reward-nan-string": (lambda a: transition(a, Reward="nan"), "Reward"),
+    # Python's json writes NaN literals and integers of any length into the packet itself;
+    # the engine's JSON (orjson) refuses those and falls back to the standard library's rules.
+    "Reward-nan-literal-in-the-packet": (lambda a: transition(a, Reward=float("nan")), "Reward"),
+    "ActionSelected-40-digits-in-the-packet": (
+        lambda a: transition(a, ActionSelected=10**40),
+        "ActionSelected",
+    ),
     "Reward-inf-string": (lambda a: transition(a, Reward="inf"), "Reward"),
     "Reward-minus-infinity-string": (lambda a: transition(a, Reward="-Infinity"), "Reward"),
     "Reward-1e999": (

@@ -26,7 +26,8 @@ def brain(hp: Hyperparameters = HP) -> Brain:
 
 
 def sent(b: Brain, kind: str) -> list[tuple]:
-    return [m for m in b.messages if m[0] == kind]
+    """The messages of ``kind`` for the trainer; transitions unpacked, as the learner sees them."""
+    return [(*m[:3], m[3].unpacked()) if kind == "add" else m for m in b.messages if m[0] == kind]
 
 
 def learner_of(b: Brain, hp: Hyperparameters = HP) -> Learner:

@@ -62,7 +62,13 @@ def test_limit_flags_map_into_limits() -> None:
 
 @pytest.mark.parametrize(
     "argv",
-    [["--port", "70000"], ["--max-payload-bytes", "10"], ["--torch-threads", "0"]],
+    [
+        ["--port", "70000"],
+        ["--max-payload-bytes", "10"],
+        ["--torch-threads", "0"],
+        ["--trainer-niceness", "20"],
+        ["--event-loop", "tokio"],
+    ],
 )
 def test_out_of_range_values_exit_2_with_the_reason(argv, capsys) -> None:
     assert main(argv) == 2

@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 
 from protocol.hyperparameters import Hyperparameters
-from server.encoding import action_width, encode_states, observation_features, observation_width
+from server.encoding import (
+    action_width,
+    encode_state,
+    encode_states,
+    observation_features,
+    observation_width,
+)
 
 DIGITS = Hyperparameters()
 REDUCED = Hyperparameters(obs_encoding="reduced", obs_reducer=10000)
@@ -65,3 +71,14 @@ def test_state_width_is_observation_plus_action_width(hp) -> None:
     states = encode_states(features, np.array([2]), hp)
     assert states.shape == (1, 4 + action_width(hp))
     assert states[0, :4].tolist() == [1, 0, 1, 1]
+
+
+@pytest.mark.parametrize("hp", [DIGITS, SCALAR], ids=["onehot", "scalar"])
+@pytest.mark.parametrize("last_action", [0, 1, 4])
+def test_the_single_state_path_equals_the_batch_path(hp, last_action) -> None:
+    features = observation_features("1093", hp)
+    one = encode_state(features, last_action, hp)
+    assert one.dtype == np.float32
+    np.testing.assert_array_equal(
+        one, encode_states(features[None, :], np.array([last_action]), hp)
+    )

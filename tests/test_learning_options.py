@@ -200,7 +200,7 @@ def step(brain: Brain, t: int, reward: float, done=False, truncated=False) -> li
         truncated=truncated,
     )
     brain.observe(call, brain.hp)
-    return [m[3] for m in brain.messages[before:] if m[0] == "add"]
+    return [m[3].unpacked() for m in brain.messages[before:] if m[0] == "add"]
 
 
 def summary(t: Transition) -> tuple:

@@ -1,0 +1,47 @@
+"""The JSON of the wire, through orjson, with the standard library for what orjson refuses.
+
+Why: JSON encoding and decoding were a fifth of the engine's time per call under load
+(``benchmarks/levers.py`` measures the difference). orjson refuses a few things the standard
+library takes (NaN and Infinity literals, integers beyond 64 bits, non-string keys); those
+fall back to ``engineio.json``'s rules, so what a game may send is exactly what it was: a
+value the protocol refuses still reaches validation and gets its clear ReceiveError.
+
+``dumps`` and ``loads`` have the standard library's signatures, so python-socketio and
+python-engineio can use this module as their ``json``.
+"""
+
+import json
+from typing import Any
+
+import orjson
+
+_FALLBACK_MAX_INT_DIGITS = 100  # as engineio.json: a longer integer is an attack, not data
+
+
+def dumps(obj: Any, **_options: Any) -> str:
+    """Compact JSON text (python-socketio passes compact separators; the output is the same)."""
+    try:
+        return orjson.dumps(obj).decode()
+    except TypeError:  # e.g. an integer beyond 64 bits or a non-string key
+        return json.dumps(obj, separators=(",", ":"))
+
+
+def loads(text: str | bytes, **_options: Any) -> Any:
+    try:
+        return orjson.loads(text)
+    except orjson.JSONDecodeError:
+        return json.loads(text, parse_int=_bounded_int)
+
+
+def encoded_size(obj: Any) -> int:
+    """Bytes of ``obj`` as compact UTF-8 JSON. TypeError or ValueError if it is not JSON."""
+    try:
+        return len(orjson.dumps(obj))
+    except TypeError:
+        return len(json.dumps(obj, separators=(",", ":"), ensure_ascii=False).encode())
+
+
+def _bounded_int(digits: str) -> int:
+    if len(digits) > _FALLBACK_MAX_INT_DIGITS:
+        raise ValueError("integer is too large")
+    return int(digits)
