@@ -35,7 +35,9 @@ FRAME_S = 1 / 60
 BLUEPRINT = hyperparameter_payload(DEFAULT_HYPERPARAMETERS)
 
 
-async def _game(url: str, agent: str, seconds: float, hz: float | None, out: list) -> None:
+async def _game(
+    url: str, agent: str, seconds: float, hz: float | None, out: list, ready: asyncio.Barrier
+) -> None:
     import socketio
 
     client = socketio.AsyncClient(reconnection=False)
@@ -43,6 +45,10 @@ async def _game(url: str, agent: str, seconds: float, hz: float | None, out: lis
     rng = random.Random(agent)
     lights, last_action = "1011", 0
     latencies: list[float] = []
+    # Steady state only: every game connected and its brain created before the clock starts
+    # (connecting 256 games and creating their brains is a burst of its own).
+    await client.call("CallLearningEngine", _message(agent, 0, 1, lights, lights, 0.0))
+    await ready.wait()
     started = time.perf_counter()
     next_frame = started
     while time.perf_counter() - started < seconds:
@@ -51,15 +57,9 @@ async def _game(url: str, agent: str, seconds: float, hz: float | None, out: lis
             await asyncio.sleep(max(0.0, next_frame - time.perf_counter()))
         action = rng.randint(1, DEFAULT_HYPERPARAMETERS.max_actions)
         new_lights = "".join(rng.choice("01") for _ in range(3)) + "1"
-        message = {
-            "Agent": agent,
-            "LastAction": last_action,
-            "ActionSelected": action,
-            "Reward": float(rng.random() < 0.1),
-            "Observations": new_lights,
-            "PreviousObservations": lights,
-            **BLUEPRINT,
-        }
+        message = _message(
+            agent, last_action, action, new_lights, lights, float(rng.random() < 0.1)
+        )
         sent = time.perf_counter()
         await client.call("CallLearningEngine", message, timeout=30)
         latencies.append(time.perf_counter() - sent)
@@ -68,10 +68,30 @@ async def _game(url: str, agent: str, seconds: float, hz: float | None, out: lis
     out.append(latencies)
 
 
+def _message(agent: str, last: int, action: int, obs: str, previous: str, reward: float) -> dict:
+    """A blueprint-style CallLearningEngine: every hyperparameter in every call."""
+    return {
+        "Agent": agent,
+        "LastAction": last,
+        "ActionSelected": action,
+        "Reward": reward,
+        "Observations": obs,
+        "PreviousObservations": previous,
+        **BLUEPRINT,
+    }
+
+
 def _games_main(url: str, prefix: str, games: int, seconds: float, hz, results) -> None:
     async def run() -> list:
         out: list = []
-        await asyncio.gather(*(_game(url, f"{prefix}-{i}", seconds, hz, out) for i in range(games)))
+        ready = asyncio.Barrier(games + 1)
+        measuring = asyncio.create_task(ready.wait())
+        games_done = asyncio.gather(
+            *(_game(url, f"{prefix}-{i}", seconds, hz, out, ready) for i in range(games))
+        )
+        await measuring
+        results.put("measuring")
+        await games_done
         return out
 
     results.put(asyncio.run(run()))
@@ -107,25 +127,33 @@ def _family(pid: int) -> list[int]:
     return [pid, *children]
 
 
-async def _train_steps(url: str, prefix: str) -> int:
+async def _engine_figures(url: str, prefix: str) -> tuple[int, float]:
+    """Gradient steps of this row's brains so far, and the engine's loop lag (last 5 s)."""
     async with EngineClient(url) as engine:
         status = await engine.status()
-    return sum(b.train_step for b in status.brains if b.agent.startswith(prefix + "-"))
+    steps = sum(b.train_step for b in status.brains if b.agent.startswith(prefix + "-"))
+    return steps, status.loop_lag_ms
 
 
 def run_load(url: str, prefix: str, games: int, seconds: float, hz, pids) -> dict:
     context = mp.get_context("spawn")
     results = context.Queue()
-    steps_before = asyncio.run(_train_steps(url, prefix)) if pids else 0
-    cpu_before = _cpu_seconds(pids) if pids else 0.0
-    started = time.perf_counter()
     worker = context.Process(
         target=_games_main, args=(url, prefix, games, seconds, hz, results), daemon=True
     )
     worker.start()
-    per_game = results.get(timeout=seconds + 120)
-    worker.join(10)
+    # The engine's figures cover the games' measured seconds, not their start-up.
+    assert results.get(timeout=120) == "measuring"
+    started = time.perf_counter()
+    steps_before = asyncio.run(_engine_figures(url, prefix))[0] if pids else 0
+    cpu_before = _cpu_seconds(pids) if pids else 0.0
+    time.sleep(max(0.0, seconds - (time.perf_counter() - started)))
+    if pids:
+        steps, lag = asyncio.run(_engine_figures(url, prefix))
+        cpu_after = _cpu_seconds(pids)
     elapsed = time.perf_counter() - started
+    per_game = results.get(timeout=120)
+    worker.join(10)
     latencies = np.concatenate([np.asarray(g) for g in per_game]) * 1000
     figures = {
         "p50": np.percentile(latencies, 50),
@@ -136,8 +164,9 @@ def run_load(url: str, prefix: str, games: int, seconds: float, hz, pids) -> dic
         "late": float(np.mean(latencies > FRAME_S * 1000)) if hz else None,
     }
     if pids:
-        figures["steps_s"] = (asyncio.run(_train_steps(url, prefix)) - steps_before) / elapsed
-        figures["cpu"] = (_cpu_seconds(pids) - cpu_before) / elapsed * 100
+        figures["lag"] = lag
+        figures["steps_s"] = (steps - steps_before) / elapsed
+        figures["cpu"] = (cpu_after - cpu_before) / elapsed * 100
         figures["rss"] = _rss_mib(pids)
     return figures
 
@@ -204,7 +233,7 @@ def main() -> int:
     print(f"{args.seconds:g} s per row; bare PyTorch training loop: {floor_steps:.0f} steps/s")
     print(
         "games | mode  | p50 ms (bare) | p95 ms | p99 ms | max ms | calls/s (bare)  | "
-        "late > 16.7 ms (bare) | grad steps/s (of bare loop) | CPU % | RSS MiB"
+        "late > 16.7 ms (bare) | grad steps/s (of bare loop) | loop lag ms | CPU % | RSS MiB"
     )
     for games, mode, floor, ours in rows:
         print(
@@ -213,6 +242,7 @@ def main() -> int:
             f"{ours['calls_s']:6.0f} ({floor['calls_s']:6.0f}) | "
             f"{_fmt(ours['late'], '6.1%')} ({_fmt(floor['late'], '5.1%')}) | "
             f"{ours['steps_s']:6.0f} ({ours['steps_s'] / floor_steps:4.0%}) | "
+            f"{ours['lag']:6.1f} | "
             f"{ours['cpu']:5.0f} | {ours['rss']:6.0f}"
         )
     return 0

@@ -13,6 +13,7 @@ Gymnasium is a dev/benchmark extra (``pip install -e ".[bench]"``), never an eng
 import argparse
 import asyncio
 import csv
+import json
 import statistics
 import sys
 import time
@@ -123,11 +124,16 @@ async def train_gym(
     eval_every: int = 5_000,
     eval_episodes: int = 5,
     settings: dict[str, Any] | None = None,
+    overrides: dict[str, Any] | None = None,
     agent: str | None = None,
     lockstep: bool = True,
     progress: Callable[[int, GymResult], None] | None = None,
 ) -> GymResult:
-    """Train ``env_id`` for ``steps`` environment steps; evaluate greedily along the way."""
+    """Train ``env_id`` for ``steps`` environment steps; evaluate greedily along the way.
+
+    The engine's keys are ``settings`` (by default the zoo's for ``env_id``), then
+    ``overrides`` on top of them.
+    """
     import gymnasium as gym
 
     env, eval_env = gym.make(env_id), gym.make(env_id)
@@ -135,7 +141,7 @@ async def train_gym(
         raise ValueError(f"{env_id} has a {env.action_space} action space: only Discrete works")
     agent = agent or f"gym-{env_id}-s{seed}"
     hp = hyperparameter_payload(
-        {**DEFAULT_SETTINGS, **(settings or ZOO_SETTINGS.get(env_id, {}))},
+        {**DEFAULT_SETTINGS, **(settings or ZOO_SETTINGS.get(env_id, {})), **(overrides or {})},
         MaxActions=int(env.action_space.n),
     )
     rng = np.random.default_rng(seed)
@@ -255,7 +261,27 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, default=Path("."), help="folder for CSV and PNG")
     parser.add_argument("--no-lockstep", action="store_true", help="do not wait for training")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        metavar="KEY=VALUE",
+        action="append",
+        type=_key_value,
+        default=[],
+        help="an engine key on top of the zoo's settings, e.g. --set NoisyNets=true "
+        "--set NSteps=3 (VALUE is JSON; repeat for more keys)",
+    )
     return parser
+
+
+def _key_value(text: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"{text!r} is not KEY=VALUE")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value  # a bare word, e.g. LossFunction=huber
 
 
 async def _run(url: str, args: argparse.Namespace) -> GymResult:
@@ -268,6 +294,7 @@ async def _run(url: str, args: argparse.Namespace) -> GymResult:
             eval_every=args.eval_every,
             eval_episodes=args.eval_episodes,
             lockstep=not args.no_lockstep,
+            overrides=dict(args.overrides),
             progress=None if args.quiet else progress_bar(args.steps),
         )
 

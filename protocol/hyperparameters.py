@@ -78,6 +78,12 @@ class Hyperparameters(WireModel):
         False,
         description="dueling head: Q = V(s) + A(s, a) - mean A(s, .) (Wang et al., 2016)",
     )
+    noisy_nets: bool = Field(
+        False,
+        description="noisy linear layers (factorised Gaussian, sigma0 0.5; Fortunato et al., "
+        "2018): answers explore through the weights' noise, resampled every round; Predict "
+        "answers from the mean weights",
+    )
     prioritized_replay: bool = Field(
         True,
         description="sample transitions in proportion to their TD error (false: uniformly, as "

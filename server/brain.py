@@ -29,6 +29,7 @@ _REBUILT_BY = {
     "MaxActions": "max_actions",
     "Activation": "activation",
     "Dueling": "dueling",
+    "NoisyNets": "noisy_nets",
     "ObsEncoding": "obs_encoding",
     "ActionEncoding": "action_encoding",
 }
@@ -170,12 +171,18 @@ class Brain:
             )
 
     def predict(self, obs: Observation, last_action: int) -> Prediction:
-        """Best action for state (obs, last_action) from the newest complete weights."""
-        return self.predict_features(observation_features(obs, self.hp), last_action)
+        """The greedy answer for state (obs, last_action) from the newest complete weights
+        (Predict: with noisy nets, from their means)."""
+        features = observation_features(obs, self.hp)
+        return self.predict_features(features, last_action, greedy=True)
 
-    def predict_features(self, features: np.ndarray, last_action: int) -> Prediction:
-        """``predict`` for an observation already encoded (``newest_features`` after observe)."""
-        q = qnet.q_values(self.weights, encode_state(features, last_action, self.hp))[0]
+    def predict_features(
+        self, features: np.ndarray, last_action: int, greedy: bool = False
+    ) -> Prediction:
+        """The answer for an observation already encoded (``newest_features`` after observe);
+        with noisy nets, through this round's noise unless ``greedy``."""
+        weights = self.greedy_weights if greedy else self.weights
+        q = qnet.q_values(weights, encode_state(features, last_action, self.hp))[0]
         return Prediction(
             agent=self.name,
             action=int(np.argmax(q)) + 1,
@@ -222,6 +229,7 @@ class Brain:
         if outcome is None:
             return None
         self.weights = outcome.weights
+        self.greedy_weights = outcome.greedy_weights or outcome.weights
         self.model_version += 1
         self.train_step += outcome.epochs
         self.last_loss = outcome.loss
@@ -316,7 +324,11 @@ class Brain:
         self.buffer_fill = 0
         self.pending_rounds = 0
         seed = self.seed + self.generation
-        self.weights = qnet.snapshot(build_network(self.hp, obs_width, seed))
+        net = build_network(self.hp, obs_width, seed)
+        self.weights = qnet.snapshot(net)
+        self.greedy_weights = (
+            qnet.snapshot(net, greedy=True) if self.hp.noisy_nets else self.weights
+        )
         self.messages.append(
             ("create", self.name, self.generation, self.hp.to_wire(), obs_width, seed)
         )

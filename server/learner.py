@@ -48,7 +48,8 @@ class RoundOutcome(NamedTuple):
     epochs: int
     buffer_fill: int
     seconds: float
-    weights: qnet.Weights
+    weights: qnet.Weights  # what answers act on (with noisy nets: this round's noise)
+    greedy_weights: qnet.Weights | None = None  # noisy nets only: the means, for Predict
 
 
 def build_network(hp: Hyperparameters, obs_width: int, seed: int) -> torch.nn.Sequential:
@@ -62,6 +63,7 @@ def build_network(hp: Hyperparameters, obs_width: int, seed: int) -> torch.nn.Se
             hp.max_actions,
             hp.activation,
             dueling=hp.dueling,
+            noisy=hp.noisy_nets,
         )
 
 
@@ -144,6 +146,7 @@ class Learner:
             buffer_fill=len(self.buffer),
             seconds=time.perf_counter() - started,
             weights=qnet.snapshot(self.net),
+            greedy_weights=qnet.snapshot(self.net, greedy=True) if hp.noisy_nets else None,
         )
 
     def priority_beta(self) -> float:

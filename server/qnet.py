@@ -6,6 +6,7 @@ per sampled batch, then ``Epochs`` passes: the targets stay fixed during a round
 round from chasing its own updates.
 """
 
+import math
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -15,14 +16,68 @@ from torch import nn
 
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
+NOISY_SIGMA0 = 0.5  # Fortunato et al.'s initial noise scale for factorised noise
+
+
+class NoisyLinear(nn.Module):
+    """A linear layer with learned, factorised Gaussian noise (Fortunato et al., 2018).
+
+    weight = mu_w + sigma_w * (f(eps_out) f(eps_in)^T), bias = mu_b + sigma_b * f(eps_out),
+    f(x) = sign(x) sqrt(|x|). The noise changes only at ``reset_noise``; in eval mode the
+    layer is its means, which is what a greedy answer uses.
+    """
+
+    def __init__(self, fan_in: int, fan_out: int):
+        super().__init__()
+        bound = fan_in**-0.5
+        self.weight_mu = nn.Parameter(torch.empty(fan_out, fan_in).uniform_(-bound, bound))
+        self.weight_sigma = nn.Parameter(torch.full((fan_out, fan_in), NOISY_SIGMA0 * bound))
+        self.bias_mu = nn.Parameter(torch.empty(fan_out).uniform_(-bound, bound))
+        self.bias_sigma = nn.Parameter(torch.full((fan_out,), NOISY_SIGMA0 * bound))
+        self.register_buffer("eps_in", torch.zeros(fan_in))
+        self.register_buffer("eps_out", torch.zeros(fan_out))
+        self.reset_noise()
+
+    def reset_noise(self) -> None:
+        with torch.no_grad():
+            for eps in (self.eps_in, self.eps_out):
+                eps.normal_()
+                eps.copy_(eps.sign() * eps.abs().sqrt())
+
+    @property
+    def weight(self) -> torch.Tensor:
+        if not self.training:
+            return self.weight_mu
+        return self.weight_mu + self.weight_sigma * torch.outer(self.eps_out, self.eps_in)
+
+    @property
+    def bias(self) -> torch.Tensor:
+        if not self.training:
+            return self.bias_mu
+        return self.bias_mu + self.bias_sigma * self.eps_out
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return nn.functional.linear(x, self.weight, self.bias)
+
+
+def reset_noise(net: nn.Module) -> None:
+    """New noise in every noisy layer of ``net`` (nothing for a plain network)."""
+    for module in net.modules():
+        if isinstance(module, NoisyLinear):
+            module.reset_noise()
+
+
+def is_noisy(net: nn.Module) -> bool:
+    return any(isinstance(m, NoisyLinear) for m in net.modules())
+
 
 class DuelingHead(nn.Module):
     """Q = V + A - mean(A) from one hidden representation (Wang et al., 2016)."""
 
-    def __init__(self, width: int, actions: int):
+    def __init__(self, width: int, actions: int, linear: type[nn.Module] = nn.Linear):
         super().__init__()
-        self.value = nn.Linear(width, 1)
-        self.advantage = nn.Linear(width, actions)
+        self.value = linear(width, 1)
+        self.advantage = linear(width, actions)
 
     def forward(self, hidden: torch.Tensor) -> torch.Tensor:
         advantage = self.advantage(hidden)
@@ -42,14 +97,19 @@ def build_q_network(
     actions: int,
     activation: str = "relu",
     dueling: bool = False,
+    noisy: bool = False,
 ) -> nn.Sequential:
-    """MLP: input -> ``layers`` x (Linear(nodes), activation) -> Linear(actions) or dueling."""
+    """MLP: input -> ``layers`` x (Linear(nodes), activation) -> Linear(actions) or dueling.
+
+    With ``noisy`` every linear layer is a NoisyLinear, as in the noisy DQN of Fortunato et al.
+    """
+    linear = NoisyLinear if noisy else nn.Linear
     modules: list[nn.Module] = []
     width = input_width
     for _ in range(layers):
-        modules += [nn.Linear(width, nodes), _ACTIVATIONS[activation]()]
+        modules += [linear(width, nodes), _ACTIVATIONS[activation]()]
         width = nodes
-    modules.append(DuelingHead(width, actions) if dueling else nn.Linear(width, actions))
+    modules.append(DuelingHead(width, actions, linear) if dueling else linear(width, actions))
     return nn.Sequential(*modules)
 
 
@@ -83,6 +143,7 @@ def td_targets(
     """
     evaluator = target_net if target_net is not None else net
     with torch.no_grad():
+        reset_noise(evaluator)  # noisy nets: the targets see noise of their own
         next_q_all = evaluator(batch.next_state)
         if double:
             best = net(batch.next_state).argmax(dim=1, keepdim=True)
@@ -123,6 +184,7 @@ def train_round(
     for _ in range(epochs):
         if done and stopping():
             break
+        reset_noise(net)  # noisy nets: new noise for every gradient step
         q_taken = net(batch.state).gather(1, batch.action.unsqueeze(1)).squeeze(1)
         if done == 0:
             td_error = (q_taken - targets).detach().cpu().numpy()
@@ -131,17 +193,19 @@ def train_round(
         else:
             per_item = (q_taken - targets) ** 2
         loss = (batch.weight * per_item).mean()
-        if not torch.isfinite(loss):
+        value = loss.item()
+        if not math.isfinite(value):
             raise TrainingDiverged(
-                f"loss {loss.item()} is not finite; keep rewards within about -1e6..1e6"
+                f"loss {value} is not finite; keep rewards within about -1e6..1e6"
             )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if grad_clip > 0:
             nn.utils.clip_grad_norm_(net.parameters(), grad_clip)
         optimizer.step()
-        total += loss.item()
+        total += value
         done += 1
+    reset_noise(net)  # the answers until the next round explore with noise no step has used
     return total / done, td_error
 
 
@@ -153,22 +217,30 @@ class Weights(NamedTuple):
     activation: str = "relu"
 
 
-def snapshot(net: nn.Sequential) -> Weights:
-    """Copy the weights out of torch, for predictions that never touch a training network."""
+def snapshot(net: nn.Sequential, greedy: bool = False) -> Weights:
+    """Copy the weights out of torch, for predictions that never touch a training network.
+
+    Noisy layers give their current noisy weights, or with ``greedy`` their means.
+    """
     activation = next(
         (name for name, kind in _ACTIVATIONS.items() for m in net if isinstance(m, kind)), "relu"
     )
-    with torch.no_grad():
-        layers = [
-            m.folded() if isinstance(m, DuelingHead) else (m.weight, m.bias)
-            for m in net
-            if isinstance(m, nn.Linear | DuelingHead)
-        ]
-        return Weights(
-            tuple(w.detach().cpu().numpy().T.copy() for w, _ in layers),
-            tuple(b.detach().cpu().numpy().copy() for _, b in layers),
-            activation,
-        )
+    was_training = net.training
+    net.train(not greedy)
+    try:
+        with torch.no_grad():
+            layers = [
+                m.folded() if isinstance(m, DuelingHead) else (m.weight, m.bias)
+                for m in net
+                if isinstance(m, nn.Linear | NoisyLinear | DuelingHead)
+            ]
+            return Weights(
+                tuple(w.detach().cpu().numpy().T.copy() for w, _ in layers),
+                tuple(b.detach().cpu().numpy().copy() for _, b in layers),
+                activation,
+            )
+    finally:
+        net.train(was_training)
 
 
 def q_values(weights: Weights, states: np.ndarray) -> np.ndarray:

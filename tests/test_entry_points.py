@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from clients.client import SyncEngineClient
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -142,6 +144,10 @@ def test_gym_bridge_command_writes_its_curve(engine_url, tmp_path) -> None:
         engine_url,
         "--out",
         str(tmp_path),
+        "--set",
+        "NoisyNets=true",
+        "--set",
+        "Nodes=32",
     )
     assert "CartPole-v1 seed 0: 300 steps" in out.stdout
     assert "300/300 steps" in out.stderr  # the progress bar
@@ -149,6 +155,14 @@ def test_gym_bridge_command_writes_its_curve(engine_url, tmp_path) -> None:
     assert rows[0] == "step,mean_return,std_return,wall_s"
     assert [row.split(",")[0] for row in rows[1:]] == ["150", "300"]
     assert (tmp_path / "CartPole-v1-seed0.png").read_bytes()[:4] == b"\x89PNG"
+    engine = SyncEngineClient(engine_url)
+    try:
+        [brain] = engine.status("gym-CartPole-v1-s0").brains
+    finally:
+        engine.close()
+    # --set lands on top of the zoo's settings, which stay.
+    assert brain.hyperparameters.noisy_nets and brain.hyperparameters.nodes == 32
+    assert brain.hyperparameters.target_update == 10
 
 
 def test_gym_vs_sb3_benchmark_smoke() -> None:

@@ -259,3 +259,73 @@ def test_replay_ratio_schedules_rounds_to_keep_gradient_steps_per_transition(
     hp = DEFAULT_HYPERPARAMETERS.model_copy(update={"replay_ratio": ratio, "epochs": epochs})
     brain = Brain("r", hp, 4, seed=0)
     assert [brain.rounds_due() for _ in range(4)] == expected
+
+
+def test_noisy_linear_is_its_means_plus_factorised_noise() -> None:
+    layer = qnet.NoisyLinear(2, 2)
+    with torch.no_grad():
+        layer.weight_mu.copy_(torch.tensor([[1.0, 2.0], [3.0, 4.0]]))
+        layer.weight_sigma.fill_(0.5)
+        layer.bias_mu.copy_(torch.tensor([0.0, 1.0]))
+        layer.bias_sigma.fill_(0.25)
+        layer.eps_in.copy_(torch.tensor([1.0, -2.0]))
+        layer.eps_out.copy_(torch.tensor([2.0, 0.0]))
+    # weight = mu + 0.5 * outer([2, 0], [1, -2]) = mu + [[1, -2], [0, 0]];
+    # bias = mu + 0.25 * [2, 0].
+    assert layer.weight.tolist() == [[2.0, 0.0], [3.0, 4.0]]
+    assert layer.bias.tolist() == [0.5, 1.0]
+    assert layer(torch.tensor([[1.0, 1.0]])).tolist() == [[2.5, 8.0]]
+    layer.eval()  # greedy: the means alone
+    assert layer(torch.tensor([[1.0, 1.0]])).tolist() == [[3.0, 8.0]]
+
+
+def test_noise_is_resampled_with_the_signed_square_root() -> None:
+    torch.manual_seed(0)
+    layer = qnet.NoisyLinear(3, 2)
+    before = layer.weight.detach().clone()
+    torch.manual_seed(1)
+    z = torch.randn(3)
+    torch.manual_seed(1)
+    layer.reset_noise()
+    torch.testing.assert_close(layer.eps_in, z.sign() * z.abs().sqrt())
+    assert not torch.equal(layer.weight, before)
+    noise = layer.weight - layer.weight_mu
+    torch.testing.assert_close(noise, layer.weight_sigma * torch.outer(layer.eps_out, layer.eps_in))
+
+
+@pytest.mark.parametrize("dueling", [False, True])
+def test_noisy_snapshots_act_with_the_noise_and_predict_with_the_means(dueling) -> None:
+    net = qnet.build_q_network(4, 8, 2, 3, "elu", dueling=dueling, noisy=True)
+    assert qnet.is_noisy(net)
+    states = torch.from_numpy(np.random.default_rng(3).normal(size=(5, 4)).astype(np.float32))
+    noisy = net(states).detach().numpy()
+    acting = qnet.q_values(qnet.snapshot(net), states.numpy())
+    greedy = qnet.q_values(qnet.snapshot(net, greedy=True), states.numpy())
+    np.testing.assert_allclose(acting, noisy, atol=1e-5)
+    assert net.training  # a greedy snapshot leaves the network as it found it
+    net.eval()
+    np.testing.assert_allclose(greedy, net(states).detach().numpy(), atol=1e-5)
+    assert not np.allclose(acting, greedy)
+
+
+def test_a_noisy_round_learns_the_noise_scale_and_resamples_the_noise() -> None:
+    made = learner(noisy_nets=True)
+    layer = made.net[0]
+    sigma, eps = layer.weight_sigma.detach().clone(), layer.eps_in.clone()
+    outcome = made.train_round()
+    assert not torch.equal(layer.weight_sigma, sigma)  # sigma is trained
+    assert not torch.equal(layer.eps_in, eps)  # and the noise is new
+    assert outcome.greedy_weights is not None
+    assert not np.allclose(outcome.weights.matrices[0], outcome.greedy_weights.matrices[0])
+    assert learner().train_round().greedy_weights is None  # plain networks send one set
+
+
+def test_a_noisy_brain_explores_through_noise_and_predicts_greedily() -> None:
+    hp = Hyperparameters(noisy_nets=True, max_actions=4)
+    b = Brain("n", hp, 4, seed=0)
+    features = np.array([1, 0, 1, 1], np.float32)
+    acting = b.predict_features(features, 0)
+    greedy = b.predict("1011", 0)
+    assert acting.q_values != greedy.q_values
+    plain = Brain("p", Hyperparameters(max_actions=4), 4, seed=0)
+    assert plain.predict_features(features, 0) == plain.predict("1011", 0)
