@@ -2,9 +2,9 @@
 
 Starts the engine (``python -m server``), then measures the round trip of CallLearningEngine
 for one agent, sent one after another over a websocket:
-  idle      nothing else happens
-  training  a second client keeps another brain training back to back (its rounds are
-            never allowed to run dry), so the trainer is always busy
+  1 game    the game's own brain trains all along: every call schedules a round, and the
+            trainer is never idle (rounds/s says how many it ran)
+  2 games   a second game keeps another brain training too (its backlog never runs dry)
   bare      the floor (benchmarks/bare_server.py): a python-socketio server that answers
             the same message with a prediction-shaped ack and event and does nothing else
 
@@ -35,28 +35,34 @@ MESSAGE = {
 }
 
 
-async def _busy(url: str, stop: asyncio.Event) -> int:
+async def _busy(url: str, stop: asyncio.Event) -> None:
     """Keep one brain training: send a transition whenever its backlog runs low."""
     client = socketio.AsyncClient()
     await client.connect(url, transports=["websocket"])
-    sent = 0
     while not stop.is_set():
         answer = await client.call("CallLearningEngine", {**MESSAGE, "Agent": "busy"})
-        sent += 1
         if answer.get("PendingRounds", 0) >= 4:
             await asyncio.sleep(0.002)
-    status = await client.call("GetStatus", {"Agent": "busy"})
     await client.disconnect()
-    return status["Brains"][0]["ModelVersion"]
 
 
-async def _measure(url: str, calls: int, training: bool) -> tuple[list[float], float]:
+async def _rounds(client: socketio.AsyncClient, agent: str) -> int:
+    status = await client.call("GetStatus", {"Agent": agent})
+    return status["Brains"][0]["ModelVersion"] if "Brains" in status else 0
+
+
+async def _measure(
+    url: str, calls: int, training: bool, engine: bool = True
+) -> tuple[list[float], float]:
+    """Round trips of ``calls`` calls, and the probe brain's rounds/s (``engine``: the floor
+    has no GetStatus)."""
     stop = asyncio.Event()
     busy = asyncio.create_task(_busy(url, stop)) if training else None
     client = socketio.AsyncClient()
     await client.connect(url, transports=["websocket"])
-    for _ in range(200):
+    for _ in range(200):  # past BatchSize: from here on every call schedules a round
         await client.call("CallLearningEngine", {**MESSAGE, "Agent": "probe"})
+    rounds_before = await _rounds(client, "probe") if engine else 0
     times = []
     started = time.perf_counter()
     for _ in range(calls):
@@ -64,11 +70,11 @@ async def _measure(url: str, calls: int, training: bool) -> tuple[list[float], f
         await client.call("CallLearningEngine", {**MESSAGE, "Agent": "probe"})
         times.append(time.perf_counter() - t)
     elapsed = time.perf_counter() - started
+    rounds = (await _rounds(client, "probe") - rounds_before) if engine else 0
     await client.disconnect()
-    rounds = 0
     if busy:
         stop.set()
-        rounds = await busy
+        await busy
     return times, rounds / elapsed
 
 
@@ -111,7 +117,10 @@ def main() -> int:
     try:
         bare.stdout.readline()
         floor = _figures(
-            [asyncio.run(_measure(url, args.calls, False)) for _ in range(args.repeats)]
+            [
+                asyncio.run(_measure(url, args.calls, False, engine=False))
+                for _ in range(args.repeats)
+            ]
         )
     finally:
         bare.terminate()
@@ -122,13 +131,13 @@ def main() -> int:
             name: _figures(
                 [asyncio.run(_measure(engine.url, args.calls, busy)) for _ in range(args.repeats)]
             )
-            for name, busy in (("idle", False), ("training", True))
+            for name, busy in (("1 game", False), ("2 games", True))
         }
     print(
         f"{args.calls} sequential CallLearningEngine round trips per run (websocket), "
         f"medians of {args.repeats} runs"
     )
-    print("run       | p50 ms   | vs bare | p99 ms   | max ms  | rounds/s")
+    print("run       | p50 ms   | vs bare | p99 ms   | max ms  | its brain's rounds/s")
     print(_row("bare", floor, floor["p50"]))
     for name, figures in rows.items():
         print(_row(name, figures, floor["p50"]))
