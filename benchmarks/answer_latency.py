@@ -14,7 +14,6 @@ for one agent, sent one after another over a websocket:
 import argparse
 import asyncio
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import socketio  # noqa: E402
 
+from benchmarks import bare_server  # noqa: E402
 from clients.embedded import EmbeddedEngine  # noqa: E402
 
 MESSAGE = {
@@ -51,14 +51,14 @@ async def _rounds(client: socketio.AsyncClient, agent: str) -> int:
     return status["Brains"][0]["ModelVersion"] if "Brains" in status else 0
 
 
-async def _measure(
-    url: str, calls: int, training: bool, engine: bool = True
+async def round_trips(
+    url: str, calls: int, training: bool, engine: bool = True, serializer: str = "default"
 ) -> tuple[list[float], float]:
     """Round trips of ``calls`` calls, and the probe brain's rounds/s (``engine``: the floor
-    has no GetStatus)."""
+    has no GetStatus). ``serializer``: python-socketio's, for the client."""
     stop = asyncio.Event()
     busy = asyncio.create_task(_busy(url, stop)) if training else None
-    client = socketio.AsyncClient()
+    client = socketio.AsyncClient(serializer=serializer)
     await client.connect(url, transports=["websocket"])
     for _ in range(200):  # past BatchSize: from here on every call schedules a round
         await client.call("CallLearningEngine", {**MESSAGE, "Agent": "probe"})
@@ -78,7 +78,7 @@ async def _measure(
     return times, rounds / elapsed
 
 
-def _figures(runs: list[tuple[list[float], float]]) -> dict[str, float]:
+def summarise(runs: list[tuple[list[float], float]]) -> dict[str, float]:
     """Medians over runs of each run's p50, p99, max (ms) and rounds/s."""
     per_run = [
         {
@@ -108,28 +108,20 @@ def main() -> int:
         "--engine-args", default="", help='flags for the engine, e.g. "--trainer-niceness 10"'
     )
     args = parser.parse_args()
-    bare = subprocess.Popen(
-        [sys.executable, str(Path(__file__).parent / "bare_server.py"), str(args.port)],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    url = f"http://127.0.0.1:{args.port}"
-    try:
-        bare.stdout.readline()
-        floor = _figures(
+    with bare_server.running(args.port) as url:
+        floor = summarise(
             [
-                asyncio.run(_measure(url, args.calls, False, engine=False))
+                asyncio.run(round_trips(url, args.calls, False, engine=False))
                 for _ in range(args.repeats)
             ]
         )
-    finally:
-        bare.terminate()
-        bare.wait()
-        bare.stdout.close()
     with EmbeddedEngine(args.engine_args.split()) as engine:
         rows = {
-            name: _figures(
-                [asyncio.run(_measure(engine.url, args.calls, busy)) for _ in range(args.repeats)]
+            name: summarise(
+                [
+                    asyncio.run(round_trips(engine.url, args.calls, busy))
+                    for _ in range(args.repeats)
+                ]
             )
             for name, busy in (("1 game", False), ("2 games", True))
         }

@@ -18,7 +18,6 @@ import asyncio
 import multiprocessing as mp
 import os
 import random
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -27,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
+from benchmarks import bare_server  # noqa: E402
 from clients.client import EngineClient, hyperparameter_payload  # noqa: E402
 from clients.embedded import EmbeddedEngine  # noqa: E402
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS  # noqa: E402
@@ -36,11 +36,17 @@ BLUEPRINT = hyperparameter_payload(DEFAULT_HYPERPARAMETERS)
 
 
 async def _game(
-    url: str, agent: str, seconds: float, hz: float | None, out: list, ready: asyncio.Barrier
+    url: str,
+    agent: str,
+    seconds: float,
+    hz: float | None,
+    out: list,
+    ready: asyncio.Barrier,
+    serializer: str,
 ) -> None:
     import socketio
 
-    client = socketio.AsyncClient(reconnection=False)
+    client = socketio.AsyncClient(reconnection=False, serializer=serializer)
     await client.connect(url, transports=["websocket"])
     rng = random.Random(agent)
     lights, last_action = "1011", 0
@@ -81,13 +87,18 @@ def _message(agent: str, last: int, action: int, obs: str, previous: str, reward
     }
 
 
-def _games_main(url: str, prefix: str, games: int, seconds: float, hz, results) -> None:
+def _games_main(
+    url: str, prefix: str, games: int, seconds: float, hz, results, serializer: str
+) -> None:
     async def run() -> list:
         out: list = []
         ready = asyncio.Barrier(games + 1)
         measuring = asyncio.create_task(ready.wait())
         games_done = asyncio.gather(
-            *(_game(url, f"{prefix}-{i}", seconds, hz, out, ready) for i in range(games))
+            *(
+                _game(url, f"{prefix}-{i}", seconds, hz, out, ready, serializer)
+                for i in range(games)
+            )
         )
         await measuring
         results.put("measuring")
@@ -135,11 +146,17 @@ async def _engine_figures(url: str, prefix: str) -> tuple[int, float]:
     return steps, status.loop_lag_ms
 
 
-def run_load(url: str, prefix: str, games: int, seconds: float, hz, pids) -> dict:
+def run_load(
+    url: str, prefix: str, games: int, seconds: float, hz, pids, serializer: str = "default"
+) -> dict:
+    """One row: ``games`` games for ``seconds`` (``pids``: the engine's processes, for its
+    figures; empty for the bare server). ``serializer``: python-socketio's, for the games."""
     context = mp.get_context("spawn")
     results = context.Queue()
     worker = context.Process(
-        target=_games_main, args=(url, prefix, games, seconds, hz, results), daemon=True
+        target=_games_main,
+        args=(url, prefix, games, seconds, hz, results, serializer),
+        daemon=True,
     )
     worker.start()
     # The engine's figures cover the games' measured seconds, not their start-up.
@@ -208,28 +225,19 @@ def main() -> int:
     )
     args = parser.parse_args()
     floor_steps = bare_training_steps_per_s()
-    bare = subprocess.Popen(
-        [sys.executable, str(Path(__file__).parent / "bare_server.py"), str(args.port)],
-        stdout=subprocess.PIPE,
-        text=True,
-    )
     rows = []
-    try:
-        bare.stdout.readline()
-        bare_url = f"http://127.0.0.1:{args.port}"
-        with EmbeddedEngine(args.engine_args.split()) as engine:
-            pids = _family(engine.process.pid)
-            for games in args.games:
-                for mode, hz in (("free", None), ("60 Hz", 60.0)):
-                    prefix = f"load{games}-{mode[:2]}"
-                    floor = run_load(bare_url, prefix, games, args.seconds, hz, [])
-                    ours = run_load(engine.url, prefix, games, args.seconds, hz, pids)
-                    rows.append((games, mode, floor, ours))
-                    print(f"measured {games} games {mode}", file=sys.stderr, flush=True)
-    finally:
-        bare.terminate()
-        bare.wait()
-        bare.stdout.close()
+    with (
+        bare_server.running(args.port) as bare_url,
+        EmbeddedEngine(args.engine_args.split()) as engine,
+    ):
+        pids = _family(engine.process.pid)
+        for games in args.games:
+            for mode, hz in (("free", None), ("60 Hz", 60.0)):
+                prefix = f"load{games}-{mode[:2]}"
+                floor = run_load(bare_url, prefix, games, args.seconds, hz, [])
+                ours = run_load(engine.url, prefix, games, args.seconds, hz, pids)
+                rows.append((games, mode, floor, ours))
+                print(f"measured {games} games {mode}", file=sys.stderr, flush=True)
     print(f"{args.seconds:g} s per row; bare PyTorch training loop: {floor_steps:.0f} steps/s")
     print(
         "games | mode  | p50 ms (bare) | p95 ms | p99 ms | max ms | calls/s (bare)  | "

@@ -67,13 +67,21 @@ class EngineClient:
         reconnection: bool = True,
         transports: list[str] | None = None,
         timeout: float = 30.0,
+        serializer: str = "json",
     ):
+        """``serializer``: ``json``, or ``msgpack`` for an engine started with
+        ``--serializer msgpack`` (both sides must choose the same)."""
+        if serializer not in ("json", "msgpack"):
+            raise ValueError(f"serializer must be 'json' or 'msgpack', not {serializer!r}")
         self.url = url
         self.token = token
         self.transports = transports
         self.timeout = timeout
         self.engine_info: EngineInfo | None = None
-        self._sio = socketio.AsyncClient(reconnection=reconnection)
+        self._sio = socketio.AsyncClient(
+            reconnection=reconnection,
+            serializer="default" if serializer == "json" else "msgpack",
+        )
         self._info_received = asyncio.Event()
         self._versions: dict[str, int] = {}  # newest ModelVersion seen per agent
         self._trained = asyncio.Condition()

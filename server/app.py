@@ -39,7 +39,7 @@ Handler = Callable[[str, Any], Awaitable[WireModel]]
 SHUTDOWN_TIMEOUT_S = 1.0
 
 
-class _EnginePacket(socketio.packet.Packet):
+class EnginePacket(socketio.packet.Packet):
     """Socket.IO packets with orjson (``protocol/codec.py``), and never binary: the engine
     sends no bytes, so encoding skips python-socketio's walk of every payload looking for
     them. A client's binary packets still decode as before.
@@ -63,7 +63,7 @@ class Engine:
         self.sio = socketio.AsyncServer(
             async_mode="aiohttp",
             cors_allowed_origins="*",
-            serializer=_EnginePacket,
+            serializer=EnginePacket if settings.serializer == "json" else "msgpack",
             # Engine.IO drops a connection whose packet is over its buffer; keep that well
             # above our own payload limit so oversized payloads get a ReceiveError instead.
             max_http_buffer_size=max(4 * settings.limits.max_payload_bytes, 1_000_000),

@@ -37,6 +37,13 @@ class EngineSettings(BaseModel):
         description="CPU priority of training below answering, as Unix nice (0: equal; 19: "
         "answers first). It matters only when games and training want more cores than there are",
     )
+    serializer: str = Field(
+        "json",
+        pattern="^(json|msgpack)$",
+        description="json (every Socket.IO client) or msgpack (faster, but then only clients "
+        "that choose msgpack too can talk to the engine: EngineClient(serializer='msgpack'), "
+        "socket.io-msgpack-parser in JavaScript)",
+    )
     event_loop: str = Field(
         "auto",
         pattern="^(auto|uvloop|asyncio)$",

@@ -136,3 +136,27 @@ async def test_the_client_reconnects_when_the_engine_comes_back() -> None:
             assert await asyncio.to_thread(second.stop) == 0
     finally:
         first.stop()
+
+
+async def test_msgpack_works_when_both_sides_choose_it() -> None:
+    with pytest.raises(ValueError, match="serializer"):
+        EngineClient(serializer="xml")
+    with EmbeddedEngine(["--serializer", "msgpack"]) as started:
+        async with EngineClient(started.url, serializer="msgpack") as engine:
+            assert engine.engine_info is not None  # the connect event came through msgpack
+            agent = unique_agent()
+            answer = await engine.call_learning_engine(
+                agent=agent,
+                action_selected=2,
+                reward=1.0,
+                observations="1011",
+                previous_observations="0011",
+            )
+            assert 1 <= answer.action <= DEFAULT_HYPERPARAMETERS.max_actions
+            # Bad input is refused the same way, and nothing is stored from it.
+            with pytest.raises(EngineError) as caught:
+                await engine.call_learning_engine(
+                    agent=agent, action_selected=0, reward=0.0, observations="1011"
+                )
+            assert [p.field for p in caught.value.reply.errors] == ["ActionSelected"]
+            assert (await engine.status(agent)).brains[0].step == 1
