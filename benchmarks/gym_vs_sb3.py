@@ -105,7 +105,9 @@ def run_sb3(env_id: str, seed: int, steps: int, eval_every: int, episodes: int) 
     return {"curve": curve, "wall": wall}
 
 
-async def run_engine(url: str, env_id: str, seed: int, steps: int, eval_every: int, episodes: int):
+async def run_engine(
+    url: str, env_id: str, seed: int, steps: int, eval_every: int, episodes: int, lag: int = 0
+):
     async with EngineClient(url, timeout=120) as engine:
         result = await train_gym(
             engine,
@@ -115,6 +117,7 @@ async def run_engine(url: str, env_id: str, seed: int, steps: int, eval_every: i
             eval_every=eval_every,
             eval_episodes=episodes,
             agent=f"bench-{env_id}-{seed}",
+            lag=lag,
         )
     curve = [(p.step, p.mean_return) for p in result.curve]
     return {"curve": curve, "wall": result.training_s}
@@ -131,6 +134,15 @@ def main() -> int:
     parser.add_argument("--steps", type=int, help="override the task's budget")
     parser.add_argument("--eval-every", type=int, default=2_500)
     parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument(
+        "--lag",
+        type=int,
+        default=2,
+        help="rounds the engine's training may run behind the environment (0: lockstep)",
+    )
+    parser.add_argument(
+        "--learners", nargs="+", choices=["sb3", "engine"], default=["sb3", "engine"]
+    )
     args = parser.parse_args()
     with EmbeddedEngine() as engine:
         for env_id in args.env:
@@ -139,11 +151,11 @@ def main() -> int:
             rows = []
             for seed in range(args.seeds):
                 budget = (env_id, seed, steps, args.eval_every, args.eval_episodes)
-                for name in ("sb3", "engine"):
+                for name in args.learners:
                     if name == "sb3":
                         r = run_sb3(*budget)
                     else:
-                        r = asyncio.run(run_engine(engine.url, *budget))
+                        r = asyncio.run(run_engine(engine.url, *budget, lag=args.lag))
                     reached = first_reaching(r["curve"], task["threshold"])
                     rows.append((name, seed, reached, r["curve"][-1][1], r["wall"]))
                     print(
@@ -156,7 +168,7 @@ def main() -> int:
                 f"\n# {env_id}, {steps} steps, {args.seeds} seeds, threshold {task['threshold']:g}"
             )
             print("learner | seeds reaching | median steps to threshold | final | wall s (medians)")
-            for name in ("sb3", "engine"):
+            for name in args.learners:
                 mine = [row for row in rows if row[0] == name]
                 reached = [row[2] for row in mine if row[2] is not None]
                 median_steps = f"{statistics.median(reached):.0f}" if reached else "-"

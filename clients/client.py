@@ -171,14 +171,19 @@ class EngineClient:
     async def reset(self, agent: str = DEFAULT_AGENT) -> Log:
         return await self._call(events.RESET_BRAIN, {"Agent": agent}, Log)
 
-    async def wait_for_training(self, prediction: Prediction, timeout: float | None = None) -> None:
-        """Wait until the rounds that were pending at ``prediction`` have finished.
+    async def wait_for_training(
+        self, prediction: Prediction, timeout: float | None = None, lag: int = 0
+    ) -> None:
+        """Wait until at most ``lag`` of the rounds pending at ``prediction`` are unfinished.
 
         For simulations that run faster than real time and want each step to see the
         training a slower game would have given it ("lockstep"). The engine's answers never
         wait for training; this waits on the client's side, for ``ReceiveLoss`` events.
+        With ``lag`` n the simulation may run up to n rounds ahead of training, so its steps
+        and the rounds overlap; keep n below the engine's --max-pending-rounds, past which
+        rounds are skipped.
         """
-        target = prediction.model_version + prediction.pending_rounds
+        target = prediction.model_version + prediction.pending_rounds - lag
         deadline = asyncio.get_running_loop().time() + (timeout or self.timeout)
         async with self._trained:
             while self._versions.get(prediction.agent, 0) < target:

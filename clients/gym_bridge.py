@@ -27,9 +27,10 @@ import numpy as np
 from clients.client import EngineClient, hyperparameter_payload
 from clients.embedded import EmbeddedEngine
 
-# rl-baselines3-zoo's DQN settings for these tasks, in the engine's keys. SB3's
-# train_freq 256 / gradient_steps 128 is half a gradient step per environment step; the engine
-# trains once per transition (Epochs 1), and TargetUpdate counts rounds, i.e. steps.
+# rl-baselines3-zoo's DQN settings for these tasks, in the engine's keys. CartPole's
+# train_freq 256 / gradient_steps 128 is half a gradient step per environment step: ReplayRatio
+# 0.5 with Epochs 1 (one round of one step every other transition). Acrobot's train_freq 4 /
+# gradient_steps -1 is one step per environment step. TargetUpdate counts rounds.
 ZOO_SETTINGS: dict[str, dict[str, Any]] = {
     "CartPole-v1": {
         "LearningRate": 2.3e-3,
@@ -38,6 +39,7 @@ ZOO_SETTINGS: dict[str, dict[str, Any]] = {
         "Gamma": 0.99,
         "TargetUpdate": 10,
         "Epochs": 1,
+        "ReplayRatio": 0.5,
         "EpsilonStart": 0.16,
         "EpsilonEnd": 0.04,
         "EpsilonDecaySteps": 8_000,  # exploration_fraction 0.16 of 50k steps
@@ -127,6 +129,7 @@ async def train_gym(
     overrides: dict[str, Any] | None = None,
     agent: str | None = None,
     lockstep: bool = True,
+    lag: int = 0,
     progress: Callable[[int, GymResult], None] | None = None,
 ) -> GymResult:
     """Train ``env_id`` for ``steps`` environment steps; evaluate greedily along the way.
@@ -163,7 +166,7 @@ async def train_gym(
             hyperparameters=hp,
         )
         if lockstep:
-            await engine.wait_for_training(prediction)
+            await engine.wait_for_training(prediction, lag=lag)
         if terminated or truncated:
             result.episodes += 1
             obs, _ = env.reset()
@@ -260,6 +263,13 @@ def _parser() -> argparse.ArgumentParser:
     where.add_argument("--embedded", action="store_true", help="start an engine of our own")
     parser.add_argument("--out", type=Path, default=Path("."), help="folder for CSV and PNG")
     parser.add_argument("--no-lockstep", action="store_true", help="do not wait for training")
+    parser.add_argument(
+        "--lag",
+        type=int,
+        default=0,
+        help="rounds training may fall behind the environment (0: strict lockstep; a few let "
+        "steps and training overlap, for less wall time)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument(
         "--set",
@@ -294,6 +304,7 @@ async def _run(url: str, args: argparse.Namespace) -> GymResult:
             eval_every=args.eval_every,
             eval_episodes=args.eval_episodes,
             lockstep=not args.no_lockstep,
+            lag=args.lag,
             overrides=dict(args.overrides),
             progress=None if args.quiet else progress_bar(args.steps),
         )
