@@ -7,6 +7,7 @@ serving everyone else.
 """
 
 import asyncio
+import gc
 import logging
 import signal
 import time
@@ -104,6 +105,11 @@ class Engine:
         torch.set_num_threads(1)
         build_network(DEFAULT_HYPERPARAMETERS, 4, seed=0)
         await self.trainer.start()
+        # Everything imported and built so far (torch, pydantic, the sockets: ~200k objects)
+        # lives as long as the engine. Frozen, the garbage collector stops walking it, and a
+        # full collection under load takes a few ms instead of 60-90 (benchmarks/load.py).
+        gc.collect()
+        gc.freeze()
         self._publisher = asyncio.create_task(self._publish_losses(), name="loss-publisher")
         self._monitor = asyncio.create_task(self.loop_lag.run(), name="loop-lag")
 

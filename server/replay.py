@@ -2,7 +2,8 @@
 
 Observations are stored as encoded features (float32), actions as ints; the action part of
 the state is encoded at sample time, so a transition costs 8 * width + 19 bytes, plus 8 for
-its priority and up to 16 for the sum tree. The arrays are allocated zeroed at full capacity;
+its priority and 16 for the sum tree once prioritized sampling starts
+(``bytes_per_transition``). The arrays are allocated zeroed at full capacity;
 the OS maps their pages on first write, so resident memory grows with the transitions stored,
 not with the capacity.
 
@@ -68,10 +69,6 @@ class ReplayBuffer:
 
     def __len__(self) -> int:
         return self._size
-
-    @staticmethod
-    def bytes_per_transition(obs_width: int) -> int:
-        return sum(a.itemsize * (a.size or 1) for a in _allocate(1, obs_width))
 
     def add(
         self,
@@ -149,6 +146,14 @@ class ReplayBuffer:
         self._alpha = alpha
         filled = np.arange(self._size)
         self._tree.set(filled, self._priority[: self._size] ** alpha)
+
+
+def bytes_per_transition(obs_width: int, prioritized: bool = True) -> int:
+    """Resident bytes one stored transition adds (benchmarks/memory.py measures it): its
+    arrays, its priority, and with prioritized sampling a leaf and, on average, one inner node
+    of the sum tree (8 bytes each)."""
+    arrays = sum(a.itemsize * (a.size or 1) for a in _allocate(1, obs_width))
+    return arrays + 8 + (16 if prioritized else 0)
 
 
 def _allocate(capacity: int, width: int) -> Batch:

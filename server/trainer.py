@@ -23,6 +23,7 @@ with rounds due take turns, one round each, so a busy agent cannot starve a quie
 import asyncio
 import collections
 import contextlib
+import gc
 import logging
 import multiprocessing as mp
 import os
@@ -50,6 +51,8 @@ def trainer_main(
     torch.set_num_threads(threads)
     torch_device = torch.device(device)
     warm_up(torch_device)
+    gc.collect()
+    gc.freeze()  # as in the engine (server/app.py): rounds without long collections
     channel = BlockingEnd(inbox.fileno(), outbox.fileno())
     channel.send([("ready",)])
     learners: dict[str, tuple[int, Learner]] = {}

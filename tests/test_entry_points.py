@@ -181,3 +181,14 @@ def test_gym_vs_sb3_benchmark_smoke() -> None:
     ).stdout
     assert "CartPole-v1 sb3    seed 0" in out and "CartPole-v1 engine seed 0" in out
     assert "# CartPole-v1, 400 steps, 1 seeds, threshold 475" in out
+
+
+def test_memory_benchmark_smoke() -> None:
+    out = run("benchmarks/memory.py", "--transitions", "400", "--width", "16", "--capacity", "1000")
+    assert "the formula gives 155 bytes per transition" in out.stdout
+    assert out.stdout.count("learner |") == 4 and out.stdout.count("engine  |") == 4
+
+
+def test_levers_benchmark_smoke() -> None:
+    out = run("benchmarks/levers.py", "--calls", "50", "--seconds", "0.5", "--only", "inside")
+    assert "NumPy snapshot" in out.stdout and "2 x 256 network" in out.stdout

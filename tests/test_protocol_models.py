@@ -301,6 +301,7 @@ def test_hyperparameter_keys_and_defaults() -> None:
         "NSteps",
         "ReplayRatio",
         "Dueling",
+        "NoisyNets",
         "TargetUpdate",
         "Tau",
         "DoubleDqn",

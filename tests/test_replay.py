@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from server.replay import ReplayBuffer
+from server.replay import ReplayBuffer, bytes_per_transition
 
 WIDTH = 3
 
@@ -134,10 +134,11 @@ def test_resize_of_a_partly_filled_buffer_to_a_larger_one() -> None:
 
 def test_bytes_per_transition() -> None:
     # obs and next_obs float32 (4 bytes each per input), three int32 actions (last, taken,
-    # next last), a float32 reward, one bool, an int16 step count: 8 * width + 19.
-    assert ReplayBuffer.bytes_per_transition(1) == 27
-    assert ReplayBuffer.bytes_per_transition(4) == 51
-    assert ReplayBuffer.bytes_per_transition(100) == 819
+    # next last), a float32 reward, one bool, an int16 step count: 8 * width + 19; then a
+    # float64 priority, and for prioritized sampling a leaf and an inner node of the sum tree.
+    assert bytes_per_transition(1, prioritized=False) == 27 + 8
+    assert bytes_per_transition(4, prioritized=False) == 51 + 8
+    assert bytes_per_transition(100) == 819 + 8 + 16
 
 
 # -- prioritized replay ---------------------------------------------------------------------
