@@ -66,6 +66,31 @@ async def test_wait_for_training_waits_for_the_rounds_pending_at_an_answer(clien
     assert status.model_version + status.rounds_skipped == 5  # one round per call from the 2nd
 
 
+async def test_wait_for_training_with_a_lag_leaves_that_many_rounds_running(client) -> None:
+    agent = unique_agent("lag")
+    # Slow rounds (many epochs of a wide net), so several are still pending at the answer.
+    slow = {"batch_size": 2, "buffer_size": 50, "epochs": 400, "nodes": 256, "max_actions": 3}
+    answers = []
+    for i in range(5):
+        answers.append(
+            await client.call_learning_engine(
+                agent=agent,
+                action_selected=1 + i % 3,
+                reward=float(i % 2),
+                observations="101",
+                previous_observations="101",
+                **slow,
+            )
+        )
+    last = answers[-1]
+    assert last.pending_rounds >= 2
+    await client.wait_for_training(last, timeout=60, lag=last.pending_rounds)  # nothing to wait
+    assert (await client.status(agent)).brains[0].pending_rounds >= 1
+    await client.wait_for_training(last, timeout=60, lag=1)
+    done = (await client.status(agent)).brains[0]
+    assert done.model_version >= last.model_version + last.pending_rounds - 1
+
+
 async def test_errors_raise_engine_error_and_reach_the_error_handler(client) -> None:
     seen = []
     client.on_error(seen.append)
