@@ -7,6 +7,7 @@ for one agent, sent one after another over a websocket:
   2 games   a second game keeps another brain training too (its backlog never runs dry)
   bare      the floor (benchmarks/bare_server.py): a python-socketio server that answers
             the same message with a prediction-shaped ack and event and does nothing else
+  bare+     the same floor with the engine's transport: its orjson packets and uvloop
 
     python benchmarks/answer_latency.py --calls 3000
 """
@@ -92,9 +93,15 @@ def summarise(runs: list[tuple[list[float], float]]) -> dict[str, float]:
     return {key: statistics.median(r[key] for r in per_run) for key in per_run[0]}
 
 
-def _row(name: str, f: dict[str, float], floor: float) -> str:
+# The floor as anyone would write it, and with the engine's own transport choices (its
+# orjson packets and uvloop), which the engine's figures should also be read against.
+FLOORS = {"bare": [], "bare+": ["--packet", "orjson", "--event-loop", "uvloop"]}
+
+
+def _row(name: str, f: dict[str, float], floors: dict[str, float]) -> str:
+    ratios = " | ".join(f"{f['p50'] / floor:5.2f}x" for floor in floors.values())
     return (
-        f"{name:<9} | {f['p50']:8.3f} | {f['p50'] / floor:5.2f}x | {f['p99']:8.3f} | "
+        f"{name:<9} | {f['p50']:8.3f} | {ratios} | {f['p99']:8.3f} | "
         f"{f['max']:7.2f} | {f['rounds']:9.0f}"
     )
 
@@ -108,13 +115,15 @@ def main() -> int:
         "--engine-args", default="", help='flags for the engine, e.g. "--trainer-niceness 10"'
     )
     args = parser.parse_args()
-    with bare_server.running(args.port) as url:
-        floor = summarise(
-            [
-                asyncio.run(round_trips(url, args.calls, False, engine=False))
-                for _ in range(args.repeats)
-            ]
-        )
+    floors = {}
+    for name, flags in FLOORS.items():
+        with bare_server.running(args.port, *flags) as url:
+            floors[name] = summarise(
+                [
+                    asyncio.run(round_trips(url, args.calls, False, engine=False))
+                    for _ in range(args.repeats)
+                ]
+            )
     with EmbeddedEngine(args.engine_args.split()) as engine:
         rows = {
             name: summarise(
@@ -129,10 +138,11 @@ def main() -> int:
         f"{args.calls} sequential CallLearningEngine round trips per run (websocket), "
         f"medians of {args.repeats} runs"
     )
-    print("run       | p50 ms   | vs bare | p99 ms   | max ms  | its brain's rounds/s")
-    print(_row("bare", floor, floor["p50"]))
-    for name, figures in rows.items():
-        print(_row(name, figures, floor["p50"]))
+    print("bare+: the bare server with the engine's orjson packets and uvloop")
+    print("run       | p50 ms   | vs bare | vs bare+ | p99 ms   | max ms  | its brain's rounds/s")
+    p50s = {name: f["p50"] for name, f in floors.items()}
+    for name, figures in {**floors, **rows}.items():
+        print(_row(name, figures, p50s))
     return 0
 
 

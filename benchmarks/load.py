@@ -138,12 +138,20 @@ def _family(pid: int) -> list[int]:
     return [pid, *children]
 
 
-async def _engine_figures(url: str, prefix: str) -> tuple[int, float]:
-    """Gradient steps of this row's brains so far, and the engine's loop lag (last 5 s)."""
+async def _engine_figures(url: str, prefix: str) -> tuple[int, float, int]:
+    """This row's brains: gradient steps so far and rounds still pending; the engine's loop
+    lag over the last 5 s."""
     async with EngineClient(url) as engine:
         status = await engine.status()
-    steps = sum(b.train_step for b in status.brains if b.agent.startswith(prefix + "-"))
-    return steps, status.loop_lag_ms
+    mine = [b for b in status.brains if b.agent.startswith(prefix + "-")]
+    return sum(b.train_step for b in mine), status.loop_lag_ms, sum(b.pending_rounds for b in mine)
+
+
+def _drain(url: str, prefix: str, timeout: float = 60.0) -> None:
+    """Wait until this row's backlog has been trained, so it does not slow the next row."""
+    deadline = time.monotonic() + timeout
+    while asyncio.run(_engine_figures(url, prefix))[2] and time.monotonic() < deadline:
+        time.sleep(0.5)
 
 
 def run_load(
@@ -159,18 +167,21 @@ def run_load(
         daemon=True,
     )
     worker.start()
-    # The engine's figures cover the games' measured seconds, not their start-up.
+    # The engine's figures cover the games' measured seconds, not their start-up. The row's
+    # brains are new (one transition each, no training yet), so its steps start at 0; asking
+    # the engine now would put a GetStatus of every brain inside the window.
     assert results.get(timeout=120) == "measuring"
     started = time.perf_counter()
-    steps_before = asyncio.run(_engine_figures(url, prefix))[0] if pids else 0
     cpu_before = _cpu_seconds(pids) if pids else 0.0
-    time.sleep(max(0.0, seconds - (time.perf_counter() - started)))
+    time.sleep(seconds)
     if pids:
-        steps, lag = asyncio.run(_engine_figures(url, prefix))
         cpu_after = _cpu_seconds(pids)
+        steps, lag, _ = asyncio.run(_engine_figures(url, prefix))
     elapsed = time.perf_counter() - started
     per_game = results.get(timeout=120)
     worker.join(10)
+    if pids:
+        _drain(url, prefix)
     latencies = np.concatenate([np.asarray(g) for g in per_game]) * 1000
     figures = {
         "p50": np.percentile(latencies, 50),
@@ -182,7 +193,7 @@ def run_load(
     }
     if pids:
         figures["lag"] = lag
-        figures["steps_s"] = (steps - steps_before) / elapsed
+        figures["steps_s"] = steps / elapsed
         figures["cpu"] = (cpu_after - cpu_before) / elapsed * 100
         figures["rss"] = _rss_mib(pids)
     return figures

@@ -2,9 +2,11 @@
 
 Why: JSON encoding and decoding were a fifth of the engine's time per call under load
 (``benchmarks/levers.py`` measures the difference). orjson refuses a few things the standard
-library takes (NaN and Infinity literals, integers beyond 64 bits, non-string keys); those
-fall back to ``engineio.json``'s rules, so what a game may send is exactly what it was: a
-value the protocol refuses still reaches validation and gets its clear ReceiveError.
+library takes: NaN and Infinity literals, which fall back to ``engineio.json``'s rules, and on
+output non-string keys and integers beyond 64 bits, which fall back to ``json``. A value the
+protocol refuses therefore still reaches validation and gets its clear ReceiveError. One
+difference remains, harmless here: orjson reads an integer beyond 64 bits as a float, and
+every such number is out of every range the protocol allows (counts, actions, |x| <= 1e9).
 
 ``dumps`` and ``loads`` have the standard library's signatures, so python-socketio and
 python-engineio can use this module as their ``json``.

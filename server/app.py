@@ -122,6 +122,7 @@ class Engine:
         for task in tasks:
             task.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
+        gc.unfreeze()  # an engine that stops takes its start-up objects' exemption with it
         ended = await self.trainer.stop(SHUTDOWN_TIMEOUT_S)
         if not ended:
             log.warning(

@@ -60,10 +60,12 @@ class FrameReader:
 
 class LoopEnd:
     """The event loop's end: non-blocking writes, reads through ``add_reader``. It does not
-    own the file descriptors: whoever made the pipe closes them, after ``detach``.
+    own the file descriptors: whoever made the pipe closes them, after ``close``.
 
     ``send`` may be called before ``attach``: what the pipe cannot take yet waits in memory.
-    ``on_messages`` gets each batch of answers on the loop; ``on_closed`` once, at EOF.
+    ``on_messages`` gets each batch of answers on the loop; ``on_closed`` once, at EOF. Once
+    the other end has gone or ``close`` was called, ``send`` drops what it is given: nothing
+    piles up in memory for a process that will never read it.
     """
 
     def __init__(self, read_fd: int, write_fd: int):
@@ -78,6 +80,7 @@ class LoopEnd:
         self._on_messages: Callable[[list[tuple]], None] = lambda _: None
         self._on_closed: Callable[[], None] = lambda: None
         self._writing = False
+        self.closed = False
 
     def attach(
         self,
@@ -93,6 +96,8 @@ class LoopEnd:
             self._start_writing()
 
     def send(self, messages: list[tuple]) -> None:
+        if self.closed:
+            return
         data = frame(messages)
         if self._pending:  # keep the order: behind what is already waiting
             self._pending += data
@@ -102,7 +107,8 @@ class LoopEnd:
         except BlockingIOError:
             written = 0
         except BrokenPipeError:
-            return  # the process has ended; on_closed says so
+            self.close()  # the process has ended; on_closed says so
+            return
         if written < len(data):
             self._pending += data[written:]
             self._start_writing()
@@ -118,7 +124,8 @@ class LoopEnd:
         except BlockingIOError:
             return
         except BrokenPipeError:
-            written = len(self._pending)
+            self.close()
+            return
         del self._pending[:written]
         if not self._pending and self._loop is not None:
             self._loop.remove_writer(self._write_fd)
@@ -130,14 +137,17 @@ class LoopEnd:
         except BlockingIOError:
             return
         if not data:
-            self.detach()
+            self.close()
             self._on_closed()
             return
         messages = self._reader.feed(data)
         if messages:
             self._on_messages(messages)
 
-    def detach(self) -> None:
+    def close(self) -> None:
+        """Stop reading and writing, and drop what waits; call it before closing the fds."""
+        self.closed = True
+        self._pending.clear()
         if self._loop is not None and not self._loop.is_closed():
             self._loop.remove_reader(self._read_fd)
             if self._writing:
@@ -154,12 +164,13 @@ class BlockingEnd:
         self._write_fd = write_fd
         widen(write_fd)
         self._reader = FrameReader()
+        self._poll = select.poll()  # not select(): that fails for descriptors past 1023
+        self._poll.register(read_fd, select.POLLIN)
 
     def receive(self, wait: bool) -> list[tuple]:
         """The messages that have arrived; with ``wait``, at least one batch. EOFError at EOF."""
         while True:
-            ready, _, _ = select.select([self._read_fd], [], [], None if wait else 0)
-            if not ready:
+            if not self._poll.poll(None if wait else 0):
                 return []
             data = os.read(self._read_fd, _READ_CHUNK)
             if not data:

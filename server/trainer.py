@@ -138,6 +138,7 @@ class Trainer:
             daemon=True,
         )
         self._ready: asyncio.Future | None = None
+        self._stopping = False  # not the mp.Event: its lock may die with the process
         self.alive = False
 
     async def start(self) -> None:
@@ -166,12 +167,15 @@ class Trainer:
                 if self._ready and not self._ready.done():
                     self._ready.set_result(None)
                 continue
-            self._on_message(message)
+            try:
+                self._on_message(message)
+            except Exception:  # the rest of the batch still counts: each answers a round
+                log.exception("could not apply the trainer's answer %r", message[:3])
 
     def _ended(self) -> None:
         if self._ready and not self._ready.done():
             self._ready.set_exception(RuntimeError("the training process ended while starting"))
-        elif self.alive and not self._stop.is_set():
+        elif self.alive and not self._stopping:
             log.error(
                 "the training process ended unexpectedly (exit code %s): brains keep answering "
                 "with their last weights but no longer train; restart the engine",
@@ -181,6 +185,7 @@ class Trainer:
 
     async def stop(self, timeout: float) -> bool:
         """End the process (it finishes at most one gradient step). True if it ended in time."""
+        self._stopping = True
         self._stop.set()
         self.send([("stop",)])
         await asyncio.to_thread(self._process.join, timeout)
@@ -188,7 +193,7 @@ class Trainer:
         if not ended:
             self._process.kill()
             await asyncio.to_thread(self._process.join, 1)
-        self._end.detach()
+        self._end.close()
         for pipe in self._pipes:
             pipe.close()
         self.alive = False

@@ -52,7 +52,7 @@ async def test_more_than_a_pipe_holds_waits_in_memory_and_arrives_in_order() -> 
         assert answers == [("echo", 2)]
         assert child_end.receive(wait=False) == []  # nothing more, and no waiting
     finally:
-        loop_end.detach()
+        loop_end.close()
         for fd in (to_child_r, to_child_w, to_loop_r, to_loop_w):
             os.close(fd)
 
@@ -66,7 +66,10 @@ async def test_the_loop_end_hears_when_the_other_end_closes() -> None:
     try:
         os.close(to_loop_w)  # the training process has gone
         await asyncio.wait_for(closed.wait(), 5)
+        assert loop_end.closed
+        loop_end.send([("train", "a", 1)] * 100_000)  # dropped: nobody will ever read it
+        assert not loop_end._pending
     finally:
-        loop_end.detach()
+        loop_end.close()
         for fd in (to_child_r, to_child_w, to_loop_r):
             os.close(fd)
