@@ -85,12 +85,13 @@ class EngineClient:
         self._info_received = asyncio.Event()
         self._versions: dict[str, int] = {}  # newest ModelVersion seen per agent
         self._trained = asyncio.Condition()
+        self._warned: set[str] = set()  # agents with a ReceiveLog warning since the last look
         self._loss_handlers: list[Callable[[Loss], Any]] = []
         self._log_handlers: list[Callable[[Log], Any]] = []
         self._error_handlers: list[Callable[[ErrorReply], Any]] = []
         self._sio.on(events.RECEIVE_ENGINE_INFO, self._on_engine_info)
         self._sio.on(events.RECEIVE_LOSS, self._on_loss)
-        self._sio.on(events.RECEIVE_LOG, self._dispatch(Log, self._log_handlers))
+        self._sio.on(events.RECEIVE_LOG, self._on_log)
         self._sio.on(events.RECEIVE_ERROR, self._dispatch(ErrorReply, self._error_handlers))
 
     # -- connection -----------------------------------------------------------------------
@@ -185,18 +186,24 @@ class EngineClient:
         """
         target = prediction.model_version + prediction.pending_rounds - lag
         deadline = asyncio.get_running_loop().time() + (timeout or self.timeout)
+        agent = prediction.agent
         async with self._trained:
-            while self._versions.get(prediction.agent, 0) < target:
+            while self._versions.get(agent, 0) < target:
                 left = deadline - asyncio.get_running_loop().time()
                 if left <= 0:
-                    raise TimeoutError(f"training of '{prediction.agent}' did not catch up")
+                    raise TimeoutError(f"training of '{agent}' did not catch up")
                 try:
                     await asyncio.wait_for(self._trained.wait(), min(left, 0.5))
+                    if agent not in self._warned:
+                        continue
                 except TimeoutError:
-                    # Rounds can be dropped (a reset, a rebuild): ask the engine directly.
-                    brains = (await self.status(prediction.agent)).brains
-                    if brains and brains[0].pending_rounds == 0:
-                        return
+                    pass
+                # Silence, or a warning: a round that failed (ReceiveLog) or was dropped by a
+                # reset or a rebuild never sends ReceiveLoss. Ask the engine directly.
+                self._warned.discard(agent)
+                brains = (await self.status(agent)).brains
+                if brains and brains[0].pending_rounds <= lag:
+                    return
 
     # -- internals ------------------------------------------------------------------------
 
@@ -222,6 +229,15 @@ class EngineClient:
             self._trained.notify_all()
         for handler in self._loss_handlers:
             await _maybe_await(handler(loss))
+
+    async def _on_log(self, data: dict) -> None:
+        entry = Log.model_validate(data)
+        if entry.level == "warning" and entry.agent:
+            async with self._trained:
+                self._warned.add(entry.agent)
+                self._trained.notify_all()
+        for handler in self._log_handlers:
+            await _maybe_await(handler(entry))
 
     def _dispatch(self, model: type, handlers: list) -> Callable[[dict], Coroutine]:
         async def receive(data: dict) -> None:

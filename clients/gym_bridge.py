@@ -30,7 +30,8 @@ from clients.embedded import EmbeddedEngine
 # rl-baselines3-zoo's DQN settings for these tasks, in the engine's keys. CartPole's
 # train_freq 256 / gradient_steps 128 is half a gradient step per environment step: ReplayRatio
 # 0.5 with Epochs 1 (one round of one step every other transition). Acrobot's train_freq 4 /
-# gradient_steps -1 is one step per environment step. TargetUpdate counts rounds.
+# gradient_steps -1 is one step per environment step. TargetUpdate counts rounds. SB3's DQN
+# also always uses the Huber loss and clips gradients to norm 10: so do these settings.
 ZOO_SETTINGS: dict[str, dict[str, Any]] = {
     "CartPole-v1": {
         "LearningRate": 2.3e-3,
@@ -40,6 +41,8 @@ ZOO_SETTINGS: dict[str, dict[str, Any]] = {
         "TargetUpdate": 10,
         "Epochs": 1,
         "ReplayRatio": 0.5,
+        "LossFunction": "huber",
+        "GradClip": 10.0,
         "EpsilonStart": 0.16,
         "EpsilonEnd": 0.04,
         "EpsilonDecaySteps": 8_000,  # exploration_fraction 0.16 of 50k steps
@@ -53,6 +56,8 @@ ZOO_SETTINGS: dict[str, dict[str, Any]] = {
         "Gamma": 0.99,
         "TargetUpdate": 250,
         "Epochs": 1,
+        "LossFunction": "huber",
+        "GradClip": 10.0,
         "EpsilonStart": 0.12,
         "EpsilonEnd": 0.1,
         "EpsilonDecaySteps": 12_000,  # exploration_fraction 0.12 of 100k steps
