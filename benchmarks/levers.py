@@ -28,7 +28,7 @@ import numpy as np  # noqa: E402
 
 from benchmarks import bare_server  # noqa: E402
 from benchmarks.answer_latency import round_trips, summarise  # noqa: E402
-from benchmarks.load import _family, run_load  # noqa: E402
+from benchmarks.load import engine_processes, run_load  # noqa: E402
 from clients.embedded import EmbeddedEngine  # noqa: E402
 
 WIRE_VARIANTS = {
@@ -64,7 +64,9 @@ def _engine(calls: int, seconds: float) -> None:
     for name, flags in ENGINE_VARIANTS.items():
         with EmbeddedEngine(flags) as engine:
             one = summarise([asyncio.run(round_trips(engine.url, calls, False))])
-            many = run_load(engine.url, "e", 64, seconds, None, _family(engine.process.pid))
+            many = run_load(
+                engine.url, "e", 64, seconds, None, engine_processes(engine.process.pid)
+            )
         print(
             f"{name:<26} | {one['p50']:13.3f} | {many['calls_s']:16.0f} | {many['steps_s']:12.0f}"
         )

@@ -117,7 +117,7 @@ def _cpu_seconds(pids: list[int]) -> float:
     return total / os.sysconf("SC_CLK_TCK")
 
 
-def _rss_mib(pids: list[int]) -> float:
+def rss_mib(pids: list[int]) -> float:
     total = 0
     for pid in pids:
         with open(f"/proc/{pid}/status") as handle:
@@ -127,7 +127,7 @@ def _rss_mib(pids: list[int]) -> float:
     return total / 1024
 
 
-def _family(pid: int) -> list[int]:
+def engine_processes(pid: int) -> list[int]:
     """A process and its children (the engine and its trainer)."""
     children = []
     for task in os.listdir(f"/proc/{pid}/task"):
@@ -195,7 +195,7 @@ def run_load(
         figures["lag"] = lag
         figures["steps_s"] = steps / elapsed
         figures["cpu"] = (cpu_after - cpu_before) / elapsed * 100
-        figures["rss"] = _rss_mib(pids)
+        figures["rss"] = rss_mib(pids)
     return figures
 
 
@@ -241,7 +241,7 @@ def main() -> int:
         bare_server.running(args.port) as bare_url,
         EmbeddedEngine(args.engine_args.split()) as engine,
     ):
-        pids = _family(engine.process.pid)
+        pids = engine_processes(engine.process.pid)
         for games in args.games:
             for mode, hz in (("free", None), ("60 Hz", 60.0)):
                 prefix = f"load{games}-{mode[:2]}"

@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from benchmarks.load import _family, _rss_mib  # noqa: E402
+from benchmarks.load import engine_processes, rss_mib  # noqa: E402
 from clients.client import EngineClient  # noqa: E402
 from clients.embedded import EmbeddedEngine  # noqa: E402
 
@@ -72,7 +72,7 @@ async def _fill(url: str, transitions: int, width: int, capacity: int, pids: lis
         )
         quarter_size = transitions // QUARTERS
         for quarter in range(1, QUARTERS + 1):
-            before = _rss_mib(pids)
+            before = rss_mib(pids)
             for _ in range(quarter_size):
                 current = rng.random(width).round(3).tolist()
                 await engine.call_learning_engine(
@@ -86,7 +86,7 @@ async def _fill(url: str, transitions: int, width: int, capacity: int, pids: lis
                 )
                 previous = current
             await asyncio.sleep(0.5)  # the trainer stores what is in the pipe
-            growth = (_rss_mib(pids) - before) * 2**20
+            growth = (rss_mib(pids) - before) * 2**20
             rows.append((quarter * quarter_size + 1, growth / quarter_size))
     return rows
 
@@ -109,7 +109,7 @@ def main() -> int:
     for stored, per in measure_learner(args.transitions, args.width, args.capacity):
         print(f"learner | {stored:6d} | {per:8.0f}")
     with EmbeddedEngine() as engine:
-        pids = _family(engine.process.pid)
+        pids = engine_processes(engine.process.pid)
         rows = asyncio.run(_fill(engine.url, args.transitions, args.width, args.capacity, pids))
     for stored, per in rows:
         print(f"engine  | {stored:6d} | {per:8.0f}")

@@ -122,7 +122,7 @@ class Trainer:
     """
 
     def __init__(
-        self, on_message: Callable[[tuple], None], device: str, threads: int, niceness: int = 0
+        self, on_message: Callable[[tuple], None], device: str, threads: int, niceness: int
     ):
         self._on_message = on_message
         context = mp.get_context("spawn")  # a clean interpreter: no inherited threads or locks

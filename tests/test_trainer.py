@@ -21,7 +21,7 @@ async def test_every_train_gets_one_answer_and_brains_take_turns() -> None:
         if len(answers) == 5:
             arrived.set()
 
-    trainer = Trainer(on_message, "cpu", threads=1)
+    trainer = Trainer(on_message, "cpu", threads=1, niceness=0)
     try:
         # Everything is queued before the process starts, so it finds all of it at once.
         for name in ("a", "b"):
@@ -53,7 +53,7 @@ async def test_every_train_gets_one_answer_and_brains_take_turns() -> None:
 
 
 async def test_a_training_process_that_dies_is_noticed(caplog) -> None:
-    trainer = Trainer(lambda _: None, "cpu", threads=1)
+    trainer = Trainer(lambda _: None, "cpu", threads=1, niceness=0)
     await trainer.start()
     try:
         assert trainer.alive
