@@ -27,23 +27,30 @@ import numpy as np
 from clients.client import EngineClient, hyperparameter_payload
 from clients.embedded import EmbeddedEngine
 
-# rl-baselines3-zoo's DQN settings for these tasks, in the engine's keys. CartPole's
-# train_freq 256 / gradient_steps 128 is half a gradient step per environment step: ReplayRatio
-# 0.5 with Epochs 1 (one round of one step every other transition). Acrobot's train_freq 4 /
-# gradient_steps -1 is one step per environment step. TargetUpdate counts rounds. SB3's DQN
-# also always uses the Huber loss and clips gradients to norm 10: so do these settings.
+# rl-baselines3-zoo's DQN settings for these tasks, in the engine's keys and units.
+# - CartPole's train_freq 256 / gradient_steps 128 is half a gradient step per environment
+#   step: ReplayRatio 0.5 with Epochs 1 (a round of one step every other transition). Acrobot's
+#   train_freq 4 / gradient_steps -1 is one step per environment step.
+# - SB3 counts target_update_interval in environment steps and TargetUpdate counts rounds:
+#   CartPole's 10 steps are 5 rounds, Acrobot's 250 are 250.
+# - SB3's exploration starts at exploration_initial_eps (1.0) and falls to
+#   exploration_final_eps over exploration_fraction of the budget.
+# - SB3's DQN always uses the Huber loss and clips gradients to norm 10: so do these settings.
+# The one difference left is the schedule: SB3 collects train_freq steps, then trains
+# gradient_steps in a burst; the engine trains as transitions arrive, in its own process.
 ZOO_SETTINGS: dict[str, dict[str, Any]] = {
     "CartPole-v1": {
         "LearningRate": 2.3e-3,
         "BatchSize": 64,
         "BufferSize": 100_000,
+        "LearningStarts": 1000,
         "Gamma": 0.99,
-        "TargetUpdate": 10,
+        "TargetUpdate": 5,
         "Epochs": 1,
         "ReplayRatio": 0.5,
         "LossFunction": "huber",
         "GradClip": 10.0,
-        "EpsilonStart": 0.16,
+        "EpsilonStart": 1.0,
         "EpsilonEnd": 0.04,
         "EpsilonDecaySteps": 8_000,  # exploration_fraction 0.16 of 50k steps
         "Nodes": 256,
@@ -53,12 +60,13 @@ ZOO_SETTINGS: dict[str, dict[str, Any]] = {
         "LearningRate": 6.3e-4,
         "BatchSize": 128,
         "BufferSize": 50_000,
+        "LearningStarts": 0,
         "Gamma": 0.99,
         "TargetUpdate": 250,
         "Epochs": 1,
         "LossFunction": "huber",
         "GradClip": 10.0,
-        "EpsilonStart": 0.12,
+        "EpsilonStart": 1.0,
         "EpsilonEnd": 0.1,
         "EpsilonDecaySteps": 12_000,  # exploration_fraction 0.12 of 100k steps
         "Nodes": 256,

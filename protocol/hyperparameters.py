@@ -100,6 +100,12 @@ class Hyperparameters(WireModel):
         ge=0,
         description="rounds over which PriorityBeta rises linearly to 1 (0 = it stays)",
     )
+    learning_starts: int = Field(
+        0,
+        ge=0,
+        description="transitions to see before the first training round (it also waits for "
+        "a BatchSize sample in the buffer); 0 = train as soon as the buffer holds a batch",
+    )
     replay_ratio: float = Field(
         0.0,
         ge=0,

@@ -46,6 +46,7 @@ _APPLIED_NEXT_ROUND = {
     "PriorityBetaRounds": "priority_beta_rounds",
     "NSteps": "n_steps",
     "ReplayRatio": "replay_ratio",
+    "LearningStarts": "learning_starts",
     "TargetUpdate": "target_update",
     "Tau": "tau",
     "DoubleDqn": "double_dqn",
@@ -207,7 +208,7 @@ class Brain:
         return prediction.model_copy(update={"action": action, "explored": True})
 
     def ready_to_train(self) -> bool:
-        return self.buffer_fill >= self.hp.batch_size
+        return self.buffer_fill >= self.hp.batch_size and self.step >= self.hp.learning_starts
 
     def rounds_due(self) -> int:
         """Rounds this transition schedules: one, or as many as ReplayRatio has built up."""

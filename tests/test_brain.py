@@ -159,3 +159,16 @@ def test_learner_configure_resizes_and_retunes() -> None:
     outcome = learner.train_round()
     assert outcome.buffer_fill == 3
     assert learner.optimizer.param_groups[0]["lr"] == 0.01
+
+
+@pytest.mark.parametrize(("learning_starts", "first_ready"), [(0, 2), (1, 2), (5, 5)])
+def test_learning_starts_holds_training_back(learning_starts, first_ready) -> None:
+    hp = HP.model_copy(update={"learning_starts": learning_starts})
+    b = brain(hp)
+    ready = []
+    for _ in range(6):
+        b.observe(call(previous_observations="1011"), hp)
+        ready.append(b.ready_to_train())
+    # A batch (BatchSize 2) must be stored too, whatever LearningStarts says.
+    assert ready.index(True) + 1 == first_ready
+    assert all(ready[first_ready - 1 :])

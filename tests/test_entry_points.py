@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from clients.client import SyncEngineClient
+from clients.gym_bridge import ZOO_SETTINGS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -162,7 +163,7 @@ def test_gym_bridge_command_writes_its_curve(engine_url, tmp_path) -> None:
         engine.close()
     # --set lands on top of the zoo's settings, which stay.
     assert brain.hyperparameters.noisy_nets and brain.hyperparameters.nodes == 32
-    assert brain.hyperparameters.target_update == 10
+    assert brain.hyperparameters.target_update == ZOO_SETTINGS["CartPole-v1"]["TargetUpdate"]
 
 
 def test_gym_vs_sb3_benchmark_smoke() -> None:

@@ -300,6 +300,7 @@ def test_hyperparameter_keys_and_defaults() -> None:
         "PriorityBetaRounds",
         "NSteps",
         "ReplayRatio",
+        "LearningStarts",
         "Dueling",
         "NoisyNets",
         "TargetUpdate",
