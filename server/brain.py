@@ -229,8 +229,9 @@ class Brain:
         self.pending_rounds = max(0, self.pending_rounds - 1)
         if outcome is None:
             return None
-        self.weights = outcome.weights
-        self.greedy_weights = outcome.greedy_weights or outcome.weights
+        if outcome.weights is not None:  # else the next round's weights are on their way
+            self.weights = outcome.weights
+            self.greedy_weights = outcome.greedy_weights or outcome.weights
         self.model_version += 1
         self.train_step += outcome.epochs
         self.last_loss = outcome.loss

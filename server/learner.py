@@ -48,7 +48,9 @@ class RoundOutcome(NamedTuple):
     epochs: int
     buffer_fill: int
     seconds: float
-    weights: qnet.Weights  # what answers act on (with noisy nets: this round's noise)
+    # What answers act on (with noisy nets: this round's noise). None when the trainer
+    # already holds the brain's next round, whose weights will supersede these.
+    weights: qnet.Weights | None
     greedy_weights: qnet.Weights | None = None  # noisy nets only: the means, for Predict
 
 
@@ -82,7 +84,7 @@ class Learner:
         # The same seed builds the same weights here and on the event loop's side (brain.py),
         # so both start from one network without sending it.
         self.net = build_network(hp, obs_width, seed).to(device)
-        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=hp.learning_rate)
+        self.optimizer = qnet.adam(self.net, hp.learning_rate, device)
         self.rounds = 0
         self.target_net: torch.nn.Sequential | None = None
         self._sync_target_network()
@@ -108,8 +110,13 @@ class Learner:
             transition = transition.unpacked()
         self.buffer.add(*transition)
 
-    def train_round(self, stopping: Callable[[], bool] = lambda: False) -> RoundOutcome | None:
+    def train_round(
+        self, stopping: Callable[[], bool] = lambda: False, weights: bool = True
+    ) -> RoundOutcome | None:
         """Epochs gradient steps on one BatchSize sample. None if the buffer holds too few.
+
+        ``weights`` False leaves the snapshot out of the outcome (about a tenth of a round's
+        cost for a 256x256 network): for a round that another of the same brain follows.
 
         Raises qnet.TrainingDiverged if the loss overflowed (that step is not applied).
         """
@@ -145,8 +152,10 @@ class Learner:
             epochs=hp.epochs,
             buffer_fill=len(self.buffer),
             seconds=time.perf_counter() - started,
-            weights=qnet.snapshot(self.net),
-            greedy_weights=qnet.snapshot(self.net, greedy=True) if hp.noisy_nets else None,
+            weights=qnet.snapshot(self.net) if weights else None,
+            greedy_weights=(
+                qnet.snapshot(self.net, greedy=True) if weights and hp.noisy_nets else None
+            ),
         )
 
     def priority_beta(self) -> float:

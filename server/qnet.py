@@ -113,6 +113,14 @@ def build_q_network(
     return nn.Sequential(*modules)
 
 
+def adam(net: nn.Module, learning_rate: float, device: torch.device) -> torch.optim.Adam:
+    """Adam, fused into one kernel per parameter where PyTorch has that kernel: the same
+    update, in about 12% less time per round of a 256x256 network on this machine's CPU
+    than the per-tensor loop (measured in the issue 4 closing note)."""
+    fused = device.type in ("cpu", "cuda")
+    return torch.optim.Adam(net.parameters(), lr=learning_rate, fused=fused or None)
+
+
 class TensorBatch(NamedTuple):
     """A sampled batch on the network's device; ``action`` is 0-based here.
 

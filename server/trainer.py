@@ -104,8 +104,10 @@ def trainer_main(
         if current is None or current[0] != generation:
             channel.send([("none", agent, generation)])
             continue
+        # The brain's next round is already here: only its weights need to travel.
+        superseded = bool(due.get(agent)) and due[agent][0] == generation
         try:
-            outcome = current[1].train_round(stopping=stop.is_set)
+            outcome = current[1].train_round(stopping=stop.is_set, weights=not superseded)
         except Exception as error:  # one brain's failure must not end training for the rest
             channel.send([("failed", agent, generation, str(error))])
             continue

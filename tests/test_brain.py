@@ -97,6 +97,22 @@ def test_a_round_applies_new_weights_and_counts() -> None:
     assert b.predict("1011", 1).q_values != before
 
 
+def test_a_round_without_weights_counts_and_keeps_the_answers_weights() -> None:
+    b = brain()
+    learner = learner_of(Brain("b", HP, 4, seed=0))
+    for _ in range(2):
+        b.observe(call(previous_observations="1011", reward=1.0), HP)
+    for _, _, _, transition in sent(b, "add"):
+        learner.add(transition)
+    before = b.predict("1011", 1).q_values
+    b.pending_rounds = 2
+    b.round_done(b.generation, learner.train_round(weights=False))
+    assert (b.model_version, b.train_step, b.pending_rounds) == (1, 1, 1)
+    assert b.predict("1011", 1).q_values == before  # the next round brings the weights
+    b.round_done(b.generation, learner.train_round())
+    assert b.model_version == 2 and b.predict("1011", 1).q_values != before
+
+
 def test_check_observation_refuses_another_width() -> None:
     b = brain()
     b.check_observation("1111")

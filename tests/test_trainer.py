@@ -49,7 +49,11 @@ async def test_every_train_gets_one_answer_and_brains_take_turns() -> None:
     ]
     outcome = answers[0][3]
     assert outcome.epochs == 1 and outcome.buffer_fill == 1 and np.isfinite(outcome.loss)
-    assert len(outcome.weights.matrices) == 2
+    # a's first round was followed by its second, already due: only the second's weights
+    # travel. b's only round sends its own.
+    assert outcome.weights is None
+    assert len(answers[3][3].weights.matrices) == 2
+    assert len(answers[1][3].weights.matrices) == 2
 
 
 async def test_a_training_process_that_dies_is_noticed(caplog) -> None:
