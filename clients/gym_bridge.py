@@ -31,8 +31,11 @@ from clients.embedded import EmbeddedEngine
 # - CartPole's train_freq 256 / gradient_steps 128 is half a gradient step per environment
 #   step: ReplayRatio 0.5 with Epochs 1 (a round of one step every other transition). Acrobot's
 #   train_freq 4 / gradient_steps -1 is one step per environment step.
-# - SB3 counts target_update_interval in environment steps and TargetUpdate counts rounds:
-#   CartPole's 10 steps are 5 rounds, Acrobot's 250 are 250.
+# - SB3 syncs its target network every target_update_interval environment steps, but only
+#   gradient steps change the network: what shapes learning is how many gradient steps see
+#   one target. TargetUpdate counts exactly those (rounds of one step). Acrobot: every 250
+#   steps, one gradient step each, so 250. CartPole: 10 is shorter than a 256-step collection,
+#   so every burst of 128 gradient steps starts with a fresh target and keeps it: 128.
 # - SB3's exploration starts at exploration_initial_eps (1.0) and falls to
 #   exploration_final_eps over exploration_fraction of the budget.
 # - SB3's DQN always uses the Huber loss and clips gradients to norm 10: so do these settings.
@@ -45,7 +48,7 @@ ZOO_SETTINGS: dict[str, dict[str, Any]] = {
         "BufferSize": 100_000,
         "LearningStarts": 1000,
         "Gamma": 0.99,
-        "TargetUpdate": 5,
+        "TargetUpdate": 128,
         "Epochs": 1,
         "ReplayRatio": 0.5,
         "LossFunction": "huber",
