@@ -19,7 +19,7 @@ from protocol.outbound import BrainStatus, Loss, Prediction
 from protocol.wire import ProtocolError
 from server import qnet
 from server.encoding import encode_state, observation_features, observation_width
-from server.learner import RoundOutcome, Transition, build_network
+from server.learner import RoundOutcome, Snapshot, Transition, build_network
 
 # Which hyperparameters change the network itself (a rebuild), and which a running brain
 # takes from its next round. Every Hyperparameters field is in exactly one of the two.
@@ -110,6 +110,7 @@ class Brain:
         for stored in self._n_step(transition, ends=call.done or call.truncated):
             self.messages.append(("add", self.name, self.generation, stored.packed()))
             self.buffer_fill = min(self.buffer_fill + 1, self.hp.buffer_size)
+            self.stored_since_build += 1
         self.step += 1
         # After an episode ends, nothing carries over: the next call must say where it starts.
         self.last_observations = None if call.done or call.truncated else call.observations
@@ -208,7 +209,8 @@ class Brain:
         return prediction.model_copy(update={"action": action, "explored": True})
 
     def ready_to_train(self) -> bool:
-        return self.buffer_fill >= self.hp.batch_size and self.step >= self.hp.learning_starts
+        hp = self.hp
+        return self.buffer_fill >= hp.batch_size and self.stored_since_build >= hp.learning_starts
 
     def rounds_due(self) -> int:
         """Rounds this transition schedules: one, or as many as ReplayRatio has built up."""
@@ -246,11 +248,17 @@ class Brain:
             round_ms=round(outcome.seconds * 1000, 3),
         )
 
-    def round_failed(self, generation: int) -> bool:
-        """A round failed in the trainer. True if it was this generation's."""
+    def round_failed(self, generation: int, owed: Snapshot | None = None) -> bool:
+        """A round failed in the trainer. True if it was this generation's.
+
+        ``owed``: the weights an earlier round left for this one to bring (with the steps
+        this round applied before it failed)."""
         if generation != self.generation:
             return False
         self.pending_rounds = max(0, self.pending_rounds - 1)
+        if owed is not None:
+            self.weights = owed.weights
+            self.greedy_weights = owed.greedy_weights or owed.weights
         return True
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -324,6 +332,7 @@ class Brain:
         self._chain.clear()
         self.obs_width = obs_width
         self.buffer_fill = 0
+        self.stored_since_build = 0  # LearningStarts counts for each new network
         self.pending_rounds = 0
         seed = self.seed + self.generation
         net = build_network(self.hp, obs_width, seed)

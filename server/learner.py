@@ -54,6 +54,13 @@ class RoundOutcome(NamedTuple):
     greedy_weights: qnet.Weights | None = None  # noisy nets only: the means, for Predict
 
 
+class Snapshot(NamedTuple):
+    """The weights fields of a RoundOutcome."""
+
+    weights: qnet.Weights
+    greedy_weights: qnet.Weights | None = None
+
+
 def build_network(hp: Hyperparameters, obs_width: int, seed: int) -> torch.nn.Sequential:
     """A brain's network with the initial weights that ``seed`` gives, on the CPU."""
     with torch.random.fork_rng(devices=[]):
@@ -84,7 +91,7 @@ class Learner:
         # The same seed builds the same weights here and on the event loop's side (brain.py),
         # so both start from one network without sending it.
         self.net = build_network(hp, obs_width, seed).to(device)
-        self.optimizer = qnet.adam(self.net, hp.learning_rate, device)
+        self.optimizer = qnet.adam(self.net, hp.learning_rate)
         self.rounds = 0
         self.target_net: torch.nn.Sequential | None = None
         self._sync_target_network()
@@ -147,16 +154,21 @@ class Learner:
                 qnet.polyak(self.target_net, self.net, hp.tau)
             elif self.rounds % hp.target_update == 0:
                 self.target_net.load_state_dict(self.net.state_dict())
+        seconds = time.perf_counter() - started
+        snapshot = self.weights() if weights else None
         return RoundOutcome(
             loss=loss,
             epochs=hp.epochs,
             buffer_fill=len(self.buffer),
-            seconds=time.perf_counter() - started,
-            weights=qnet.snapshot(self.net) if weights else None,
-            greedy_weights=(
-                qnet.snapshot(self.net, greedy=True) if weights and hp.noisy_nets else None
-            ),
+            seconds=seconds,
+            weights=snapshot.weights if snapshot else None,
+            greedy_weights=snapshot.greedy_weights if snapshot else None,
         )
+
+    def weights(self) -> "Snapshot":
+        """The network's weights for answers, and for Predict with noisy nets."""
+        greedy = qnet.snapshot(self.net, greedy=True) if self.hp.noisy_nets else None
+        return Snapshot(qnet.snapshot(self.net), greedy)
 
     def priority_beta(self) -> float:
         """PriorityBeta, annealed linearly to 1 over PriorityBetaRounds (Schaul et al.)."""

@@ -14,6 +14,8 @@ import numpy as np
 import torch
 from torch import nn
 
+_TORCH_VERSION = tuple(int(part) for part in torch.__version__.split(".")[:2])
+
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
 NOISY_SIGMA0 = 0.5  # Fortunato et al.'s initial noise scale for factorised noise
@@ -113,11 +115,13 @@ def build_q_network(
     return nn.Sequential(*modules)
 
 
-def adam(net: nn.Module, learning_rate: float, device: torch.device) -> torch.optim.Adam:
-    """Adam, fused into one kernel per parameter where PyTorch has that kernel: the same
-    update, in about 12% less time per round of a 256x256 network on this machine's CPU
-    than the per-tensor loop (measured in the issue 4 closing note)."""
-    fused = device.type in ("cpu", "cuda")
+def adam(net: nn.Module, learning_rate: float) -> torch.optim.Adam:
+    """Adam, fused into one kernel per parameter where PyTorch has that kernel (CPU from 2.4,
+    CUDA): the same update, in about 12% less time per round of a 256x256 network, batch 64,
+    on a 2-core CPU than the per-tensor loop (1.96 against 2.22 ms, medians of 6 x 300
+    rounds)."""
+    device = next(net.parameters()).device
+    fused = device.type == "cuda" or (device.type == "cpu" and _TORCH_VERSION >= (2, 4))
     return torch.optim.Adam(net.parameters(), lr=learning_rate, fused=fused or None)
 
 

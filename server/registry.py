@@ -89,8 +89,8 @@ class BrainRegistry:
         if brain is None:
             return None
         if kind == "failed":
-            _, generation, problem = rest
-            return (brain, problem) if brain.round_failed(generation) else None
+            _, generation, problem, owed = rest
+            return (brain, problem) if brain.round_failed(generation, owed) else None
         _, generation, *outcome = rest
         result = brain.round_done(generation, outcome[0] if kind == "round" else None)
         if result is None:

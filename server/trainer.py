@@ -11,7 +11,8 @@ The engine talks to it over two pipes (``server/channel.py``), in batches of mes
                     ("add", agent, generation, Transition)  ("configure", agent, generation, hp)
                     ("train", agent, generation)            ("drop", agent)   ("stop",)
   to the engine:    ("ready",)  ("round", agent, generation, RoundOutcome)
-                    ("none", agent, generation)  ("failed", agent, generation, message)
+                    ("none", agent, generation)
+                    ("failed", agent, generation, message, Snapshot or None)
 Every "train" gets exactly one answer. ``generation`` counts a brain's rebuilds and resets:
 work for an older generation is dropped on both sides.
 
@@ -37,6 +38,75 @@ log = logging.getLogger("neurostudio.trainer")
 READY_TIMEOUT_S = 120.0  # importing torch in a fresh process on a busy machine
 
 
+class Rounds:
+    """The trainer's state: each brain's learner, the rounds due, whose turn it is.
+
+    Kept apart from the process so that tests can drive it with a learner of their choice.
+    """
+
+    def __init__(self, make_learner: Callable[..., Any], parse_hp: Callable[[dict], Any]):
+        self._make_learner = make_learner  # (hp, obs_width, seed) -> Learner
+        self._parse_hp = parse_hp
+        self.learners: dict[str, tuple[int, Any]] = {}  # agent -> (generation, learner)
+        self._due: dict[str, collections.deque[int]] = {}  # per agent, each round's generation
+        self._turns: collections.deque[str] = collections.deque()  # agents with rounds due
+        self._owes_weights: set[str] = set()  # agents whose last round left its weights
+
+    @property
+    def pending(self) -> bool:
+        return bool(self._turns)
+
+    def handle(self, message: tuple) -> None:
+        kind, *rest = message
+        if kind == "create":
+            agent, generation, hp, width, seed = rest
+            self.learners[agent] = (generation, self._make_learner(self._parse_hp(hp), width, seed))
+            self._owes_weights.discard(agent)
+        elif kind == "drop":
+            self.learners.pop(rest[0], None)
+            self._owes_weights.discard(rest[0])
+        else:
+            agent, generation, *payload = rest
+            current = self.learners.get(agent)
+            if kind == "train":
+                if not self._due.get(agent):
+                    self._due[agent] = collections.deque()
+                    self._turns.append(agent)
+                self._due[agent].append(generation)
+            elif current and current[0] == generation:
+                if kind == "add":
+                    current[1].add(payload[0])
+                elif kind == "configure":
+                    current[1].configure(self._parse_hp(payload[0]))
+
+    def run_next(self, stopping: Callable[[], bool]) -> tuple:
+        """Run the next due round (brains take turns); its answer for the engine."""
+        agent = self._turns.popleft()
+        due = self._due[agent]
+        generation = due.popleft()
+        if due:
+            self._turns.append(agent)
+        current = self.learners.get(agent)
+        if current is None or current[0] != generation:
+            return ("none", agent, generation)
+        learner = current[1]
+        # When this brain's next round is the very next to run, its weights supersede this
+        # one's: only they need to travel.
+        superseded = list(self._turns) == [agent] and due[0] == generation
+        try:
+            outcome = learner.train_round(stopping=stopping, weights=not superseded)
+        except Exception as error:  # one brain's failure must not end training for the rest
+            # Weights an earlier round left for this one still reach the brain.
+            owed = learner.weights() if agent in self._owes_weights else None
+            self._owes_weights.discard(agent)
+            return ("failed", agent, generation, str(error), owed)
+        if outcome and outcome.weights is None:
+            self._owes_weights.add(agent)
+        else:
+            self._owes_weights.discard(agent)
+        return ("round" if outcome else "none", agent, generation, outcome)
+
+
 def trainer_main(
     inbox: Any, outbox: Any, stop: Any, device: str, threads: int, niceness: int
 ) -> None:
@@ -55,65 +125,25 @@ def trainer_main(
     gc.freeze()  # as in the engine (server/app.py): rounds without long collections
     channel = BlockingEnd(inbox.fileno(), outbox.fileno())
     channel.send([("ready",)])
-    learners: dict[str, tuple[int, Learner]] = {}
-    due: dict[str, collections.deque[int]] = {}  # per agent, the generation of each round
-    turns: collections.deque[str] = collections.deque()  # agents with rounds due, in turn
-
-    def handle(message: tuple) -> bool:
-        kind, *rest = message
-        if kind == "stop":
-            return False
-        if kind == "create":
-            agent, generation, hp, width, seed = rest
-            hp = Hyperparameters.model_validate(hp)
-            learners[agent] = (generation, Learner(hp, width, torch_device, seed))
-        elif kind == "drop":
-            learners.pop(rest[0], None)
-        else:
-            agent, generation, *payload = rest
-            current = learners.get(agent)
-            if kind == "train":
-                if not due.get(agent):
-                    due[agent] = collections.deque()
-                    turns.append(agent)
-                due[agent].append(generation)
-            elif current and current[0] == generation:
-                if kind == "add":
-                    current[1].add(payload[0])
-                elif kind == "configure":
-                    current[1].configure(Hyperparameters.model_validate(payload[0]))
-        return True
-
+    rounds = Rounds(
+        lambda hp, width, seed: Learner(hp, width, torch_device, seed),
+        Hyperparameters.model_validate,
+    )
     while True:
         # Take everything that has arrived, so a round sees every stored transition; wait
         # for messages only when no round is due.
         try:
-            messages = channel.receive(wait=not turns)
+            messages = channel.receive(wait=not rounds.pending)
         except EOFError:  # the engine has gone
             return
         for message in messages:
-            if not handle(message):
+            if message[0] == "stop":
                 return
-        if not turns:
-            continue
-        agent = turns.popleft()
-        generation = due[agent].popleft()
-        if due[agent]:
-            turns.append(agent)
-        current = learners.get(agent)
-        if current is None or current[0] != generation:
-            channel.send([("none", agent, generation)])
-            continue
-        # The brain's next round is already here: only its weights need to travel.
-        superseded = bool(due.get(agent)) and due[agent][0] == generation
-        try:
-            outcome = current[1].train_round(stopping=stop.is_set, weights=not superseded)
-        except Exception as error:  # one brain's failure must not end training for the rest
-            channel.send([("failed", agent, generation, str(error))])
-            continue
-        channel.send([("round" if outcome else "none", agent, generation, outcome)])
-        if stop.is_set():
-            return
+            rounds.handle(message)
+        if rounds.pending:
+            channel.send([rounds.run_next(stop.is_set)])
+            if stop.is_set():
+                return
 
 
 class Trainer:

@@ -113,6 +113,21 @@ def test_a_round_without_weights_counts_and_keeps_the_answers_weights() -> None:
     assert b.model_version == 2 and b.predict("1011", 1).q_values != before
 
 
+def test_a_failed_round_applies_the_weights_it_was_owed() -> None:
+    b = brain()
+    learner = learner_of(Brain("b", HP, 4, seed=0))
+    for _ in range(2):
+        b.observe(call(previous_observations="1011", reward=1.0), HP)
+    for _, _, _, transition in sent(b, "add"):
+        learner.add(transition)
+    before = b.predict("1011", 1).q_values
+    b.pending_rounds = 2
+    b.round_done(b.generation, learner.train_round(weights=False))
+    assert b.round_failed(b.generation, learner.weights())
+    assert b.pending_rounds == 0 and b.predict("1011", 1).q_values != before
+    assert not b.round_failed(b.generation + 1, learner.weights())  # another generation's
+
+
 def test_check_observation_refuses_another_width() -> None:
     b = brain()
     b.check_observation("1111")
@@ -188,3 +203,10 @@ def test_learning_starts_holds_training_back(learning_starts, first_ready) -> No
     # A batch (BatchSize 2) must be stored too, whatever LearningStarts says.
     assert ready.index(True) + 1 == first_ready
     assert all(ready[first_ready - 1 :])
+    # A new network counts again from its first transition.
+    rebuilt = hp.model_copy(update={"layers": 1})
+    again = []
+    for _ in range(6):
+        b.observe(call(previous_observations="1011"), rebuilt)
+        again.append(b.ready_to_train())
+    assert again == ready

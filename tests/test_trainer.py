@@ -6,8 +6,8 @@ import numpy as np
 
 from protocol.hyperparameters import Hyperparameters
 from server.brain import Brain
-from server.learner import Transition
-from server.trainer import Trainer
+from server.learner import RoundOutcome, Snapshot, Transition
+from server.trainer import Rounds, Trainer
 
 HP = Hyperparameters(batch_size=1, buffer_size=4, epochs=1, nodes=8, layers=1)
 
@@ -49,11 +49,8 @@ async def test_every_train_gets_one_answer_and_brains_take_turns() -> None:
     ]
     outcome = answers[0][3]
     assert outcome.epochs == 1 and outcome.buffer_fill == 1 and np.isfinite(outcome.loss)
-    # a's first round was followed by its second, already due: only the second's weights
-    # travel. b's only round sends its own.
-    assert outcome.weights is None
-    assert len(answers[3][3].weights.matrices) == 2
-    assert len(answers[1][3].weights.matrices) == 2
+    # Brains took turns, so no round was followed at once by its brain's next: all send weights.
+    assert all(len(m[3].weights.matrices) == 2 for m in answers if m[0] == "round")
 
 
 async def test_a_training_process_that_dies_is_noticed(caplog) -> None:
@@ -71,3 +68,65 @@ async def test_a_training_process_that_dies_is_noticed(caplog) -> None:
         trainer.send([("train", "a", 1)])  # sending to a dead process raises nothing
     finally:
         await trainer.stop(5.0)
+
+
+class ScriptedLearner:
+    """Stands in for a Learner: rounds succeed or raise as scripted; weights name the round."""
+
+    def __init__(self, script: list[str]):
+        self.script = script
+        self.rounds = 0
+
+    def weights(self) -> Snapshot:
+        return Snapshot(f"weights after {self.rounds} rounds")
+
+    def train_round(self, stopping, weights: bool = True) -> RoundOutcome:
+        self.rounds += 1
+        if self.script.pop(0) == "fail":
+            raise ArithmeticError("loss nan is not finite")
+        snapshot = self.weights() if weights else Snapshot(None)
+        return RoundOutcome(0.5, 1, 4, 0.001, *snapshot)
+
+
+def scripted_rounds(**scripts: list[str]) -> Rounds:
+    rounds = Rounds(lambda hp, width, seed: ScriptedLearner(scripts[hp]), parse_hp=str)
+    for agent in scripts:
+        rounds.handle(("create", agent, 1, agent, 4, 0))
+    return rounds
+
+
+def run_all(rounds: Rounds) -> list[tuple]:
+    answers = []
+    while rounds.pending:
+        answers.append(rounds.run_next(lambda: False))
+    return answers
+
+
+def test_only_the_last_of_a_brains_back_to_back_rounds_sends_weights() -> None:
+    rounds = scripted_rounds(a=["ok", "ok", "ok"])
+    for _ in range(3):
+        rounds.handle(("train", "a", 1))
+    answers = run_all(rounds)
+    assert [m[3].weights for m in answers] == [None, None, "weights after 3 rounds"]
+
+
+def test_brains_taking_turns_each_send_weights() -> None:
+    rounds = scripted_rounds(a=["ok", "ok"], b=["ok"])
+    for agent in ("a", "a", "b"):
+        rounds.handle(("train", agent, 1))
+    answers = run_all(rounds)
+    assert [(m[1], m[3].weights) for m in answers] == [
+        ("a", "weights after 1 rounds"),
+        ("b", "weights after 1 rounds"),
+        ("a", "weights after 2 rounds"),
+    ]
+
+
+def test_a_failed_round_brings_the_weights_its_predecessor_left_to_it() -> None:
+    rounds = scripted_rounds(a=["ok", "fail", "fail"])
+    for _ in range(3):
+        rounds.handle(("train", "a", 1))
+    first, second, third = run_all(rounds)
+    assert first[0] == "round" and first[3].weights is None
+    assert second[:3] == ("failed", "a", 1) and second[4] == Snapshot("weights after 2 rounds")
+    assert third[:3] == ("failed", "a", 1) and third[4] is None  # nothing was owed any more
