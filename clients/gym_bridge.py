@@ -39,8 +39,10 @@ from clients.embedded import EmbeddedEngine
 # - SB3's exploration starts at exploration_initial_eps (1.0) and falls to
 #   exploration_final_eps over exploration_fraction of the budget.
 # - SB3's DQN always uses the Huber loss and clips gradients to norm 10: so do these settings.
-# The one difference left is the schedule: SB3 collects train_freq steps, then trains
-# gradient_steps in a burst; the engine trains as transitions arrive, in its own process.
+# What differs: SB3 collects train_freq steps, then trains gradient_steps in a burst, where the
+# engine trains as transitions arrive, in its own process; SB3 acts at random until
+# learning_starts, the engine by its schedule (1.0 falling); and the engine keeps its own
+# defaults for the rest (prioritized replay, ELU, the last action as an input).
 ZOO_SETTINGS: dict[str, dict[str, Any]] = {
     "CartPole-v1": {
         "LearningRate": 2.3e-3,

@@ -103,8 +103,8 @@ class Hyperparameters(WireModel):
     learning_starts: int = Field(
         0,
         ge=0,
-        description="transitions to see before the first training round (it also waits for "
-        "a BatchSize sample in the buffer); 0 = train as soon as the buffer holds a batch",
+        description="transitions a network stores before its first training round (a rebuild "
+        "or reset counts again; a BatchSize sample is needed too); 0 = train at one batch",
     )
     replay_ratio: float = Field(
         0.0,
