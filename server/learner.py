@@ -48,8 +48,8 @@ class RoundOutcome(NamedTuple):
     epochs: int
     buffer_fill: int
     seconds: float
-    # What answers act on (with noisy nets: this round's noise). None when the trainer
-    # already holds the brain's next round, whose weights will supersede these.
+    # What answers act on (with noisy nets: this round's noise). None when the brain's next
+    # round runs right after this one: its weights supersede these (server/trainer.py).
     weights: qnet.Weights | None
     greedy_weights: qnet.Weights | None = None  # noisy nets only: the means, for Predict
 
@@ -165,7 +165,7 @@ class Learner:
             greedy_weights=snapshot.greedy_weights if snapshot else None,
         )
 
-    def weights(self) -> "Snapshot":
+    def weights(self) -> Snapshot:
         """The network's weights for answers, and for Predict with noisy nets."""
         greedy = qnet.snapshot(self.net, greedy=True) if self.hp.noisy_nets else None
         return Snapshot(qnet.snapshot(self.net), greedy)
