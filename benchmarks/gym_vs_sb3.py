@@ -10,6 +10,7 @@ excluded), per seed and as medians. One run, one machine.
     python benchmarks/gym_vs_sb3.py --env CartPole-v1 --seeds 5              # 50k steps each
     python benchmarks/gym_vs_sb3.py --env LunarLander-v3   # needs pip install "gymnasium[box2d]"
     python benchmarks/gym_vs_sb3.py --env CartPole-v1 --seeds 1 --steps 2000 --eval-every 1000
+    python benchmarks/gym_vs_sb3.py --env CartPole-v1 --learners engine --set Activation=relu
 """
 
 import argparse
@@ -23,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from clients.client import EngineClient  # noqa: E402
 from clients.embedded import EmbeddedEngine  # noqa: E402
-from clients.gym_bridge import train_gym  # noqa: E402
+from clients.gym_bridge import key_value, train_gym  # noqa: E402
 
 TASKS = {
     # rl-baselines3-zoo hyperparams/dqn.yml
@@ -106,7 +107,14 @@ def run_sb3(env_id: str, seed: int, steps: int, eval_every: int, episodes: int) 
 
 
 async def run_engine(
-    url: str, env_id: str, seed: int, steps: int, eval_every: int, episodes: int, lag: int = 0
+    url: str,
+    env_id: str,
+    seed: int,
+    steps: int,
+    eval_every: int,
+    episodes: int,
+    lag: int = 0,
+    overrides: dict | None = None,
 ):
     async with EngineClient(url, timeout=120) as engine:
         result = await train_gym(
@@ -118,6 +126,7 @@ async def run_engine(
             eval_episodes=episodes,
             agent=f"bench-{env_id}-{seed}",
             lag=lag,
+            overrides=overrides,
         )
     curve = [(p.step, p.mean_return) for p in result.curve]
     return {"curve": curve, "wall": result.training_s}
@@ -143,7 +152,18 @@ def main() -> int:
     parser.add_argument(
         "--learners", nargs="+", choices=["sb3", "engine"], default=["sb3", "engine"]
     )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        metavar="KEY=VALUE",
+        action="append",
+        type=key_value,
+        default=[],
+        help="an engine key on top of the zoo's settings, for ablations "
+        "(e.g. --set Activation=relu); SB3 is unchanged",
+    )
     args = parser.parse_args()
+    overrides = dict(args.overrides)
     with EmbeddedEngine() as engine:
         for env_id in args.env:
             task = TASKS[env_id]
@@ -155,7 +175,9 @@ def main() -> int:
                     if name == "sb3":
                         r = run_sb3(*budget)
                     else:
-                        r = asyncio.run(run_engine(engine.url, *budget, lag=args.lag))
+                        r = asyncio.run(
+                            run_engine(engine.url, *budget, lag=args.lag, overrides=overrides)
+                        )
                     reached = first_reaching(r["curve"], task["threshold"])
                     rows.append((name, seed, reached, r["curve"][-1][1], r["wall"]))
                     print(
@@ -164,8 +186,10 @@ def main() -> int:
                         f"{r['wall']:.0f} s training",
                         flush=True,
                     )
+            changed = "".join(f", engine {k}={v}" for k, v in overrides.items())
             print(
-                f"\n# {env_id}, {steps} steps, {args.seeds} seeds, threshold {task['threshold']:g}"
+                f"\n# {env_id}, {steps} steps, {args.seeds} seeds, "
+                f"threshold {task['threshold']:g}{changed}"
             )
             print("learner | seeds reaching | median steps to threshold | final | wall s (medians)")
             for name in args.learners:

@@ -294,7 +294,7 @@ def _parser() -> argparse.ArgumentParser:
         dest="overrides",
         metavar="KEY=VALUE",
         action="append",
-        type=_key_value,
+        type=key_value,
         default=[],
         help="an engine key on top of the zoo's settings, e.g. --set NoisyNets=true "
         "--set NSteps=3 (VALUE is JSON; repeat for more keys)",
@@ -302,7 +302,8 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _key_value(text: str) -> tuple[str, Any]:
+def key_value(text: str) -> tuple[str, Any]:
+    """``--set KEY=VALUE``: VALUE as JSON, or as the bare word it is."""
     key, sep, value = text.partition("=")
     if not sep or not key:
         raise argparse.ArgumentTypeError(f"{text!r} is not KEY=VALUE")

@@ -179,9 +179,25 @@ def test_gym_vs_sb3_benchmark_smoke() -> None:
         "200",
         "--eval-episodes",
         "1",
+        "--set",
+        "Activation=relu",
     ).stdout
     assert "CartPole-v1 sb3    seed 0" in out and "CartPole-v1 engine seed 0" in out
-    assert "# CartPole-v1, 400 steps, 1 seeds, threshold 475" in out
+    assert "# CartPole-v1, 400 steps, 1 seeds, threshold 475, engine Activation=relu" in out
+
+
+def test_gym_vs_sb3_sends_its_overrides_to_the_engine() -> None:
+    # A value the engine refuses shows that --set reaches it.
+    args = ["--learners", "engine", "--steps", "10", "--set", "Activation=sigmoid"]
+    result = subprocess.run(
+        [sys.executable, "benchmarks/gym_vs_sb3.py", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert result.returncode != 0
+    assert "Activation" in result.stderr and "sigmoid" in result.stderr
 
 
 def test_memory_benchmark_smoke() -> None:
