@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from clients.client import EngineClient  # noqa: E402
 from clients.embedded import EmbeddedEngine  # noqa: E402
-from clients.gym_bridge import key_value, train_gym  # noqa: E402
+from clients.gym_bridge import add_set_option, train_gym  # noqa: E402
 
 TASKS = {
     # rl-baselines3-zoo hyperparams/dqn.yml
@@ -152,14 +152,9 @@ def main() -> int:
     parser.add_argument(
         "--learners", nargs="+", choices=["sb3", "engine"], default=["sb3", "engine"]
     )
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        metavar="KEY=VALUE",
-        action="append",
-        type=key_value,
-        default=[],
-        help="an engine key on top of the zoo's settings, for ablations "
+    add_set_option(
+        parser,
+        "an engine key on top of the zoo's settings, for ablations "
         "(e.g. --set Activation=relu); SB3 is unchanged",
     )
     args = parser.parse_args()

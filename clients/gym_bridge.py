@@ -289,6 +289,16 @@ def _parser() -> argparse.ArgumentParser:
         "steps and training overlap, for less wall time)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_set_option(
+        parser,
+        "an engine key on top of the zoo's settings, e.g. --set NoisyNets=true "
+        "--set NSteps=3 (VALUE is JSON; repeat for more keys)",
+    )
+    return parser
+
+
+def add_set_option(parser: argparse.ArgumentParser, help: str) -> None:
+    """``--set KEY=VALUE`` (repeatable), collected as ``args.overrides``."""
     parser.add_argument(
         "--set",
         dest="overrides",
@@ -296,10 +306,8 @@ def _parser() -> argparse.ArgumentParser:
         action="append",
         type=key_value,
         default=[],
-        help="an engine key on top of the zoo's settings, e.g. --set NoisyNets=true "
-        "--set NSteps=3 (VALUE is JSON; repeat for more keys)",
+        help=help,
     )
-    return parser
 
 
 def key_value(text: str) -> tuple[str, Any]:

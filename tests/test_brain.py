@@ -97,13 +97,19 @@ def test_a_round_applies_new_weights_and_counts() -> None:
     assert b.predict("1011", 1).q_values != before
 
 
-def test_a_round_without_weights_counts_and_keeps_the_answers_weights() -> None:
+def brain_with_a_batch() -> tuple[Brain, Learner]:
+    """A brain that has stored one batch, and the learner holding it."""
     b = brain()
     learner = learner_of(Brain("b", HP, 4, seed=0))
     for _ in range(2):
         b.observe(call(previous_observations="1011", reward=1.0), HP)
     for _, _, _, transition in sent(b, "add"):
         learner.add(transition)
+    return b, learner
+
+
+def test_a_round_without_weights_counts_and_keeps_the_answers_weights() -> None:
+    b, learner = brain_with_a_batch()
     before = b.predict("1011", 1).q_values
     b.pending_rounds = 2
     b.round_done(b.generation, learner.train_round(weights=False))
@@ -114,12 +120,7 @@ def test_a_round_without_weights_counts_and_keeps_the_answers_weights() -> None:
 
 
 def test_a_failed_round_applies_the_weights_it_was_owed() -> None:
-    b = brain()
-    learner = learner_of(Brain("b", HP, 4, seed=0))
-    for _ in range(2):
-        b.observe(call(previous_observations="1011", reward=1.0), HP)
-    for _, _, _, transition in sent(b, "add"):
-        learner.add(transition)
+    b, learner = brain_with_a_batch()
     before = b.predict("1011", 1).q_values
     b.pending_rounds = 2
     b.round_done(b.generation, learner.train_round(weights=False))
