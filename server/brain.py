@@ -232,8 +232,7 @@ class Brain:
         if outcome is None:
             return None
         if outcome.weights is not None:  # else the next round's weights are on their way
-            self.weights = outcome.weights
-            self.greedy_weights = outcome.greedy_weights or outcome.weights
+            self._use_weights(outcome.weights, outcome.greedy_weights)
         self.model_version += 1
         self.train_step += outcome.epochs
         self.last_loss = outcome.loss
@@ -257,9 +256,13 @@ class Brain:
             return False
         self.pending_rounds = max(0, self.pending_rounds - 1)
         if owed is not None:
-            self.weights = owed.weights
-            self.greedy_weights = owed.greedy_weights or owed.weights
+            self._use_weights(*owed)
         return True
+
+    def _use_weights(self, weights: qnet.Weights, greedy: qnet.Weights | None) -> None:
+        """Answer from ``weights``; Predict from ``greedy`` (noisy nets' means), else the same."""
+        self.weights = weights
+        self.greedy_weights = greedy or weights
 
     # -- lifecycle ------------------------------------------------------------------------
 
@@ -336,9 +339,8 @@ class Brain:
         self.pending_rounds = 0
         seed = self.seed + self.generation
         net = build_network(self.hp, obs_width, seed)
-        self.weights = qnet.snapshot(net)
-        self.greedy_weights = (
-            qnet.snapshot(net, greedy=True) if self.hp.noisy_nets else self.weights
+        self._use_weights(
+            qnet.snapshot(net), qnet.snapshot(net, greedy=True) if self.hp.noisy_nets else None
         )
         self.messages.append(
             ("create", self.name, self.generation, self.hp.to_wire(), obs_width, seed)
