@@ -27,6 +27,7 @@ class ActionEncoding(StrEnum):
 
     ONEHOT = "onehot"  # MaxActions + 1 inputs, slot 0 meaning "no action yet"
     SCALAR = "scalar"  # one input, LastAction / MaxActions
+    NONE = "none"  # no input: for observations that already hold the whole state (Gym tasks)
 
 
 class Activation(StrEnum):
@@ -168,7 +169,8 @@ class Hyperparameters(WireModel):
     )
     action_encoding: ActionEncoding = Field(
         ActionEncoding.ONEHOT,
-        description="last-action encoding: `onehot` (MaxActions+1 inputs) or `scalar`",
+        description="last-action encoding: `onehot` (MaxActions+1 inputs), `scalar` (one) or "
+        "`none` (left out: for observations that already hold the whole state)",
     )
 
     @functools.cached_property

@@ -31,7 +31,9 @@ def observation_features(obs: Observation, hp: Hyperparameters) -> np.ndarray:
 
 def action_width(hp: Hyperparameters) -> int:
     """Network inputs that encode the last action."""
-    return hp.max_actions + 1 if hp.action_encoding is ActionEncoding.ONEHOT else 1
+    if hp.action_encoding is ActionEncoding.ONEHOT:
+        return hp.max_actions + 1
+    return 1 if hp.action_encoding is ActionEncoding.SCALAR else 0
 
 
 def encode_states(
@@ -39,6 +41,8 @@ def encode_states(
 ) -> np.ndarray:
     """Batch of states: observation features (n, W) joined with the encoded last actions (n,)."""
     n = features.shape[0]
+    if hp.action_encoding is ActionEncoding.NONE:
+        return np.ascontiguousarray(features.reshape(n, -1), dtype=np.float32)
     if hp.action_encoding is ActionEncoding.ONEHOT:
         actions = np.zeros((n, hp.max_actions + 1), dtype=np.float32)
         actions[np.arange(n), last_actions] = 1.0
@@ -51,6 +55,8 @@ def encode_state(features: np.ndarray, last_action: int, hp: Hyperparameters) ->
     """One state as a (1, inputs) batch: ``encode_states`` for a single row, about 3x faster,
     which matters on the path of every answer."""
     width = features.shape[0]
+    if hp.action_encoding is ActionEncoding.NONE:
+        return features.astype(np.float32).reshape(1, width)
     if hp.action_encoding is ActionEncoding.ONEHOT:
         state = np.zeros((1, width + hp.max_actions + 1), dtype=np.float32)
         state[0, width + last_action] = 1.0

@@ -70,6 +70,21 @@ def test_predict_uses_the_snapshot_and_the_new_state() -> None:
     assert b.predict("1011", 3).q_values != p.q_values  # the last action is part of the state
 
 
+def test_without_the_action_encoding_the_last_action_is_not_an_input() -> None:
+    hp = Hyperparameters.model_validate({**HP.wire, "ActionEncoding": "none"})
+    b = brain(hp)
+    learner = learner_of(Brain("b", hp, 4, seed=0))
+    assert learner.net(torch.zeros(1, 4)).shape == (1, 4)  # inputs: the observation alone
+    assert b.predict("1011", 3).q_values == b.predict("1011", 1).q_values
+    for _ in range(2):
+        b.observe(call(previous_observations="1011", reward=1.0), hp)
+    for _, _, _, transition in sent(b, "add"):
+        learner.add(transition)
+    b.pending_rounds = 1
+    b.round_done(b.generation, learner.train_round())
+    assert b.model_version == 1 and b.predict("1011", 2).q_values == b.predict("1011", 4).q_values
+
+
 def test_the_trainer_starts_from_the_brains_initial_weights() -> None:
     b = Brain("b", HP, 4, seed=5)
     learner = learner_of(b)

@@ -15,6 +15,7 @@ from server.encoding import (
 DIGITS = Hyperparameters()
 REDUCED = Hyperparameters(obs_encoding="reduced", obs_reducer=10000)
 SCALAR = Hyperparameters(action_encoding="scalar", max_actions=4)
+NO_ACTION = Hyperparameters(action_encoding="none", max_actions=4)
 
 
 def test_digits_encoding_gives_one_input_per_digit() -> None:
@@ -44,6 +45,7 @@ def test_numeric_vectors_pass_through_in_either_encoding() -> None:
 def test_action_widths() -> None:
     assert action_width(DIGITS) == 9  # MaxActions 8 + slot 0 for "none yet"
     assert action_width(SCALAR) == 1
+    assert action_width(NO_ACTION) == 0
 
 
 def test_onehot_states() -> None:
@@ -65,7 +67,19 @@ def test_scalar_states() -> None:
     assert states.tolist() == [[1, 0, 0.0], [0, 1, 1.0], [3, 3, 0.25]]
 
 
-@pytest.mark.parametrize("hp", [DIGITS, SCALAR], ids=["onehot", "scalar"])
+def test_states_without_the_last_action_are_the_observations() -> None:
+    features = np.array([[1, 0], [0, 1]], dtype=np.float64)
+    states = encode_states(features, np.array([0, 4]), NO_ACTION)
+    assert states.dtype == np.float32
+    assert states.tolist() == [[1, 0], [0, 1]]
+
+
+ALL_ACTION_ENCODINGS = pytest.mark.parametrize(
+    "hp", [DIGITS, SCALAR, NO_ACTION], ids=["onehot", "scalar", "none"]
+)
+
+
+@ALL_ACTION_ENCODINGS
 def test_state_width_is_observation_plus_action_width(hp) -> None:
     features = observation_features("1011", hp)[None, :]
     states = encode_states(features, np.array([2]), hp)
@@ -73,7 +87,7 @@ def test_state_width_is_observation_plus_action_width(hp) -> None:
     assert states[0, :4].tolist() == [1, 0, 1, 1]
 
 
-@pytest.mark.parametrize("hp", [DIGITS, SCALAR], ids=["onehot", "scalar"])
+@ALL_ACTION_ENCODINGS
 @pytest.mark.parametrize("last_action", [0, 1, 4])
 def test_the_single_state_path_equals_the_batch_path(hp, last_action) -> None:
     features = observation_features("1093", hp)
