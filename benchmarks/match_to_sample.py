@@ -10,6 +10,7 @@ Prints three tables (one run, one machine, one engine):
 
     python benchmarks/match_to_sample.py              # the README's figures (about 3 minutes)
     python benchmarks/match_to_sample.py --seeds 2 --explore 70 --budgets 70 --tabular-seeds 5
+    python benchmarks/match_to_sample.py --no-curve --set NSteps=3   # one option, ablated
 """
 
 import argparse
@@ -23,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from clients.client import EngineClient  # noqa: E402
 from clients.embedded import EmbeddedEngine  # noqa: E402
+from clients.gym_bridge import add_set_option  # noqa: E402
 from clients.match_to_sample_demo import (  # noqa: E402
     EXPLOIT_STEPS,
     EXPLORE_STEPS,
@@ -40,9 +42,15 @@ from protocol.hyperparameters import (  # noqa: E402
 SUCCESS = 14  # of the 15 rewards 30 exploitation steps can earn
 
 
-async def engine_seeds(url: str, seeds: range, explore: int, label: str, **hp_changes) -> list[int]:
-    """Exploitation rewards per seed; the seeds play at once, each with a brain of its own."""
-    hp = blueprint_hyperparameters().model_copy(update=hp_changes)
+async def engine_seeds(
+    url: str, seeds: range, explore: int, label: str, overrides: dict, **hp_changes
+) -> list[int]:
+    """Exploitation rewards per seed; the seeds play at once, each with a brain of its own.
+
+    ``overrides`` are wire keys (``--set``) on top of the blueprint's values and ``hp_changes``.
+    """
+    changed = blueprint_hyperparameters().model_copy(update=hp_changes)
+    hp = Hyperparameters.model_validate({**changed.wire, **overrides})
     async with EngineClient(url, timeout=120) as engine:
         results = await asyncio.gather(
             *(
@@ -79,16 +87,19 @@ def main() -> int:
     parser.add_argument("--no-curve", action="store_true", help="only the bar at 304")
     parser.add_argument("--encodings", action="store_true", help="also compare the encodings")
     parser.add_argument("--tabular-seeds", type=int, default=100)
+    add_set_option(parser, "an engine key on top of every brain's, for ablations")
     args = parser.parse_args()
+    overrides = dict(args.overrides)
     seeds = range(args.seeds)
     started = time.perf_counter()
     with EmbeddedEngine() as engine:
-        bar = asyncio.run(engine_seeds(engine.url, seeds, args.explore, "bar"))
+        bar = asyncio.run(engine_seeds(engine.url, seeds, args.explore, "bar", overrides))
         print(f"# The bar: {args.explore} explorations, then {EXPLOIT_STEPS} exploitation steps")
         print("seed | exploitation rewards (of 15)")
         for seed, rewards in zip(seeds, bar, strict=True):
             print(f"{seed:4d} | {rewards}")
-        print(f"engine defaults: {summary(bar)}")
+        changed = "".join(f", {k}={v}" for k, v in overrides.items())
+        print(f"engine defaults{changed}: {summary(bar)}")
         passed = sum(r >= SUCCESS for r in bar) >= 0.9 * len(bar)
         print(f"bar (>= 90% of seeds at >= {SUCCESS}/15): {'MET' if passed else 'NOT MET'}\n")
 
@@ -99,7 +110,9 @@ def main() -> int:
             )
             for budget in args.budgets:
                 ours = bar if budget == args.explore else None
-                ours = ours or asyncio.run(engine_seeds(engine.url, seeds, budget, "curve"))
+                ours = ours or asyncio.run(
+                    engine_seeds(engine.url, seeds, budget, "curve", overrides)
+                )
                 theirs = tabular_seeds(range(args.tabular_seeds), budget)
                 print(f"{budget:12d} | {summary(ours)} | {summary(theirs)}")
             print()
@@ -114,6 +127,7 @@ def main() -> int:
                             seeds,
                             args.explore,
                             f"enc-{obs}-{action}",
+                            overrides,
                             obs_encoding=obs,
                             action_encoding=action,
                         )
@@ -127,7 +141,7 @@ def main() -> int:
                 ("ns-ours", "NeuroStudio's learner, our encodings", {**profile, **ours}),
             ):
                 rewards = asyncio.run(
-                    engine_seeds(engine.url, seeds, args.explore, name, **changes)
+                    engine_seeds(engine.url, seeds, args.explore, name, overrides, **changes)
                 )
                 print(f"{label:<41}: {summary(rewards)}")
     print(f"\n(wall time {time.perf_counter() - started:.0f} s)")

@@ -101,11 +101,14 @@ def test_match_to_sample_benchmark_smoke() -> None:
         "--tabular-seeds",
         "5",
         "--encodings",
+        "--set",
+        "NSteps=2",
     ).stdout
     assert "# The bar: 70 explorations" in out
+    assert "engine defaults, NSteps=2:" in out
     assert "# Success rate against the exploration budget" in out
-    # One summary for the bar, two per budget (engine, tabular), six for the encodings.
-    assert out.count("seeds >= 14/15") == 1 + 2 * 2 + 6
+    # One summary for the bar, two per budget (engine, tabular), 2 x 3 encodings, 2 profiles.
+    assert out.count("seeds >= 14/15") == 1 + 2 * 2 + 2 * 3 + 2
     assert "NeuroStudio's learner, its encodings" in out
 
 
