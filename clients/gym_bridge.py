@@ -42,7 +42,8 @@ from clients.embedded import EmbeddedEngine
 # What differs: SB3 collects train_freq steps, then trains gradient_steps in a burst, where the
 # engine trains as transitions arrive, in its own process; SB3 acts at random until
 # learning_starts, the engine by its schedule (1.0 falling); and the engine keeps its own
-# defaults for the rest (prioritized replay, ELU, the last action as an input).
+# defaults for the rest (prioritized replay, ELU, the last action as an input), and the bridge
+# adds its own choice below.
 ZOO_SETTINGS: dict[str, dict[str, Any]] = {
     "CartPole-v1": {
         "LearningRate": 2.3e-3,
@@ -79,7 +80,17 @@ ZOO_SETTINGS: dict[str, dict[str, Any]] = {
     },
 }
 ZOO_SETTINGS["LunarLander-v3"] = ZOO_SETTINGS["Acrobot-v1"]  # the zoo tunes both alike
-DEFAULT_SETTINGS = {"EpsilonStart": 1.0, "EpsilonEnd": 0.05, "EpsilonDecaySteps": 10_000}
+# What the bridge sends for every task, under the task's own settings. 3-step returns are the
+# engine's choice for Gym tasks, measured by benchmarks/gym_vs_sb3.py (README, "Against
+# Stable-Baselines3"): CartPole reached 475 in half the steps. They are not an engine default:
+# under a game's own random exploration (match-to-sample's 304 random steps) n-step returns
+# value the random policy, and the match-to-sample bar fell from 9/10 seeds to 0/10.
+BRIDGE_SETTINGS = {
+    "EpsilonStart": 1.0,
+    "EpsilonEnd": 0.05,
+    "EpsilonDecaySteps": 10_000,
+    "NSteps": 3,
+}
 
 
 @dataclass(frozen=True)
@@ -162,7 +173,7 @@ async def train_gym(
         raise ValueError(f"{env_id} has a {env.action_space} action space: only Discrete works")
     agent = agent or f"gym-{env_id}-s{seed}"
     hp = hyperparameter_payload(
-        {**DEFAULT_SETTINGS, **(settings or ZOO_SETTINGS.get(env_id, {})), **(overrides or {})},
+        {**BRIDGE_SETTINGS, **(settings or ZOO_SETTINGS.get(env_id, {})), **(overrides or {})},
         MaxActions=int(env.action_space.n),
     )
     rng = np.random.default_rng(seed)

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from clients.client import SyncEngineClient
-from clients.gym_bridge import ZOO_SETTINGS
+from clients.gym_bridge import BRIDGE_SETTINGS, ZOO_SETTINGS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -164,9 +164,10 @@ def test_gym_bridge_command_writes_its_curve(engine_url, tmp_path) -> None:
         [brain] = engine.status("gym-CartPole-v1-s0").brains
     finally:
         engine.close()
-    # --set lands on top of the zoo's settings, which stay.
+    # --set lands on top of the zoo's settings, which stay, as do the bridge's own.
     assert brain.hyperparameters.noisy_nets and brain.hyperparameters.nodes == 32
     assert brain.hyperparameters.target_update == ZOO_SETTINGS["CartPole-v1"]["TargetUpdate"]
+    assert brain.hyperparameters.n_steps == BRIDGE_SETTINGS["NSteps"] == 3
 
 
 def test_gym_vs_sb3_benchmark_smoke() -> None:
