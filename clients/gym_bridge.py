@@ -302,8 +302,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     add_set_option(
         parser,
-        "an engine key on top of the zoo's settings, e.g. --set NoisyNets=true "
-        "--set NSteps=3 (VALUE is JSON; repeat for more keys)",
+        "an engine key on top of the bridge's and the zoo's settings, e.g. --set "
+        "NoisyNets=true --set NSteps=1 (VALUE is JSON; repeat for more keys)",
     )
     return parser
 

@@ -114,6 +114,8 @@ class Hyperparameters(WireModel):
         description="gradient steps per transition, kept to by scheduling a round of Epochs "
         "steps whenever enough have built up; 0 = one round per transition (NeuroStudio's)",
     )
+    # 1, not the 3 the Gym bridge sends: after a game's own random exploration, n-step returns
+    # value the random policy (match-to-sample fell to 0/10 seeds at the bar with 3).
     n_steps: int = Field(
         1,
         ge=1,
