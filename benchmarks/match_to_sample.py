@@ -50,7 +50,7 @@ async def engine_seeds(
     ``overrides`` are wire keys (``--set``) on top of the blueprint's values and ``hp_changes``.
     """
     changed = blueprint_hyperparameters().model_copy(update=hp_changes)
-    hp = Hyperparameters.model_validate({**changed.wire, **overrides})
+    hp = Hyperparameters.model_validate({**changed.to_wire(), **overrides})
     async with EngineClient(url, timeout=120) as engine:
         results = await asyncio.gather(
             *(

@@ -48,8 +48,9 @@ class LossFunction(StrEnum):
 class Hyperparameters(WireModel):
     """Everything a game may tune per brain. Omitted keys keep the brain's current value.
 
-    Defaults are chosen by measurement (benchmarks/match_to_sample.py, README "Design"):
-    NeuroStudio's own values are the "NeuroStudio profile" the README lists, one message away.
+    Defaults are chosen by measurement (benchmarks/match_to_sample.py and gym_vs_sb3.py, README
+    "Learning defaults"): NeuroStudio's own values are the "NeuroStudio profile" the README
+    lists, one message away.
     """
 
     obs_reducer: float = Field(
