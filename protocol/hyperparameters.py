@@ -182,6 +182,12 @@ class Hyperparameters(WireModel):
         Read it, never change it."""
         return self.to_wire()
 
+    def model_copy(self, *, update: dict[str, Any] | None = None, deep: bool = False):
+        """A copy whose ``wire`` is computed afresh (pydantic would carry the cache along)."""
+        copy = super().model_copy(update=update, deep=deep)
+        copy.__dict__.pop("wire", None)
+        return copy
+
 
 HYPERPARAMETER_KEYS = Hyperparameters.wire_keys()
 DEFAULT_HYPERPARAMETERS = Hyperparameters()

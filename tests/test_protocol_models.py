@@ -519,3 +519,10 @@ def test_outbound_models_speak_pascal_case_and_refuse_non_finite() -> None:
     }
     with pytest.raises(ValueError):
         Prediction(agent="a", action=1, q_values=[float("nan")], model_version=0, step=1)
+
+
+def test_a_changed_copy_of_hyperparameters_has_its_own_wire() -> None:
+    original = Hyperparameters()
+    assert original.wire["NSteps"] == 1  # computed, and cached on the original
+    copy = original.model_copy(update={"n_steps": 3})
+    assert copy.wire["NSteps"] == 3 and original.wire["NSteps"] == 1
