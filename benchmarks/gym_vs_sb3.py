@@ -154,7 +154,7 @@ def main() -> int:
     )
     add_set_option(
         parser,
-        "an engine key on top of the zoo's settings, for ablations "
+        "an engine key on top of the bridge's and the zoo's settings, for ablations "
         "(e.g. --set Activation=relu); SB3 is unchanged",
     )
     args = parser.parse_args()
