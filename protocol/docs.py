@@ -12,12 +12,13 @@ from enum import Enum
 from pathlib import Path
 
 from annotated_types import Ge, Gt, Le, Lt
+from pydantic import ByteSize
 from pydantic.fields import FieldInfo
 
-from protocol.hyperparameters import Hyperparameters
+from protocol.hyperparameters import Change, Hyperparameters, change_of, limit_of
 from protocol.inbound import CallLearningEngine
 from protocol.limits import Limits
-from protocol.outbound import BrainStatus, ErrorReply, Log, Loss, Prediction
+from protocol.outbound import BrainStatus, ErrorReply, Log, Loss, Prediction, TrainerStatus
 from protocol.wire import WireModel
 
 
@@ -44,6 +45,8 @@ def _default(field: FieldInfo) -> str:
     value = field.default
     if isinstance(value, bool):
         return f"`{str(value).lower()}`"  # as JSON writes it
+    if isinstance(value, ByteSize):
+        return f"`{value}` ({value.human_readable()})" if value else "`0`"
     return f"`{value.value if isinstance(value, Enum) else value}`"
 
 
@@ -55,13 +58,22 @@ def _type(field: FieldInfo) -> str:
 
 
 def hyperparameter_table() -> str:
-    rows = ["| key | type | default | allowed | meaning |", "| --- | --- | --- | --- | --- |"]
-    for field in Hyperparameters.model_fields.values():
+    rows = [
+        "| key | type | default | allowed | a change | meaning |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, field in Hyperparameters.model_fields.items():
+        allowed = _range(field)
+        if limit := limit_of(name):
+            allowed += f", <= `{Limits.model_fields[limit].alias}` (a limit)"
         rows.append(
-            f"| `{field.alias}` | {_type(field)} | {_default(field)} | {_range(field)} | "
-            f"{field.description} |"
+            f"| `{field.alias}` | {_type(field)} | {_default(field)} | {allowed} | "
+            f"{_CHANGE_WORDS[change_of(name)]} | {field.description} |"
         )
     return "\n".join(rows)
+
+
+_CHANGE_WORDS = {Change.TUNE: "tunes", Change.REBUILD: "**rebuilds**"}
 
 
 def limits_table() -> str:
@@ -88,6 +100,7 @@ SECTIONS = {
     "receive-log": lambda: fields_table(Log),
     "receive-error": lambda: fields_table(ErrorReply),
     "brain-status": lambda: fields_table(BrainStatus),
+    "trainer-status": lambda: fields_table(TrainerStatus),
 }
 
 

@@ -1,4 +1,4 @@
-"""Event names of wire protocol version 1, in one place for both sides."""
+"""Event names of wire protocol version 1 (with its 1.1 additions), in one place for both sides."""
 
 PROTOCOL_VERSION = 1
 
@@ -9,6 +9,7 @@ GET_STATUS = "GetStatus"
 SAVE_BRAIN = "SaveBrain"
 LOAD_BRAIN = "LoadBrain"
 RESET_BRAIN = "ResetBrain"
+DELETE_BRAIN = "DeleteBrain"
 
 # Engine to client.
 RECEIVE_PREDICTION = "ReceivePrediction"
@@ -18,4 +19,12 @@ RECEIVE_ERROR = "ReceiveError"
 RECEIVE_STATUS = "ReceiveStatus"
 RECEIVE_ENGINE_INFO = "ReceiveEngineInfo"
 
-INBOUND_EVENTS = (CALL_LEARNING_ENGINE, PREDICT, GET_STATUS, SAVE_BRAIN, LOAD_BRAIN, RESET_BRAIN)
+INBOUND_EVENTS = (
+    CALL_LEARNING_ENGINE,
+    PREDICT,
+    GET_STATUS,
+    SAVE_BRAIN,
+    LOAD_BRAIN,
+    RESET_BRAIN,
+    DELETE_BRAIN,
+)

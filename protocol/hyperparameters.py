@@ -1,11 +1,12 @@
-"""A brain's hyperparameters: the single source of every default and every range.
+"""A brain's hyperparameters: the single source of every default, range, limit and effect.
 
 NeuroStudio's blueprint sent these with every CallLearningEngine; its fixed values are the
 defaults. The engine, the docs (``docs/PROTOCOL.md`` tables are generated from the field
-descriptions) and the error messages all read them from here.
+descriptions) and the error messages all read them from here. Each field declares what a
+change of it does to a running brain (``Change``) and, where an engine flag bounds it, which
+limit (``protocol.limits.Limits``).
 """
 
-import functools
 from enum import StrEnum
 from typing import Any
 
@@ -45,6 +46,24 @@ class LossFunction(StrEnum):
     HUBER = "huber"  # quadratic within 1 of the target, linear beyond (less hurt by outliers)
 
 
+class Change(StrEnum):
+    """What a change of a hyperparameter does to a running brain."""
+
+    TUNE = "tune"  # taken from the brain's next round; weights and buffer stay
+    REBUILD = "rebuild"  # what the network sees or is changes: fresh weights, empty buffer
+
+
+def _field(default: Any, *, change: Change = Change.TUNE, limit: str | None = None, **kw) -> Any:
+    """A hyperparameter: pydantic's Field, plus its Change and the Limits field bounding it."""
+    extra: dict[str, Any] = {"change": change.value}
+    if limit is not None:
+        extra["limit"] = limit
+    return Field(default, json_schema_extra=extra, **kw)
+
+
+REBUILD = Change.REBUILD
+
+
 class Hyperparameters(WireModel):
     """Everything a game may tune per brain. Omitted keys keep the brain's current value.
 
@@ -53,62 +72,81 @@ class Hyperparameters(WireModel):
     lists, one message away.
     """
 
-    obs_reducer: float = Field(
-        10000.0, gt=0, description="NeuroStudio's divisor for the reduced encoding"
+    # A rebuild: a buffer must never mix transitions of two input scales.
+    obs_reducer: float = _field(
+        10000.0, change=REBUILD, gt=0, description="NeuroStudio's divisor for the reduced encoding"
     )
-    gamma: float = Field(0.8, ge=0, le=1, description="discount rate")
-    buffer_size: int = Field(
-        10000, ge=1, description="replay buffer capacity (>= BatchSize); NeuroStudio used 200"
+    gamma: float = _field(0.8, ge=0, le=1, description="discount rate")
+    buffer_size: int = _field(
+        10000,
+        limit="max_buffer_size",
+        ge=1,
+        description="replay buffer capacity (>= BatchSize); NeuroStudio used 200",
     )
-    batch_size: int = Field(
-        64, ge=1, description="transitions sampled per training round; NeuroStudio used 32"
+    batch_size: int = _field(
+        64,
+        limit="max_batch_size",
+        ge=1,
+        description="transitions sampled per training round; NeuroStudio used 32",
     )
-    epochs: int = Field(
+    epochs: int = _field(
         10,
+        limit="max_epochs",
         ge=1,
         description="gradient steps on the sampled batch per training round; NeuroStudio used 5",
     )
-    learning_rate: float = Field(0.001, gt=0, le=1, description="Adam learning rate")
-    nodes: int = Field(64, ge=1, description="units in every hidden layer")
-    layers: int = Field(2, ge=0, description="hidden layers")
-    max_actions: int = Field(8, ge=1, description="size of the action space (keys 1..MaxActions)")
-    activation: Activation = Field(
+    learning_rate: float = _field(0.001, gt=0, le=1, description="Adam learning rate")
+    nodes: int = _field(
+        64, change=REBUILD, limit="max_nodes", ge=1, description="units in every hidden layer"
+    )
+    layers: int = _field(2, change=REBUILD, limit="max_layers", ge=0, description="hidden layers")
+    max_actions: int = _field(
+        8,
+        change=REBUILD,
+        limit="max_actions",
+        ge=1,
+        description="size of the action space (keys 1..MaxActions)",
+    )
+    activation: Activation = _field(
         Activation.ELU,
+        change=REBUILD,
         description="hidden-layer nonlinearity: `elu`, `relu` (NeuroStudio's) or `tanh`",
     )
-    dueling: bool = Field(
+    dueling: bool = _field(
         False,
+        change=REBUILD,
         description="dueling head: Q = V(s) + A(s, a) - mean A(s, .) (Wang et al., 2016)",
     )
-    noisy_nets: bool = Field(
+    noisy_nets: bool = _field(
         False,
+        change=REBUILD,
         description="noisy linear layers (factorised Gaussian, sigma0 0.5; Fortunato et al., "
         "2018): answers explore through the weights' noise, resampled every round; Predict "
         "answers from the mean weights",
     )
-    prioritized_replay: bool = Field(
+    prioritized_replay: bool = _field(
         True,
         description="sample transitions in proportion to their TD error (false: uniformly, as "
         "NeuroStudio did)",
     )
-    priority_alpha: float = Field(
+    priority_alpha: float = _field(
         0.6, ge=0, le=1, description="how strongly priorities shape sampling (0 = uniform)"
     )
-    priority_beta: float = Field(
+    priority_beta: float = _field(
         0.4, ge=0, le=1, description="importance-weight correction of prioritized sampling"
     )
-    priority_beta_rounds: int = Field(
+    priority_beta_rounds: int = _field(
         0,
         ge=0,
         description="rounds over which PriorityBeta rises linearly to 1 (0 = it stays)",
     )
-    learning_starts: int = Field(
+    learning_starts: int = _field(
         0,
         ge=0,
         description="transitions a network stores before its first training round (a rebuild "
         "or reset counts again; a BatchSize sample is needed too); 0 = train at one batch",
     )
-    replay_ratio: float = Field(
+    replay_ratio: float = _field(
         0.0,
         ge=0,
         le=64,
@@ -117,80 +155,96 @@ class Hyperparameters(WireModel):
     )
     # 1, not the 3 the Gym bridge sends: after a game's own random exploration, n-step returns
     # value the random policy (match-to-sample fell to 0/10 seeds at the bar with 3).
-    n_steps: int = Field(
+    n_steps: int = _field(
         1,
         ge=1,
         le=100,
         description="n-step returns: transitions store the discounted sum of the next n "
-        "rewards and bootstrap n steps later (cut at Done and Truncated)",
+        "rewards and bootstrap n steps later (cut at Done and Truncated; a change stores the "
+        "partial sums so far, bootstrapped, and the new n applies from the next transition)",
     )
-    target_update: int = Field(
+    target_update: int = _field(
         0,
         ge=0,
         description="rounds between hard copies into a target network that gives the TD "
         "targets; 0 = none (targets from the online network, fixed for the round)",
     )
-    tau: float = Field(
+    tau: float = _field(
         0.0,
         ge=0,
         le=1,
         description="Polyak rate of a target network, applied after every round; above 0 it "
         "replaces TargetUpdate's hard copies",
     )
-    double_dqn: bool = Field(
+    double_dqn: bool = _field(
         False,
         description="Double DQN: the online network picks the next action, the target "
-        "network (or the round's frozen copy) values it",
+        "network values it (needs TargetUpdate or Tau)",
     )
-    loss_function: LossFunction = Field(
+    loss_function: LossFunction = _field(
         LossFunction.MSE,
         description="TD regression loss: `mse` (NeuroStudio's) or `huber` (linear beyond 1)",
     )
-    grad_clip: float = Field(
+    grad_clip: float = _field(
         0.0, ge=0, description="largest gradient norm per step; 0 = no clipping"
     )
-    learning_rate_decay: float = Field(
+    learning_rate_decay: float = _field(
         1.0,
         gt=0,
         le=1,
         description="factor on LearningRate after every round (1 = constant)",
     )
-    epsilon_start: float = Field(
+    epsilon_start: float = _field(
         0.0,
         ge=0,
         le=1,
         description="engine-side exploration: chance that a CallLearningEngine answer is a "
         "random action, at the first transition (0 with EpsilonEnd 0 = off, as NeuroStudio)",
     )
-    epsilon_end: float = Field(0.0, ge=0, le=1, description="that chance after the decay")
-    epsilon_decay_steps: int = Field(
+    epsilon_end: float = _field(0.0, ge=0, le=1, description="that chance after the decay")
+    epsilon_decay_steps: int = _field(
         10000, ge=1, description="transitions over which the chance falls linearly"
     )
-    obs_encoding: ObsEncoding = Field(
+    obs_encoding: ObsEncoding = _field(
         ObsEncoding.DIGITS,
+        change=REBUILD,
         description="digit-string encoding: `digits` (one input per digit) or `reduced`",
     )
-    action_encoding: ActionEncoding = Field(
+    action_encoding: ActionEncoding = _field(
         ActionEncoding.ONEHOT,
+        change=REBUILD,
         description="last-action encoding: `onehot` (MaxActions+1 inputs), `scalar` (one) or "
         "`none` (left out: for observations that already hold the whole state)",
     )
 
-    @functools.cached_property
-    def wire(self) -> dict[str, Any]:
-        """``to_wire()``, computed once: every call of a blueprint compares against it.
-        Read it, never change it."""
-        return self.to_wire()
-
-    def model_copy(self, *, update: dict[str, Any] | None = None, deep: bool = False):
-        """A copy whose ``wire`` is computed afresh (pydantic would carry the cache along)."""
-        copy = super().model_copy(update=update, deep=deep)
-        copy.__dict__.pop("wire", None)
-        return copy
-
 
 HYPERPARAMETER_KEYS = Hyperparameters.wire_keys()
 DEFAULT_HYPERPARAMETERS = Hyperparameters()
+_FIELDS = Hyperparameters.model_fields
+
+
+def change_of(name: str) -> Change:
+    """What changing field ``name`` (snake_case) does to a running brain."""
+    return Change(_FIELDS[name].json_schema_extra["change"])
+
+
+def limit_of(name: str) -> str | None:
+    """The Limits field that bounds field ``name``, if any."""
+    return _FIELDS[name].json_schema_extra.get("limit")
+
+
+REBUILD_KEYS = [f.alias for n, f in _FIELDS.items() if change_of(n) is Change.REBUILD]
+
+
+def changes(old: Hyperparameters, new: Hyperparameters) -> dict[Change, list[str]]:
+    """What differs between ``old`` and ``new``, as "Key old -> new" lines by Change."""
+    found: dict[Change, list[str]] = {Change.REBUILD: [], Change.TUNE: []}
+    for name, field in _FIELDS.items():
+        before, after = getattr(old, name), getattr(new, name)
+        if before != after:
+            found[change_of(name)].append(f"{field.alias} {before} -> {after}")
+    return found
+
 
 # NeuroStudio's own learner (2019): send these keys to get it instead of the defaults above.
 NEUROSTUDIO_PROFILE = {
@@ -203,40 +257,28 @@ NEUROSTUDIO_PROFILE = {
     "ActionEncoding": "scalar",
 }
 
-_MISSING = object()
-
-_LIMITED = {
-    "Layers": "max_layers",
-    "Nodes": "max_nodes",
-    "BufferSize": "max_buffer_size",
-    "MaxActions": "max_actions",
-}
-
 
 def resolve_hyperparameters(
     current: Hyperparameters, given: dict[str, Any], limits: Limits
 ) -> Hyperparameters:
     """The brain's hyperparameters after a message: ``current`` updated by ``given`` keys.
 
-    Raises ProtocolError naming every bad key; ``current`` is never changed.
+    Every check of hyperparameters alone is here: ranges, the engine's limits, and the rules
+    between keys. Raises ProtocolError naming every bad key; ``current`` is never changed.
     """
     if not given:
         return current
-    current_wire = current.wire
-    if all(current_wire.get(key, _MISSING) == value for key, value in given.items()):
-        return current  # blueprints resend the same values on every call
-    merged = {**current_wire, **given}
     try:
-        resolved = Hyperparameters.model_validate(merged)
+        resolved = Hyperparameters.model_validate({**current.to_wire(), **given})
     except ValidationError as error:
         raise protocol_error_from(error, "bad hyperparameters") from None
     problems = []
-    for key, limit_name in _LIMITED.items():
-        value, bound = getattr(resolved, _field_name(key)), getattr(limits, limit_name)
-        if value > bound:
-            problems.append(
-                FieldProblem(field=key, problem=f"{value} is above this engine's limit of {bound}")
-            )
+    for name, field in _FIELDS.items():
+        limit = limit_of(name)
+        value = getattr(resolved, name)
+        if limit is not None and value > (bound := getattr(limits, limit)):
+            problem = f"{value} is above this engine's limit of {bound}"
+            problems.append(FieldProblem(field=field.alias, problem=problem))
     if resolved.buffer_size < resolved.batch_size:
         problems.append(
             FieldProblem(
@@ -247,10 +289,14 @@ def resolve_hyperparameters(
                 ),
             )
         )
+    if resolved.double_dqn and not (resolved.target_update or resolved.tau):
+        problems.append(
+            FieldProblem(
+                field="DoubleDqn",
+                problem="needs a target network (TargetUpdate > 0 or Tau > 0): without one "
+                "the same weights pick and value the next action, which is plain DQN",
+            )
+        )
     if problems:
         raise ProtocolError("bad hyperparameters", problems)
     return resolved
-
-
-def _field_name(key: str) -> str:
-    return next(n for n, f in Hyperparameters.model_fields.items() if f.alias == key)

@@ -10,7 +10,7 @@ from pydantic import Field, StringConstraints, ValidationError, field_validator
 
 from protocol import codec
 from protocol.hyperparameters import HYPERPARAMETER_KEYS, Hyperparameters, ObsEncoding
-from protocol.keys import key_index, normalise_key
+from protocol.keys import MAX_KEY_LENGTH, key_index, normalise_key, shown_key
 from protocol.limits import Limits
 from protocol.wire import FieldProblem, ProtocolError, WireModel, protocol_error_from
 
@@ -69,7 +69,10 @@ class CallLearningEngine(WireModel):
     truncated: bool = Field(False, description="cut by a time limit (bootstrap, then afresh)")
     observations: Observation = Field(description="what the agent observes after the action")
     previous_observations: Observation | None = Field(
-        None, description="what it observed before; remembered from the last call if omitted"
+        None,
+        description="what it observed before; if omitted, the agent's last Observations, and "
+        "after Done or Truncated (or on the first call) the call starts an episode: nothing "
+        "is stored for it",
     )
 
     _observations = field_validator("observations", "previous_observations", mode="before")(
@@ -88,7 +91,7 @@ class Predict(WireModel):
 
 
 class AgentRequest(WireModel):
-    """SaveBrain, LoadBrain and ResetBrain: which brain."""
+    """SaveBrain, LoadBrain, ResetBrain and DeleteBrain: which brain."""
 
     agent: AgentName = DEFAULT_AGENT
 
@@ -101,7 +104,8 @@ class GetStatus(WireModel):
 
 @dataclass(frozen=True)
 class Decoded:
-    """A validated payload, the hyperparameter keys it carried, and the keys nobody knows."""
+    """A validated payload, the hyperparameter keys it carried, and the keys nobody knows
+    (each as ``shown_key`` gives it: bounded in length)."""
 
     message: WireModel
     hyperparameters: dict[str, Any]
@@ -131,8 +135,8 @@ def decode(model: type[WireModel], payload: Any, limits: Limits) -> Decoded:
     unknown: list[str] = []
     problems: list[FieldProblem] = []
     for key, value in payload.items():
-        if not isinstance(key, str):
-            unknown.append(repr(key))
+        if not isinstance(key, str) or len(key) > MAX_KEY_LENGTH:
+            unknown.append(shown_key(key))
             continue
         norm = normalise_key(key)
         if norm in index:
@@ -140,7 +144,7 @@ def decode(model: type[WireModel], payload: Any, limits: Limits) -> Decoded:
         elif takes_hyperparameters and norm in _HYPERPARAMETER_INDEX:
             target, canonical = hyperparameters, _HYPERPARAMETER_INDEX[norm]
         else:
-            unknown.append(key)
+            unknown.append(shown_key(key))
             continue
         if canonical in target:
             problems.append(FieldProblem(field=canonical, problem="given twice (as two spellings)"))
@@ -188,44 +192,81 @@ def _kind(value: Any) -> str:
     )
 
 
-def check_transition(
-    call: CallLearningEngine | Predict,
+def resolve_previous(
+    call: CallLearningEngine,
     hp: Hyperparameters,
     limits: Limits,
-    remembered: Observation | None = None,
-) -> None:
-    """Checks that need the brain: action keys, observation sizes and the old state.
+    remembered: Observation | None,
+) -> Observation | None:
+    """Validate a CallLearningEngine under the hyperparameters that will apply to it, and
+    return its effective old observation: the one sent, else the ``remembered`` last
+    Observations of the agent. None: the call starts an episode (protocol 1.1: nothing sent,
+    nothing remembered), and no transition is stored for it.
 
-    ``remembered`` is the agent's last Observations, which stand in for an omitted
-    PreviousObservations.
+    Every check that needs the brain is here, so that nothing is changed by a call that any
+    of them refuses. Raises ProtocolError naming every bad field.
     """
-    problems = []
+    problems = _action_problems(call, hp)
+    problems += _observation_problems("Observations", call.observations, hp, limits)
+    previous = call.previous_observations
+    if previous is not None:
+        problems += _observation_problems("PreviousObservations", previous, hp, limits)
+        mismatch = _shape_mismatch(previous, call.observations, hp)
+    elif remembered is not None:
+        # The remembered observation was valid under the brain's old hyperparameters; this
+        # call's may read it differently (another ObsReducer or ObsEncoding).
+        checks = _observation_problems("PreviousObservations", remembered, hp, limits)
+        mismatch = _shape_mismatch(remembered, call.observations, hp)
+        problems += [
+            FieldProblem(
+                field=p.field,
+                problem=f"was omitted, and the remembered last observation {p.problem}",
+            )
+            for p in checks
+        ]
+        if mismatch:
+            mismatch = f"was omitted, and the remembered last observation {mismatch}"
+        previous = remembered
+    else:
+        mismatch = None
+    if mismatch:
+        problems.append(FieldProblem(field="PreviousObservations", problem=mismatch))
+    _raise_if(problems, call)
+    return previous
+
+
+def check_predict(request: Predict, hp: Hyperparameters, limits: Limits) -> None:
+    """A Predict's checks that need the brain: its action key and its observation."""
+    problems = _action_problems(request, hp)
+    problems += _observation_problems("Observations", request.observations, hp, limits)
+    _raise_if(problems, request)
+
+
+def _raise_if(problems: list[FieldProblem], message: WireModel) -> None:
+    if problems:
+        names = ", ".join(p.field for p in problems)
+        raise ProtocolError(f"bad {type(message).__name__} payload: {names}", problems)
+
+
+def _action_problems(call: CallLearningEngine | Predict, hp: Hyperparameters) -> list:
     actions = [("LastAction", call.last_action)]
     if isinstance(call, CallLearningEngine):
         actions.append(("ActionSelected", call.action_selected))
-    for key, value in actions:
-        if value > hp.max_actions:
-            problems.append(
-                FieldProblem(
-                    field=key,
-                    problem=f"{value} is above MaxActions {hp.max_actions} "
-                    "(keys are 1..MaxActions)",
-                )
-            )
-    observed = [("Observations", call.observations)]
-    if isinstance(call, CallLearningEngine) and call.previous_observations is not None:
-        observed.append(("PreviousObservations", call.previous_observations))
-    for key, obs in observed:
-        problem = _size_problem(obs, hp, limits)
-        if problem:
-            problems.append(FieldProblem(field=key, problem=problem))
-    if isinstance(call, CallLearningEngine):
-        problem = _previous_problem(call, hp, remembered)
-        if problem:
-            problems.append(FieldProblem(field="PreviousObservations", problem=problem))
-    if problems:
-        names = ", ".join(p.field for p in problems)
-        raise ProtocolError(f"bad {type(call).__name__} payload: {names}", problems)
+    return [
+        FieldProblem(
+            field=key,
+            problem=f"{value} is above MaxActions {hp.max_actions} (keys are 1..MaxActions)",
+        )
+        for key, value in actions
+        if value > hp.max_actions
+    ]
+
+
+def _observation_problems(
+    field: str, obs: Observation, hp: Hyperparameters, limits: Limits
+) -> list[FieldProblem]:
+    problem = _size_problem(obs, hp, limits)
+    return [FieldProblem(field=field, problem=problem)] if problem else []
 
 
 def _size_problem(obs: Observation, hp: Hyperparameters, limits: Limits) -> str | None:
@@ -245,22 +286,6 @@ def _size_problem(obs: Observation, hp: Hyperparameters, limits: Limits) -> str 
             f"int(Observations) / ObsReducer is above {MAX_MAGNITUDE:g}: "
             "raise ObsReducer (NeuroStudio used 10 to the number of digits)"
         )
-    return None
-
-
-def _previous_problem(
-    call: CallLearningEngine, hp: Hyperparameters, remembered: Observation | None
-) -> str | None:
-    if call.previous_observations is not None:
-        return _shape_mismatch(call.previous_observations, call.observations, hp)
-    if remembered is None:
-        return (
-            "is required on an agent's first call and after Done or Truncated "
-            "(there is no last observation to remember)"
-        )
-    mismatch = _shape_mismatch(remembered, call.observations, hp)
-    if mismatch:
-        return f"was omitted, and the remembered last observation {mismatch}"
     return None
 
 

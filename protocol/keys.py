@@ -12,6 +12,12 @@ import re
 # Unreal's generated struct member names: <Name>_<index>_<GUID as 32 hex digits>.
 _UNREAL_SUFFIX = re.compile(r"_\d+_[0-9A-Fa-f]{32}$")
 
+# Longer than any spelling of a known key (the longest, with an Unreal suffix, is about 60):
+# such a key is unknown without being looked at, and never enters the cache below.
+MAX_KEY_LENGTH = 100
+# How much of an unknown key a warning shows: a client may send keys of any length.
+SHOWN_KEY_LENGTH = 48
+
 
 @functools.lru_cache(maxsize=4096)  # games send the same few keys on every call
 def normalise_key(key: str) -> str:
@@ -23,3 +29,11 @@ def normalise_key(key: str) -> str:
 def key_index(canonical_keys: list[str]) -> dict[str, str]:
     """Map each key's comparison form to its canonical PascalCase spelling."""
     return {normalise_key(key): key for key in canonical_keys}
+
+
+def shown_key(key: object) -> str:
+    """An unknown key as a warning names it: cut to a bounded length, never kept whole."""
+    text = key if isinstance(key, str) else repr(key)
+    if len(text) <= SHOWN_KEY_LENGTH:
+        return text
+    return f"{text[: SHOWN_KEY_LENGTH - 8]}... ({len(text)} characters)"

@@ -1,10 +1,12 @@
-"""Server limits: what one client may ask of the engine. Flags of the engine's CLI.
+"""Server limits and budgets: what one client may ask of the engine. Flags of the engine's CLI.
 
 Each limit's default and description live here only; ``--help``, ``ReceiveEngineInfo`` and
-the error messages read them from this model.
+the error messages read them from this model. Limits bound one number each; budgets bound what
+numbers cost together (a brain's parameters, its replay memory, a round's compute, and the
+memory of all brains), because every size can be within its limit while their product is not.
 """
 
-from pydantic import Field
+from pydantic import ByteSize, Field
 
 from protocol.wire import WireModel
 
@@ -20,11 +22,23 @@ class Limits(WireModel):
     max_buffer_size: int = Field(
         1_000_000, ge=1, description="largest replay buffer (transitions) a brain may have"
     )
+    max_batch_size: int = Field(4096, ge=1, description="largest BatchSize")
+    max_epochs: int = Field(
+        100,
+        ge=1,
+        description="largest Epochs (a gradient step costs at least ~0.5 ms, whatever the "
+        "network's size: 100 keep even a tiny network's round short)",
+    )
     max_actions: int = Field(1024, ge=1, description="largest MaxActions (action space size)")
     max_observation_length: int = Field(
         1024, ge=1, description="most digits (or numbers) in one observation"
     )
-    max_brains: int = Field(1024, ge=1, description="most named brains the engine holds at once")
+    max_brains: int = Field(
+        1024,
+        ge=1,
+        description="most named brains the engine holds at once; past it a new name is "
+        "refused (DeleteBrain makes room)",
+    )
     max_pending_rounds: int = Field(
         8,
         ge=1,
@@ -32,4 +46,31 @@ class Limits(WireModel):
             "training rounds a brain may have waiting; when transitions arrive faster than "
             "training, rounds beyond this are skipped (counted as RoundsSkipped)"
         ),
+    )
+    # Budgets. Defaults measured on a 2-core machine (benchmarks/fairness.py, README).
+    max_parameters: int = Field(
+        2_000_000,
+        ge=1,
+        description="most network parameters per brain (weights and biases): bounds the "
+        "memory of its network and optimizer, and the CPU of each answer (the largest MLP "
+        "answers in about 0.2 ms)",
+    )
+    max_round_cost: int = Field(
+        4_000_000_000,
+        ge=1,
+        description="most Epochs x BatchSize x parameters in one training round (about its "
+        "multiply-adds per forward pass): bounds how long one brain's round keeps the "
+        "trainer from the others (about 0.25 s at the default on one core)",
+    )
+    max_replay_bytes: ByteSize = Field(
+        ByteSize(1 << 30),
+        ge=1,
+        description="most bytes of replay buffer per brain (BufferSize x bytes per "
+        "transition); accepts units like 512MiB or 2GB",
+    )
+    memory_budget: ByteSize = Field(
+        ByteSize(0),
+        ge=0,
+        description="bytes that all brains together may use, counted before anything is "
+        "allocated; 0 = a quarter of this machine's memory (a game runs beside the engine)",
     )

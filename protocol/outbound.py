@@ -63,7 +63,32 @@ class BrainStatus(WireModel):
     rounds_skipped: int = Field(description="rounds dropped because training fell behind")
     clients: int = Field(description="connected clients driving this brain")
     observation_width: int | None = Field(description="network inputs from the observation")
+    training: bool = Field(
+        description="its learner is up: false while its training process restarts, or after "
+        "a failure (Problem says which); it answers from its last weights meanwhile"
+    )
+    problem: str | None = Field(None, description="why it is not training, when it is not")
+    transitions_dropped: int = Field(
+        0,
+        description="transitions answered but not stored, because the trainer was too far "
+        "behind to take them (its queue held --trainer-queue-bytes)",
+    )
+    memory_bytes: int = Field(
+        description="what the brain counts against the memory budget: replay buffer at full "
+        "capacity, network, optimizer and weight copies"
+    )
+    trainer: int = Field(description="which training process holds it (0..--trainers - 1)")
     hyperparameters: Hyperparameters
+
+
+class TrainerStatus(WireModel):
+    """One training process, in ``ReceiveStatus``."""
+
+    index: int
+    pid: int | None = Field(description="its process id (none while it starts)")
+    running: bool = Field(description="started and answering")
+    restarts: int = Field(description="times it was lost and started again")
+    brains: int = Field(description="brains placed on it")
 
 
 class Status(WireModel):
@@ -79,6 +104,10 @@ class Status(WireModel):
         description="the event loop's worst delay over the last 5 s: how late a timer due "
         "every 50 ms ran (time the engine was busy before it could read your next message)"
     )
+    trainer_restarts: int = Field(description="training processes lost and started again")
+    memory_used: int = Field(description="bytes all brains count against the memory budget")
+    memory_budget: int = Field(description="the engine's memory budget (--memory-budget)")
+    trainers: list[TrainerStatus]
     brains: list[BrainStatus]
 
 

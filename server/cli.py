@@ -6,7 +6,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from pydantic import BaseModel
+from pydantic import BaseModel, ByteSize
 
 from protocol.limits import Limits
 from server import ENGINE_NAME, __version__
@@ -18,7 +18,10 @@ def _add_fields(parser: argparse.ArgumentParser, model: type[BaseModel], skip=()
         if name in skip:
             continue
         flag = "--" + name.replace("_", "-")
-        help_text = f"{field.description} (default: {field.default})"
+        default = field.default
+        if isinstance(default, ByteSize) and default:
+            default = f"{int(default)} = {default.human_readable()}"
+        help_text = f"{field.description} (default: {default})"
         if field.annotation is bool:
             parser.add_argument(flag, action="store_true", help=field.description)
         else:

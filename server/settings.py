@@ -1,8 +1,9 @@
 """Server settings: one typed model; the CLI flags and their --help are built from it."""
 
+import os
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ByteSize, ConfigDict, Field
 
 from protocol.limits import Limits
 
@@ -25,10 +26,18 @@ class EngineSettings(BaseModel):
         description="folder for saved brains (accepted now; SaveBrain/LoadBrain will use it)",
     )
     seed: int = Field(0, description="seed of every brain's initial weights and sampling")
+    trainers: int = Field(
+        1,
+        ge=1,
+        le=64,
+        description="training processes; brains are placed on them by name. 1 is best on a "
+        "machine of 2 cores (benchmarks/fairness.py); with more cores, about one per core "
+        "that games and answers leave free",
+    )
     torch_threads: int = Field(
         1,
         ge=1,
-        description="PyTorch intra-op threads of the training process (small nets: 1 is fastest)",
+        description="PyTorch intra-op threads of each training process (small nets: 1 is fastest)",
     )
     trainer_niceness: int = Field(
         5,
@@ -36,6 +45,13 @@ class EngineSettings(BaseModel):
         le=19,
         description="CPU priority of training below answering, as Unix nice (0: equal; 19: "
         "answers first). It matters only when games and training want more cores than there are",
+    )
+    trainer_queue_bytes: ByteSize = Field(
+        ByteSize(64 << 20),
+        ge=1 << 16,
+        description="bytes of messages that may wait for a training process that is behind "
+        "(restarting, or busy with a long round); past it, transitions for its brains are "
+        "answered but not stored (TransitionsDropped), so the engine's memory stays bounded",
     )
     serializer: str = Field(
         "json",
@@ -50,3 +66,22 @@ class EngineSettings(BaseModel):
         description="auto (uvloop where it is installed: faster answers), uvloop or asyncio",
     )
     limits: Limits = Field(default_factory=Limits)
+
+    def effective_limits(self) -> Limits:
+        """``limits`` with the memory budget's 0 made a quarter of this machine's memory."""
+        if self.limits.memory_budget:
+            return self.limits
+        return self.limits.model_copy(update={"memory_budget": ByteSize(machine_memory() // 4)})
+
+
+def machine_memory() -> int:
+    """Bytes of memory this process may use: the machine's, or its cgroup's if lower."""
+    total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    for limit in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            text = Path(limit).read_text().strip()
+        except OSError:
+            continue
+        if text.isdigit():
+            total = min(total, int(text))
+    return total

@@ -6,7 +6,7 @@ import pytest
 
 from protocol.limits import Limits
 from server.cli import build_parser, main, parse_settings
-from server.settings import EngineSettings
+from server.settings import EngineSettings, machine_memory
 
 
 def test_defaults() -> None:
@@ -53,11 +53,26 @@ def test_limit_flags_map_into_limits() -> None:
         "max_observation_length": 32,
         "max_brains": 2,
         "max_pending_rounds": 4,
+        "max_batch_size": 256,
+        "max_epochs": 20,
+        "max_parameters": 100000,
+        "max_round_cost": 10**9,
+        "max_replay_bytes": "512MiB",
+        "memory_budget": "2GB",
     }
     assert set(values) == set(Limits.model_fields)
     argv = [part for name, v in values.items() for part in ("--" + name.replace("_", "-"), str(v))]
     limits = parse_settings(argv).limits
-    assert limits.model_dump() == values
+    sizes = {"max_replay_bytes": 512 * 2**20, "memory_budget": 2 * 10**9}  # units are read
+    assert limits.model_dump() == {**values, **sizes}
+
+
+def test_the_memory_budget_defaults_to_a_quarter_of_the_machine() -> None:
+    settings = parse_settings([])
+    assert settings.limits.memory_budget == 0
+    assert settings.effective_limits().memory_budget == machine_memory() // 4
+    given = parse_settings(["--memory-budget", "1GiB"]).effective_limits()
+    assert given.memory_budget == 2**30
 
 
 @pytest.mark.parametrize(

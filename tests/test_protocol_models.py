@@ -9,9 +9,12 @@ from protocol.hyperparameters import (
     DEFAULT_HYPERPARAMETERS,
     HYPERPARAMETER_KEYS,
     NEUROSTUDIO_PROFILE,
+    REBUILD_KEYS,
     ActionEncoding,
+    Change,
     Hyperparameters,
     ObsEncoding,
+    changes,
     resolve_hyperparameters,
 )
 from protocol.inbound import (
@@ -19,10 +22,11 @@ from protocol.inbound import (
     CallLearningEngine,
     GetStatus,
     Predict,
-    check_transition,
+    check_predict,
     decode,
+    resolve_previous,
 )
-from protocol.keys import key_index, normalise_key
+from protocol.keys import MAX_KEY_LENGTH, key_index, normalise_key, shown_key
 from protocol.limits import Limits
 from protocol.outbound import ErrorReply, Prediction
 from protocol.wire import FieldProblem, ProtocolError
@@ -376,7 +380,13 @@ def test_resolve_refuses_out_of_range_values(key, value) -> None:
 
 @pytest.mark.parametrize(
     ("key", "value", "bound"),
-    [("Layers", 9, 8), ("Nodes", 1025, 1024), ("BufferSize", 10**6 + 1, 10**6)],
+    [
+        ("Layers", 9, 8),
+        ("Nodes", 1025, 1024),
+        ("BufferSize", 10**6 + 1, 10**6),
+        ("BatchSize", 4097, 4096),
+        ("Epochs", 101, 100),
+    ],
 )
 def test_resolve_enforces_the_limits(key, value, bound) -> None:
     with pytest.raises(ProtocolError) as caught:
@@ -401,14 +411,15 @@ def test_resolve_batch_larger_than_buffer() -> None:
         "BufferSize": "BufferSize 16 is smaller than BatchSize 64: "
         "the buffer must hold at least one batch"
     }
+    small = Hyperparameters(buffer_size=1000)
     with pytest.raises(ProtocolError) as caught:
-        resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, {"BatchSize": 10001}, LIMITS)
+        resolve_hyperparameters(small, {"BatchSize": 1001}, LIMITS)
     assert problems(caught.value) == {
-        "BatchSize": "BufferSize 10000 is smaller than BatchSize 10001: "
+        "BatchSize": "BufferSize 1000 is smaller than BatchSize 1001: "
         "the buffer must hold at least one batch"
     }
-    ok = resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, {"BatchSize": 10000}, LIMITS)
-    assert ok.batch_size == ok.buffer_size == 10000
+    ok = resolve_hyperparameters(small, {"BatchSize": 1000}, LIMITS)
+    assert ok.batch_size == ok.buffer_size == 1000
 
 
 def test_resolve_names_every_bad_key_at_once() -> None:
@@ -417,7 +428,7 @@ def test_resolve_names_every_bad_key_at_once() -> None:
     assert set(problems(caught.value)) == {"Layers", "Nodes"}
 
 
-# -- check_transition -------------------------------------------------------------------------
+# -- resolve_previous: the checks that need the brain -------------------------------------
 
 
 def call(**fields) -> CallLearningEngine:
@@ -427,21 +438,26 @@ def call(**fields) -> CallLearningEngine:
 
 def refused(message, hp=DEFAULT_HYPERPARAMETERS, limits=LIMITS, remembered=None) -> dict:
     with pytest.raises(ProtocolError) as caught:
-        check_transition(message, hp, limits, remembered)
+        if isinstance(message, Predict):
+            check_predict(message, hp, limits)
+        else:
+            resolve_previous(message, hp, limits, remembered)
     return problems(caught.value)
 
 
-def test_check_transition_accepts_a_good_call() -> None:
-    check_transition(call(PreviousObservations="0000"), DEFAULT_HYPERPARAMETERS, LIMITS)
-    check_transition(
-        call(LastAction=8, ActionSelected=8, PreviousObservations="0000"),
-        DEFAULT_HYPERPARAMETERS,
-        LIMITS,
-    )
-    check_transition(call(), DEFAULT_HYPERPARAMETERS, LIMITS, remembered="1111")
+def test_resolve_previous_of_a_good_call() -> None:
+    hp = DEFAULT_HYPERPARAMETERS
+    assert resolve_previous(call(PreviousObservations="0000"), hp, LIMITS, None) == "0000"
+    sent = call(LastAction=8, ActionSelected=8, PreviousObservations="0000")
+    assert resolve_previous(sent, hp, LIMITS, "1111") == "0000"  # what was sent wins
+    assert resolve_previous(call(), hp, LIMITS, remembered="1111") == "1111"
 
 
-def test_check_transition_action_keys() -> None:
+def test_without_a_previous_observation_nor_a_remembered_one_an_episode_starts() -> None:
+    assert resolve_previous(call(), DEFAULT_HYPERPARAMETERS, LIMITS, None) is None
+
+
+def test_resolve_previous_action_keys() -> None:
     found = refused(call(ActionSelected=9, LastAction=10, PreviousObservations="0000"))
     assert found == {
         "LastAction": "10 is above MaxActions 8 (keys are 1..MaxActions)",
@@ -453,8 +469,7 @@ def test_check_transition_action_keys() -> None:
     ]
 
 
-def test_check_transition_previous_observations() -> None:
-    assert "first call" in refused(call())["PreviousObservations"]
+def test_resolve_previous_observations() -> None:
     assert refused(call(PreviousObservations="101")) == {
         "PreviousObservations": "has 3 entries but Observations has 4: they must match"
     }
@@ -463,10 +478,19 @@ def test_check_transition_previous_observations() -> None:
     assert found["PreviousObservations"].startswith("was omitted, and the remembered")
     # The reduced encoding reads any number of digits as one input.
     reduced = Hyperparameters(obs_encoding="reduced")
-    check_transition(call(PreviousObservations="1"), reduced, LIMITS)
+    assert resolve_previous(call(PreviousObservations="1"), reduced, LIMITS, None) == "1"
 
 
-def test_check_transition_observation_length_limit() -> None:
+def test_the_remembered_observation_is_checked_under_the_new_hyperparameters() -> None:
+    # Valid when it was remembered (digits), out of range read with this call's reducer.
+    reduced = Hyperparameters(obs_encoding="reduced", obs_reducer=1e-5)
+    found = refused(call(Observations="1"), reduced, remembered="9" * 30)
+    assert list(found) == ["PreviousObservations"]
+    assert found["PreviousObservations"].startswith("was omitted, and the remembered last")
+    assert "raise ObsReducer" in found["PreviousObservations"]
+
+
+def test_resolve_previous_observation_length_limit() -> None:
     limits = Limits(max_observation_length=4)
     message = call(Observations="10110", PreviousObservations="10110")
     found = refused(message, limits=limits)
@@ -474,27 +498,27 @@ def test_check_transition_observation_length_limit() -> None:
     assert "above this engine's limit of 4" in found["Observations"]
 
 
-def test_check_transition_reduced_digit_limit() -> None:
+def test_resolve_previous_reduced_digit_limit() -> None:
     # A huge ObsReducer keeps int(digits) / ObsReducer in range: only the length is wrong.
     reduced = Hyperparameters(obs_encoding="reduced", obs_reducer=1e300)
     digits = "1" * 301
     found = refused(call(Observations=digits, PreviousObservations="1"), reduced)
     assert list(found) == ["Observations"] and "at most 300" in found["Observations"]
-    check_transition(call(Observations="1" * 300, PreviousObservations="1"), reduced, LIMITS)
+    resolve_previous(call(Observations="1" * 300, PreviousObservations="1"), reduced, LIMITS, None)
 
 
-def test_check_transition_reduced_value_limit() -> None:
+def test_resolve_previous_reduced_value_limit() -> None:
     reduced = Hyperparameters(obs_encoding="reduced", obs_reducer=10)
     found = refused(call(Observations="9" * 11, PreviousObservations="1"), reduced)
     assert list(found) == ["Observations"] and "raise ObsReducer" in found["Observations"]
-    check_transition(call(Observations="9" * 10, PreviousObservations="1"), reduced, LIMITS)
+    resolve_previous(call(Observations="9" * 10, PreviousObservations="1"), reduced, LIMITS, None)
 
 
-def test_check_transition_for_predict() -> None:
+def test_check_predict() -> None:
     predict = decode(Predict, {"Observations": "1011", "LastAction": 9}, LIMITS).message
     assert list(refused(predict)) == ["LastAction"]
     ok = decode(Predict, {"Observations": "1011"}, LIMITS).message
-    check_transition(ok, DEFAULT_HYPERPARAMETERS, LIMITS)  # no old state needed
+    check_predict(ok, DEFAULT_HYPERPARAMETERS, LIMITS)  # no old state needed
 
 
 # -- outbound ---------------------------------------------------------------------------------
@@ -521,8 +545,46 @@ def test_outbound_models_speak_pascal_case_and_refuse_non_finite() -> None:
         Prediction(agent="a", action=1, q_values=[float("nan")], model_version=0, step=1)
 
 
-def test_a_changed_copy_of_hyperparameters_has_its_own_wire() -> None:
-    original = Hyperparameters()
-    assert original.wire["NSteps"] == 1  # computed, and cached on the original
-    copy = original.model_copy(update={"n_steps": 3})
-    assert copy.wire["NSteps"] == 3 and original.wire["NSteps"] == 1
+def test_each_hyperparameter_declares_what_a_change_does() -> None:
+    assert set(REBUILD_KEYS) == {
+        "ObsReducer",
+        "Nodes",
+        "Layers",
+        "MaxActions",
+        "Activation",
+        "Dueling",
+        "NoisyNets",
+        "ObsEncoding",
+        "ActionEncoding",
+    }
+    old = Hyperparameters()
+    new = old.model_copy(update={"nodes": 32, "gamma": 0.5, "n_steps": 3})
+    assert changes(old, new) == {
+        Change.REBUILD: ["Nodes 64 -> 32"],
+        Change.TUNE: ["Gamma 0.8 -> 0.5", "NSteps 1 -> 3"],
+    }
+    assert changes(old, old) == {Change.REBUILD: [], Change.TUNE: []}
+
+
+def test_double_dqn_needs_a_target_network() -> None:
+    with pytest.raises(ProtocolError) as caught:
+        resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, {"DoubleDqn": True}, LIMITS)
+    assert "target network" in problems(caught.value)["DoubleDqn"]
+    for target in ({"TargetUpdate": 100}, {"Tau": 0.01}):
+        hp = resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, {"DoubleDqn": True, **target}, LIMITS)
+        assert hp.double_dqn
+
+
+def test_unknown_keys_of_any_length_are_cut_and_never_normalised() -> None:
+    long = "x" * 65000
+    decoded = decode(
+        CallLearningEngine, {**call_payload(), long: 1}, Limits(max_payload_bytes=10**6)
+    )
+    [shown] = decoded.unknown_keys
+    assert len(shown) < 100 and "65000 characters" in shown
+    assert shown_key("Short") == "Short"
+    assert normalise_key.cache_info().maxsize * MAX_KEY_LENGTH < 10**6  # the cache is bounded
+
+
+def call_payload() -> dict:
+    return {"ActionSelected": 1, "Reward": 0, "Observations": "1011"}
