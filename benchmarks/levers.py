@@ -83,6 +83,7 @@ def _inside() -> None:
     from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS
     from server import qnet
     from server.learner import build_network
+    from server.weights import q_values
 
     torch.set_num_threads(1)
     net = build_network(DEFAULT_HYPERPARAMETERS, 4, seed=0)
@@ -103,9 +104,9 @@ def _inside() -> None:
     print("inside: one prediction of the default network (2 x 64 ELU), microseconds")
     print(f"  PyTorch, no_grad        {_us(no_grad):7.1f}")
     print(f"  PyTorch, inference_mode {_us(inference_mode):7.1f}")
-    print(f"  NumPy snapshot          {_us(lambda: qnet.q_values(weights, one)):7.1f}")
-    singles = _us(lambda: [qnet.q_values(weights, one) for _ in range(64)], number=100)
-    batched = _us(lambda: qnet.q_values(weights, batch), number=500)
+    print(f"  NumPy snapshot          {_us(lambda: q_values(weights, one)):7.1f}")
+    singles = _us(lambda: [q_values(weights, one) for _ in range(64)], number=100)
+    batched = _us(lambda: q_values(weights, batch), number=500)
     print(f"  64 states one at a time {singles:7.1f}; as one batch {batched:7.1f}")
     print("inside: a round's weights message (pickle, then unpickle), microseconds")
     for nodes in (DEFAULT_HYPERPARAMETERS.nodes, 256):

@@ -78,6 +78,7 @@ async def _serve(mode: str, port_out, done, args) -> None:
     from aiohttp import web
 
     from server import qnet
+    from server.weights import q_values
 
     torch.set_num_threads(1)
     state = {"weights": qnet.snapshot(qnet.build_q_network(13, args.nodes, args.layers, 8))}
@@ -117,7 +118,7 @@ async def _serve(mode: str, port_out, done, args) -> None:
         x = np.zeros((1, 13), dtype=np.float32)
         x[0, :4] = [float(c) for c in data["Observations"]]
         x[0, 4 + data["ActionSelected"]] = 1.0
-        q = qnet.q_values(state["weights"], x)[0]
+        q = q_values(state["weights"], x)[0]
         return {"Agent": data["Agent"], "Action": int(np.argmax(q)) + 1, "QValues": q.tolist()}
 
     lags: list[float] = []

@@ -24,12 +24,10 @@ from protocol.inbound import AgentRequest, CallLearningEngine, GetStatus, Predic
 from protocol.outbound import EngineInfo, ErrorReply, Log, Loss, Status
 from protocol.wire import FieldProblem, ProtocolError, WireModel
 from server import ENGINE_NAME, __version__
-from server.brain import Brain
-from server.learner import build_network
 from server.monitor import LoopLag
 from server.registry import BrainRegistry, Observed
 from server.settings import EngineSettings
-from server.trainer import Trainer
+from server.supervisor import Trainers
 
 log = logging.getLogger("neurostudio.engine")
 
@@ -59,6 +57,7 @@ class Engine:
 
     def __init__(self, settings: EngineSettings):
         self.settings = settings
+        self.limits = settings.effective_limits()
         self.device = _resolve_device(settings.device)
         self.started = time.monotonic()
         self.sio = socketio.AsyncServer(
@@ -67,19 +66,27 @@ class Engine:
             serializer=EnginePacket if settings.serializer == "json" else "msgpack",
             # Engine.IO drops a connection whose packet is over its buffer; keep that well
             # above our own payload limit so oversized payloads get a ReceiveError instead.
-            max_http_buffer_size=max(4 * settings.limits.max_payload_bytes, 1_000_000),
+            max_http_buffer_size=max(4 * self.limits.max_payload_bytes, 1_000_000),
         )
         self.app = web.Application()
         self.sio.attach(self.app)
-        self.trainer = Trainer(
-            self._trainer_answered,
+        self.trainers = Trainers(
+            settings.trainers,
             str(self.device),
             settings.torch_threads,
             settings.trainer_niceness,
+            on_answer=lambda messages: self.registry.trainer_answered(messages),
+            on_lost=lambda index, reason: self.registry.trainer_lost(index, reason),
         )
-        self.registry = BrainRegistry(settings.limits, self.trainer.send, settings.seed)
+        self.registry = BrainRegistry(
+            self.limits,
+            self.trainers,
+            settings.seed,
+            settings.trainer_queue_bytes,
+            notify=lambda agent, payload: self._notices.put_nowait((agent, payload)),
+        )
         self._agents_of: dict[str, set[str]] = {}  # connected sid -> agents it drives
-        self._losses: asyncio.Queue[tuple[Brain, Loss | str]] = asyncio.Queue()
+        self._notices: asyncio.Queue[tuple[str, WireModel]] = asyncio.Queue()
         self._publisher: asyncio.Task | None = None
         self.loop_lag = LoopLag()
         self._monitor: asyncio.Task | None = None
@@ -92,6 +99,7 @@ class Engine:
             events.PREDICT: self._predict,
             events.GET_STATUS: self._get_status,
             events.RESET_BRAIN: self._reset_brain,
+            events.DELETE_BRAIN: self._delete_brain,
             events.SAVE_BRAIN: self._not_yet,
             events.LOAD_BRAIN: self._not_yet,
         }.items():
@@ -100,17 +108,13 @@ class Engine:
     # -- lifecycle ------------------------------------------------------------------------
 
     async def _start(self, _app: web.Application) -> None:
-        # The event loop builds each new brain's initial weights: one thread, and PyTorch's
-        # lazy set-up paid here rather than in the game's first CallLearningEngine.
-        torch.set_num_threads(1)
-        build_network(DEFAULT_HYPERPARAMETERS, 4, seed=0)
-        await self.trainer.start()
+        await self.trainers.start()
         # Everything imported and built so far (torch, pydantic, the sockets: ~200k objects)
         # lives as long as the engine. Frozen, the garbage collector stops walking it, and a
         # full collection under load takes a few ms instead of 60-90 (benchmarks/load.py).
         gc.collect()
         gc.freeze()
-        self._publisher = asyncio.create_task(self._publish_losses(), name="loss-publisher")
+        self._publisher = asyncio.create_task(self._publish(), name="publisher")
         self._monitor = asyncio.create_task(self.loop_lag.run(), name="loop-lag")
 
     async def _stop(self, _app: web.Application) -> None:
@@ -123,10 +127,9 @@ class Engine:
             task.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
         gc.unfreeze()  # an engine that stops takes its start-up objects' exemption with it
-        ended = await self.trainer.stop(SHUTDOWN_TIMEOUT_S)
-        if not ended:
+        if not await self.trainers.stop(SHUTDOWN_TIMEOUT_S):
             log.warning(
-                "the training process outlasted %.1f s in a round: killed it", SHUTDOWN_TIMEOUT_S
+                "a training process outlasted %.1f s in a round: killed it", SHUTDOWN_TIMEOUT_S
             )
 
     # -- connections ----------------------------------------------------------------------
@@ -157,7 +160,7 @@ class Engine:
             protocol_version=events.PROTOCOL_VERSION,
             device=str(self.device),
             defaults=DEFAULT_HYPERPARAMETERS,
-            limits=self.settings.limits,
+            limits=self.limits,
         )
 
     # -- events ---------------------------------------------------------------------------
@@ -184,9 +187,7 @@ class Engine:
         return handle
 
     async def _call_learning_engine(self, sid: str, payload: Any) -> WireModel:
-        observed = await self.registry.observe(
-            decode(CallLearningEngine, payload, self.settings.limits)
-        )
+        observed = await self.registry.observe(decode(CallLearningEngine, payload, self.limits))
         agent = observed.prediction.agent
         agents = self._agents_of.get(sid)
         if agents is not None and agent not in agents:  # None: it has just disconnected
@@ -205,7 +206,7 @@ class Engine:
         return await self._answer(sid, observed)
 
     async def _predict(self, sid: str, payload: Any) -> WireModel:
-        observed = await self.registry.predict(decode(Predict, payload, self.settings.limits))
+        observed = await self.registry.predict(decode(Predict, payload, self.limits))
         return await self._answer(sid, observed)
 
     async def _tell(self, sid: str, logs: list[Log]) -> None:
@@ -218,7 +219,7 @@ class Engine:
         return observed.prediction
 
     async def _get_status(self, sid: str, payload: Any) -> WireModel:
-        decoded = decode(GetStatus, payload, self.settings.limits)
+        decoded = decode(GetStatus, payload, self.limits)
         request = decoded.message
         clients: dict[str, int] = {}
         for agents in self._agents_of.values():
@@ -232,6 +233,10 @@ class Engine:
             transitions=self.registry.transitions,
             train_rounds=self.registry.train_rounds,
             loop_lag_ms=self.loop_lag.worst_ms(),
+            trainer_restarts=sum(self.trainers.restarts),
+            memory_used=self.registry.memory_used,
+            memory_budget=self.limits.memory_budget,
+            trainers=self.trainers.status(self.registry.brains_on),
             brains=await self.registry.status(request.agent, clients),
         )
         await self._tell(sid, self.registry.unknown_keys(request.agent, decoded.unknown_keys))
@@ -239,11 +244,22 @@ class Engine:
         return status
 
     async def _reset_brain(self, sid: str, payload: Any) -> WireModel:
-        decoded = decode(AgentRequest, payload, self.settings.limits)
+        decoded = decode(AgentRequest, payload, self.limits)
         entry = await self.registry.reset(decoded.message.agent)
         await self._tell(
             sid, [entry, *self.registry.unknown_keys(entry.agent, decoded.unknown_keys)]
         )
+        return entry
+
+    async def _delete_brain(self, sid: str, payload: Any) -> WireModel:
+        decoded = decode(AgentRequest, payload, self.limits)
+        agent = decoded.message.agent
+        unknown = self.registry.unknown_keys(agent, decoded.unknown_keys)
+        entry = await self.registry.delete(agent)
+        for agents in self._agents_of.values():
+            agents.discard(agent)
+        await self.sio.close_room(_room(agent))
+        await self._tell(sid, [entry, *unknown])
         return entry
 
     async def _not_yet(self, sid: str, payload: Any) -> WireModel:
@@ -253,38 +269,27 @@ class Engine:
             "brains live in memory until the engine stops",
         )
 
-    # -- training results -----------------------------------------------------------------
+    # -- what training says ----------------------------------------------------------------
 
-    def _trainer_answered(self, message: tuple) -> None:
-        """On the event loop: apply a trainer answer; queue what the clients should hear."""
-        heard = self.registry.trainer_answered(message)
-        if heard is not None:
-            self._losses.put_nowait(heard)
-
-    async def _publish_losses(self) -> None:
+    async def _publish(self) -> None:
+        """Tell each agent's clients what the registry heard from training, in order."""
         while True:
-            brain, result = await self._losses.get()
+            agent, payload = await self._notices.get()
             try:
-                event, payload = self._round_message(brain, result)
-                await self.sio.emit(event, payload.to_wire(), room=_room(brain.name))
-            except Exception:  # one bad round report must not end the publisher
-                log.exception("could not report a training round of brain '%s'", brain.name)
-
-    def _round_message(self, brain: Brain, result: Loss | str) -> tuple[str, WireModel]:
-        if isinstance(result, str):
-            message = f"brain '{brain.name}': a training round failed and was not applied: {result}"
-            return events.RECEIVE_LOG, Log(level="warning", message=message, agent=brain.name)
-        if self.settings.verbose:
-            log.info(
-                "%s round %d: loss %.6f (%d epochs, buffer %d, %.2f ms)",
-                brain.name,
-                result.model_version,
-                result.loss,
-                result.epochs,
-                result.buffer_fill,
-                result.round_ms,
-            )
-        return events.RECEIVE_LOSS, result
+                event = events.RECEIVE_LOSS if isinstance(payload, Loss) else events.RECEIVE_LOG
+                if isinstance(payload, Loss) and self.settings.verbose:
+                    log.info(
+                        "%s round %d: loss %.6f (%d epochs, buffer %d, %.2f ms)",
+                        agent,
+                        payload.model_version,
+                        payload.loss,
+                        payload.epochs,
+                        payload.buffer_fill,
+                        payload.round_ms,
+                    )
+                await self.sio.emit(event, payload.to_wire(), room=_room(agent))
+            except Exception:  # one bad report must not end the publisher
+                log.exception("could not tell the clients of brain '%s' of training", agent)
 
 
 def _resolve_device(name: str) -> torch.device:

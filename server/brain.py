@@ -1,62 +1,43 @@
 """One agent's brain, as the event loop holds it: hyperparameters, counters, weights.
 
-The other half, the ``Learner`` (replay buffer, network, optimizer), lives in the training
-process (``server/trainer.py``). This half encodes transitions, answers predictions from the
-newest weights snapshot (a NumPy forward pass, no lock, no waiting for a round), decides
-between tuning and rebuilding, and turns everything the learner must know into messages.
-A rebuild or reset starts a new ``generation``; whatever the trainer still does for an older
-one is ignored when it comes back.
+The other half, the ``Learner`` (replay buffer, network, optimizer), lives in a training
+process (``server/trainer.py``). This half stores validated transitions (through the n-step
+accumulator), answers predictions from the newest weights snapshot (a NumPy forward pass, no
+lock, no waiting for a round), and turns all that its learner must know into messages
+(``messages``, which the registry sends). It never touches torch: its first weights come from
+the learner that builds them, and until they arrive it answers with Q-values of 0.
+
+Each learner it asks for (when it is made, rebuilt, reset, or restored after its training
+process was lost) has a generation of its own; answers for an older one are ignored.
 """
 
-import collections
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
 
-from protocol.hyperparameters import Hyperparameters
+from protocol.hyperparameters import Change, Hyperparameters, changes
 from protocol.inbound import CallLearningEngine, Observation
 from protocol.outbound import BrainStatus, Loss, Prediction
 from protocol.wire import ProtocolError
-from server import qnet
 from server.encoding import encode_state, observation_features, observation_width
-from server.learner import RoundOutcome, Snapshot, Transition, build_network
+from server.messages import (
+    Add,
+    BrainFailed,
+    Configure,
+    Create,
+    Created,
+    RoundFailed,
+    ToLearner,
+    Train,
+    Trained,
+    Transition,
+    Untrained,
+)
+from server.nstep import NStepAccumulator
+from server.weights import Snapshot, Weights, q_values
 
-# Which hyperparameters change the network itself (a rebuild), and which a running brain
-# takes from its next round. Every Hyperparameters field is in exactly one of the two.
-_REBUILT_BY = {
-    "Layers": "layers",
-    "Nodes": "nodes",
-    "MaxActions": "max_actions",
-    "Activation": "activation",
-    "Dueling": "dueling",
-    "NoisyNets": "noisy_nets",
-    "ObsEncoding": "obs_encoding",
-    "ActionEncoding": "action_encoding",
-}
-_APPLIED_NEXT_ROUND = {
-    "LearningRate": "learning_rate",
-    "Gamma": "gamma",
-    "BatchSize": "batch_size",
-    "Epochs": "epochs",
-    "BufferSize": "buffer_size",
-    "ObsReducer": "obs_reducer",
-    "PrioritizedReplay": "prioritized_replay",
-    "PriorityAlpha": "priority_alpha",
-    "PriorityBeta": "priority_beta",
-    "PriorityBetaRounds": "priority_beta_rounds",
-    "NSteps": "n_steps",
-    "ReplayRatio": "replay_ratio",
-    "LearningStarts": "learning_starts",
-    "TargetUpdate": "target_update",
-    "Tau": "tau",
-    "DoubleDqn": "double_dqn",
-    "LossFunction": "loss_function",
-    "GradClip": "grad_clip",
-    "LearningRateDecay": "learning_rate_decay",
-    "EpsilonStart": "epsilon_start",
-    "EpsilonEnd": "epsilon_end",
-    "EpsilonDecaySteps": "epsilon_decay_steps",
-}
+BUILDING = "its learner is being built"
 
 
 class Note(NamedTuple):
@@ -67,100 +48,72 @@ class Note(NamedTuple):
 
 
 class Brain:
-    """A named DQN brain. ``messages`` collects what the trainer must be sent."""
+    """A named DQN brain. ``next_generation`` gives a generation no learner has had."""
 
-    def __init__(self, name: str, hp: Hyperparameters, obs_width: int, seed: int):
+    def __init__(
+        self,
+        name: str,
+        hp: Hyperparameters,
+        obs_width: int,
+        seed: int,
+        next_generation: Callable[[], int],
+    ):
         self.name = name
         self.hp = hp
         self.seed = seed
-        self.generation = 0
+        self._next_generation = next_generation
+        self.builds = 0  # learners asked for with fresh weights: each has a seed of its own
         self.step = 0
         self.train_step = 0
         self.model_version = 0
         self.last_loss: float | None = None
-        self.pending_rounds = 0
         self.rounds_skipped = 0
-        self.buffer_fill = 0  # mirrors the learner's buffer, which fills the same way
+        self.transitions_dropped = 0
+        self.behind = False  # its transitions were last dropped, the trainer being behind
         self.last_observations: Observation | None = None
         self.newest_features = np.zeros(0, np.float32)  # the last observe's new observation
         self.reported_unknown: set[str] = set()
-        self.messages: list[tuple] = []
+        self.given: dict | None = None  # the hyperparameter keys that gave ``hp``, as sent
+        self.messages: list[ToLearner] = []
+        self.snapshot: Snapshot | None = None  # None until its learner's first weights arrive
         self._explore_rng = np.random.default_rng(seed)
-        self._chain: collections.deque[Transition] = collections.deque()  # for n-step returns
+        self._nstep = NStepAccumulator()
         self._step_credit = 0.0  # gradient steps owed under ReplayRatio
-        self._new_learner(obs_width)
+        self._fresh_learner(obs_width)
 
     # -- transitions and predictions ------------------------------------------------------
 
-    def observe(self, call: CallLearningEngine, hp: Hyperparameters) -> list[Note]:
-        """Store a validated transition under ``hp``. Returns what the game should be told."""
-        notes = self._apply(hp, observation_width(call.observations, hp))
-        previous = call.previous_observations
-        if previous is None:
-            previous = self.last_observations
-        self.newest_features = observation_features(call.observations, self.hp)
-        transition = Transition(
-            observation_features(previous, self.hp),
-            call.last_action,
-            call.action_selected,
-            call.reward,
-            self.newest_features,
-            call.done,
-        )
-        for stored in self._n_step(transition, ends=call.done or call.truncated):
-            self.messages.append(("add", self.name, self.generation, stored.packed()))
-            self.buffer_fill = min(self.buffer_fill + 1, self.hp.buffer_size)
-            self.stored_since_build += 1
-        self.step += 1
-        # After an episode ends, nothing carries over: the next call must say where it starts.
+    def observe(
+        self,
+        call: CallLearningEngine,
+        old: np.ndarray | None,
+        new: np.ndarray,
+        keep: bool = True,
+    ) -> None:
+        """Take a validated transition whose old and new observations are encoded (``old``
+        None: the call starts an episode, and stores nothing). ``keep`` False: answer it,
+        count it, but store nothing (the trainer is too far behind)."""
+        self.newest_features = new
+        if old is not None:
+            transition = Transition(
+                old, call.last_action, call.action_selected, call.reward, new, call.done
+            )
+            ends = call.done or call.truncated
+            for stored in self._nstep.push(transition, self.hp.n_steps, self.hp.gamma, ends):
+                self._store(stored, keep)
+            self.step += 1
+        # After an episode ends, nothing carries over: the next call says where it starts.
         self.last_observations = None if call.done or call.truncated else call.observations
-        return notes
 
-    def _n_step(self, transition: Transition, ends: bool) -> list[Transition]:
-        """The transitions to store once ``transition`` joins the chain of the last n.
-
-        A chain holds consecutive one-step transitions of one episode; when it holds NSteps of
-        them, its first becomes an n-step transition. When the episode ends (Done: no
-        bootstrap; Truncated: bootstrap) every transition left is stored with the rewards it
-        has. A transition that does not continue the chain (another NPC on the same agent
-        name, a game that jumped) first ends the chain as if truncated.
-        """
-        n = self.hp.n_steps
-        if n == 1:
-            return [transition]
-        chain, stored = self._chain, []
-        if chain and not (
-            transition.last_action == chain[-1].action
-            and np.array_equal(transition.obs, chain[-1].next_obs)
-        ):
-            stored += self._flush_chain()
-        chain.append(transition)
-        if ends:
-            stored += self._flush_chain()
-        elif len(chain) == n:
-            stored.append(self._n_step_transition(list(chain)))
-            chain.popleft()
-        return stored
-
-    def _flush_chain(self) -> list[Transition]:
-        chain = list(self._chain)
-        self._chain.clear()
-        return [self._n_step_transition(chain[i:]) for i in range(len(chain))]
-
-    def _n_step_transition(self, chain: list[Transition]) -> Transition:
-        gamma = self.hp.gamma
-        first, last = chain[0], chain[-1]
-        reward = sum(gamma**k * t.reward for k, t in enumerate(chain))
-        return Transition(
-            first.obs,
-            first.last_action,
-            first.action,
-            reward,
-            last.next_obs,
-            last.done,
-            next_last_action=last.action,
-            steps=len(chain),
-        )
+    def _store(self, transition: Transition, keep: bool) -> None:
+        if self.failed is not None:
+            return  # its learner failed: nothing would take the transition
+        if not keep:
+            self.transitions_dropped += 1
+            return
+        self.messages.append(Add(self.name, self.generation, transition.packed()))
+        self.buffer_fill = min(self.buffer_fill + 1, self.hp.buffer_size)
+        self.stored_since_build += 1
 
     def check_observation(self, obs: Observation, field: str = "Observations") -> None:
         """Refuse an observation this brain's network cannot take."""
@@ -183,8 +136,11 @@ class Brain:
     ) -> Prediction:
         """The answer for an observation already encoded (``newest_features`` after observe);
         with noisy nets, through this round's noise unless ``greedy``."""
-        weights = self.greedy_weights if greedy else self.weights
-        q = qnet.q_values(weights, encode_state(features, last_action, self.hp))[0]
+        if self.snapshot is None:
+            q = np.zeros(self.hp.max_actions, np.float32)
+        else:
+            weights = self.snapshot.greedy if greedy else self.snapshot.weights
+            q = q_values(weights, encode_state(features, last_action, self.hp))[0]
         return Prediction(
             agent=self.name,
             action=int(np.argmax(q)) + 1,
@@ -208,9 +164,15 @@ class Brain:
         action = int(self._explore_rng.integers(1, self.hp.max_actions + 1))
         return prediction.model_copy(update={"action": action, "explored": True})
 
+    # -- training rounds ------------------------------------------------------------------
+
     def ready_to_train(self) -> bool:
         hp = self.hp
-        return self.buffer_fill >= hp.batch_size and self.stored_since_build >= hp.learning_starts
+        return (
+            self.failed is None
+            and self.buffer_fill >= hp.batch_size
+            and self.stored_since_build >= hp.learning_starts
+        )
 
     def rounds_due(self) -> int:
         """Rounds this transition schedules: one, or as many as ReplayRatio has built up."""
@@ -222,58 +184,138 @@ class Brain:
         self._step_credit -= rounds * hp.epochs
         return rounds
 
-    # -- training results -----------------------------------------------------------------
+    def schedule(self, max_pending: int) -> None:
+        """One more round is due, unless ``max_pending`` wait already (then it is skipped)."""
+        if self.pending_rounds >= max_pending:
+            self.rounds_skipped += 1
+            return
+        self.pending_rounds += 1
+        self.messages.append(Train(self.name, self.generation))
 
-    def round_done(self, generation: int, outcome: RoundOutcome | None) -> Loss | None:
-        """The trainer answered one "train". Returns the round's ReceiveLoss, if one applied."""
-        if generation != self.generation:
-            return None  # rebuilt or reset since: those rounds were already forgotten
-        self.pending_rounds = max(0, self.pending_rounds - 1)
-        if outcome is None:
+    # -- what its learner says ------------------------------------------------------------
+
+    def created(self, message: Created) -> Note | None:
+        """Its learner exists: answer from its weights. A Note if that ends a restore."""
+        if message.generation != self.generation:
             return None
-        if outcome.weights is not None:  # else the next round's weights are on their way
-            self._use_weights(outcome.weights, outcome.greedy_weights)
+        self.snapshot = message.snapshot
+        restored, self._restoring = self._restoring, False
+        self.problem = None
+        if restored:
+            return Note("info", f"brain '{self.name}' trains again: its training process is back")
+        return None
+
+    def trained(self, message: Trained) -> Loss | None:
+        """A round of its learner ran. Returns the round's ReceiveLoss, if it was this
+        generation's."""
+        if not self._settle(message.generation, message.snapshot):
+            return None
         self.model_version += 1
-        self.train_step += outcome.epochs
-        self.last_loss = outcome.loss
+        self.train_step += message.epochs
+        self.last_loss = message.loss
         return Loss(
             agent=self.name,
-            loss=outcome.loss,
+            loss=message.loss,
             train_step=self.train_step,
-            epochs=outcome.epochs,
-            buffer_fill=outcome.buffer_fill,
+            epochs=message.epochs,
+            buffer_fill=message.buffer_fill,
             model_version=self.model_version,
             pending_rounds=self.pending_rounds,
-            round_ms=round(outcome.seconds * 1000, 3),
+            round_ms=round(message.seconds * 1000, 3),
         )
 
-    def round_failed(self, generation: int, owed: Snapshot | None = None) -> bool:
-        """A round failed in the trainer. True if it was this generation's.
+    def untrained(self, message: Untrained) -> None:
+        self._settle(message.generation, message.snapshot)
 
-        ``owed``: the weights an earlier round left for this one to bring (with the steps
-        this round applied before it failed)."""
+    def round_failed(self, message: RoundFailed) -> Note | None:
+        """A round failed; its learner's weights are finite. A Note for its clients."""
+        if not self._settle(message.generation, message.snapshot):
+            return None
+        return Note("warning", f"brain '{self.name}': a training round failed: {message.problem}")
+
+    def brain_failed(self, message: BrainFailed) -> Note | None:
+        """Its learner is gone. It answers from its last weights until a rebuild or reset."""
+        if message.generation != self.generation:
+            return None
+        self.pending_rounds = self.buffer_fill = 0  # its buffer went with it
+        self._restoring = False
+        self.failed = self.problem = f"its learner failed: {message.problem}"
+        return Note(
+            "warning",
+            f"brain '{self.name}' no longer trains: {self.failed}. It answers from its last "
+            "weights; ResetBrain, or a change that rebuilds it, tries again",
+        )
+
+    def _settle(self, generation: int, snapshot: Snapshot | None) -> bool:
+        """One of its rounds was answered. True if it was this generation's."""
         if generation != self.generation:
-            return False
+            return False  # rebuilt, reset or restored since: those rounds were forgotten
         self.pending_rounds = max(0, self.pending_rounds - 1)
-        if owed is not None:
-            self._use_weights(*owed)
+        if snapshot is not None:
+            self.snapshot = snapshot
         return True
-
-    def _use_weights(self, weights: qnet.Weights, greedy: qnet.Weights | None) -> None:
-        """Answer from ``weights``; Predict from ``greedy`` (noisy nets' means), else the same."""
-        self.weights = weights
-        self.greedy_weights = greedy or weights
 
     # -- lifecycle ------------------------------------------------------------------------
 
+    def plan(self, hp: Hyperparameters, obs_width: int) -> tuple[bool, int]:
+        """What ``apply`` would do: whether it rebuilds, and the buffer's room after it."""
+        rebuilds = obs_width != self.obs_width or bool(changes(self.hp, hp)[Change.REBUILD])
+        return rebuilds, hp.buffer_size if rebuilds else max(self.replay_room, hp.buffer_size)
+
+    def apply(self, hp: Hyperparameters, obs_width: int) -> list[Note]:
+        """Take new hyperparameters or a new observation width. What the game should read."""
+        found = changes(self.hp, hp)
+        rebuilt = found[Change.REBUILD]
+        if obs_width != self.obs_width:
+            rebuilt.append(f"observation width {self.obs_width} -> {obs_width}")
+        old, self.hp = self.hp, hp
+        notes = []
+        if rebuilt:
+            dropped = self.buffer_fill
+            self._fresh_learner(obs_width)
+            notes.append(
+                Note(
+                    "warning",
+                    f"brain '{self.name}' rebuilt ({', '.join(rebuilt)}): new network with "
+                    f"fresh weights and an empty replay buffer ({dropped} transitions dropped)",
+                )
+            )
+        elif found[Change.TUNE]:
+            if hp.n_steps != old.n_steps:  # the partial sums so far, as an episode's end would
+                for transition in self._nstep.flush(old.gamma):
+                    self._store(transition, keep=True)
+            self.buffer_fill = min(self.buffer_fill, hp.buffer_size)
+            self.replay_room = max(self.replay_room, hp.buffer_size)
+            self.messages.append(Configure(self.name, self.generation, hp.to_wire()))
+        if found[Change.TUNE]:
+            tuned = ", ".join(found[Change.TUNE])
+            notes.append(Note("info", f"brain '{self.name}': {tuned}, applied from the next round"))
+        return notes
+
     def reset(self) -> None:
         """Fresh weights, empty buffer, counters at zero; same name and hyperparameters."""
-        self._new_learner(self.obs_width)
+        self._fresh_learner(self.obs_width)
         self.step = self.train_step = self.model_version = self.rounds_skipped = 0
+        self.transitions_dropped = 0
         self.last_loss = None
         self.last_observations = None
 
-    def status(self, clients: int) -> BrainStatus:
+    def restore(self, reason: str) -> Note:
+        """Its training process was lost: ask the new one for a learner that starts from the
+        weights this brain answers from (its buffer and optimizer state are gone)."""
+        dropped = self.buffer_fill
+        self._learner(self.obs_width, self.snapshot.greedy if self.snapshot else None)
+        self.problem = "its training process is restarting"
+        self._restoring = True
+        return Note(
+            "warning",
+            f"brain '{self.name}': its training process was lost ({reason}) and is "
+            f"restarting. It goes on answering from its last weights (ModelVersion "
+            f"{self.model_version}); its replay buffer ({dropped} transitions) and optimizer "
+            "state were lost, and training resumes as transitions come",
+        )
+
+    def status(self, clients: int, memory_bytes: int, trainer: int) -> BrainStatus:
         return BrainStatus(
             agent=self.name,
             step=self.step,
@@ -285,63 +327,39 @@ class Brain:
             rounds_skipped=self.rounds_skipped,
             clients=clients,
             observation_width=self.obs_width,
+            training=self.problem is None,
+            problem=self.problem,
+            transitions_dropped=self.transitions_dropped,
+            memory_bytes=memory_bytes,
+            trainer=trainer,
             hyperparameters=self.hp,
         )
 
-    def _apply(self, hp: Hyperparameters, obs_width: int) -> list[Note]:
-        old = self.hp
-        if hp == old and obs_width == self.obs_width:
-            return []
-        rebuilt = [
-            f"{key} {getattr(old, name)} -> {getattr(hp, name)}"
-            for key, name in _REBUILT_BY.items()
-            if getattr(old, name) != getattr(hp, name)
-        ]
-        if obs_width != self.obs_width:
-            rebuilt.append(f"observation width {self.obs_width} -> {obs_width}")
-        tuned = [
-            f"{key} {getattr(old, name)} -> {getattr(hp, name)}"
-            for key, name in _APPLIED_NEXT_ROUND.items()
-            if getattr(old, name) != getattr(hp, name)
-        ]
-        self.hp = hp
-        notes = []
-        if hp.n_steps != old.n_steps:
-            self._chain.clear()  # partial sums of the old n are not worth storing
-        if rebuilt:
-            dropped = self.buffer_fill
-            self._new_learner(obs_width)
-            notes.append(
-                Note(
-                    "warning",
-                    f"brain '{self.name}' rebuilt ({', '.join(rebuilt)}): new network with "
-                    f"fresh weights and an empty replay buffer ({dropped} transitions dropped)",
-                )
-            )
-        else:
-            self.buffer_fill = min(self.buffer_fill, hp.buffer_size)
-            self.messages.append(("configure", self.name, self.generation, hp.to_wire()))
-        if tuned:
-            notes.append(
-                Note(
-                    "info", f"brain '{self.name}': {', '.join(tuned)}, applied from the next round"
-                )
-            )
-        return notes
+    def _fresh_learner(self, obs_width: int) -> None:
+        """A learner with the initial weights of a seed of its own."""
+        self.builds += 1
+        self.stored_since_build = 0  # LearningStarts counts for each new network
+        self.snapshot = None  # another network's weights cannot answer for this one
+        self._learner(obs_width, None)
 
-    def _new_learner(self, obs_width: int) -> None:
-        """A new generation: fresh initial weights here, and a learner built from them there."""
-        self.generation += 1
-        self._chain.clear()
+    def _learner(self, obs_width: int, weights: Weights | None) -> None:
+        """Ask for a learner of a new generation, from ``weights`` or from the seed's."""
+        self.generation = self._next_generation()
+        self._nstep.clear()
         self.obs_width = obs_width
         self.buffer_fill = 0
-        self.stored_since_build = 0  # LearningStarts counts for each new network
+        self.replay_room = self.hp.buffer_size
         self.pending_rounds = 0
-        seed = self.seed + self.generation
-        net = build_network(self.hp, obs_width, seed)
-        self._use_weights(
-            qnet.snapshot(net), qnet.snapshot(net, greedy=True) if self.hp.noisy_nets else None
-        )
+        self.failed: str | None = None
+        self.problem: str | None = BUILDING
+        self._restoring = False
         self.messages.append(
-            ("create", self.name, self.generation, self.hp.to_wire(), obs_width, seed)
+            Create(
+                self.name,
+                self.generation,
+                self.hp.to_wire(),
+                obs_width,
+                self.seed + self.builds,
+                weights,
+            )
         )

@@ -1,8 +1,9 @@
 """The training half of a brain: replay buffer, Q-network, optimizer. Lives in the trainer.
 
-A ``Learner`` is only ever touched by the training process (``server/trainer.py``); the
+A ``Learner`` is only ever touched by a training process (``server/trainer.py``); the
 engine's event loop keeps the other half (``server/brain.py``) and sees the learner's work
-as weight snapshots. A change of architecture or a reset replaces the learner whole.
+as weight snapshots. A change of architecture or a reset replaces the learner whole; a
+restore builds one from the weights the event loop held.
 """
 
 import copy
@@ -16,49 +17,22 @@ import torch
 from protocol.hyperparameters import Hyperparameters
 from server import qnet
 from server.encoding import action_width, encode_states
+from server.messages import Transition
 from server.replay import ReplayBuffer
-
-
-class Transition(NamedTuple):
-    """One stored transition, encoded (the fields of ``replay.Batch``, one row)."""
-
-    obs: np.ndarray
-    last_action: int
-    action: int
-    reward: float
-    next_obs: np.ndarray
-    done: bool
-    next_last_action: int | None = None  # None: the action (a one-step transition)
-    steps: int = 1  # rewards summed in ``reward``: the bootstrap is discounted gamma**steps
-
-    def packed(self) -> "Transition":
-        """For the pipe to the trainer: the observations as float32 bytes, which pickle in
-        about a tenth of the time that arrays do (the largest cost of a message otherwise)."""
-        return self._replace(obs=self.obs.tobytes(), next_obs=self.next_obs.tobytes())
-
-    def unpacked(self) -> "Transition":
-        obs, next_obs = (np.frombuffer(o, np.float32) for o in (self.obs, self.next_obs))
-        return self._replace(obs=obs, next_obs=next_obs)
+from server.weights import Snapshot, Weights
 
 
 class RoundOutcome(NamedTuple):
-    """What one training round did, as the trainer reports it."""
+    """What one training round did."""
 
     loss: float
     epochs: int
     buffer_fill: int
     seconds: float
-    # What answers act on (with noisy nets: this round's noise). None when the brain's next
-    # round runs right after this one: its weights supersede these (server/trainer.py).
-    weights: qnet.Weights | None
-    greedy_weights: qnet.Weights | None = None  # noisy nets only: the means, for Predict
 
 
-class Snapshot(NamedTuple):
-    """The weights fields of a RoundOutcome."""
-
-    weights: qnet.Weights
-    greedy_weights: qnet.Weights | None = None
+class WeightsDiverged(ArithmeticError):
+    """A round left non-finite weights; the learner went back to its last finite ones."""
 
 
 def build_network(hp: Hyperparameters, obs_width: int, seed: int) -> torch.nn.Sequential:
@@ -83,18 +57,23 @@ class Learner:
         obs_width: int,
         device: torch.device,
         seed: int,
+        weights: Weights | None = None,
     ):
+        """A fresh learner from ``seed``'s weights, or from ``weights`` (a restore: the
+        buffer and optimizer start empty)."""
         self.hp = hp
         self.device = device
         self.buffer = ReplayBuffer(hp.buffer_size, obs_width)
         self.rng = np.random.default_rng(seed)
-        # The same seed builds the same weights here and on the event loop's side (brain.py),
-        # so both start from one network without sending it.
-        self.net = build_network(hp, obs_width, seed).to(device)
+        self.net = build_network(hp, obs_width, seed)
+        if weights is not None:
+            qnet.load_snapshot(self.net, weights)
+        self.net.to(device)
         self.optimizer = qnet.adam(self.net, hp.learning_rate)
         self.rounds = 0
         self.target_net: torch.nn.Sequential | None = None
         self._sync_target_network()
+        self._last_finite = self.weights()
 
     def configure(self, hp: Hyperparameters) -> None:
         """New tuning (never a new architecture): applies from the next round."""
@@ -117,15 +96,12 @@ class Learner:
             transition = transition.unpacked()
         self.buffer.add(*transition)
 
-    def train_round(
-        self, stopping: Callable[[], bool] = lambda: False, weights: bool = True
-    ) -> RoundOutcome | None:
+    def train_round(self, stopping: Callable[[], bool] = lambda: False) -> RoundOutcome | None:
         """Epochs gradient steps on one BatchSize sample. None if the buffer holds too few.
 
-        ``weights`` False leaves the snapshot out of the outcome (about a tenth of a round's
-        cost for a 256x256 network): for a round that another of the same brain follows.
-
-        Raises qnet.TrainingDiverged if the loss overflowed (that step is not applied).
+        Raises qnet.TrainingDiverged if a loss was not finite (that step is not applied), and
+        WeightsDiverged if the weights were not finite after the round (the learner is back
+        at its last finite weights, with a fresh optimizer).
         """
         hp = self.hp
         if len(self.buffer) < hp.batch_size:
@@ -134,18 +110,21 @@ class Learner:
         for group in self.optimizer.param_groups:
             group["lr"] = hp.learning_rate * hp.learning_rate_decay**self.rounds
         batch, index = self._sample()
-        loss, td_error = qnet.train_round(
-            self.net,
-            self.optimizer,
-            batch,
-            hp.gamma,
-            hp.epochs,
-            stopping,
-            target_net=self.target_net,
-            double=hp.double_dqn,
-            huber=hp.loss_function == "huber",
-            grad_clip=hp.grad_clip,
-        )
+        try:
+            loss, td_error = qnet.train_round(
+                self.net,
+                self.optimizer,
+                batch,
+                hp.gamma,
+                hp.epochs,
+                stopping,
+                target_net=self.target_net,
+                double=hp.double_dqn,
+                huber=hp.loss_function == "huber",
+                grad_clip=hp.grad_clip,
+            )
+        finally:
+            self._keep_finite()
         self.rounds += 1
         if hp.prioritized_replay:
             self.buffer.update_priorities(index, td_error)
@@ -154,21 +133,30 @@ class Learner:
                 qnet.polyak(self.target_net, self.net, hp.tau)
             elif self.rounds % hp.target_update == 0:
                 self.target_net.load_state_dict(self.net.state_dict())
-        seconds = time.perf_counter() - started
-        snapshot = self.weights() if weights else None
         return RoundOutcome(
             loss=loss,
             epochs=hp.epochs,
             buffer_fill=len(self.buffer),
-            seconds=seconds,
-            weights=snapshot.weights if snapshot else None,
-            greedy_weights=snapshot.greedy_weights if snapshot else None,
+            seconds=time.perf_counter() - started,
+        )
+
+    def _keep_finite(self) -> None:
+        if qnet.is_finite(self.net):
+            return
+        qnet.load_snapshot(self.net, self._last_finite.greedy)
+        self.optimizer = qnet.adam(self.net, self.hp.learning_rate)
+        if self.target_net is not None:
+            self.target_net.load_state_dict(self.net.state_dict())
+        raise WeightsDiverged(
+            "the weights became non-finite (rewards far too large, or a learning rate too "
+            "high?): back to the last finite weights, with a fresh optimizer"
         )
 
     def weights(self) -> Snapshot:
         """The network's weights for answers, and for Predict with noisy nets."""
         greedy = qnet.snapshot(self.net, greedy=True) if self.hp.noisy_nets else None
-        return Snapshot(qnet.snapshot(self.net), greedy)
+        self._last_finite = Snapshot(qnet.snapshot(self.net), greedy)
+        return self._last_finite
 
     def priority_beta(self) -> float:
         """PriorityBeta, annealed linearly to 1 over PriorityBetaRounds (Schaul et al.)."""

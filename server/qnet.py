@@ -1,4 +1,4 @@
-"""The Q-network, its DQN update, and a NumPy copy of its weights for fast predictions.
+"""The Q-network, its DQN update, and its weights as NumPy snapshots (``server/weights.py``).
 
 NeuroStudio's network: ``Layers`` hidden layers of ``Nodes`` ReLU units, a linear output per
 action, Adam, mean squared error. Its training round was Keras ``fit`` on targets computed once
@@ -13,6 +13,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 from torch import nn
+
+from server.weights import Weights
 
 _TORCH_VERSION = tuple(int(part) for part in torch.__version__.split(".")[:2])
 
@@ -221,14 +223,6 @@ def train_round(
     return total / done, td_error
 
 
-class Weights(NamedTuple):
-    """A consistent snapshot of a network's parameters, as (in, out) matrices and biases."""
-
-    matrices: tuple[np.ndarray, ...]
-    biases: tuple[np.ndarray, ...]
-    activation: str = "relu"
-
-
 def snapshot(net: nn.Sequential, greedy: bool = False) -> Weights:
     """Copy the weights out of torch, for predictions that never touch a training network.
 
@@ -255,23 +249,43 @@ def snapshot(net: nn.Sequential, greedy: bool = False) -> Weights:
         net.train(was_training)
 
 
-def q_values(weights: Weights, states: np.ndarray) -> np.ndarray:
-    """Forward pass in NumPy: about 5 us for one state, against about 30 us in PyTorch."""
-    x = states
-    last = len(weights.matrices) - 1
-    activate = _NUMPY_ACTIVATIONS[weights.activation]
-    for i, (w, b) in enumerate(zip(weights.matrices, weights.biases, strict=True)):
-        x = x @ w + b
-        if i < last:
-            x = activate(x)
-    return x
+def load_snapshot(net: nn.Sequential, weights: Weights) -> None:
+    """Make ``net`` answer as ``weights`` do: the inverse of ``snapshot(net, greedy=True)``.
+
+    For restarts and recoveries, where the snapshot is all there is. Noisy layers get the
+    snapshot as their means and keep their own noise scales. A dueling head gets the folded
+    layer W as its advantage stream and the mean of W's rows as its value stream, which gives
+    back exactly V + A - mean A = W. Raises ValueError if the shapes differ.
+    """
+    layers = [m for m in net if isinstance(m, nn.Linear | NoisyLinear | DuelingHead)]
+    if len(layers) != len(weights.matrices):
+        raise ValueError(f"{len(weights.matrices)} layers of weights for {len(layers)} layers")
+    with torch.no_grad():
+        for module, matrix, bias in zip(layers, weights.matrices, weights.biases, strict=True):
+            w, b = torch.from_numpy(np.array(matrix.T)), torch.from_numpy(np.array(bias))
+            if isinstance(module, DuelingHead):
+                _assign(module.advantage, w, b)
+                _assign(module.value, w.mean(dim=0, keepdim=True), b.mean().reshape(1))
+            else:
+                _assign(module, w, b)
 
 
-_NUMPY_ACTIVATIONS = {
-    "relu": lambda x: np.maximum(x, 0.0, out=x),
-    "elu": lambda x: np.where(x > 0.0, x, np.expm1(np.minimum(x, 0.0))),
-    "tanh": lambda x: np.tanh(x, out=x),
-}
+def _assign(layer: nn.Module, weight: torch.Tensor, bias: torch.Tensor) -> None:
+    noisy = isinstance(layer, NoisyLinear)
+    target_w = layer.weight_mu if noisy else layer.weight
+    target_b = layer.bias_mu if noisy else layer.bias
+    if target_w.shape != weight.shape or target_b.shape != bias.shape:
+        raise ValueError(
+            f"weights of shape {tuple(weight.shape)} for a layer of {tuple(target_w.shape)}"
+        )
+    target_w.copy_(weight)
+    target_b.copy_(bias)
+
+
+def is_finite(net: nn.Module) -> bool:
+    """True if every parameter is finite."""
+    with torch.no_grad():
+        return all(bool(torch.isfinite(p).all()) for p in net.parameters())
 
 
 def polyak(target: nn.Module, online: nn.Module, tau: float) -> None:

@@ -3,9 +3,14 @@
 Observations are stored as encoded features (float32), actions as ints; the action part of
 the state is encoded at sample time, so a transition costs 8 * width + 19 bytes, plus 8 for
 its priority and 16 for the sum tree once prioritized sampling starts
-(``bytes_per_transition``). The arrays are allocated zeroed at full capacity;
-the OS maps their pages on first write, so resident memory grows with the transitions stored,
-not with the capacity.
+(``bytes_per_transition``). The arrays are allocated zeroed; the OS maps their pages on first
+write, so resident memory grows with the transitions stored, not with the capacity. Budgets
+count the whole allocation, though (``allocated_bytes``): a buffer may fill.
+
+Capacity changes are cheap, so a game that sends another BufferSize now and then (or on
+every call) costs nothing: the arrays keep their ``room`` (the largest capacity asked for),
+and the buffer holds the newest ``capacity`` transitions written into them, a window that
+moves round the ring. Only a capacity above the room allocates and copies.
 
 Prioritized replay (Schaul et al., 2016, proportional variant): a new transition gets the
 largest priority seen so far, a sampled one gets |TD error| + PRIORITY_EPSILON; transition i
@@ -49,7 +54,7 @@ class Sample(NamedTuple):
 
 
 class ReplayBuffer:
-    """Ring buffer; the oldest transition is overwritten once full.
+    """Ring buffer; the oldest transition leaves once ``capacity`` are held.
 
     Only the trainer process touches it, from one thread: no locking.
     """
@@ -59,16 +64,24 @@ class ReplayBuffer:
             raise ValueError(f"Invalid replay buffer: capacity {capacity}, width {obs_width}")
         self.capacity = capacity
         self.obs_width = obs_width
-        self._arrays = _allocate(capacity, obs_width)
-        self._priority = np.zeros(capacity, dtype=np.float64)
-        self._tree = SumTree(capacity)
+        self._allocate(capacity)
         self._alpha: float | None = None  # the alpha the tree holds p**alpha for
         self._max_priority = 1.0
+
+    def _allocate(self, room: int) -> None:
+        self.room = room
+        self._arrays = _allocate(room, self.obs_width)
+        self._priority = np.zeros(room, dtype=np.float64)
+        self._tree = SumTree(room)
         self._next = 0  # where the next transition goes
         self._size = 0
 
     def __len__(self) -> int:
         return self._size
+
+    def window(self) -> np.ndarray:
+        """Where the held transitions are, oldest first."""
+        return (np.arange(self._size) + self._next - self._size) % self.room
 
     def add(
         self,
@@ -82,6 +95,8 @@ class ReplayBuffer:
         steps: int = 1,
     ) -> None:
         i = self._next
+        if self._size == self.capacity:
+            self._forget((i - self.capacity) % self.room)  # the oldest leaves the window
         a = self._arrays
         a.obs[i], a.last_action[i], a.action[i] = obs, last_action, action
         a.reward[i], a.next_obs[i], a.done[i] = reward, next_obs, done
@@ -90,8 +105,14 @@ class ReplayBuffer:
         self._priority[i] = self._max_priority
         if self._alpha is not None:
             self._tree.set(np.array([i]), np.array([self._max_priority**self._alpha]))
-        self._next = (i + 1) % self.capacity
+        self._next = (i + 1) % self.room
         self._size = min(self._size + 1, self.capacity)
+
+    def _forget(self, index: int | np.ndarray) -> None:
+        """Positions that left the window: no longer drawn."""
+        if self._alpha is not None:
+            index = np.atleast_1d(index)
+            self._tree.set(index, np.zeros(len(index)))
 
     def sample(
         self,
@@ -104,13 +125,18 @@ class ReplayBuffer:
         if self._size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         if alpha is None:
-            index = rng.integers(0, self._size, size=batch_size)
+            k = rng.integers(0, self._size, size=batch_size)
+            # A full ring is the window itself, in any order: draw positions directly.
+            index = k if self._size == self.room else (self._next - self._size + k) % self.room
             weight = np.ones(batch_size, dtype=np.float32)
         else:
             if alpha != self._alpha:
                 self._retree(alpha)
             total = self._tree.total
-            index = self._tree.find(rng.random(batch_size) * total, self._size)
+            index = self._tree.find(rng.random(batch_size) * total, self.room)
+            # Rounding can end a walk on a leaf outside the window: take the newest instead.
+            outside = self._tree.values(index) == 0
+            index[outside] = (self._next - 1) % self.room
             probability = self._tree.values(index) / total
             weight = (self._size * probability) ** -beta
             weight = (weight / weight.max()).astype(np.float32)
@@ -125,35 +151,55 @@ class ReplayBuffer:
             self._tree.set(index, priority**self._alpha)
 
     def resize(self, capacity: int) -> None:
-        """Change capacity, keeping the newest transitions that fit."""
-        keep = min(self._size, capacity)
-        order = (np.arange(self._size - keep, self._size) + self._next - self._size) % max(
-            self.capacity, 1
-        )
-        fresh = _allocate(capacity, self.obs_width)
-        for old, new in zip(self._arrays, fresh, strict=True):
-            new[:keep] = old[order]
-        priority = np.zeros(capacity, dtype=np.float64)
-        priority[:keep] = self._priority[order]
-        self._arrays, self._priority, self.capacity = fresh, priority, capacity
-        self._tree = SumTree(capacity)
-        self._size, self._next = keep, keep % capacity
+        """Change capacity, keeping the newest transitions that fit.
+
+        Within the room: no copy, only the transitions that no longer fit are forgotten (cost
+        in proportion to them). Above it: new arrays of exactly ``capacity``, and a copy.
+        """
+        if capacity < 1:
+            raise ValueError(f"Invalid replay buffer capacity: {capacity}")
+        if capacity <= self.room:
+            dropped = self._size - capacity
+            if dropped > 0:
+                self._forget(self.window()[:dropped])
+                self._size = capacity
+            self.capacity = capacity
+            return
+        order = self.window()
+        arrays, priority = self._arrays, self._priority
+        self._allocate(capacity)
+        for old, new in zip(arrays, self._arrays, strict=True):
+            new[: len(order)] = old[order]
+        self._priority[: len(order)] = priority[order]
+        self.capacity = capacity
+        self._size, self._next = len(order), len(order) % capacity
         if self._alpha is not None:
             self._retree(self._alpha)
 
     def _retree(self, alpha: float) -> None:
         """Rebuild the sum tree for ``alpha`` (first prioritized draw, or alpha changed)."""
         self._alpha = alpha
-        filled = np.arange(self._size)
-        self._tree.set(filled, self._priority[: self._size] ** alpha)
+        held = self.window()
+        self._tree = SumTree(self.room)
+        self._tree.set(held, self._priority[held] ** alpha)
 
 
 def bytes_per_transition(obs_width: int, prioritized: bool = True) -> int:
     """Resident bytes one stored transition adds (benchmarks/memory.py measures it): its
     arrays, its priority, and with prioritized sampling a leaf and, on average, one inner node
     of the sum tree (8 bytes each)."""
-    arrays = sum(a.itemsize * (a.size or 1) for a in _allocate(1, obs_width))
-    return arrays + 8 + (16 if prioritized else 0)
+    return _array_bytes(obs_width) + 8 + (16 if prioritized else 0)
+
+
+def allocated_bytes(room: int, obs_width: int) -> int:
+    """Bytes a buffer of ``room`` allocates, all of which it may come to use: the arrays, the
+    priorities and the sum tree (two float64 per leaf, leaves a power of two)."""
+    leaves = 1 << max(0, (room - 1).bit_length())
+    return room * (_array_bytes(obs_width) + 8) + 2 * leaves * 8
+
+
+def _array_bytes(obs_width: int) -> int:
+    return sum(a.itemsize * (a.size or 1) for a in _allocate(1, obs_width))
 
 
 def _allocate(capacity: int, width: int) -> Batch:

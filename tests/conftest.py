@@ -13,13 +13,26 @@ from harness import EVENT_TIMEOUT_S, Recorder, stop_cleanly, unique_agent
 from clients.client import EngineClient
 from clients.embedded import EmbeddedEngine
 
+_running: list[EmbeddedEngine] = []  # the shared engine, for the report of a failed test
+
 
 @pytest.fixture(scope="session")
 def shared_engine() -> Iterator[EmbeddedEngine]:
     engine = EmbeddedEngine(["--max-pending-rounds", "8"])
     engine.start()
+    _running.append(engine)
     yield engine
+    _running.remove(engine)
     stop_cleanly(engine)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item, call):
+    """A failed test's report shows what the shared engine printed last."""
+    report = yield
+    if report.failed and _running:
+        report.sections.append(("shared engine's output", "".join(_running[0].output[-60:])))
+    return report
 
 
 @pytest.fixture(scope="session")

@@ -5,7 +5,6 @@ undisturbed.
 """
 
 import json
-import math
 from collections.abc import Iterator
 
 import pytest
@@ -14,13 +13,11 @@ from harness import (
     fields_of,
     problem_of,
     stop_cleanly,
-    stop_engine,
     transition,
     unique_agent,
 )
 
 from clients.embedded import EmbeddedEngine
-from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS
 
 BAD_CALLS = {
     # id: (payload builder for the agent, the field the error must name)
@@ -93,6 +90,37 @@ BAD_CALLS = {
     "Nodes-above-limit": (lambda a: transition(a, Nodes=1025), "Nodes"),
     "MaxActions-above-limit": (lambda a: transition(a, MaxActions=1025), "MaxActions"),
     "BufferSize-above-limit": (lambda a: transition(a, BufferSize=1_000_001), "BufferSize"),
+    "BatchSize-above-limit": (
+        lambda a: transition(a, BatchSize=4097, BufferSize=5000),
+        "BatchSize",
+    ),
+    "Epochs-above-limit": (lambda a: transition(a, Epochs=101), "Epochs"),
+    "Epochs-of-a-starving-round": (lambda a: transition(a, Epochs=10**12), "Epochs"),
+    "DoubleDqn-without-a-target-network": (lambda a: transition(a, DoubleDqn=True), "DoubleDqn"),
+    "parameters-over-budget": (lambda a: transition(a, Nodes=1024, Layers=3), "Nodes"),
+    "round-over-budget": (
+        lambda a: transition(a, Nodes=1024, Layers=1, BatchSize=4096, BufferSize=4096, Epochs=100),
+        "Epochs",
+    ),
+    "replay-over-budget": (
+        lambda a: transition(
+            a,
+            Observations=[0.5] * 1024,
+            PreviousObservations=[0.5] * 1024,
+            BufferSize=1_000_000,
+            Nodes=16,
+        ),
+        "BufferSize",
+    ),
+    "Observation-beyond-float32": (
+        lambda a: transition(a, Observations=[1e300, 1.0, 0.0, 1.0]),
+        "Observations",
+    ),
+    "reduced-observation-beyond-float32": (
+        lambda a: transition(a, Observations="9" * 300, ObsEncoding="reduced", ObsReducer=1e-10),
+        "Observations",
+    ),
+    "Reward-beyond-float32": (lambda a: transition(a, Reward=1e39), "Reward"),
     "ObsEncoding-unknown": (lambda a: transition(a, ObsEncoding="pixels"), "ObsEncoding"),
     "Observations-10a1": (lambda a: transition(a, Observations="10a1"), "Observations"),
     "Observations-empty-string": (lambda a: transition(a, Observations=""), "Observations"),
@@ -176,15 +204,19 @@ async def test_bad_call_is_refused_and_stores_nothing(rec, recorder_factory, cas
 @pytest.mark.parametrize("named", ["BufferSize", "BatchSize"])
 async def test_batch_larger_than_buffer_message_names_both(rec, agent, named) -> None:
     payload = transition(agent, BatchSize=64, BufferSize=50)
-    if named == "BatchSize":  # only BatchSize sent: the default BufferSize stands
-        payload["BatchSize"] = DEFAULT_HYPERPARAMETERS.buffer_size + 50
-        del payload["BufferSize"]
+    if named == "BatchSize":  # only BatchSize sent: the brain's BufferSize stands
+        await rec.learn(transition(agent, BufferSize=100))
+        payload = {k: v for k, v in transition(agent, BatchSize=150).items() if k != "BufferSize"}
+    before = await rec.brain(agent)
     error = await rec.refused("CallLearningEngine", payload, named)
     problem = problem_of(error, named)
     assert "BufferSize" in problem and "BatchSize" in problem, problem
     assert str(payload["BatchSize"]) in problem
     assert "at least one batch" in problem
-    assert await rec.brain(agent) is None
+    if before is None:
+        assert await rec.brain(agent) is None
+    else:
+        unchanged(before, await rec.brain(agent))
 
 
 async def test_limit_errors_name_the_limit(rec, agent) -> None:
@@ -288,87 +320,169 @@ async def test_too_many_brains(small) -> None:
     assert "2" in error["Errors"][0]["Problem"]
     status = await small.status()
     assert sorted(b["Agent"] for b in status["Brains"]) == sorted(KEEPERS)
+    assert "DeleteBrain" in error["Errors"][0]["Problem"]
     # The existing brains keep learning.
     for keeper in KEEPERS:
         before = await small.brain(keeper)
         ack = await small.learn(transition(keeper, PreviousObservations=None))
         assert ack["Step"] == before["Step"] + 1
+    # Deleting one makes room for the new name.
+    await small.call("DeleteBrain", {"Agent": KEEPERS[1]})
+    await small.learn(transition(name))
+    await small.call("DeleteBrain", {"Agent": name})
+    await small.learn(transition(KEEPERS[1]))
 
 
-# -- finite on the wire, not finite in the engine -------------------------------------------
-#
-# JSON numbers like 1e39 or 1e300 are finite, so they pass the "finite number" checks, but
-# the engine keeps transitions as float32 (max ~3.4e38). Such a value must be refused (naming
-# the field, storing nothing) or handled; it must never break the brain, the engine's status,
-# or another client's brain. These run on an engine of their own, because today they make the
-# engine log internal errors.
+# -- the remembered observation is checked under the call's hyperparameters -----------------
+
+
+async def test_a_remembered_observation_that_a_new_reducer_would_blow_up_is_refused(
+    rec, agent
+) -> None:
+    reduced = {"ObsEncoding": "reduced", "ObsReducer": 100000}
+    await rec.learn(transition(agent, Observations="99999", PreviousObservations="1", **reduced))
+    await rec.learn(transition(agent, Observations="99999", PreviousObservations=None, **reduced))
+    before = await rec.brain(agent)
+    rec.pending("ReceiveLog")  # the new brain's
+    # The same call with ObsReducer 1e-5 would read the remembered 99999 as 1e10: refused, and
+    # the brain is neither rebuilt (ObsReducer rebuilds) nor given the transition.
+    payload = {
+        **transition(agent, Observations="1", **{**reduced, "ObsReducer": 1e-5}),
+        "PreviousObservations": None,
+    }
+    error = await rec.refused("CallLearningEngine", payload, "PreviousObservations")
+    assert "remembered last observation" in problem_of(error, "PreviousObservations")
+    assert fields_of(error) == ["PreviousObservations"]
+    unchanged(before, await rec.brain(agent))
+    assert rec.pending("ReceiveLog") == []
+
+
+async def test_a_remembered_observation_of_another_encoding_is_refused(rec, agent) -> None:
+    await rec.learn(transition(agent, Observations="1" * 400, PreviousObservations="1" * 400))
+    before = await rec.brain(agent)
+    payload = {
+        **transition(agent, Observations="1", ObsEncoding="reduced"),
+        "PreviousObservations": None,
+    }
+    error = await rec.refused("CallLearningEngine", payload, "PreviousObservations")
+    assert "400 digits" in problem_of(error, "PreviousObservations")
+    unchanged(before, await rec.brain(agent))
+
+
+# -- unknown keys are bounded ------------------------------------------------------------------
+
+
+async def test_a_flood_of_long_unknown_keys_is_reported_briefly_and_then_not_at_all(
+    rec, agent
+) -> None:
+    await rec.learn(transition(agent))
+    rec.pending("ReceiveLog")
+    warnings = []
+    for i in range(60):
+        payload = transition(agent, PreviousObservations=None, **{f"K{i:03d}" + "x" * 60000: 1})
+        await rec.learn(payload)
+        warnings += [w for w in rec.pending("ReceiveLog") if "unknown keys" in w["Message"]]
+    # One warning per new key until the agent has been told of 32, then silence.
+    assert len(warnings) == 32
+    assert all(len(w["Message"]) < 400 for w in warnings), warnings[0]
+    assert "60004 characters" in warnings[0]["Message"]
+    assert "no more will be reported" in warnings[-1]["Message"]
+    assert (await rec.brain(agent))["Step"] == 61
+
+
+async def test_many_unknown_keys_in_one_payload_are_named_briefly(rec, agent) -> None:
+    payload = {**transition(agent), **{f"Junk{i}": i for i in range(500)}}
+    await rec.learn(payload)
+    [warning] = [w for w in rec.pending("ReceiveLog") if "unknown keys" in w["Message"]]
+    assert "Junk0, Junk1" in warning["Message"] and "and 490 more" in warning["Message"]
+    assert len(warning["Message"]) < 400
+
+
+# -- budgets: an engine of small ones ------------------------------------------------------------
+
+BUDGETS = ["--max-parameters", "20000", "--memory-budget", "4MiB", "--max-replay-bytes", "2MiB"]
 
 
 @pytest.fixture(scope="module")
-def scratch_engine() -> Iterator[EmbeddedEngine]:
-    engine = EmbeddedEngine([])
+def budget_engine() -> Iterator[EmbeddedEngine]:
+    engine = EmbeddedEngine(BUDGETS)
     engine.start()
     yield engine
-    assert stop_engine(engine) == 0
+    stop_cleanly(engine)
 
 
-async def refused_or_harmless(rec: Recorder, payload: dict, field: str) -> None:
-    """The call is refused naming ``field`` with nothing stored, or it was fine to accept."""
-    agent = payload["Agent"]
-    ack = await rec.call("CallLearningEngine", payload)
-    if "Errors" in ack:
-        assert await rec.next("ReceiveError") == ack
-        assert fields_of(ack) == [field], ack
-        assert await rec.brain(agent) is None
-    else:
-        assert all(math.isfinite(q) for q in ack["QValues"]), ack
-        assert await rec.brain(agent) is not None
+async def test_budgets_are_reported_on_connect(budget_engine, recorder_factory) -> None:
+    rec = await recorder_factory(budget_engine.url)
+    limits = (await rec.next("ReceiveEngineInfo"))["Limits"]
+    assert limits["MaxParameters"] == 20000
+    assert limits["MemoryBudget"] == 4 * 2**20 and limits["MaxReplayBytes"] == 2 * 2**20
+    assert limits["MaxRoundCost"] == 4_000_000_000 and limits["MaxEpochs"] == 100
 
 
-async def test_observation_beyond_float32_is_refused_or_harmless(
-    scratch_engine, recorder_factory
+async def test_the_largest_brain_the_parameter_budget_allows_trains(
+    budget_engine, recorder_factory
 ) -> None:
-    rec = await recorder_factory(scratch_engine.url)
-    payload = transition(unique_agent(), Observations=[1e300, 1.0], PreviousObservations=[1.0, 1.0])
-    await refused_or_harmless(rec, payload, "Observations")
+    rec = await recorder_factory(budget_engine.url)
+    agent = unique_agent("largest")
+    # 4 digits + a one-hot of 9, Layers 2, MaxActions 8: Nodes 130 is 19,898 parameters,
+    # Nodes 131 is 20,182.
+    error = await rec.refused("CallLearningEngine", transition(agent, Nodes=131), "Nodes")
+    problem = problem_of(error, "Nodes")
+    assert "20,182 parameters" in problem and "20,000" in problem and "--max-parameters" in problem
+    assert "Nodes up to 130 fit" in problem
+    assert await rec.brain(agent) is None
+    hp = {"Nodes": 130, "BatchSize": 4, "Epochs": 1}
+    for i in range(5):
+        await rec.learn(transition(agent, PreviousObservations="1011" if i == 0 else None, **hp))
+    loss = await rec.next("ReceiveLoss")
+    assert loss["Agent"] == agent
+    await rec.call("DeleteBrain", {"Agent": agent})
 
 
-async def test_reduced_observation_beyond_float32_is_refused_or_harmless(
-    scratch_engine, recorder_factory
+async def test_the_engine_memory_budget_is_shared_and_delete_brain_frees_it(
+    budget_engine, recorder_factory
 ) -> None:
-    rec = await recorder_factory(scratch_engine.url)
-    digits = "9" * 300
-    payload = transition(
-        unique_agent(),
-        Observations=digits,
-        PreviousObservations="0",
-        ObsEncoding="reduced",
-        ObsReducer=1e-10,
+    rec = await recorder_factory(budget_engine.url)
+    names = [unique_agent("share") for _ in range(20)]
+    made = []
+    for name in names:  # each about 0.9 MiB: a 4 MiB budget holds four
+        ack = await rec.call("CallLearningEngine", transition(name, BufferSize=8000))
+        if "Errors" in ack:
+            refusal = ack
+            break
+        made.append(name)
+    assert 2 <= len(made) < len(names)
+    problem = problem_of(refusal, "Agent")
+    assert "memory budget of 4.0 MiB" in problem and "left" in problem and "DeleteBrain" in problem
+    status = await rec.status()
+    assert status["MemoryUsed"] <= status["MemoryBudget"] == 4 * 2**20
+    assert sum(b["MemoryBytes"] for b in status["Brains"]) == status["MemoryUsed"]
+    # Deleting one makes room for the one refused.
+    rec.pending("ReceiveLog"), rec.pending("ReceivePrediction"), rec.pending("ReceiveError")
+    deleted = await rec.call("DeleteBrain", {"Agent": made[0]})
+    assert "deleted" in deleted["Message"] and await rec.next("ReceiveLog") == deleted
+    await rec.learn(transition(names[len(made)], BufferSize=8000))
+    for name in [*made[1:], names[len(made)]]:
+        await rec.call("DeleteBrain", {"Agent": name})
+    assert (await rec.status())["MemoryUsed"] == 0
+
+
+async def test_a_budget_that_a_change_would_break_leaves_the_brain_as_it_was(
+    budget_engine, recorder_factory
+) -> None:
+    rec = await recorder_factory(budget_engine.url)
+    agent = unique_agent("grow")
+    await rec.learn(transition(agent, BufferSize=1000))
+    before = await rec.brain(agent)
+    await rec.refused(
+        "CallLearningEngine",
+        {**transition(agent, BufferSize=100_000), "PreviousObservations": None},
+        "BufferSize",
     )
-    await refused_or_harmless(rec, payload, "Observations")
+    unchanged(before, await rec.brain(agent))
+    await rec.call("DeleteBrain", {"Agent": agent})
 
 
-async def test_huge_reward_never_breaks_the_brain_or_the_engine(
-    scratch_engine, recorder_factory
-) -> None:
-    rec = await recorder_factory(scratch_engine.url)
-    other = await recorder_factory(scratch_engine.url)
-    agent, bystander = unique_agent(), unique_agent("bystander")
-    await other.learn(transition(bystander, BatchSize=2, Epochs=1))
-    # A buffer of one: the round that follows trains on this transition for sure.
-    single = {"BatchSize": 1, "BufferSize": 1, "Epochs": 1}
-    ack = await rec.call("CallLearningEngine", transition(agent, Reward=1e39, **single))
-    if "Errors" in ack:
-        assert fields_of(ack) == ["Reward"], ack
-        assert await rec.brain(agent) is None
-        return
-    # Accepted, and its round is due. The bystander's round is due after it (one training
-    # thread, rounds in turn): its loss still reaches the bystander's client.
-    await other.learn(transition(bystander, BatchSize=2, Epochs=1, PreviousObservations=None))
-    loss = await other.next("ReceiveLoss", timeout=3)  # a round of ms: 3 s is ample
-    assert loss["Agent"] == bystander
-    status = await other.call("GetStatus", {})
-    assert "Errors" not in status, status
-    ack = await rec.call("CallLearningEngine", transition(agent, **single))
-    assert "Errors" not in ack, ack
-    assert all(math.isfinite(q) for q in ack["QValues"])
+async def test_delete_of_an_unknown_brain_is_an_error(budget_engine, recorder_factory) -> None:
+    rec = await recorder_factory(budget_engine.url)
+    await rec.refused("DeleteBrain", {"Agent": unique_agent("nobody")}, "Agent")

@@ -1,14 +1,29 @@
 """server/brain.py (the event loop's half) and server/learner.py (the trainer's half)."""
 
+import brains
 import numpy as np
 import pytest
 import torch
+from brains import generations, learner_for
 
-from protocol.hyperparameters import Hyperparameters
+from protocol.hyperparameters import ActionEncoding, Hyperparameters, ObsEncoding
 from protocol.inbound import CallLearningEngine
 from protocol.wire import ProtocolError
+from server import qnet
 from server.brain import Brain
-from server.learner import Learner, Transition
+from server.encoding import observation_features
+from server.learner import Learner, WeightsDiverged
+from server.messages import (
+    Add,
+    BrainFailed,
+    Configure,
+    Create,
+    Created,
+    RoundFailed,
+    Train,
+    Trained,
+    Transition,
+)
 
 CPU = torch.device("cpu")
 HP = Hyperparameters(batch_size=2, buffer_size=10, epochs=1, max_actions=4)
@@ -19,21 +34,38 @@ def call(**fields) -> CallLearningEngine:
     return CallLearningEngine(**{**base, **fields})
 
 
-def brain(hp: Hyperparameters = HP) -> Brain:
-    b = Brain("b", hp, 4, seed=0)
-    b.messages.clear()  # the "create" of the first generation
+def brain(hp: Hyperparameters = HP, seed: int = 0) -> Brain:
+    b = Brain("b", hp, 4, seed, generations())
+    b.messages.clear()  # the first Create
     return b
 
 
-def sent(b: Brain, kind: str) -> list[tuple]:
-    """The messages of ``kind`` for the trainer; transitions unpacked, as the learner sees them."""
-    return [(*m[:3], m[3].unpacked()) if kind == "add" else m for m in b.messages if m[0] == kind]
+def observe(b: Brain, previous: str | None = "1011", **fields) -> None:
+    """A validated call as the registry hands it over: both observations encoded."""
+    c = call(**fields)
+    old = None if previous is None else observation_features(previous, b.hp)
+    b.observe(c, old, observation_features(c.observations, b.hp))
 
 
-def learner_of(b: Brain, hp: Hyperparameters = HP) -> Learner:
-    """The learner the trainer builds from the brain's latest "create"."""
-    _, _, generation, wire_hp, width, seed = sent(b, "create")[-1]
-    return Learner(Hyperparameters.model_validate(wire_hp), width, CPU, seed)
+def sent(b: Brain, kind: type) -> list:
+    return [m for m in b.messages if isinstance(m, kind)]
+
+
+def started(hp: Hyperparameters = HP, seed: int = 0, width: int = 4) -> tuple[Brain, Learner]:
+    return brains.started(hp, seed, width)
+
+
+def deliver(b: Brain, learner: Learner) -> None:
+    """What the registry would send: the brain's transitions reach its learner."""
+    for message in sent(b, Add):
+        learner.add(message.transition)
+    b.messages.clear()
+
+
+def train(b: Brain, learner: Learner, weights: bool = True) -> Trained:
+    outcome = learner.train_round()
+    b.pending_rounds += 1
+    return Trained("b", b.generation, *outcome, learner.weights() if weights else None)
 
 
 @pytest.mark.parametrize(
@@ -42,27 +74,33 @@ def learner_of(b: Brain, hp: Hyperparameters = HP) -> Learner:
 )
 def test_done_ends_bootstrap_but_truncated_does_not(done, truncated, stored_done) -> None:
     b = brain()
-    b.observe(call(previous_observations="0000", done=done, truncated=truncated), HP)
-    [(_, agent, generation, t)] = sent(b, "add")
-    assert (agent, generation) == ("b", 1)
+    observe(b, "0000", done=done, truncated=truncated)
+    [add] = sent(b, Add)
+    t = add.transition.unpacked()
+    assert (add.agent, add.generation) == ("b", b.generation)
     assert t.done is stored_done
     assert t.obs.tolist() == [0, 0, 0, 0] and t.next_obs.tolist() == [1, 0, 1, 1]
     # Either end of an episode forgets the last observation; otherwise it is remembered.
     assert b.last_observations == (None if done or truncated else "1011")
 
 
-def test_an_omitted_previous_observation_is_the_remembered_one() -> None:
+def test_a_call_that_starts_an_episode_stores_nothing_and_remembers() -> None:
     b = brain()
-    b.observe(call(previous_observations="0000", observations="0110"), HP)
-    b.observe(call(observations="1111", last_action=1, action_selected=3, reward=2.0), HP)
-    t = sent(b, "add")[1][3]
-    assert t.obs.tolist() == [0, 1, 1, 0] and t.next_obs.tolist() == [1, 1, 1, 1]
-    assert (t.last_action, t.action, t.reward) == (1, 3, 2.0)
-    assert b.step == 2 and b.buffer_fill == 2
+    observe(b, None, observations="0110")
+    assert sent(b, Add) == [] and b.step == 0 and b.buffer_fill == 0
+    assert b.last_observations == "0110"
+    observe(b, "0110", observations="1111")
+    assert len(sent(b, Add)) == 1 and b.step == 1
+
+
+def test_predict_answers_zeros_until_the_first_weights_arrive() -> None:
+    b = brain()
+    p = b.predict("1011", 2)
+    assert p.q_values == [0.0] * 4 and p.action == 1 and p.model_version == 0
 
 
 def test_predict_uses_the_snapshot_and_the_new_state() -> None:
-    b = brain()
+    b, _ = started()
     p = b.predict("1011", 2)
     assert p.agent == "b" and len(p.q_values) == 4 and 1 <= p.action <= 4
     assert p.q_values[p.action - 1] == max(p.q_values)
@@ -71,40 +109,38 @@ def test_predict_uses_the_snapshot_and_the_new_state() -> None:
 
 
 def test_without_the_action_encoding_the_last_action_is_not_an_input() -> None:
-    hp = Hyperparameters.model_validate({**HP.wire, "ActionEncoding": "none"})
-    b = brain(hp)
-    learner = learner_of(Brain("b", hp, 4, seed=0))
+    hp = HP.model_copy(update={"action_encoding": ActionEncoding.NONE})
+    b, learner = started(hp)
     assert learner.net(torch.zeros(1, 4)).shape == (1, 4)  # inputs: the observation alone
     assert b.predict("1011", 3).q_values == b.predict("1011", 1).q_values
     for _ in range(2):
-        b.observe(call(previous_observations="1011", reward=1.0), hp)
-    for _, _, _, transition in sent(b, "add"):
-        learner.add(transition)
-    b.pending_rounds = 1
-    b.round_done(b.generation, learner.train_round())
+        observe(b, reward=1.0)
+    deliver(b, learner)
+    b.trained(train(b, learner))
     assert b.model_version == 1 and b.predict("1011", 2).q_values == b.predict("1011", 4).q_values
 
 
-def test_the_trainer_starts_from_the_brains_initial_weights() -> None:
-    b = Brain("b", HP, 4, seed=5)
-    learner = learner_of(b)
+def test_the_learner_builds_the_seeds_weights_and_the_brain_answers_from_them() -> None:
+    b, learner = started(seed=5)
     state = torch.zeros(1, 4 + HP.max_actions + 1)
     state[0, 4] = 1.0  # observation "0000", last action 0 (one-hot slot 0)
     expected = learner.net(state).detach().numpy()[0]
     np.testing.assert_allclose(b.predict("0000", 0).q_values, expected, atol=1e-6)
+    again = learner_for(Brain("b", HP, 4, 5, generations()).messages[0])
+    assert all(
+        torch.equal(p, q)
+        for p, q in zip(learner.net.parameters(), again.net.parameters(), strict=True)
+    )
 
 
 def test_a_round_applies_new_weights_and_counts() -> None:
-    b = brain()
-    learner = learner_of(Brain("b", HP, 4, seed=0))
+    b, learner = started()
     assert learner.train_round() is None  # nothing to do below a batch
     for _ in range(2):
-        b.observe(call(previous_observations="1011", reward=1.0), HP)
-    for _, _, _, transition in sent(b, "add"):
-        learner.add(transition)
+        observe(b, reward=1.0)
+    deliver(b, learner)
     before = b.predict("1011", 1).q_values
-    b.pending_rounds = 1
-    result = b.round_done(b.generation, learner.train_round())
+    result = b.trained(train(b, learner))
     assert (result.model_version, result.train_step, result.epochs) == (1, 1, 1)
     assert result.agent == "b" and result.round_ms > 0
     assert result.buffer_fill == 2 and np.isfinite(result.loss)
@@ -113,35 +149,47 @@ def test_a_round_applies_new_weights_and_counts() -> None:
 
 
 def brain_with_a_batch() -> tuple[Brain, Learner]:
-    """A brain that has stored one batch, and the learner holding it."""
-    b = brain()
-    learner = learner_of(Brain("b", HP, 4, seed=0))
+    b, learner = started()
     for _ in range(2):
-        b.observe(call(previous_observations="1011", reward=1.0), HP)
-    for _, _, _, transition in sent(b, "add"):
-        learner.add(transition)
+        observe(b, reward=1.0)
+    deliver(b, learner)
     return b, learner
 
 
 def test_a_round_without_weights_counts_and_keeps_the_answers_weights() -> None:
     b, learner = brain_with_a_batch()
     before = b.predict("1011", 1).q_values
-    b.pending_rounds = 2
-    b.round_done(b.generation, learner.train_round(weights=False))
+    b.pending_rounds = 1
+    b.trained(train(b, learner, weights=False))
     assert (b.model_version, b.train_step, b.pending_rounds) == (1, 1, 1)
     assert b.predict("1011", 1).q_values == before  # the next round brings the weights
-    b.round_done(b.generation, learner.train_round())
+    b.trained(train(b, learner))
     assert b.model_version == 2 and b.predict("1011", 1).q_values != before
 
 
-def test_a_failed_round_applies_the_weights_it_was_owed() -> None:
+def test_a_failed_round_applies_the_weights_it_brings_and_warns() -> None:
     b, learner = brain_with_a_batch()
     before = b.predict("1011", 1).q_values
-    b.pending_rounds = 2
-    b.round_done(b.generation, learner.train_round(weights=False))
-    assert b.round_failed(b.generation, learner.weights())
+    b.pending_rounds = 1
+    b.trained(train(b, learner, weights=False))
+    note = b.round_failed(RoundFailed("b", b.generation, "loss nan", learner.weights()))
+    assert note.level == "warning" and "loss nan" in note.message
     assert b.pending_rounds == 0 and b.predict("1011", 1).q_values != before
-    assert not b.round_failed(b.generation + 1, learner.weights())  # another generation's
+    assert b.round_failed(RoundFailed("b", b.generation + 1, "x", learner.weights())) is None
+
+
+def test_a_failed_learner_stops_training_until_a_reset() -> None:
+    b, learner = brain_with_a_batch()
+    note = b.brain_failed(BrainFailed("b", b.generation, "MemoryError: no room"))
+    assert note.level == "warning" and "MemoryError" in note.message
+    assert b.problem and not b.ready_to_train()
+    answer = b.predict("1011", 1)  # it answers from its last weights
+    assert answer.q_values != [0.0] * 4
+    observe(b)
+    assert sent(b, Add) == [] and b.step == 3  # counted, not stored
+    b.reset()
+    assert b.problem is not None and sent(b, Create)[-1].generation == b.generation
+    assert b.failed is None
 
 
 def test_check_observation_refuses_another_width() -> None:
@@ -154,50 +202,91 @@ def test_check_observation_refuses_another_width() -> None:
 
 
 def test_architecture_change_rebuilds_and_tuning_does_not() -> None:
-    b = brain()
+    b, _ = started()
+    first = b.generation
     for _ in range(3):
-        b.observe(call(previous_observations="1011"), HP)
-    notes = b.observe(call(previous_observations="1011"), HP.model_copy(update={"gamma": 0.5}))
+        observe(b)
+    notes = b.apply(HP.model_copy(update={"gamma": 0.5}), 4)
     assert notes == [("info", "brain 'b': Gamma 0.8 -> 0.5, applied from the next round")]
-    assert b.buffer_fill == 4 and b.generation == 1
-    assert [m[3]["Gamma"] for m in sent(b, "configure")] == [0.5]
-    notes = b.observe(call(previous_observations="1011"), b.hp.model_copy(update={"layers": 1}))
+    assert b.buffer_fill == 3 and b.generation == first
+    assert [m.hyperparameters["Gamma"] for m in sent(b, Configure)] == [0.5]
+    notes = b.apply(b.hp.model_copy(update={"layers": 1}), 4)
     assert len(notes) == 1 and notes[0].level == "warning"
     assert "rebuilt (Layers 2 -> 1)" in notes[0].message
-    assert "4 transitions dropped" in notes[0].message
-    assert b.buffer_fill == 1 and b.generation == 2
-    assert len(learner_of(b).net) == 3  # the trainer is told to build the new shape
+    assert "3 transitions dropped" in notes[0].message
+    assert b.buffer_fill == 0 and b.generation > first and b.snapshot is None
+    assert len(learner_for(sent(b, Create)[-1]).net) == 3  # the trainer builds the new shape
+
+
+def test_obs_reducer_is_a_rebuild_so_no_buffer_mixes_two_scales() -> None:
+    hp = HP.model_copy(update={"obs_encoding": ObsEncoding.REDUCED})
+    b, _ = started(hp, width=1)
+    observe(b)
+    rebuilds, _ = b.plan(hp.model_copy(update={"obs_reducer": 10.0}), 1)
+    assert rebuilds
+    [note] = b.apply(hp.model_copy(update={"obs_reducer": 10.0}), 1)
+    assert "rebuilt (ObsReducer 10000.0 -> 10.0)" in note.message
+
+
+def test_an_n_steps_change_stores_the_partial_sums_first() -> None:
+    hp = HP.model_copy(update={"n_steps": 3, "gamma": 0.5})
+    b, _ = started(hp)
+    observe(b, "0000", observations="0001", reward=1.0)
+    observe(b, "0001", observations="0011", reward=2.0, last_action=1)
+    assert sent(b, Add) == []  # a chain of two, waiting for a third
+    [note] = b.apply(hp.model_copy(update={"n_steps": 1}), 4)
+    assert "NSteps 3 -> 1" in note.message
+    stored = [m.transition for m in sent(b, Add)]
+    assert [(t.reward, t.steps) for t in stored] == [(1.0 + 0.5 * 2.0, 2), (2.0, 1)]
+    assert b.buffer_fill == 2
 
 
 def test_answers_for_an_older_generation_are_ignored() -> None:
-    b = brain()
-    b.observe(call(previous_observations="1011"), HP)
-    b.pending_rounds = 1
+    b, learner = brain_with_a_batch()
     old = b.generation
+    stale = Trained("b", old, *learner.train_round(), learner.weights())
+    b.pending_rounds = 1
     b.reset()  # what the game may do while the trainer runs a round
-    fresh = b.weights
-    learner = learner_of(b)
-    learner.add(Transition(np.ones(4, np.float32), 0, 1, 1.0, np.ones(4, np.float32), False))
-    learner.add(Transition(np.ones(4, np.float32), 0, 1, 1.0, np.ones(4, np.float32), False))
-    assert b.round_done(old, learner.train_round()) is None
-    assert b.round_failed(old) is False
+    assert b.trained(stale) is None
     assert b.model_version == 0 and b.last_loss is None and b.pending_rounds == 0
-    assert b.weights is fresh  # the reset's fresh weights, not the stale round's
+    assert b.snapshot is None  # the reset's fresh weights are on their way, not the stale ones
 
 
 def test_reset_keeps_name_and_hyperparameters() -> None:
     b = brain(HP.model_copy(update={"gamma": 0.3}))
-    b.observe(call(previous_observations="1011"), b.hp)
+    observe(b)
     b.reported_unknown.add("X")
     b.reset()
     assert (b.step, b.model_version, b.train_step, b.last_loss) == (0, 0, 0, None)
     assert b.buffer_fill == 0 and b.last_observations is None
     assert b.hp.gamma == 0.3 and b.name == "b"
-    assert sent(b, "create")[-1][2] == b.generation == 2
+    assert sent(b, Create)[-1].generation == b.generation
+
+
+@pytest.mark.parametrize(
+    "update", [{}, {"dueling": True}, {"noisy_nets": True}, {"dueling": True, "noisy_nets": True}]
+)
+def test_a_restore_starts_a_learner_that_answers_as_the_brain_did(update) -> None:
+    b, learner = brain_with_a_batch() if not update else started(HP.model_copy(update=update))
+    if update:
+        for _ in range(2):
+            observe(b, reward=1.0)
+        deliver(b, learner)
+    b.trained(train(b, learner))
+    before = b.predict("1011", 2).q_values
+    note = b.restore("it was killed by SIGKILL")
+    assert note.level == "warning" and "SIGKILL" in note.message and "2 transitions" in note.message
+    assert b.problem is not None and b.buffer_fill == 0
+    [create] = sent(b, Create)
+    restored = learner_for(create)
+    assert len(restored.buffer) == 0
+    assert b.created(Created("b", create.generation, restored.weights())).level == "info"
+    assert b.problem is None
+    np.testing.assert_allclose(b.predict("1011", 2).q_values, before, atol=1e-5)
 
 
 def test_learner_configure_resizes_and_retunes() -> None:
-    learner = learner_of(Brain("b", HP, 4, seed=0))
+    _, learner = started()
     for i in range(6):
         f = np.full(4, i, np.float32)
         learner.add(Transition(f, 0, 1, 0.0, f, False))
@@ -208,21 +297,42 @@ def test_learner_configure_resizes_and_retunes() -> None:
     assert learner.optimizer.param_groups[0]["lr"] == 0.01
 
 
+def test_weights_that_become_non_finite_go_back_to_the_last_finite_ones() -> None:
+    _, learner = started()
+    f = np.ones(4, np.float32)
+    for _ in range(2):
+        learner.add(Transition(f, 0, 1, 1.0, f, False))
+    good = learner.weights()
+    with torch.no_grad():
+        next(learner.net.parameters())[0, 0] = float("nan")  # what a wild step would leave
+    with pytest.raises(WeightsDiverged):
+        learner.train_round()
+    assert qnet.is_finite(learner.net)
+    np.testing.assert_array_equal(learner.weights().weights.matrices[0], good.weights.matrices[0])
+
+
 @pytest.mark.parametrize(("learning_starts", "first_ready"), [(0, 2), (1, 2), (5, 5)])
 def test_learning_starts_holds_training_back(learning_starts, first_ready) -> None:
     hp = HP.model_copy(update={"learning_starts": learning_starts})
     b = brain(hp)
     ready = []
     for _ in range(6):
-        b.observe(call(previous_observations="1011"), hp)
+        observe(b)
         ready.append(b.ready_to_train())
     # A batch (BatchSize 2) must be stored too, whatever LearningStarts says.
     assert ready.index(True) + 1 == first_ready
     assert all(ready[first_ready - 1 :])
     # A new network counts again from its first transition.
-    rebuilt = hp.model_copy(update={"layers": 1})
+    b.apply(hp.model_copy(update={"layers": 1}), 4)
     again = []
     for _ in range(6):
-        b.observe(call(previous_observations="1011"), rebuilt)
+        observe(b)
         again.append(b.ready_to_train())
     assert again == ready
+
+
+def test_schedule_stops_at_the_backlog_and_counts_the_skipped() -> None:
+    b = brain()
+    for _ in range(5):
+        b.schedule(max_pending=3)
+    assert len(sent(b, Train)) == 3 and b.pending_rounds == 3 and b.rounds_skipped == 2

@@ -69,7 +69,7 @@ async def test_wait_for_training_waits_for_the_rounds_pending_at_an_answer(clien
 async def test_wait_for_training_with_a_lag_leaves_that_many_rounds_running(client) -> None:
     agent = unique_agent("lag")
     # Slow rounds (many epochs of a wide net), so several are still pending at the answer.
-    slow = {"batch_size": 2, "buffer_size": 50, "epochs": 400, "nodes": 256, "max_actions": 3}
+    slow = {"batch_size": 2, "buffer_size": 50, "epochs": 100, "nodes": 1024, "max_actions": 3}
     answers = []
     for i in range(5):
         answers.append(

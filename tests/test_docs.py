@@ -5,6 +5,7 @@ from pathlib import Path
 import pytest
 
 from protocol.docs import SECTIONS, render
+from protocol.hyperparameters import REBUILD_KEYS
 
 DOC = (Path(__file__).parents[1] / "docs" / "PROTOCOL.md").read_text()
 
@@ -15,9 +16,7 @@ def test_protocol_doc_table_is_current(name):
 
 
 def test_the_protocol_doc_names_every_key_that_rebuilds_a_brain() -> None:
-    from server.brain import _REBUILT_BY
-
-    start = DOC.index("change the network itself") - 200
+    start = DOC.index("change what the") - 300
     passage = DOC[start : start + 400]
-    missing = [key for key in _REBUILT_BY if f"`{key}`" not in passage]
+    missing = [key for key in REBUILD_KEYS if f"`{key}`" not in passage]
     assert not missing, f"docs/PROTOCOL.md's rebuild rule does not name {missing}"

@@ -3,13 +3,18 @@
 import numpy as np
 import pytest
 import torch
+from brains import generations, started
 from torch import nn
 
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS, Hyperparameters
 from protocol.inbound import CallLearningEngine
 from server import qnet
 from server.brain import Brain
-from server.learner import Learner, Transition
+from server.encoding import observation_features
+from server.learner import Learner
+from server.messages import Transition
+from server.nstep import NStepAccumulator
+from server.weights import q_values
 
 CPU = torch.device("cpu")
 
@@ -129,28 +134,27 @@ def test_epsilon_schedule_is_linear_then_flat() -> None:
     hp = DEFAULT_HYPERPARAMETERS.model_copy(
         update={"epsilon_start": 1.0, "epsilon_end": 0.1, "epsilon_decay_steps": 10}
     )
-    brain = Brain("e", hp, 4, seed=0)
+    brain = Brain("e", hp, 4, 0, generations())
     seen = []
     for step in (0, 5, 10, 50):
         brain.step = step
         seen.append(round(brain.epsilon(), 6))
     assert seen == [1.0, 0.55, 0.1, 0.1]
-    assert Brain("off", DEFAULT_HYPERPARAMETERS, 4, seed=0).epsilon() == 0.0  # off by default
+    assert Brain("off", DEFAULT_HYPERPARAMETERS, 4, 0, generations()).epsilon() == 0.0
 
 
 def test_explored_answers_are_random_and_say_so() -> None:
     hp = DEFAULT_HYPERPARAMETERS.model_copy(update={"epsilon_start": 1.0, "epsilon_end": 1.0})
-    brain = Brain("e", hp, 4, seed=0)
-    call = CallLearningEngine(
-        action_selected=1, reward=0.0, observations="1011", previous_observations="1011"
-    )
-    brain.observe(call, hp)
+    brain, _ = started(hp)
+    call = CallLearningEngine(action_selected=1, reward=0.0, observations="1011")
+    features = observation_features("1011", hp)
+    brain.observe(call, features, features)
     greedy = brain.predict("1011", 1)
     answers = [brain.explore(greedy) for _ in range(200)]
     assert all(a.explored for a in answers)
     assert {a.action for a in answers} == set(range(1, hp.max_actions + 1))
     assert all(a.q_values == greedy.q_values for a in answers)  # the net's values, unchanged
-    calm = Brain("c", DEFAULT_HYPERPARAMETERS, 4, seed=0)
+    calm = Brain("c", DEFAULT_HYPERPARAMETERS, 4, 0, generations())
     assert calm.explore(greedy) is greedy and not greedy.explored
 
 
@@ -167,7 +171,7 @@ def test_dueling_aggregation_and_its_folded_numpy_forward() -> None:
     net = qnet.build_q_network(4, nodes=8, layers=2, actions=3, activation="elu", dueling=True)
     states = np.random.default_rng(2).normal(size=(6, 4)).astype(np.float32)
     expected = net(torch.from_numpy(states)).detach().numpy()
-    np.testing.assert_allclose(qnet.q_values(qnet.snapshot(net), states), expected, atol=1e-5)
+    np.testing.assert_allclose(q_values(qnet.snapshot(net), states), expected, atol=1e-5)
 
 
 def test_priority_beta_anneals_to_one() -> None:
@@ -180,27 +184,11 @@ def test_priority_beta_anneals_to_one() -> None:
     assert learner().priority_beta() == DEFAULT_HYPERPARAMETERS.priority_beta  # no annealing
 
 
-def n_step_brain(n: int, gamma: float = 0.5) -> Brain:
-    hp = DEFAULT_HYPERPARAMETERS.model_copy(update={"n_steps": n, "gamma": gamma})
-    brain = Brain("n", hp, 1, seed=0)
-    brain.messages.clear()
-    return brain
-
-
-def step(brain: Brain, t: int, reward: float, done=False, truncated=False) -> list[Transition]:
+def step(chain: NStepAccumulator, t: int, reward: float, n: int, done=False, truncated=False):
     """Transition t: observation [t] -> [t + 1], action t + 1 after action t."""
-    before = len(brain.messages)
-    call = CallLearningEngine(
-        last_action=t,
-        action_selected=t + 1,
-        reward=reward,
-        observations=[float(t + 1)],
-        previous_observations=[float(t)],
-        done=done,
-        truncated=truncated,
-    )
-    brain.observe(call, brain.hp)
-    return [m[3].unpacked() for m in brain.messages[before:] if m[0] == "add"]
+    obs, next_obs = np.array([t], np.float32), np.array([t + 1], np.float32)
+    transition = Transition(obs, t, t + 1, reward, next_obs, done)
+    return chain.push(transition, n, gamma=0.5, ends=done or truncated)
 
 
 def summary(t: Transition) -> tuple:
@@ -208,34 +196,40 @@ def summary(t: Transition) -> tuple:
 
 
 def test_n_step_returns_are_cut_at_done() -> None:
-    brain = n_step_brain(2, gamma=0.5)
-    assert step(brain, 0, 1.0) == []  # one reward is not yet two
+    chain = NStepAccumulator()
+    assert step(chain, 0, 1.0, n=2) == []  # one reward is not yet two
     # s0 --a1--> (r 1) s1 --a2--> (r 2) s2: R = 1 + 0.5 * 2, bootstrap from (s2, a2), 2 steps.
-    assert [summary(t) for t in step(brain, 1, 2.0)] == [(0, 1, 2.0, 2, 2, 2, False)]
+    assert [summary(t) for t in step(chain, 1, 2.0, n=2)] == [(0, 1, 2.0, 2, 2, 2, False)]
     # Done at the third: the last two are stored with the rewards they have, no bootstrap.
-    assert [summary(t) for t in step(brain, 2, 4.0, done=True)] == [
+    assert [summary(t) for t in step(chain, 2, 4.0, n=2, done=True)] == [
         (1, 2, 2.0 + 0.5 * 4.0, 3, 3, 2, True),
         (2, 3, 4.0, 3, 3, 1, True),
     ]
-    assert brain.buffer_fill == 3 and brain.step == 3
+    assert len(chain) == 0
 
 
 def test_n_step_returns_bootstrap_after_truncated_and_start_afresh() -> None:
-    brain = n_step_brain(3, gamma=0.5)
-    step(brain, 0, 1.0)
-    stored = step(brain, 1, 1.0, truncated=True)
+    chain = NStepAccumulator()
+    step(chain, 0, 1.0, n=3)
+    stored = step(chain, 1, 1.0, n=3, truncated=True)
     assert [summary(t) for t in stored] == [
         (0, 1, 1.5, 2, 2, 2, False),  # truncated: still bootstrapped, gamma^2 later
         (1, 2, 1.0, 2, 2, 1, False),
     ]
-    assert step(brain, 5, 1.0) == []  # a new chain
+    assert step(chain, 5, 1.0, n=3) == []  # a new chain
 
 
 def test_a_transition_that_breaks_the_chain_ends_it() -> None:
-    brain = n_step_brain(3)
-    step(brain, 0, 1.0)
-    stored = step(brain, 7, 0.0)  # not the state the chain reached
+    chain = NStepAccumulator()
+    step(chain, 0, 1.0, n=3)
+    stored = step(chain, 7, 0.0, n=3)  # not the state the chain reached
     assert [summary(t) for t in stored] == [(0, 1, 1.0, 1, 1, 1, False)]
+
+
+def test_one_step_transitions_pass_straight_through() -> None:
+    chain = NStepAccumulator()
+    [stored] = step(chain, 0, 1.0, n=1)
+    assert summary(stored) == (0, 1, 1.0, 1, None, 1, False) and len(chain) == 0
 
 
 def test_n_step_targets_discount_by_gamma_to_the_n() -> None:
@@ -257,7 +251,7 @@ def test_replay_ratio_schedules_rounds_to_keep_gradient_steps_per_transition(
     ratio, epochs, expected
 ) -> None:
     hp = DEFAULT_HYPERPARAMETERS.model_copy(update={"replay_ratio": ratio, "epochs": epochs})
-    brain = Brain("r", hp, 4, seed=0)
+    brain = Brain("r", hp, 4, 0, generations())
     assert [brain.rounds_due() for _ in range(4)] == expected
 
 
@@ -299,8 +293,8 @@ def test_noisy_snapshots_act_with_the_noise_and_predict_with_the_means(dueling) 
     assert qnet.is_noisy(net)
     states = torch.from_numpy(np.random.default_rng(3).normal(size=(5, 4)).astype(np.float32))
     noisy = net(states).detach().numpy()
-    acting = qnet.q_values(qnet.snapshot(net), states.numpy())
-    greedy = qnet.q_values(qnet.snapshot(net, greedy=True), states.numpy())
+    acting = q_values(qnet.snapshot(net), states.numpy())
+    greedy = q_values(qnet.snapshot(net, greedy=True), states.numpy())
     np.testing.assert_allclose(acting, noisy, atol=1e-5)
     assert net.training  # a greedy snapshot leaves the network as it found it
     net.eval()
@@ -312,20 +306,21 @@ def test_a_noisy_round_learns_the_noise_scale_and_resamples_the_noise() -> None:
     made = learner(noisy_nets=True)
     layer = made.net[0]
     sigma, eps = layer.weight_sigma.detach().clone(), layer.eps_in.clone()
-    outcome = made.train_round()
+    made.train_round()
     assert not torch.equal(layer.weight_sigma, sigma)  # sigma is trained
     assert not torch.equal(layer.eps_in, eps)  # and the noise is new
-    assert outcome.greedy_weights is not None
-    assert not np.allclose(outcome.weights.matrices[0], outcome.greedy_weights.matrices[0])
-    assert learner().train_round().greedy_weights is None  # plain networks send one set
+    snapshot = made.weights()
+    assert snapshot.greedy_weights is not None
+    assert not np.allclose(snapshot.weights.matrices[0], snapshot.greedy_weights.matrices[0])
+    assert learner().weights().greedy_weights is None  # plain networks send one set
 
 
 def test_a_noisy_brain_explores_through_noise_and_predicts_greedily() -> None:
     hp = Hyperparameters(noisy_nets=True, max_actions=4)
-    b = Brain("n", hp, 4, seed=0)
+    b, _ = started(hp)
     features = np.array([1, 0, 1, 1], np.float32)
     acting = b.predict_features(features, 0)
     greedy = b.predict("1011", 0)
     assert acting.q_values != greedy.q_values
-    plain = Brain("p", Hyperparameters(max_actions=4), 4, seed=0)
+    plain, _ = started(Hyperparameters(max_actions=4))
     assert plain.predict_features(features, 0) == plain.predict("1011", 0)

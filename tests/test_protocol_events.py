@@ -188,9 +188,10 @@ async def test_numbers_and_booleans_as_strings(rec, agent) -> None:
     # "false" was read as false: the last observation is remembered.
     del payload["PreviousObservations"]
     await rec.learn(payload)
-    # "true" is read as true: the episode ended, so the next call must say where it starts.
+    # "true" is read as true: the episode ended, so the next call without a previous
+    # observation starts the next one and stores nothing.
     await rec.learn({**payload, "Done": "true"})
-    await rec.refused("CallLearningEngine", payload, "PreviousObservations")
+    await rec.learn(payload)
     assert (await rec.brain(agent))["Step"] == 3
 
 
@@ -382,30 +383,34 @@ async def test_loss_arrives_once_the_buffer_holds_a_batch(rec, agent, recorder_f
 # -- the remembered observation ------------------------------------------------------------
 
 
-async def test_previous_observations_required_first_then_remembered(rec, agent) -> None:
-    first = transition(agent)
+async def test_a_first_call_without_previous_observations_starts_an_episode(rec, agent) -> None:
+    first = transition(agent, Observations="0001")
     del first["PreviousObservations"]
-    error = await rec.refused("CallLearningEngine", first, "PreviousObservations")
-    assert "first call" in error["Errors"][0]["Problem"]
-    assert await rec.brain(agent) is None
-    await rec.learn(transition(agent, Observations="0001"))
+    ack = await rec.learn(first)  # protocol 1.1: nothing to pair it with, nothing stored
+    assert ack["Step"] == 0
+    brain = await rec.brain(agent)
+    assert (brain["Step"], brain["BufferFill"]) == (0, 0)
     # Omitted now: the engine uses the last Observations ("0001").
     ack = await rec.learn({**first, "Observations": "0010"})
-    assert ack["Step"] == 2
-    assert (await rec.brain(agent))["BufferFill"] == 2
+    assert ack["Step"] == 1
+    assert (await rec.brain(agent))["BufferFill"] == 1
 
 
 @pytest.mark.parametrize("end", ["Done", "Truncated"])
-async def test_previous_observations_required_after_the_episode_ends(rec, agent, end) -> None:
+async def test_after_an_episode_ends_a_call_without_previous_observations_starts_the_next(
+    rec, agent, end
+) -> None:
     await rec.learn(transition(agent))
     await rec.learn(transition(agent, **{end: True}))
-    omitted = transition(agent, PreviousObservations=None)
+    omitted = transition(agent, Observations="0110")
     del omitted["PreviousObservations"]
-    await rec.refused("CallLearningEngine", omitted, "PreviousObservations")
-    assert (await rec.brain(agent))["Step"] == 2
-    await rec.learn(transition(agent))  # saying where the episode starts is enough
-    await rec.learn(omitted)
-    assert (await rec.brain(agent))["Step"] == 4
+    # Never paired with the last episode's final observation: nothing stored.
+    assert (await rec.learn(omitted))["Step"] == 2
+    assert (await rec.brain(agent))["BufferFill"] == 2
+    # Its observation is remembered: the next call pairs with it.
+    await rec.learn({**omitted, "Observations": "1111"})
+    brain = await rec.brain(agent)
+    assert (brain["Step"], brain["BufferFill"]) == (3, 3)
 
 
 # -- hyperparameter changes ----------------------------------------------------------------

@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from server import qnet
+from server.weights import q_values
 
 
 def hand_net() -> nn.Sequential:
@@ -111,13 +112,13 @@ def test_numpy_forward_matches_torch() -> None:
     net = qnet.build_q_network(12, nodes=48, layers=3, actions=7)
     states = np.random.default_rng(0).normal(size=(20, 12)).astype(np.float32)
     expected = net(torch.from_numpy(states)).detach().numpy()
-    got = qnet.q_values(qnet.snapshot(net), states)
+    got = q_values(qnet.snapshot(net), states)
     assert got.shape == (20, 7)
     np.testing.assert_allclose(got, expected, atol=1e-5, rtol=0)
 
 
 def test_numpy_forward_of_a_linear_net() -> None:
-    got = qnet.q_values(qnet.snapshot(hand_net()), np.array([[1.0, 1.0]], dtype=np.float32))
+    got = q_values(qnet.snapshot(hand_net()), np.array([[1.0, 1.0]], dtype=np.float32))
     assert got.tolist() == [[1.5, 1.0]]
 
 
@@ -150,4 +151,4 @@ def test_numpy_forward_matches_torch_for_each_activation(activation) -> None:
     expected = net(torch.from_numpy(states)).detach().numpy()
     weights = qnet.snapshot(net)
     assert weights.activation == activation
-    np.testing.assert_allclose(qnet.q_values(weights, states), expected, atol=1e-5)
+    np.testing.assert_allclose(q_values(weights, states), expected, atol=1e-5)

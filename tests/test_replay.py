@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from server.replay import ReplayBuffer, bytes_per_transition
+from server.replay import ReplayBuffer, allocated_bytes, bytes_per_transition
 
 WIDTH = 3
 
@@ -90,15 +90,22 @@ def test_invalid_sizes_are_refused(capacity, width) -> None:
         ReplayBuffer(capacity, width)
 
 
-def test_shrink_before_wrapping_keeps_the_newest() -> None:
+def held(buffer: ReplayBuffer) -> list[int]:
+    """The transition numbers the buffer holds, oldest first."""
+    return [int(buffer._arrays.obs[i, 0]) for i in buffer.window()]
+
+
+def test_shrink_before_wrapping_keeps_the_newest_without_a_copy() -> None:
     buffer = ReplayBuffer(10, WIDTH)
+    arrays = buffer._arrays
     for k in range(6):
         add(buffer, k)
     buffer.resize(4)
-    assert buffer.capacity == 4 and len(buffer) == 4
-    assert stored(buffer) == [2, 3, 4, 5]
-    add(buffer, 6)  # the ring goes on from the oldest kept
-    assert stored(buffer) == [6, 3, 4, 5]
+    assert buffer.capacity == 4 and len(buffer) == 4 and buffer.room == 10
+    assert buffer._arrays is arrays  # nothing reallocated, nothing copied
+    assert held(buffer) == [2, 3, 4, 5]
+    add(buffer, 6)  # the window moves on: the oldest held leaves
+    assert held(buffer) == [3, 4, 5, 6]
 
 
 def test_shrink_after_wrapping_keeps_the_newest_in_order() -> None:
@@ -107,9 +114,23 @@ def test_shrink_after_wrapping_keeps_the_newest_in_order() -> None:
         add(buffer, k)
     assert stored(buffer) == [5, 6, 7, 3, 4]
     buffer.resize(3)
-    assert stored(buffer) == [5, 6, 7]
+    assert held(buffer) == [5, 6, 7]
     add(buffer, 8)
-    assert stored(buffer) == [8, 6, 7]
+    assert held(buffer) == [6, 7, 8]
+
+
+def test_a_buffer_size_sent_back_and_forth_costs_no_copies() -> None:
+    buffer = ReplayBuffer(8, WIDTH)
+    for k in range(8):
+        add(buffer, k)
+    arrays = buffer._arrays
+    for _ in range(100):
+        buffer.resize(7)
+        buffer.resize(8)
+    assert buffer._arrays is arrays and buffer.capacity == 8
+    assert held(buffer) == [1, 2, 3, 4, 5, 6, 7]  # what a shrink dropped stays dropped
+    add(buffer, 8)
+    assert held(buffer) == [1, 2, 3, 4, 5, 6, 7, 8]
 
 
 def test_grow_after_wrapping_keeps_everything_oldest_first() -> None:
@@ -117,7 +138,7 @@ def test_grow_after_wrapping_keeps_everything_oldest_first() -> None:
     for k in range(6):  # holds 2..5, ring [4, 5, 2, 3]
         add(buffer, k)
     buffer.resize(8)
-    assert buffer.capacity == 8 and stored(buffer) == [2, 3, 4, 5]
+    assert buffer.capacity == 8 == buffer.room and stored(buffer) == [2, 3, 4, 5]
     for k in range(6, 11):
         add(buffer, k)
     assert len(buffer) == 8 and stored(buffer) == [10, 3, 4, 5, 6, 7, 8, 9]
@@ -130,6 +151,26 @@ def test_resize_of_a_partly_filled_buffer_to_a_larger_one() -> None:
     assert stored(buffer) == [1]
     add(buffer, 2)
     assert stored(buffer) == [1, 2]
+
+
+@pytest.mark.parametrize("alpha", [None, 0.6])
+def test_after_a_shrink_only_held_transitions_are_drawn(alpha) -> None:
+    buffer = ReplayBuffer(10, WIDTH)
+    for k in range(10):
+        add(buffer, k)
+    if alpha is not None:
+        buffer.sample(4, np.random.default_rng(0), alpha=alpha)  # the tree exists before
+    buffer.resize(3)
+    add(buffer, 10)
+    drawn = buffer.sample(5000, np.random.default_rng(1), alpha=alpha)
+    assert set(drawn.batch.obs[:, 0].astype(int).tolist()) == {8, 9, 10}
+
+
+def test_allocated_bytes_counts_what_a_buffer_may_come_to_use() -> None:
+    # 8 * 4 + 19 bytes per transition, a float64 priority, and a sum tree of two float64
+    # per leaf, leaves a power of two (8 for 5).
+    assert allocated_bytes(5, 4) == 5 * (51 + 8) + 2 * 8 * 8
+    assert allocated_bytes(1, 1) == 27 + 8 + 2 * 8
 
 
 def test_bytes_per_transition() -> None:

@@ -1,132 +1,235 @@
-"""server/trainer.py: the training process, driven through its pipes (no sockets)."""
+"""server/trainer.py and server/scheduler.py: a training process's work, and whose is next.
 
-import asyncio
+The Trainer is driven in-process with scripted learners and a clock the script moves, so
+fairness is checked by the time each brain's rounds take, without timing anything.
+"""
 
-import numpy as np
+import pytest
 
-from protocol.hyperparameters import Hyperparameters
-from server.brain import Brain
-from server.learner import RoundOutcome, Snapshot, Transition
-from server.trainer import Rounds, Trainer
-
-HP = Hyperparameters(batch_size=1, buffer_size=4, epochs=1, nodes=8, layers=1)
-
-
-async def test_every_train_gets_one_answer_and_brains_take_turns() -> None:
-    answers: list[tuple] = []
-    arrived = asyncio.Event()
-
-    def on_message(message: tuple) -> None:
-        answers.append(message)
-        if len(answers) == 5:
-            arrived.set()
-
-    trainer = Trainer(on_message, "cpu", threads=1, niceness=0)
-    try:
-        # Everything is queued before the process starts, so it finds all of it at once.
-        for name in ("a", "b"):
-            brain = Brain(name, HP, 4, seed=0)
-            trainer.send(brain.messages)
-            f = np.ones(4, np.float32)
-            trainer.send([("add", name, 1, Transition(f, 0, 1, 1.0, f, False))])
-        trainer.send([("train", "a", 1), ("train", "a", 1)])
-        trainer.send([("train", "b", 1)])
-        # An older or newer generation, and a brain nobody created: answered, not trained.
-        trainer.send([("train", "a", 99), ("train", "nobody", 1)])
-        await trainer.start()
-        await asyncio.wait_for(arrived.wait(), 60)
-    finally:
-        assert await trainer.stop(5.0) is True
-    kinds = [(m[0], m[1], m[2]) for m in answers]
-    # Agents take turns, one round each: a, b, nobody (no such brain), then a's second round,
-    # then a's round for a generation it does not have. Unknown work is answered "none".
-    assert kinds == [
-        ("round", "a", 1),
-        ("round", "b", 1),
-        ("none", "nobody", 1),
-        ("round", "a", 1),
-        ("none", "a", 99),
-    ]
-    outcome = answers[0][3]
-    assert outcome.epochs == 1 and outcome.buffer_fill == 1 and np.isfinite(outcome.loss)
-    # Brains took turns, so no round was followed at once by its brain's next: all send weights.
-    assert all(len(m[3].weights.matrices) == 2 for m in answers if m[0] == "round")
+from server.learner import RoundOutcome
+from server.messages import (
+    Add,
+    BrainFailed,
+    Configure,
+    Create,
+    Created,
+    Drop,
+    RoundFailed,
+    Train,
+    Trained,
+    Untrained,
+)
+from server.scheduler import FairQueue
+from server.trainer import Trainer
+from server.weights import Snapshot
 
 
-async def test_a_training_process_that_dies_is_noticed(caplog) -> None:
-    trainer = Trainer(lambda _: None, "cpu", threads=1, niceness=0)
-    await trainer.start()
-    try:
-        assert trainer.alive
-        trainer._process.kill()
-        for _ in range(100):
-            if not trainer.alive:
-                break
-            await asyncio.sleep(0.05)
-        assert not trainer.alive
-        assert "ended unexpectedly" in caplog.text
-        trainer.send([("train", "a", 1)])  # sending to a dead process raises nothing
-    finally:
-        await trainer.stop(5.0)
+class Clock:
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
 
 
 class ScriptedLearner:
-    """Stands in for a Learner: rounds succeed or raise as scripted; weights name the round."""
+    """Stands in for a Learner: each round takes ``seconds`` of the clock and succeeds,
+    fails or finds too few transitions as scripted; weights name the round."""
 
-    def __init__(self, script: list[str]):
-        self.script = script
+    def __init__(self, clock: Clock, seconds: float, script: list[str]):
+        self.clock, self.seconds, self.script = clock, seconds, script
         self.rounds = 0
+        self.added: list = []
+        self.configured: list = []
 
     def weights(self) -> Snapshot:
         return Snapshot(f"weights after {self.rounds} rounds")
 
-    def train_round(self, stopping, weights: bool = True) -> RoundOutcome:
+    def add(self, transition) -> None:
+        self.added.append(transition)
+
+    def configure(self, hp) -> None:
+        self.configured.append(hp)
+
+    def train_round(self, stopping) -> RoundOutcome | None:
+        self.clock.now += self.seconds
+        step = self.script.pop(0) if self.script else "ok"
+        if step == "none":
+            return None
         self.rounds += 1
-        if self.script.pop(0) == "fail":
+        if step == "fail":
             raise ArithmeticError("loss nan is not finite")
-        snapshot = self.weights() if weights else Snapshot(None)
-        return RoundOutcome(0.5, 1, 4, 0.001, *snapshot)
+        return RoundOutcome(0.5, 1, 4, self.seconds)
 
 
-def scripted_rounds(**scripts: list[str]) -> Rounds:
-    rounds = Rounds(lambda hp, width, seed: ScriptedLearner(scripts[hp]), parse_hp=str)
-    for agent in scripts:
-        rounds.handle(("create", agent, 1, agent, 4, 0))
-    return rounds
+def trainer_with(**brains: tuple[float, list[str]]) -> tuple[Trainer, Clock, dict]:
+    """A Trainer whose brains' Creates have been worked: name -> (seconds per round, script).
+    A script of "boom" makes building the learner fail."""
+    clock = Clock()
+    learners: dict[str, ScriptedLearner] = {}
+
+    def make(create: Create) -> ScriptedLearner:
+        seconds, script = brains[create.agent]
+        if script == ["boom"]:
+            raise MemoryError("Unable to allocate 4.5 PiB for an array")
+        learners[create.agent] = ScriptedLearner(clock, seconds, list(script))
+        return learners[create.agent]
+
+    trainer = Trainer(make, parse_hp=dict, clock=clock)
+    for agent in brains:
+        trainer.accept(Create(agent, 1, {}, 4, 0))
+    return trainer, clock, learners
 
 
-def run_all(rounds: Rounds) -> list[tuple]:
+def run_all(trainer: Trainer) -> list:
     answers = []
-    while rounds.pending:
-        answers.append(rounds.run_next(lambda: False))
+    while trainer.has_work:
+        answers += trainer.work()
     return answers
 
 
+def test_every_train_gets_one_answer_and_adds_come_first() -> None:
+    trainer, _, learners = trainer_with(a=(0.001, ["ok", "none"]))
+    trainer.accept(Add("a", 1, "t1"))
+    trainer.accept(Configure("a", 1, {"Gamma": 0.5}))
+    trainer.accept(Train("a", 1))
+    trainer.accept(Add("a", 1, "t2"))
+    trainer.accept(Train("a", 1))
+    answers = run_all(trainer)
+    assert [type(m) for m in answers] == [Created, Trained, Untrained]
+    assert learners["a"].added == ["t1", "t2"] and learners["a"].configured == [{"Gamma": 0.5}]
+    # The first round's weights were left to the next answer, which brings them.
+    assert answers[1].snapshot is None
+    assert answers[2].snapshot == Snapshot("weights after 1 rounds")
+
+
+def test_work_for_an_older_generation_or_an_unknown_brain_is_dropped() -> None:
+    trainer, _, learners = trainer_with(a=(0.001, []))
+    trainer.accept(Train("a", 7))
+    trainer.accept(Add("a", 7, "stale"))
+    trainer.accept(Train("nobody", 1))
+    assert [type(m) for m in run_all(trainer)] == [Created]
+    assert learners["a"].added == []
+
+
+def test_a_newer_create_supersedes_everything_queued_before_it() -> None:
+    builds = []
+    clock = Clock()
+
+    def make(create: Create) -> ScriptedLearner:
+        builds.append(create.generation)
+        return ScriptedLearner(clock, 0.001, [])
+
+    trainer = Trainer(make, parse_hp=dict, clock=clock)
+    for generation in range(1, 51):  # a game that rebuilds its brain on every call
+        trainer.accept(Create("a", generation, {}, 4, 0))
+        trainer.accept(Add("a", generation, "t"))
+        trainer.accept(Train("a", generation))
+    answers = run_all(trainer)
+    assert builds == [50]  # one build, not fifty
+    assert [(type(m), m.generation) for m in answers] == [(Created, 50), (Trained, 50)]
+
+
+def test_brains_share_the_trainers_time_not_turns() -> None:
+    trainer, clock, learners = trainer_with(heavy=(0.1, []), light=(0.001, []))
+    run_all(trainer)  # the Creates
+    for _ in range(200):
+        trainer.accept(Train("light", 1))
+    for _ in range(4):
+        trainer.accept(Train("heavy", 1))
+    order = [m.agent for m in run_all(trainer) if isinstance(m, Trained)]
+    # While the heavy brain's first round ran (0.1 s) the light one waited; then the light
+    # one caught up on about 100 of its rounds (0.1 s) before the heavy one ran again.
+    between = order.index("heavy", order.index("heavy") + 1) - order.index("heavy") - 1
+    assert 90 <= between <= 110, order[:120]
+    assert learners["light"].rounds == 200 and learners["heavy"].rounds == 4
+
+
+def test_a_brain_that_idles_earns_no_credit() -> None:
+    trainer, _, _ = trainer_with(a=(0.01, []), b=(0.01, []))
+    run_all(trainer)
+    for _ in range(50):  # a trains alone for 0.5 s
+        trainer.accept(Train("a", 1))
+    run_all(trainer)
+    for _ in range(10):
+        trainer.accept(Train("a", 1))
+        trainer.accept(Train("b", 1))
+    order = [m.agent for m in run_all(trainer)]
+    # b starts level with a, not 0.5 s behind: they alternate.
+    assert order[:6] in (["a", "b"] * 3, ["b", "a"] * 3), order
+
+
 def test_only_the_last_of_a_brains_back_to_back_rounds_sends_weights() -> None:
-    rounds = scripted_rounds(a=["ok", "ok", "ok"])
+    trainer, _, _ = trainer_with(a=(0.001, []))
     for _ in range(3):
-        rounds.handle(("train", "a", 1))
-    answers = run_all(rounds)
-    assert [m[3].weights for m in answers] == [None, None, "weights after 3 rounds"]
+        trainer.accept(Train("a", 1))
+    answers = run_all(trainer)[1:]
+    assert [m.snapshot for m in answers] == [None, None, Snapshot("weights after 3 rounds")]
 
 
 def test_brains_taking_turns_each_send_weights() -> None:
-    rounds = scripted_rounds(a=["ok", "ok"], b=["ok"])
-    for agent in ("a", "a", "b"):
-        rounds.handle(("train", agent, 1))
-    answers = run_all(rounds)
-    assert [(m[1], m[3].weights) for m in answers] == [
-        ("a", "weights after 1 rounds"),
-        ("b", "weights after 1 rounds"),
-        ("a", "weights after 2 rounds"),
-    ]
+    trainer, _, _ = trainer_with(a=(0.001, []), b=(0.001, []))
+    for agent in ("a", "b", "a", "b"):
+        trainer.accept(Train(agent, 1))
+    answers = [m for m in run_all(trainer) if isinstance(m, Trained)]
+    assert all(m.snapshot is not None for m in answers), answers
 
 
-def test_a_failed_round_brings_the_weights_its_predecessor_left_to_it() -> None:
-    rounds = scripted_rounds(a=["ok", "fail", "fail"])
-    for _ in range(3):
-        rounds.handle(("train", "a", 1))
-    first, second, third = run_all(rounds)
-    assert first[0] == "round" and first[3].weights is None
-    assert second[:3] == ("failed", "a", 1) and second[4] == Snapshot("weights after 2 rounds")
-    assert third[:3] == ("failed", "a", 1) and third[4] is None  # nothing was owed any more
+@pytest.mark.parametrize("then", ["fail", "none"])
+def test_weights_left_for_a_round_that_trains_nothing_still_arrive(then) -> None:
+    trainer, _, _ = trainer_with(a=(0.001, ["ok", then]))
+    trainer.accept(Train("a", 1))
+    trainer.accept(Train("a", 1))
+    first, second = run_all(trainer)[1:]
+    assert isinstance(first, Trained) and first.snapshot is None
+    assert isinstance(second, RoundFailed if then == "fail" else Untrained)
+    assert second.snapshot == Snapshot(f"weights after {1 if then == 'none' else 2} rounds")
+
+
+def test_a_failed_round_answers_with_the_learners_weights_and_the_brain_goes_on() -> None:
+    trainer, _, _ = trainer_with(a=(0.001, ["fail", "ok"]))
+    trainer.accept(Train("a", 1))
+    trainer.accept(Train("a", 1))
+    failed, trained = run_all(trainer)[1:]
+    assert isinstance(failed, RoundFailed) and "not finite" in failed.problem
+    assert failed.snapshot == Snapshot("weights after 1 rounds")
+    assert isinstance(trained, Trained)
+
+
+def test_a_learner_that_cannot_be_built_fails_its_brain_only() -> None:
+    trainer, _, learners = trainer_with(big=(0.001, ["boom"]), small=(0.001, []))
+    answers = run_all(trainer)
+    failed = next(m for m in answers if m.agent == "big")
+    assert isinstance(failed, BrainFailed)
+    assert failed.problem.startswith("MemoryError: Unable to allocate")
+    # Its later work is dropped; the other brain trains on.
+    trainer.accept(Train("big", 1))
+    trainer.accept(Add("big", 1, "t"))
+    trainer.accept(Train("small", 1))
+    assert [(m.agent, type(m)) for m in run_all(trainer)] == [("small", Trained)]
+    # A new Create (a reset or a rebuild) tries again.
+    trainer.accept(Create("big", 2, {}, 4, 0))
+    assert [type(m) for m in run_all(trainer)] == [BrainFailed]
+
+
+def test_drop_forgets_a_brain_at_once() -> None:
+    trainer, _, _ = trainer_with(a=(0.001, []))
+    run_all(trainer)
+    trainer.accept(Train("a", 1))
+    trainer.accept(Drop("a"))
+    assert not trainer.has_work and "a" not in trainer.slots
+
+
+def test_fair_queue_orders_by_time_used() -> None:
+    queue = FairQueue()
+    for key in ("a", "b", "c"):
+        queue.ready(key)
+    assert queue.pop() == "a"
+    queue.charge("a", 5.0)
+    queue.ready("a")
+    assert [queue.pop(), queue.pop(), queue.pop()] == ["b", "c", "a"]
+    assert not queue
+    queue.ready("b")
+    queue.charge("b", 1.0)  # charged while waiting: still there, under its new time
+    assert "b" in queue and queue.pop() == "b"
+    assert queue.would_go_next("x", 0.0)

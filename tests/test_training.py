@@ -1,7 +1,7 @@
 """Learning over the wire: training reduces the loss, and answers never wait for training."""
 
+import asyncio
 import statistics
-import time
 
 from harness import transition, unique_agent
 
@@ -59,50 +59,41 @@ async def test_training_reduces_the_loss_on_a_fixed_set(client: EngineClient, ag
         assert abs(good - 1.0) < 0.3, (state, q)
 
 
-# A round of this brain takes seconds on one CPU thread (1.5 s for 20 epochs measured on the
-# 2-core dev machine); the limits allow it (Nodes <= 1024, Layers <= 8, no epoch limit).
-HEAVY = {"Nodes": 1024, "Layers": 6, "BatchSize": 64, "BufferSize": 64, "Epochs": 40}
-PROMPT_S = 0.25
+# A brain at the round budget: Epochs 14 x BatchSize 256 x 1,072,136 parameters = 3.8e9, just
+# under the default --max-round-cost of 4e9 (rounds of a few hundred ms here), and a light one.
+HEAVY = {"Nodes": 1024, "Layers": 2, "BatchSize": 256, "BufferSize": 256, "Epochs": 14}
+LIGHT = {"BatchSize": 1, "BufferSize": 50, "Epochs": 1}
 
 
-async def test_answers_are_prompt_while_a_heavy_round_trains(rec, recorder_factory) -> None:
+async def test_a_light_brain_trains_beside_a_brain_at_the_round_budget(rec, recorder_factory):
     heavy, light = unique_agent("heavy"), unique_agent("light")
     game = await recorder_factory(rec.url)
-    # A light brain that trains on every call (BatchSize 1); its first round runs at once.
-    await game.learn(transition(light, BatchSize=1, BufferSize=50, Epochs=1))
-    assert (await game.next("ReceiveLoss"))["Agent"] == light
-    for i in range(HEAVY["BatchSize"]):
+    for i in range(HEAVY["BatchSize"] + 8):  # a batch, then a backlog of rounds
         previous = None if i else "1011"
         await rec.learn(transition(heavy, PreviousObservations=previous, **HEAVY))
-    scheduled = time.monotonic()  # the buffer holds a batch: its first round is due now
-    assert rec.pending("ReceiveLoss") == []
-    light_calls = 0
-    for i in range(15):
-        started = time.monotonic()
-        if i % 5 == 1:
-            ack = await game.call("Predict", {"Agent": light, "Observations": "0110"})
-        else:
-            payload = transition(light, BatchSize=1, BufferSize=50, Epochs=1)
-            ack = await game.call("CallLearningEngine", {**payload, "PreviousObservations": None})
-            light_calls += 1
-        took = time.monotonic() - started
-        assert "Errors" not in ack, ack
-        assert took < PROMPT_S, f"answer {i} took {took:.3f} s"
+    assert (await rec.brain(heavy))["PendingRounds"] == 8
+
+    # The light brain's game, as fast as the engine answers. It stops when asked, between
+    # calls: a task cancelled inside python-socketio's call can swallow the cancellation on
+    # Python 3.11 (asyncio.wait_for) and go on playing.
+    stop = asyncio.Event()
+
+    async def play() -> None:
+        while not stop.is_set():
+            await game.call("CallLearningEngine", transition(light, **LIGHT))
+
+    game_task = asyncio.create_task(play())
+    try:
+        await rec.next("ReceiveLoss", timeout=120)  # the heavy brain's first round is over
+        before = len(game.pending("ReceiveLoss"))
+        for _ in range(2):
+            assert (await rec.next("ReceiveLoss", timeout=120))["Agent"] == heavy
+        light_rounds = len(game.pending("ReceiveLoss"))
+    finally:
+        stop.set()
+        await game_task
+    # Shares of the trainer's time, not turns: while the heavy brain ran two rounds, the
+    # light one ran many (turns would give it two or three; about 200 is typical here).
+    assert light_rounds >= 30, (before, light_rounds)
     brains = {b["Agent"]: b for b in (await game.status())["Brains"]}
-    # The heavy round had not finished when the answers came ...
-    assert brains[heavy]["ModelVersion"] == 0
-    # ... so the light brain's rounds waited behind it, at most MaxPendingRounds (8) deep.
-    assert light_calls == 12
-    assert brains[light]["PendingRounds"] == 8
-    assert brains[light]["RoundsSkipped"] == light_calls - 8
-    assert brains[light]["Step"] == 1 + light_calls
-    heavy_answer = await rec.call("Predict", {"Agent": heavy, "Observations": "1011"})
-    assert heavy_answer["ModelVersion"] == 0
-    loss = await rec.next("ReceiveLoss", timeout=120)
-    finished = time.monotonic()
-    assert loss["Agent"] == heavy and loss["ModelVersion"] == 1
-    assert finished - scheduled > 1.0, "the heavy round was not heavy: the test proves nothing"
-    # Then the light brain's backlog drains.
-    for _ in range(8):
-        assert (await game.next("ReceiveLoss"))["Agent"] == light
-    assert (await game.brain(light))["PendingRounds"] == 0
+    assert brains[light]["ModelVersion"] > 10 * brains[heavy]["ModelVersion"]

@@ -1,0 +1,156 @@
+"""What a brain costs, counted before anything is allocated, and the budgets it must fit.
+
+Each size a game sends has a limit of its own (``protocol/limits.py``), but their products do
+not: at the limits a brain would have 8.4 million parameters, a replay buffer of 8 GiB and
+rounds of seconds, and a few hundred such brains would take any machine. The budgets bound
+the products, per brain (parameters, round cost, replay bytes) and over all brains (memory),
+and a refusal says which budget, what was asked, and how much room there is.
+"""
+
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+from protocol.hyperparameters import Hyperparameters
+from protocol.limits import Limits
+from protocol.wire import FieldProblem, ProtocolError
+from server.encoding import action_width
+from server.replay import allocated_bytes
+
+# Copies of a brain's parameters that live as long as it does: in its training process the
+# network, its gradients, Adam's two moments, a target network (counted always: TargetUpdate
+# can be turned on without a rebuild) and the last finite snapshot kept for recoveries; on the
+# event loop the snapshot that answers, and one more on its way through the pipe.
+PARAMETER_COPIES = 8
+FLOAT_BYTES = 4
+
+
+class Cost(NamedTuple):
+    parameters: int
+    round_cost: int  # Epochs x BatchSize x parameters
+    replay_bytes: int  # the buffer's whole allocation
+    memory_bytes: int  # what the brain counts against the engine's memory budget
+
+
+def parameter_count(hp: Hyperparameters, obs_width: int) -> int:
+    """Weights and biases of the brain's network (noisy layers have a scale for each)."""
+    per_value = 2 if hp.noisy_nets else 1
+    total, width = 0, obs_width + action_width(hp)
+    for _ in range(hp.layers):
+        total += (width + 1) * hp.nodes
+        width = hp.nodes
+    outputs = hp.max_actions + (1 if hp.dueling else 0)  # a dueling head adds V(s)
+    return per_value * (total + (width + 1) * outputs)
+
+
+def cost_of(hp: Hyperparameters, obs_width: int, replay_room: int) -> Cost:
+    """``replay_room``: the transitions its buffer's arrays hold (the largest BufferSize asked
+    for since the buffer was made: a smaller one does not give memory back)."""
+    parameters = parameter_count(hp, obs_width)
+    replay = allocated_bytes(replay_room, obs_width)
+    inputs = obs_width + action_width(hp)
+    # A round's batch: its observations and states, and each layer's activations and their
+    # gradients, forward and backward.
+    batch = hp.batch_size * (2 * (obs_width + inputs) + 4 * (hp.layers * hp.nodes + hp.max_actions))
+    memory = replay + PARAMETER_COPIES * FLOAT_BYTES * parameters + FLOAT_BYTES * batch
+    return Cost(parameters, hp.epochs * hp.batch_size * parameters, replay, memory)
+
+
+def check_brain(name: str, cost: Cost, hp: Hyperparameters, width: int, limits: Limits) -> None:
+    """The per-brain budgets. Raises ProtocolError naming each that ``cost`` is over."""
+    errors = []
+    if cost.parameters > limits.max_parameters:
+        fits = _largest(
+            lambda n: parameter_count(_with(hp, nodes=n), width),
+            limits.max_nodes,
+            limits.max_parameters,
+        )
+        room = (
+            f"at Layers {hp.layers}, Nodes up to {fits} fit"
+            if fits
+            else "even Nodes 1 does not fit: fewer Layers, a shorter observation or fewer "
+            "MaxActions"
+        )
+        errors.append(
+            (
+                "Nodes",
+                f"Layers {hp.layers} x Nodes {hp.nodes} on {width} observation inputs and "
+                f"{hp.max_actions} actions is {cost.parameters:,} parameters, above this "
+                f"engine's budget of {limits.max_parameters:,} per brain (--max-parameters): "
+                f"{room}",
+            )
+        )
+    elif cost.round_cost > limits.max_round_cost:
+        per_epoch = hp.batch_size * cost.parameters
+        epochs = limits.max_round_cost // per_epoch
+        room = (
+            f"Epochs up to {epochs} at BatchSize {hp.batch_size}"
+            if epochs
+            else f"BatchSize up to {limits.max_round_cost // cost.parameters} at Epochs 1"
+        )
+        errors.append(
+            (
+                "Epochs",
+                f"a round of Epochs {hp.epochs} x BatchSize {hp.batch_size} x "
+                f"{cost.parameters:,} parameters costs {cost.round_cost:.3g}, above this "
+                f"engine's budget of {limits.max_round_cost:.3g} per round "
+                f"(--max-round-cost): {room} fit",
+            )
+        )
+    if cost.replay_bytes > limits.max_replay_bytes:
+        fits = _largest(
+            lambda n: allocated_bytes(n, width), limits.max_buffer_size, limits.max_replay_bytes
+        )
+        errors.append(
+            (
+                "BufferSize",
+                f"a buffer of {hp.buffer_size:,} transitions of {width} inputs takes "
+                f"{_bytes(cost.replay_bytes)}, above this engine's budget of "
+                f"{_bytes(limits.max_replay_bytes)} per brain (--max-replay-bytes): BufferSize "
+                f"up to {fits:,} fits at this observation width",
+            )
+        )
+    if errors:
+        raise ProtocolError(
+            f"brain '{name}' would be over budget: {', '.join(f for f, _ in errors)}",
+            [FieldProblem(field=field, problem=problem) for field, problem in errors],
+        )
+
+
+def check_engine(name: str, needed: int, others: int, count: int, limits: Limits) -> None:
+    """The engine's memory budget: ``needed`` bytes for this brain, ``others`` held by the
+    ``count`` other brains."""
+    budget = limits.memory_budget
+    if needed + others <= budget:
+        return
+    left = max(0, budget - others)
+    raise ProtocolError.single(
+        "Agent",
+        f"brain '{name}' needs {_bytes(needed)}, and the engine's memory budget of "
+        f"{_bytes(budget)} (--memory-budget) has {_bytes(left)} left ({count} other brains "
+        "hold the rest): make it smaller (BufferSize, Nodes, Layers) or delete brains that "
+        "are no longer needed (DeleteBrain)",
+    )
+
+
+def _with(hp: Hyperparameters, **update: int) -> Hyperparameters:
+    return hp.model_copy(update=update)
+
+
+def _largest(size: Callable[[int], int], upper: int, budget: int) -> int:
+    """The largest n in 1..upper with size(n) <= budget (size grows with n); 0 if none."""
+    low, high = 0, upper
+    while low < high:
+        middle = (low + high + 1) // 2
+        if size(middle) <= budget:
+            low = middle
+        else:
+            high = middle - 1
+    return low
+
+
+def _bytes(count: int) -> str:
+    if count < 1024:
+        return f"{count} B"
+    exponent = min(int(math.log(count, 1024)), 4)
+    return f"{count / 1024**exponent:.1f} {('B', 'KiB', 'MiB', 'GiB', 'TiB')[exponent]}"

@@ -1,0 +1,154 @@
+"""The messages between the event loop and its learners: plain, typed, in one place.
+
+They are the learner service's seam (shared/DESIGN.md): plain data only (numbers, strings,
+bytes, NumPy arrays and NamedTuples of them), never tensors or sockets, so the same messages
+can travel over a pipe to a local process today and to other machines later. Each is a
+NamedTuple whose type is its tag (``match message: case Train(agent, generation): ...``);
+one pickles in about 2 us, which matters on the path of every call.
+
+Engine to learner: Create, Add, Configure, Train, Drop, Stop.
+Learner to engine: Ready, Created, Trained, Untrained, RoundFailed, BrainFailed.
+
+``generation`` is a token the engine gives every learner it asks for (a new brain, a rebuild,
+a reset, a restore after the training process was lost); it is unique within the engine, so
+work for an older learner is recognised and dropped on both sides. Every Train gets one
+answer (Trained, Untrained or RoundFailed), unless a newer Create or a Drop for its brain
+overtakes it, or its learner failed (BrainFailed): the engine forgets a generation's rounds
+when it starts another.
+"""
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from server.weights import Snapshot, Weights
+
+
+class Transition(NamedTuple):
+    """One stored transition, encoded (the fields of ``replay.Batch``, one row)."""
+
+    obs: np.ndarray
+    last_action: int
+    action: int
+    reward: float
+    next_obs: np.ndarray
+    done: bool
+    next_last_action: int | None = None  # None: the action (a one-step transition)
+    steps: int = 1  # rewards summed in ``reward``: the bootstrap is discounted gamma**steps
+
+    def packed(self) -> "Transition":
+        """For the pipe: the observations as float32 bytes, which pickle in about a tenth of
+        the time that arrays do (the largest cost of a message otherwise)."""
+        return self._replace(obs=self.obs.tobytes(), next_obs=self.next_obs.tobytes())
+
+    def unpacked(self) -> "Transition":
+        obs, next_obs = (np.frombuffer(o, np.float32) for o in (self.obs, self.next_obs))
+        return self._replace(obs=obs, next_obs=next_obs)
+
+
+# -- engine to learner ------------------------------------------------------------------------
+
+
+class Create(NamedTuple):
+    """Build a learner: a new network and an empty buffer."""
+
+    agent: str
+    generation: int
+    hyperparameters: dict[str, Any]  # wire form: Hyperparameters.to_wire()
+    obs_width: int
+    seed: int  # initial weights, and the learner's sampling
+    weights: Weights | None = None  # start from these (a restore), not from ``seed``'s
+
+
+class Add(NamedTuple):
+    agent: str
+    generation: int
+    transition: Transition  # packed
+
+
+class Configure(NamedTuple):
+    """New tuning, never a new architecture: applies from the next round."""
+
+    agent: str
+    generation: int
+    hyperparameters: dict[str, Any]
+
+
+class Train(NamedTuple):
+    """One round is due: Epochs gradient steps on one sample of BatchSize."""
+
+    agent: str
+    generation: int
+
+
+class Drop(NamedTuple):
+    """Forget the brain's learner (DeleteBrain)."""
+
+    agent: str
+
+
+class Stop(NamedTuple):
+    """End the process once the work in hand is done."""
+
+
+# -- learner to engine ------------------------------------------------------------------------
+
+
+class Ready(NamedTuple):
+    """The process has imported torch, warmed up, and reads its pipe."""
+
+    pid: int
+
+
+class Created(NamedTuple):
+    """The learner exists; its weights, for the brain to answer from."""
+
+    agent: str
+    generation: int
+    snapshot: Snapshot
+
+
+class Trained(NamedTuple):
+    """A round ran. ``snapshot`` is None when the brain's next round runs right after this
+    one and will bring newer weights (the trainer's ``superseded``)."""
+
+    agent: str
+    generation: int
+    loss: float
+    epochs: int
+    buffer_fill: int
+    seconds: float
+    snapshot: Snapshot | None
+
+
+class Untrained(NamedTuple):
+    """No round ran (the buffer held less than a batch); brings weights an earlier round
+    left to it, if any."""
+
+    agent: str
+    generation: int
+    snapshot: Snapshot | None
+
+
+class RoundFailed(NamedTuple):
+    """The round failed (a non-finite loss, say) and its steps were not kept; the learner's
+    weights as they now are, which the brain answers from."""
+
+    agent: str
+    generation: int
+    problem: str
+    snapshot: Snapshot
+
+
+class BrainFailed(NamedTuple):
+    """The learner could not be built or kept (out of memory, say): it is gone, the rest of
+    the process goes on. The brain answers from its last weights until it is rebuilt, reset
+    or restored."""
+
+    agent: str
+    generation: int
+    problem: str
+
+
+ToLearner = Create | Add | Configure | Train | Drop | Stop
+ToEngine = Ready | Created | Trained | Untrained | RoundFailed | BrainFailed

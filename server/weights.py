@@ -1,0 +1,55 @@
+"""A network's weights as NumPy arrays, and the forward pass that answers from them.
+
+The event loop answers every call from such a snapshot, never from a training network: no
+lock, no torch, no waiting for a round (``benchmarks/levers.py``: about 11 us against 27 us
+for PyTorch's ``inference_mode``). The trainer makes snapshots (``server/qnet.py``) and sends
+them over the pipe as plain arrays.
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+
+
+class Weights(NamedTuple):
+    """A consistent snapshot of a network's parameters, as (in, out) matrices and biases.
+
+    A dueling head is folded into one linear layer (Q is linear in the last hidden units).
+    """
+
+    matrices: tuple[np.ndarray, ...]
+    biases: tuple[np.ndarray, ...]
+    activation: str = "relu"
+
+    def is_finite(self) -> bool:
+        return all(np.isfinite(a).all() for a in (*self.matrices, *self.biases))
+
+
+class Snapshot(NamedTuple):
+    """What answers act on, and, for noisy nets, the means that Predict answers from."""
+
+    weights: Weights
+    greedy_weights: Weights | None = None
+
+    @property
+    def greedy(self) -> Weights:
+        return self.greedy_weights or self.weights
+
+
+def q_values(weights: Weights, states: np.ndarray) -> np.ndarray:
+    """Forward pass in NumPy: about 5 us for one state, against about 30 us in PyTorch."""
+    x = states
+    last = len(weights.matrices) - 1
+    activate = _NUMPY_ACTIVATIONS[weights.activation]
+    for i, (w, b) in enumerate(zip(weights.matrices, weights.biases, strict=True)):
+        x = x @ w + b
+        if i < last:
+            x = activate(x)
+    return x
+
+
+_NUMPY_ACTIVATIONS = {
+    "relu": lambda x: np.maximum(x, 0.0, out=x),
+    "elu": lambda x: np.where(x > 0.0, x, np.expm1(np.minimum(x, 0.0))),
+    "tanh": lambda x: np.tanh(x, out=x),
+}
