@@ -1,9 +1,10 @@
 """Framed messages over the pipes between the event loop and a training process.
 
 The event loop's end (``LoopChannel``) rides on asyncio's pipe transports (uvloop's where it
-runs): their end of file, error and write-buffer handling is the loop's own, and they cost
-the loop less CPU per message than the hand-written reader and writer they replaced
-(``benchmarks/ipc.py``: about 0.8 against 1.0 us, with round trips the same). The training
+runs): their end of file, errors and write buffer are the loop's own. ``benchmarks/ipc.py``
+measured them against multiprocessing.connection and against the hand-written reader and
+writer they replaced: round trips the same as the hand-written end's (about 115-125 us), a
+loop CPU per round trip of 47-51 us against multiprocessing.connection's 69-70. The training
 process's end (``BlockingEnd``) blocks: it waits for messages only when it has nothing to do.
 
 A frame is an 8-byte little-endian length and a body: the pickle's length (4 bytes), the

@@ -9,6 +9,7 @@ restore builds one from the weights the event loop held.
 import copy
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -33,6 +34,23 @@ class RoundOutcome(NamedTuple):
 
 class WeightsDiverged(ArithmeticError):
     """A round left non-finite weights; the learner went back to its last finite ones."""
+
+
+@dataclass
+class Round:
+    """A round in progress: its sample and targets fixed, its epochs still to run."""
+
+    batch: qnet.TensorBatch
+    index: np.ndarray
+    targets: torch.Tensor
+    epochs: int
+    seconds: float  # the round's own compute so far, whatever ran between its epochs
+    losses: list[float] = field(default_factory=list)
+    td_error: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+
+    @property
+    def finished(self) -> bool:
+        return len(self.losses) >= self.epochs
 
 
 def build_network(hp: Hyperparameters, obs_width: int, seed: int) -> torch.nn.Sequential:
@@ -96,13 +114,9 @@ class Learner:
             transition = transition.unpacked()
         self.buffer.add(*transition)
 
-    def train_round(self, stopping: Callable[[], bool] = lambda: False) -> RoundOutcome | None:
-        """Epochs gradient steps on one BatchSize sample. None if the buffer holds too few.
-
-        Raises qnet.TrainingDiverged if a loss was not finite (that step is not applied), and
-        WeightsDiverged if the weights were not finite after the round (the learner is back
-        at its last finite weights, with a fresh optimizer).
-        """
+    def start_round(self) -> "Round | None":
+        """A round of Epochs gradient steps on one BatchSize sample, its targets computed now
+        and fixed for all its epochs. None if the buffer holds too few transitions."""
         hp = self.hp
         if len(self.buffer) < hp.batch_size:
             return None
@@ -110,35 +124,64 @@ class Learner:
         for group in self.optimizer.param_groups:
             group["lr"] = hp.learning_rate * hp.learning_rate_decay**self.rounds
         batch, index = self._sample()
+        targets = qnet.td_targets(self.net, batch, hp.gamma, self.target_net, hp.double_dqn)
+        return Round(batch, index, targets, hp.epochs, time.perf_counter() - started)
+
+    def step_round(self, round_: "Round") -> None:
+        """The round's next epoch. Raises qnet.TrainingDiverged if the loss was not finite (the
+        step is not applied), and WeightsDiverged as ``finish_round`` does."""
+        hp = self.hp
+        started = time.perf_counter()
         try:
-            loss, td_error = qnet.train_round(
+            loss, errors = qnet.gradient_step(
                 self.net,
                 self.optimizer,
-                batch,
-                hp.gamma,
-                hp.epochs,
-                stopping,
-                target_net=self.target_net,
-                double=hp.double_dqn,
+                round_.batch,
+                round_.targets,
                 huber=hp.loss_function == "huber",
                 grad_clip=hp.grad_clip,
+                td_error=not round_.losses,
             )
-        finally:
+        except qnet.TrainingDiverged:
             self._keep_finite()
+            raise
+        if errors is not None:
+            round_.td_error = errors
+        round_.losses.append(loss)
+        round_.seconds += time.perf_counter() - started
+
+    def finish_round(self, round_: "Round") -> RoundOutcome:
+        """Priorities, the target network, and a check that the weights are finite (if not,
+        WeightsDiverged: the learner is back at its last finite weights, with a fresh
+        optimizer)."""
+        hp = self.hp
+        started = time.perf_counter()
+        qnet.reset_noise(self.net)  # answers until the next round explore with unused noise
+        self._keep_finite()
         self.rounds += 1
         if hp.prioritized_replay:
-            self.buffer.update_priorities(index, td_error)
+            self.buffer.update_priorities(round_.index, round_.td_error)
         if self.target_net is not None:
             if hp.tau > 0:
                 qnet.polyak(self.target_net, self.net, hp.tau)
             elif self.rounds % hp.target_update == 0:
                 self.target_net.load_state_dict(self.net.state_dict())
         return RoundOutcome(
-            loss=loss,
-            epochs=hp.epochs,
+            loss=sum(round_.losses) / len(round_.losses),
+            epochs=len(round_.losses),
             buffer_fill=len(self.buffer),
-            seconds=time.perf_counter() - started,
+            seconds=round_.seconds + time.perf_counter() - started,
         )
+
+    def train_round(self, stopping: Callable[[], bool] = lambda: False) -> RoundOutcome | None:
+        """A whole round at once (``stopping`` is checked between epochs): what tests and
+        warm-up use; a trainer runs the epochs one unit of work at a time."""
+        round_ = self.start_round()
+        if round_ is None:
+            return None
+        while not round_.finished and not (round_.losses and stopping()):
+            self.step_round(round_)
+        return self.finish_round(round_)
 
     def _keep_finite(self) -> None:
         if qnet.is_finite(self.net):

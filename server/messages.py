@@ -131,8 +131,8 @@ class Untrained(NamedTuple):
 
 
 class RoundFailed(NamedTuple):
-    """The round failed (a non-finite loss, say) and its steps were not kept; the learner's
-    weights as they now are, which the brain answers from."""
+    """The round failed (a loss that was not finite, say: that step was not applied); the
+    learner's weights as they now are, which the brain answers from."""
 
     agent: str
     generation: int

@@ -172,6 +172,41 @@ class TrainingDiverged(ArithmeticError):
     """A loss was not finite (rewards far too large?): that step was not applied."""
 
 
+def gradient_step(
+    net: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    batch: TensorBatch,
+    targets: torch.Tensor,
+    *,
+    huber: bool = False,
+    grad_clip: float = 0.0,
+    td_error: bool = False,
+) -> tuple[float, np.ndarray | None]:
+    """One epoch of a round: a step of weighted MSE (or Huber) towards fixed ``targets``.
+
+    Returns the loss and, with ``td_error``, the TD errors Q(s, a) - y before the step (the
+    new priorities of prioritized replay). Raises TrainingDiverged, without stepping, if the
+    loss is not finite.
+    """
+    reset_noise(net)  # noisy nets: new noise for every gradient step
+    q_taken = net(batch.state).gather(1, batch.action.unsqueeze(1)).squeeze(1)
+    errors = (q_taken - targets).detach().cpu().numpy() if td_error else None
+    if huber:
+        per_item = nn.functional.smooth_l1_loss(q_taken, targets, reduction="none")
+    else:
+        per_item = (q_taken - targets) ** 2
+    loss = (batch.weight * per_item).mean()
+    value = loss.item()
+    if not math.isfinite(value):
+        raise TrainingDiverged(f"loss {value} is not finite; keep rewards within about -1e6..1e6")
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    if grad_clip > 0:
+        nn.utils.clip_grad_norm_(net.parameters(), grad_clip)
+    optimizer.step()
+    return value, errors
+
+
 def train_round(
     net: nn.Module,
     optimizer: torch.optim.Optimizer,
@@ -187,40 +222,23 @@ def train_round(
 ) -> tuple[float, np.ndarray]:
     """One NeuroStudio training round: targets once, then ``epochs`` steps of weighted MSE.
 
-    Returns the mean loss and the TD errors Q(s, a) - y before the first step (the new
-    priorities of prioritized replay). ``stopping`` is checked between epochs, so an engine
-    that is shutting down does not wait for the rest of a long round.
+    Returns the mean loss and the TD errors before the first step. ``stopping`` is checked
+    between epochs, so an engine that is shutting down does not wait for the rest of a long
+    round. (A trainer runs a round's epochs one at a time instead: ``server/learner.Round``.)
     """
     targets = td_targets(net, batch, gamma, target_net, double)
-    total = 0.0
-    done = 0
+    losses: list[float] = []
     td_error = np.zeros(0, dtype=np.float32)
     for _ in range(epochs):
-        if done and stopping():
+        if losses and stopping():
             break
-        reset_noise(net)  # noisy nets: new noise for every gradient step
-        q_taken = net(batch.state).gather(1, batch.action.unsqueeze(1)).squeeze(1)
-        if done == 0:
-            td_error = (q_taken - targets).detach().cpu().numpy()
-        if huber:
-            per_item = nn.functional.smooth_l1_loss(q_taken, targets, reduction="none")
-        else:
-            per_item = (q_taken - targets) ** 2
-        loss = (batch.weight * per_item).mean()
-        value = loss.item()
-        if not math.isfinite(value):
-            raise TrainingDiverged(
-                f"loss {value} is not finite; keep rewards within about -1e6..1e6"
-            )
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if grad_clip > 0:
-            nn.utils.clip_grad_norm_(net.parameters(), grad_clip)
-        optimizer.step()
-        total += value
-        done += 1
+        loss, errors = gradient_step(
+            net, optimizer, batch, targets, huber=huber, grad_clip=grad_clip, td_error=not losses
+        )
+        td_error = td_error if errors is None else errors
+        losses.append(loss)
     reset_noise(net)  # the answers until the next round explore with noise no step has used
-    return total / done, td_error
+    return sum(losses) / len(losses), td_error
 
 
 def snapshot(net: nn.Sequential, greedy: bool = False) -> Weights:

@@ -77,6 +77,10 @@ class BrainRegistry:
         queue_bytes: int,
         notify: Callable[[str, WireModel], None],
     ):
+        if not limits.memory_budget:
+            raise ValueError(
+                "a memory budget of 0 means 'resolve me': EngineSettings.effective_limits"
+            )
         self.limits = limits
         self.learners = learners
         self.seed = seed

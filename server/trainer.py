@@ -11,8 +11,10 @@ It talks to the engine in the typed messages of ``server/messages.py``, over the
 worked next is the fair queue's choice (``server/scheduler.py``): the brain that has used
 the least of this process's time, so that a brain with heavy rounds cannot take the trainer
 from a light one. A unit of work is a brain's queued messages up to and including one Create
-or one Train, the two that cost; its time is charged to the brain. A newer Create empties a
-brain's queue first: a brain rebuilt again and again costs one build, not one per call.
+or the start of one round, and then the round's epochs for up to TIME_SLICE_S; a round with
+epochs left goes on in the brain's next unit, its queue waiting behind it. Its time is
+charged to the brain. A newer Create empties a brain's queue first: a brain rebuilt again and
+again costs one build, not one per call.
 
 Whatever goes wrong with one brain's message fails that brain or that round, and is
 answered (BrainFailed, RoundFailed); the process goes on for the others.
@@ -49,16 +51,21 @@ from server.scheduler import FairQueue
 
 log = logging.getLogger("neurostudio.trainer")
 
+# How long a unit of work may run before the trainer looks at the other brains again, if the
+# brain's round has epochs left: a round of heavy epochs is shared out between them.
+TIME_SLICE_S = 0.02
+
 
 class Slot:
     """One brain in the trainer: its newest generation, its learner, its work in order."""
 
-    __slots__ = ("generation", "learner", "queue", "failed", "owes_weights")
+    __slots__ = ("generation", "learner", "queue", "round", "failed", "owes_weights")
 
     def __init__(self, generation: int):
         self.generation = generation
         self.learner: Any = None  # built when its Create is worked
         self.queue: collections.deque[ToLearner] = collections.deque()
+        self.round: Any = None  # a round in progress: its queue waits behind it
         self.failed = False  # BrainFailed was answered: this generation's messages are dropped
         self.owes_weights = False  # its last round left its weights for the next to bring
 
@@ -112,57 +119,71 @@ class Trainer:
         started = self._clock()
         answers = self._run(agent, slot, stopping)
         self.queue.charge(agent, self._clock() - started)
-        if slot.queue:
+        if slot.queue or slot.round is not None:
             self.queue.ready(agent)
         return answers
 
     def _run(self, agent: str, slot: Slot, stopping: Callable[[], bool]) -> list[ToEngine]:
-        while slot.queue:
-            message = slot.queue.popleft()
-            try:
-                match message:
-                    case Create():
-                        slot.learner = self._make_learner(message)
+        try:
+            if slot.round is not None:
+                return self._continue(agent, slot, stopping)
+            while slot.queue:
+                match slot.queue.popleft():
+                    case Create() as create:
+                        slot.learner = self._make_learner(create)
                         return [Created(agent, slot.generation, slot.learner.weights())]
                     case Add(transition=transition):
                         slot.learner.add(transition)
                     case Configure(hyperparameters=hp):
                         slot.learner.configure(self._parse_hp(hp))
                     case Train():
-                        return [self._round(agent, slot, stopping)]
-            except Exception as error:  # one brain's failure must not end the process
-                log.warning("brain '%s' failed in the trainer: %s", agent, describe(error))
-                slot.failed, slot.learner = True, None
-                slot.queue.clear()
-                return [BrainFailed(agent, slot.generation, describe(error))]
+                        slot.round = slot.learner.start_round()
+                        if slot.round is None:  # fewer transitions than a batch
+                            owed = slot.learner.weights() if slot.owes_weights else None
+                            slot.owes_weights = False
+                            return [Untrained(agent, slot.generation, owed)]
+                        return self._continue(agent, slot, stopping)
+        except Exception as error:  # one brain's failure must not end the process
+            log.warning("brain '%s' failed in the trainer: %s", agent, describe(error))
+            slot.failed, slot.learner, slot.round = True, None, None
+            slot.queue.clear()
+            return [BrainFailed(agent, slot.generation, describe(error))]
         return []
 
-    def _round(self, agent: str, slot: Slot, stopping: Callable[[], bool]) -> ToEngine:
-        learner = slot.learner
+    def _continue(self, agent: str, slot: Slot, stopping: Callable[[], bool]) -> list[ToEngine]:
+        """Epochs of the brain's round for up to TIME_SLICE_S (one at least): a round of
+        heavy epochs lets other brains' work in between them."""
+        learner, round_ = slot.learner, slot.round
+        until = self._clock() + TIME_SLICE_S
         try:
-            outcome = learner.train_round(stopping=stopping)
+            while not round_.finished and not stopping():
+                learner.step_round(round_)
+                if self._clock() >= until:
+                    break
+            if not round_.finished:
+                return []  # more in its next unit of work (or the process is stopping)
+            slot.round = None
+            outcome = learner.finish_round(round_)
         except Exception as error:  # a diverged round: the learner's weights are finite
-            slot.owes_weights = False
-            return RoundFailed(agent, slot.generation, describe(error), learner.weights())
-        if outcome is None:
-            owed = learner.weights() if slot.owes_weights else None
-            slot.owes_weights = False
-            return Untrained(agent, slot.generation, owed)
+            slot.round, slot.owes_weights = None, False
+            return [RoundFailed(agent, slot.generation, describe(error), learner.weights())]
         # When this brain's next round runs right after this one, its weights supersede this
         # one's: only they need to travel (a 256x256 snapshot costs about a tenth of its
         # round). Whatever answers this brain next brings them, so they cannot be lost.
         slot.owes_weights = any(isinstance(m, Train) for m in slot.queue) and (
             self.queue.would_go_next(agent, self.queue.used(agent) + outcome.seconds)
         )
-        return Trained(
-            agent,
-            slot.generation,
-            outcome.loss,
-            outcome.epochs,
-            outcome.buffer_fill,
-            outcome.seconds,
-            None if slot.owes_weights else learner.weights(),
-        )
+        return [
+            Trained(
+                agent,
+                slot.generation,
+                outcome.loss,
+                outcome.epochs,
+                outcome.buffer_fill,
+                outcome.seconds,
+                None if slot.owes_weights else learner.weights(),
+            )
+        ]
 
 
 def describe(error: BaseException) -> str:

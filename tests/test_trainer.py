@@ -6,7 +6,7 @@ fairness is checked by the time each brain's rounds take, without timing anythin
 
 import pytest
 
-from server.learner import RoundOutcome
+from server.learner import Round, RoundOutcome
 from server.messages import (
     Add,
     BrainFailed,
@@ -33,11 +33,12 @@ class Clock:
 
 
 class ScriptedLearner:
-    """Stands in for a Learner: each round takes ``seconds`` of the clock and succeeds,
-    fails or finds too few transitions as scripted; weights name the round."""
+    """Stands in for a Learner: each round has ``epochs`` epochs of ``seconds`` each on the
+    clock, and succeeds, fails or finds too few transitions as scripted; weights name the
+    rounds done."""
 
-    def __init__(self, clock: Clock, seconds: float, script: list[str]):
-        self.clock, self.seconds, self.script = clock, seconds, script
+    def __init__(self, clock: Clock, seconds: float, script: list[str], epochs: int = 1):
+        self.clock, self.seconds, self.script, self.epochs = clock, seconds, script, epochs
         self.rounds = 0
         self.added: list = []
         self.configured: list = []
@@ -51,28 +52,35 @@ class ScriptedLearner:
     def configure(self, hp) -> None:
         self.configured.append(hp)
 
-    def train_round(self, stopping) -> RoundOutcome | None:
-        self.clock.now += self.seconds
+    def start_round(self) -> Round | None:
         step = self.script.pop(0) if self.script else "ok"
         if step == "none":
             return None
-        self.rounds += 1
-        if step == "fail":
+        return Round(step, None, None, self.epochs, 0.0)  # the script's word as its batch
+
+    def step_round(self, round_: Round) -> None:
+        self.clock.now += self.seconds
+        round_.seconds += self.seconds
+        if round_.batch == "fail":
             raise ArithmeticError("loss nan is not finite")
-        return RoundOutcome(0.5, 1, 4, self.seconds)
+        round_.losses.append(0.5)
+
+    def finish_round(self, round_: Round) -> RoundOutcome:
+        self.rounds += 1
+        return RoundOutcome(0.5, len(round_.losses), 4, round_.seconds)
 
 
-def trainer_with(**brains: tuple[float, list[str]]) -> tuple[Trainer, Clock, dict]:
-    """A Trainer whose brains' Creates have been worked: name -> (seconds per round, script).
-    A script of "boom" makes building the learner fail."""
+def trainer_with(**brains: tuple) -> tuple[Trainer, Clock, dict]:
+    """A Trainer whose brains' Creates have been queued: name -> (seconds per epoch, script)
+    or (seconds, script, epochs). A script of "boom" makes building the learner fail."""
     clock = Clock()
     learners: dict[str, ScriptedLearner] = {}
 
     def make(create: Create) -> ScriptedLearner:
-        seconds, script = brains[create.agent]
+        seconds, script, *epochs = brains[create.agent]
         if script == ["boom"]:
             raise MemoryError("Unable to allocate 4.5 PiB for an array")
-        learners[create.agent] = ScriptedLearner(clock, seconds, list(script))
+        learners[create.agent] = ScriptedLearner(clock, seconds, list(script), *epochs)
         return learners[create.agent]
 
     trainer = Trainer(make, parse_hp=dict, clock=clock)
@@ -145,6 +153,20 @@ def test_brains_share_the_trainers_time_not_turns() -> None:
     assert learners["light"].rounds == 200 and learners["heavy"].rounds == 4
 
 
+def test_a_round_of_heavy_epochs_lets_other_brains_in_between_them() -> None:
+    # A heavy round of 10 epochs of 50 ms, beside a light brain with rounds of 1 ms due.
+    trainer, _, learners = trainer_with(heavy=(0.05, [], 10), light=(0.001, []))
+    run_all(trainer)
+    trainer.accept(Train("heavy", 1))
+    for _ in range(100):
+        trainer.accept(Train("light", 1))
+    order = [m.agent for m in run_all(trainer) if isinstance(m, Trained)]
+    # The light brain's rounds do not wait for the heavy round's 0.5 s: 50 of them are done
+    # in the time of the heavy round's first epoch, before it has ended.
+    assert order.index("heavy") > 90, order
+    assert learners["heavy"].rounds == 1 and learners["light"].rounds == 100
+
+
 def test_a_brain_that_idles_earns_no_credit() -> None:
     trainer, _, _ = trainer_with(a=(0.01, []), b=(0.01, []))
     run_all(trainer)
@@ -183,7 +205,7 @@ def test_weights_left_for_a_round_that_trains_nothing_still_arrive(then) -> None
     first, second = run_all(trainer)[1:]
     assert isinstance(first, Trained) and first.snapshot is None
     assert isinstance(second, RoundFailed if then == "fail" else Untrained)
-    assert second.snapshot == Snapshot(f"weights after {1 if then == 'none' else 2} rounds")
+    assert second.snapshot == Snapshot("weights after 1 rounds")  # the first round's
 
 
 def test_a_failed_round_answers_with_the_learners_weights_and_the_brain_goes_on() -> None:
@@ -192,7 +214,7 @@ def test_a_failed_round_answers_with_the_learners_weights_and_the_brain_goes_on(
     trainer.accept(Train("a", 1))
     failed, trained = run_all(trainer)[1:]
     assert isinstance(failed, RoundFailed) and "not finite" in failed.problem
-    assert failed.snapshot == Snapshot("weights after 1 rounds")
+    assert failed.snapshot == Snapshot("weights after 0 rounds")  # its steps were not kept
     assert isinstance(trained, Trained)
 
 
