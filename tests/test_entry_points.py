@@ -213,3 +213,17 @@ def test_memory_benchmark_smoke() -> None:
 def test_levers_benchmark_smoke() -> None:
     out = run("benchmarks/levers.py", "--calls", "50", "--seconds", "0.5", "--only", "inside")
     assert "NumPy snapshot" in out.stdout and "2 x 256 network" in out.stdout
+
+
+def test_fairness_benchmark_smoke() -> None:
+    out = run("benchmarks/fairness.py", "--quick").stdout
+    for heading in ("## 1.", "## 2.", "## 3.", "## 4."):
+        assert heading in out, out
+    assert "exit code 0" in out and "median time from trainer death" in out
+    assert len([line for line in out.splitlines() if line.count("|") >= 5]) >= 12
+
+
+def test_ipc_benchmark_smoke() -> None:
+    out = run("benchmarks/ipc.py", "--messages", "300", "--repeats", "1").stdout
+    for end in ("transport", "reader", "connection"):
+        assert f"| {end} |" in out, out
