@@ -199,24 +199,34 @@ class BrainRegistry:
             brain = self.brains.get(message.agent)
             if brain is None:
                 continue  # deleted since
-            heard: WireModel | Note | None = None
-            match message:
-                case Created():
-                    heard = brain.created(message)
-                case Trained():
-                    heard = brain.trained(message)
-                    if heard is not None:
-                        self.train_rounds += 1
-                case Untrained():
-                    brain.untrained(message)
-                case RoundFailed():
-                    heard = brain.round_failed(message)
-                case BrainFailed():
-                    heard = brain.brain_failed(message)
+            try:
+                heard = self._apply(brain, message)
+            except Exception:  # the rest still counts; and the trainer's pipe stays open
+                log.exception(
+                    "could not apply %s for brain '%s'", type(message).__name__, brain.name
+                )
+                continue
             if isinstance(heard, Note):
                 heard = self._log(brain.name, heard)
             if heard is not None:
                 self.notify(brain.name, heard)
+
+    def _apply(self, brain: Brain, message: ToEngine) -> WireModel | Note | None:
+        match message:
+            case Created():
+                return brain.created(message)
+            case Trained():
+                loss = brain.trained(message)
+                if loss is not None:
+                    self.train_rounds += 1
+                return loss
+            case Untrained():
+                brain.untrained(message)
+            case RoundFailed():
+                return brain.round_failed(message)
+            case BrainFailed():
+                return brain.brain_failed(message)
+        return None
 
     def trainer_lost(self, index: int, reason: str) -> None:
         """Training process ``index`` was lost: each brain it held asks its replacement for a

@@ -259,12 +259,15 @@ class Trainers:
             self.restarts[index],
         )
         replacement = self.processes[index] = self._new(index)
-        self._on_lost(index, reason)  # what the registry sends now waits in the replacement
         task = asyncio.get_running_loop().create_task(
             self._restart(process, replacement, delay), name=f"restart-trainer-{index}"
         )
         self._restarting.add(task)
         task.add_done_callback(self._restarting.discard)
+        try:
+            self._on_lost(index, reason)  # what the registry sends now waits in the replacement
+        except Exception:  # the restart goes on whatever went wrong here
+            log.exception("could not give training process %d's brains back", index)
 
     async def _restart(self, old: TrainerProcess, new: TrainerProcess, delay: float) -> None:
         if old.exited is not None:
