@@ -1,7 +1,9 @@
 """Start an engine for convenience, through its public entry point: ``python -m server``.
 
 Used by the demo commands and the tests. The engine runs as a child process on a free port;
-``url`` is known once it prints its "listening on" line.
+``url`` is known once it prints its "listening on" line. Unless the arguments name a
+``--state-dir``, it keeps its brains in a temporary folder, removed when it stops: an engine
+started for a demo or a test never resumes brains another one saved.
 """
 
 import os
@@ -9,6 +11,7 @@ import re
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 from collections.abc import Sequence
 
@@ -19,6 +22,10 @@ class EmbeddedEngine:
     """``with EmbeddedEngine() as engine: ... engine.url ...``; stopped with SIGTERM on exit."""
 
     def __init__(self, args: Sequence[str] = (), *, echo: bool = False, timeout: float = 60.0):
+        self._state: tempfile.TemporaryDirectory | None = None
+        if "--state-dir" not in args:
+            self._state = tempfile.TemporaryDirectory(prefix="neurostudio-state-")
+            args = [*args, "--state-dir", self._state.name]
         self.args = ["--host", "127.0.0.1", "--port", "0", *args]
         self.echo = echo
         self.timeout = timeout
@@ -70,6 +77,8 @@ class EmbeddedEngine:
             self._reader.join(2)
         if self.process.stdout:
             self.process.stdout.close()
+        if self._state is not None:
+            self._state.cleanup()
         return code
 
     def __enter__(self) -> "EmbeddedEngine":

@@ -78,6 +78,14 @@ class BrainStatus(WireModel):
         "capacity, network, optimizer and weight copies"
     )
     trainer: int = Field(description="which training process holds it (0..--trainers - 1)")
+    saved_at: str | None = Field(
+        None, description="when its newest checkpoint was written (UTC, ISO 8601); none yet"
+    )
+    unsaved: bool = Field(
+        True,
+        description="it holds changes that no checkpoint has written yet (the next autosave, "
+        "SaveBrain or a clean stop writes them)",
+    )
     hyperparameters: Hyperparameters
 
 
@@ -108,6 +116,10 @@ class Status(WireModel):
     memory_used: int = Field(description="bytes all brains count against the memory budget")
     memory_budget: int = Field(description="the engine's memory budget (--memory-budget)")
     trainers: list[TrainerStatus]
+    state_dir: str = Field("", description="where brains are saved (--state-dir)")
+    saved_brains: list[str] = Field(
+        [], description="brains on disk and not in memory: their next use resumes them"
+    )
     brains: list[BrainStatus]
 
 

@@ -27,15 +27,18 @@ from server import ENGINE_NAME, __version__
 from server.monitor import LoopLag
 from server.registry import BrainRegistry, Observed
 from server.settings import EngineSettings
+from server.store import BrainStore
 from server.supervisor import Trainers
 
 log = logging.getLogger("neurostudio.engine")
 
 Handler = Callable[[str, Any], Awaitable[WireModel]]
 
-# The whole stop must stay under 5 s: the trainer gets this long to finish its gradient step,
-# and aiohttp this long for open connections (then as long again to cancel their handlers).
+# The whole stop must stay under 5 s: aiohttp gets this long for open connections (then as
+# long again to cancel their handlers), while the training processes write their last
+# checkpoints, for up to TRAINERS_STOP_S from the stop's start.
 SHUTDOWN_TIMEOUT_S = 1.0
+TRAINERS_STOP_S = 4.0
 
 
 class EnginePacket(socketio.packet.Packet):
@@ -78,20 +81,29 @@ class Engine:
             on_answer=lambda messages: self.registry.trainer_answered(messages),
             on_lost=lambda index, reason: self.registry.trainer_lost(index, reason),
         )
+        try:
+            settings.state_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise ValueError(f"--state-dir {settings.state_dir}: {error}") from None
         self.registry = BrainRegistry(
             self.limits,
             self.trainers,
             settings.seed,
             settings.trainer_queue_bytes,
             notify=lambda agent, payload: self._notices.put_nowait((agent, payload)),
+            store=BrainStore(settings.state_dir, with_buffer=not settings.no_save_buffer),
+            driven=lambda agent: any(agent in agents for agents in self._agents_of.values()),
         )
         self._agents_of: dict[str, set[str]] = {}  # connected sid -> agents it drives
         self._notices: asyncio.Queue[tuple[str, WireModel]] = asyncio.Queue()
         self._publisher: asyncio.Task | None = None
         self.loop_lag = LoopLag()
         self._monitor: asyncio.Task | None = None
+        self._autosave: asyncio.Task | None = None
+        self._stopping_since = 0.0
         self.app.on_startup.append(self._start)
         self.app.on_shutdown.append(self._stop)
+        self.app.on_cleanup.append(self._stopped)
         self.sio.on("connect", self._connect)
         self.sio.on("disconnect", self._disconnect)
         for event, handler in {
@@ -100,8 +112,8 @@ class Engine:
             events.GET_STATUS: self._get_status,
             events.RESET_BRAIN: self._reset_brain,
             events.DELETE_BRAIN: self._delete_brain,
-            events.SAVE_BRAIN: self._not_yet,
-            events.LOAD_BRAIN: self._not_yet,
+            events.SAVE_BRAIN: self._save_brain,
+            events.LOAD_BRAIN: self._load_brain,
         }.items():
             self.sio.on(event, self._guarded(event, handler))
 
@@ -116,21 +128,49 @@ class Engine:
         gc.freeze()
         self._publisher = asyncio.create_task(self._publish(), name="publisher")
         self._monitor = asyncio.create_task(self.loop_lag.run(), name="loop-lag")
+        if self.settings.autosave_seconds > 0:
+            self._autosave = asyncio.create_task(self._autosaves(), name="autosave")
+        await asyncio.to_thread(self.registry.store.scan)
+        log.info(
+            "brains are kept in %s (%d saved; autosave %s)",
+            self.settings.state_dir,
+            len(self.registry.store.known),
+            f"every {self.settings.autosave_seconds:g} s" if self._autosave else "off",
+        )
 
     async def _stop(self, _app: web.Application) -> None:
+        # The last checkpoints are asked for first, so that the training processes write them
+        # while aiohttp lets the connections go (_stopped waits for them).
+        self._stopping_since = time.monotonic()
+        saving = self.registry.autosave()
+        self.trainers.ask_to_stop()
+        log.info("stopping: %d brains to save", saving)
         # Connections are not disconnected one by one: a Socket.IO disconnect tells clients
         # not to reconnect, and games should find the engine again when it restarts. aiohttp
         # drops them when its shutdown timeout ends.
         await self.sio.shutdown()
-        tasks = [task for task in (self._publisher, self._monitor) if task]
+        tasks = [task for task in (self._publisher, self._monitor, self._autosave) if task]
         for task in tasks:
             task.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
         gc.unfreeze()  # an engine that stops takes its start-up objects' exemption with it
-        if not await self.trainers.stop(SHUTDOWN_TIMEOUT_S):
+
+    async def _stopped(self, _app: web.Application) -> None:
+        left = max(0.5, TRAINERS_STOP_S - (time.monotonic() - self._stopping_since))
+        if not await self.trainers.wait_stopped(left):
             log.warning(
-                "a training process outlasted %.1f s in a round: killed it", SHUTDOWN_TIMEOUT_S
+                "a training process was still writing or training after %.1f s: killed it "
+                "(a checkpoint it was writing is not used; its brain's previous one stays)",
+                TRAINERS_STOP_S,
             )
+
+    async def _autosaves(self) -> None:
+        while True:
+            await asyncio.sleep(self.settings.autosave_seconds)
+            try:
+                self.registry.autosave()
+            except Exception:  # one bad round of saves must not end the autosave
+                log.exception("autosave failed")
 
     # -- connections ----------------------------------------------------------------------
 
@@ -237,6 +277,8 @@ class Engine:
             memory_used=self.registry.memory_used,
             memory_budget=self.limits.memory_budget,
             trainers=self.trainers.status(self.registry.brains_on),
+            state_dir=str(self.settings.state_dir),
+            saved_brains=sorted(self.registry.store.known - self.registry.brains.keys()),
             brains=await self.registry.status(request.agent, clients),
         )
         await self._tell(sid, self.registry.unknown_keys(request.agent, decoded.unknown_keys))
@@ -244,12 +286,7 @@ class Engine:
         return status
 
     async def _reset_brain(self, sid: str, payload: Any) -> WireModel:
-        decoded = decode(AgentRequest, payload, self.limits)
-        entry = await self.registry.reset(decoded.message.agent)
-        await self._tell(
-            sid, [entry, *self.registry.unknown_keys(entry.agent, decoded.unknown_keys)]
-        )
-        return entry
+        return await self._agent_event(sid, payload, self.registry.reset)
 
     async def _delete_brain(self, sid: str, payload: Any) -> WireModel:
         decoded = decode(AgentRequest, payload, self.limits)
@@ -262,12 +299,20 @@ class Engine:
         await self._tell(sid, [entry, *unknown])
         return entry
 
-    async def _not_yet(self, sid: str, payload: Any) -> WireModel:
-        raise ProtocolError.single(
-            "(event)",
-            "saving and loading brains is not available in this engine version yet; "
-            "brains live in memory until the engine stops",
+    async def _save_brain(self, sid: str, payload: Any) -> WireModel:
+        return await self._agent_event(sid, payload, self.registry.save)
+
+    async def _load_brain(self, sid: str, payload: Any) -> WireModel:
+        return await self._agent_event(sid, payload, self.registry.load)
+
+    async def _agent_event(self, sid: str, payload: Any, act) -> WireModel:
+        """An event on one brain that answers with a ReceiveLog."""
+        decoded = decode(AgentRequest, payload, self.limits)
+        entry = await act(decoded.message.agent)
+        await self._tell(
+            sid, [entry, *self.registry.unknown_keys(entry.agent, decoded.unknown_keys)]
         )
+        return entry
 
     # -- what training says ----------------------------------------------------------------
 

@@ -11,8 +11,10 @@ Each learner it asks for (when it is made, rebuilt, reset, or restored after its
 process was lost) has a generation of its own; answers for an older one are ignored.
 """
 
+import time
 from collections.abc import Callable
-from typing import NamedTuple
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -27,7 +29,9 @@ from server.messages import (
     Configure,
     Create,
     Created,
+    Load,
     RoundFailed,
+    Saved,
     ToLearner,
     Train,
     Trained,
@@ -57,7 +61,10 @@ class Brain:
         obs_width: int,
         seed: int,
         next_generation: Callable[[], int],
+        checkpoint: Path | None = None,
     ):
+        """A new brain; or, with ``checkpoint``, the one it holds (``resume`` then gives it its
+        counters) with a learner loaded from it."""
         self.name = name
         self.hp = hp
         self.seed = seed
@@ -79,7 +86,18 @@ class Brain:
         self._explore_rng = np.random.default_rng(seed)
         self._nstep = NStepAccumulator()
         self._step_credit = 0.0  # gradient steps owed under ReplayRatio
-        self._fresh_learner(obs_width)
+        self.saved_at: str | None = None  # when its newest checkpoint was written (UTC)
+        self.checkpoint: Path | None = None  # that checkpoint, while it is of this network
+        self.unsaved = True  # it changed since its last checkpoint was asked for
+        self.saving = False  # a checkpoint of it is being written
+        self._checkpoint_fill = 0  # what its checkpoint holds of its buffer
+        self.last_used = time.monotonic()
+        if checkpoint is None:
+            self._fresh_learner(obs_width)
+        else:
+            self.builds = 1
+            self.stored_since_build = 0
+            self._learner(obs_width, None, checkpoint)
 
     # -- transitions and predictions ------------------------------------------------------
 
@@ -114,6 +132,7 @@ class Brain:
         self.messages.append(Add(self.name, self.generation, transition.packed()))
         self.buffer_fill = min(self.buffer_fill + 1, self.hp.buffer_size)
         self.stored_since_build += 1
+        self.unsaved = True
 
     def check_observation(self, obs: Observation, field: str = "Observations") -> None:
         """Refuse an observation this brain's network cannot take."""
@@ -201,6 +220,7 @@ class Brain:
         self.snapshot = message.snapshot
         restored, self._restoring = self._restoring, False
         self.problem = None
+        self.loading = False
         if restored:
             return Note("info", f"brain '{self.name}' trains again: its training process is back")
         return None
@@ -213,6 +233,7 @@ class Brain:
         self.model_version += 1
         self.train_step += message.epochs
         self.last_loss = message.loss
+        self.unsaved = True
         return Loss(
             agent=self.name,
             loss=message.loss,
@@ -246,6 +267,24 @@ class Brain:
             "weights; ResetBrain, or a change that rebuilds it, tries again",
         )
 
+    def saved(self, message: Saved, saved_at: str) -> None:
+        """A checkpoint of it was written (the state it was asked with, at ``saved_at``)."""
+        self.saved_at = saved_at
+        if message.generation == self.generation:  # of this network: a restore can load it
+            self.checkpoint = Path(message.checkpoint)
+            self._checkpoint_fill = message.buffer_fill
+
+    def load_failed(self, problem: str, aside: Path) -> Note:
+        """Its checkpoint's learner did not read: ask for a learner from the weights it
+        answers with instead (its buffer and optimizer state are lost)."""
+        self._learner(self.obs_width, self.snapshot.greedy if self.snapshot else None)
+        return Note(
+            "warning",
+            f"brain '{self.name}': its checkpoint's learner did not read ({problem}); it was "
+            f"moved aside to {aside}. The brain goes on from the weights it answers with, "
+            "with an empty replay buffer and a fresh optimizer",
+        )
+
     def _settle(self, generation: int, snapshot: Snapshot | None) -> bool:
         """One of its rounds was answered. True if it was this generation's."""
         if generation != self.generation:
@@ -269,6 +308,7 @@ class Brain:
         if obs_width != self.obs_width:
             rebuilt.append(f"observation width {self.obs_width} -> {obs_width}")
         old, self.hp = self.hp, hp
+        self.unsaved = True
         notes = []
         if rebuilt:
             dropped = self.buffer_fill
@@ -301,19 +341,76 @@ class Brain:
         self.last_observations = None
 
     def restore(self, reason: str) -> Note:
-        """Its training process was lost: ask the new one for a learner that starts from the
-        weights this brain answers from (its buffer and optimizer state are gone)."""
-        dropped = self.buffer_fill
-        self._learner(self.obs_width, self.snapshot.greedy if self.snapshot else None)
+        """Its training process was lost: ask the new one for its learner back, from its
+        newest checkpoint if that is of this network, else from the weights it answers from
+        (its buffer and optimizer state then are gone)."""
+        dropped, checkpoint, saved_at = self.buffer_fill, self.checkpoint, self.saved_at
+        if checkpoint is not None:
+            self._learner(self.obs_width, None, checkpoint)
+            self.buffer_fill = self._checkpoint_fill
+            since = (
+                f"its learner goes on from its checkpoint of {saved_at} (buffer, optimizer and "
+                "weights as they were then; what it learned since is lost), and it answers "
+                "from its last weights until that is loaded"
+            )
+        else:
+            self._learner(self.obs_width, self.snapshot.greedy if self.snapshot else None)
+            since = (
+                f"it goes on answering from its last weights (ModelVersion "
+                f"{self.model_version}); its replay buffer ({dropped} transitions) and "
+                "optimizer state were lost (it had no checkpoint), and training resumes as "
+                "transitions come"
+            )
         self.problem = "its training process is restarting"
         self._restoring = True
         return Note(
             "warning",
             f"brain '{self.name}': its training process was lost ({reason}) and is "
-            f"restarting. It goes on answering from its last weights (ModelVersion "
-            f"{self.model_version}); its replay buffer ({dropped} transitions) and optimizer "
-            "state were lost, and training resumes as transitions come",
+            f"restarting; {since}",
         )
+
+    def loop_state(self) -> dict[str, Any]:
+        """This half of the brain as a checkpoint's meta.json holds it (plain JSON). The n-step
+        chain in progress (at most NSteps - 1 transitions) is not kept."""
+        obs = self.last_observations
+        return {
+            "agent": self.name,
+            "hyperparameters": self.hp.to_wire(),
+            "obs_width": self.obs_width,
+            "seed": self.seed,
+            "builds": self.builds,
+            "step": self.step,
+            "train_step": self.train_step,
+            "model_version": self.model_version,
+            "last_loss": self.last_loss,
+            "rounds_skipped": self.rounds_skipped,
+            "transitions_dropped": self.transitions_dropped,
+            "last_observations": list(obs) if isinstance(obs, tuple) else obs,
+            "stored_since_build": self.stored_since_build,
+            "step_credit": self._step_credit,
+            "explore_rng": self._explore_rng.bit_generator.state,
+            "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }
+
+    def resume(self, meta: dict[str, Any]) -> None:
+        """Take the counters of a checkpoint's ``loop_state``. ValueError if they are not."""
+        try:
+            self.builds = int(meta["builds"])
+            for key in ("step", "train_step", "model_version", "rounds_skipped"):
+                setattr(self, key, int(meta[key]))
+            self.transitions_dropped = int(meta["transitions_dropped"])
+            self.last_loss = None if meta["last_loss"] is None else float(meta["last_loss"])
+            obs = meta["last_observations"]
+            self.last_observations = tuple(float(x) for x in obs) if isinstance(obs, list) else obs
+            self.stored_since_build = int(meta["stored_since_build"])
+            self._step_credit = float(meta["step_credit"])
+            self._explore_rng.bit_generator.state = meta["explore_rng"]
+            self.saved_at = str(meta["saved_at"])
+            self.buffer_fill = min(int(meta["learner"]["buffer_fill"]), self.hp.buffer_size)
+            self._checkpoint_fill = self.buffer_fill
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"its counters do not read ({error!r})") from None
+        self.unsaved = False
 
     def status(self, clients: int, memory_bytes: int, trainer: int) -> BrainStatus:
         return BrainStatus(
@@ -332,6 +429,8 @@ class Brain:
             transitions_dropped=self.transitions_dropped,
             memory_bytes=memory_bytes,
             trainer=trainer,
+            saved_at=self.saved_at,
+            unsaved=self.unsaved or self.saving,
             hyperparameters=self.hp,
         )
 
@@ -342,8 +441,11 @@ class Brain:
         self.snapshot = None  # another network's weights cannot answer for this one
         self._learner(obs_width, None)
 
-    def _learner(self, obs_width: int, weights: Weights | None) -> None:
-        """Ask for a learner of a new generation, from ``weights`` or from the seed's."""
+    def _learner(
+        self, obs_width: int, weights: Weights | None, checkpoint: Path | None = None
+    ) -> None:
+        """Ask for a learner of a new generation: from ``checkpoint``, else from ``weights``,
+        else from the seed's."""
         self.generation = self._next_generation()
         self._nstep.clear()
         self.obs_width = obs_width
@@ -353,13 +455,17 @@ class Brain:
         self.failed: str | None = None
         self.problem: str | None = BUILDING
         self._restoring = False
-        self.messages.append(
-            Create(
-                self.name,
-                self.generation,
-                self.hp.to_wire(),
-                obs_width,
-                self.seed + self.builds,
-                weights,
+        self.checkpoint = checkpoint
+        self.loading = checkpoint is not None
+        self.unsaved = checkpoint is None
+        seed = self.seed + self.builds
+        if checkpoint is not None:
+            self.messages.append(
+                Load(
+                    self.name, self.generation, self.hp.to_wire(), obs_width, seed, str(checkpoint)
+                )
             )
-        )
+        else:
+            self.messages.append(
+                Create(self.name, self.generation, self.hp.to_wire(), obs_width, seed, weights)
+            )

@@ -10,7 +10,7 @@ import copy
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -20,7 +20,7 @@ from server import qnet
 from server.encoding import action_width, encode_states
 from server.messages import Transition
 from server.replay import ReplayBuffer
-from server.weights import Snapshot, Weights
+from server.weights import Snapshot, Weights, to_arrays
 
 
 class RoundOutcome(NamedTuple):
@@ -83,6 +83,7 @@ class Learner:
         self.device = device
         self.buffer = ReplayBuffer(hp.buffer_size, obs_width)
         self.rng = np.random.default_rng(seed)
+        self.noise = torch.Generator().manual_seed(seed)  # noisy nets' noise, its own
         self.net = build_network(hp, obs_width, seed)
         if weights is not None:
             qnet.load_snapshot(self.net, weights)
@@ -124,7 +125,9 @@ class Learner:
         for group in self.optimizer.param_groups:
             group["lr"] = hp.learning_rate * hp.learning_rate_decay**self.rounds
         batch, index = self._sample()
-        targets = qnet.td_targets(self.net, batch, hp.gamma, self.target_net, hp.double_dqn)
+        targets = qnet.td_targets(
+            self.net, batch, hp.gamma, self.target_net, hp.double_dqn, self.noise
+        )
         return Round(batch, index, targets, hp.epochs, time.perf_counter() - started)
 
     def step_round(self, round_: "Round") -> None:
@@ -141,6 +144,7 @@ class Learner:
                 huber=hp.loss_function == "huber",
                 grad_clip=hp.grad_clip,
                 td_error=not round_.losses,
+                noise=self.noise,
             )
         except qnet.TrainingDiverged:
             self._keep_finite()
@@ -156,7 +160,7 @@ class Learner:
         optimizer)."""
         hp = self.hp
         started = time.perf_counter()
-        qnet.reset_noise(self.net)  # answers until the next round explore with unused noise
+        qnet.reset_noise(self.net, self.noise)  # answers until the next round: unused noise
         self._keep_finite()
         self.rounds += 1
         if hp.prioritized_replay:
@@ -195,6 +199,63 @@ class Learner:
             "high?): back to the last finite weights, with a fresh optimizer"
         )
 
+    def checkpoint(self, with_buffer: bool) -> tuple[dict, dict, dict | None, dict[str, Any]]:
+        """What a checkpoint holds of this learner (``server/checkpoints.py``): the arrays of
+        the weights it answers with, of its networks and Adam's state, of its buffer (or
+        None), and the facts for meta.json."""
+        learner = _prefixed("online", self.net.state_dict())
+        if self.target_net is not None:
+            learner.update(_prefixed("target", self.target_net.state_dict()))
+        for i, parameter in enumerate(self.net.parameters()):
+            for key, value in self.optimizer.state.get(parameter, {}).items():
+                learner[f"adam.{i}.{key}"] = value.detach().cpu().numpy().reshape(value.shape or 1)
+        learner["noise"] = self.noise.get_state().numpy()
+        facts = {
+            "rounds": self.rounds,
+            "rng": self.rng.bit_generator.state,
+            "buffer_fill": len(self.buffer) if with_buffer else 0,
+        }
+        buffer = self.buffer.to_arrays() if with_buffer else None
+        return to_arrays(self.weights()), learner, buffer, facts
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        hp: Hyperparameters,
+        obs_width: int,
+        device: torch.device,
+        seed: int,
+        learner: dict[str, np.ndarray],
+        buffer: dict[str, np.ndarray] | None,
+        facts: dict[str, Any],
+    ) -> "Learner":
+        """The learner a checkpoint holds. ValueError (or torch's RuntimeError) if its arrays
+        do not fit the architecture ``hp`` and ``obs_width`` give."""
+        made = cls(hp, obs_width, device, seed)
+        made.net.load_state_dict(_unprefixed("online", learner))
+        if made.target_net is not None:
+            target = _unprefixed("target", learner)
+            made.target_net.load_state_dict(target or made.net.state_dict())
+        state = made.optimizer.state_dict()
+        for i, _ in enumerate(made.net.parameters()):
+            moments = {
+                key.rsplit(".", 1)[1]: torch.tensor(value)
+                for key, value in learner.items()
+                if key.startswith(f"adam.{i}.")
+            }
+            if moments:
+                moments["step"] = moments["step"].reshape(())
+                state["state"][i] = moments
+        made.optimizer.load_state_dict(state)
+        made.rounds = int(facts["rounds"])
+        made.rng.bit_generator.state = facts["rng"]
+        if "noise" in learner:
+            made.noise.set_state(torch.tensor(learner["noise"]))
+        if buffer is not None:
+            made.buffer.load_arrays(buffer)
+        made._last_finite = made.weights()
+        return made
+
     def weights(self) -> Snapshot:
         """The network's weights for answers, and for Predict with noisy nets."""
         greedy = qnet.snapshot(self.net, greedy=True) if self.hp.noisy_nets else None
@@ -225,6 +286,15 @@ class Learner:
         )
         tensors = qnet.TensorBatch(*(torch.from_numpy(p).to(self.device) for p in parts))
         return tensors, drawn.index
+
+
+def _prefixed(prefix: str, state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    return {f"{prefix}.{key}": value.detach().cpu().numpy() for key, value in state.items()}
+
+
+def _unprefixed(prefix: str, arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    start = len(prefix) + 1
+    return {k[start:]: torch.tensor(v) for k, v in arrays.items() if k.startswith(prefix + ".")}
 
 
 def warm_up(device: torch.device) -> None:

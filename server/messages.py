@@ -6,8 +6,9 @@ can travel over a pipe to a local process today and to other machines later. Eac
 NamedTuple whose type is its tag (``match message: case Train(agent, generation): ...``);
 one pickles in about 2 us, which matters on the path of every call.
 
-Engine to learner: Create, Add, Configure, Train, Drop, Stop.
-Learner to engine: Ready, Created, Trained, Untrained, RoundFailed, BrainFailed.
+Engine to learner: Create, Load, Add, Configure, Train, Save, Drop, Stop.
+Learner to engine: Ready, Created, Trained, Untrained, RoundFailed, BrainFailed, Saved,
+SaveFailed.
 
 ``generation`` is a token the engine gives every learner it asks for (a new brain, a rebuild,
 a reset, a restore after the training process was lost); it is unique within the engine, so
@@ -60,6 +61,18 @@ class Create(NamedTuple):
     weights: Weights | None = None  # start from these (a restore), not from ``seed``'s
 
 
+class Load(NamedTuple):
+    """Build a learner from a checkpoint (``server/checkpoints.py``): its networks, Adam's
+    state and its buffer, as they were saved. Answered like a Create."""
+
+    agent: str
+    generation: int
+    hyperparameters: dict[str, Any]
+    obs_width: int
+    seed: int
+    checkpoint: str  # the ckpt-N folder
+
+
 class Add(NamedTuple):
     agent: str
     generation: int
@@ -81,6 +94,19 @@ class Train(NamedTuple):
     generation: int
 
 
+class Save(NamedTuple):
+    """Write a checkpoint of the brain: ``meta`` is the event loop's half (counters,
+    hyperparameters, its last observation: plain JSON), the learner adds its own. Answered
+    with Saved or SaveFailed; ``request`` pairs the answer with the ask."""
+
+    agent: str
+    generation: int
+    request: int
+    folder: str  # the brain's folder under the state directory
+    meta: dict[str, Any]
+    buffer: bool  # with the replay buffer (--no-save-buffer: without)
+
+
 class Drop(NamedTuple):
     """Forget the brain's learner (DeleteBrain)."""
 
@@ -88,7 +114,7 @@ class Drop(NamedTuple):
 
 
 class Stop(NamedTuple):
-    """End the process once the work in hand is done."""
+    """End the process: rounds are given up, but Saves already sent are written first."""
 
 
 # -- learner to engine ------------------------------------------------------------------------
@@ -150,5 +176,22 @@ class BrainFailed(NamedTuple):
     problem: str
 
 
-ToLearner = Create | Add | Configure | Train | Drop | Stop
-ToEngine = Ready | Created | Trained | Untrained | RoundFailed | BrainFailed
+class Saved(NamedTuple):
+    agent: str
+    generation: int
+    request: int
+    checkpoint: str
+    bytes: int
+    seconds: float
+    buffer_fill: int  # the transitions it holds of the brain's buffer
+
+
+class SaveFailed(NamedTuple):
+    agent: str
+    generation: int
+    request: int
+    problem: str
+
+
+ToLearner = Create | Load | Add | Configure | Train | Save | Drop | Stop
+ToEngine = Ready | Created | Trained | Untrained | RoundFailed | BrainFailed | Saved | SaveFailed

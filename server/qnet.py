@@ -42,10 +42,10 @@ class NoisyLinear(nn.Module):
         self.register_buffer("eps_out", torch.zeros(fan_out))
         self.reset_noise()
 
-    def reset_noise(self) -> None:
+    def reset_noise(self, generator: torch.Generator | None = None) -> None:
         with torch.no_grad():
             for eps in (self.eps_in, self.eps_out):
-                eps.normal_()
+                eps.normal_(generator=generator)
                 eps.copy_(eps.sign() * eps.abs().sqrt())
 
     @property
@@ -64,11 +64,13 @@ class NoisyLinear(nn.Module):
         return nn.functional.linear(x, self.weight, self.bias)
 
 
-def reset_noise(net: nn.Module) -> None:
-    """New noise in every noisy layer of ``net`` (nothing for a plain network)."""
+def reset_noise(net: nn.Module, generator: torch.Generator | None = None) -> None:
+    """New noise in every noisy layer of ``net`` (nothing for a plain network), drawn from
+    ``generator`` (a learner's own, so that brains sharing a process do not share noise, and
+    a checkpoint can keep its state), else PyTorch's global one."""
     for module in net.modules():
         if isinstance(module, NoisyLinear):
-            module.reset_noise()
+            module.reset_noise(generator)
 
 
 def is_noisy(net: nn.Module) -> bool:
@@ -148,6 +150,7 @@ def td_targets(
     gamma: float,
     target_net: nn.Module | None = None,
     double: bool = False,
+    noise: torch.Generator | None = None,
 ) -> torch.Tensor:
     """y = r + gamma^n * Q_target(s', a*), with no bootstrap where the episode ended.
 
@@ -157,7 +160,7 @@ def td_targets(
     """
     evaluator = target_net if target_net is not None else net
     with torch.no_grad():
-        reset_noise(evaluator)  # noisy nets: the targets see noise of their own
+        reset_noise(evaluator, noise)  # noisy nets: the targets see noise of their own
         next_q_all = evaluator(batch.next_state)
         if double:
             best = net(batch.next_state).argmax(dim=1, keepdim=True)
@@ -181,6 +184,7 @@ def gradient_step(
     huber: bool = False,
     grad_clip: float = 0.0,
     td_error: bool = False,
+    noise: torch.Generator | None = None,
 ) -> tuple[float, np.ndarray | None]:
     """One epoch of a round: a step of weighted MSE (or Huber) towards fixed ``targets``.
 
@@ -188,7 +192,7 @@ def gradient_step(
     new priorities of prioritized replay). Raises TrainingDiverged, without stepping, if the
     loss is not finite.
     """
-    reset_noise(net)  # noisy nets: new noise for every gradient step
+    reset_noise(net, noise)  # noisy nets: new noise for every gradient step
     q_taken = net(batch.state).gather(1, batch.action.unsqueeze(1)).squeeze(1)
     errors = (q_taken - targets).detach().cpu().numpy() if td_error else None
     if huber:

@@ -11,8 +11,10 @@ hyperparameters that will apply, and every budget. A call that any check refuses
 rebuilt, resized and stored nothing.
 """
 
+import asyncio
 import itertools
 import logging
+import time
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,22 +33,27 @@ from protocol.outbound import BrainStatus, Log, Prediction
 from protocol.wire import ProtocolError, WireModel
 from server import budget
 from server.brain import Brain, Note
+from server.checkpoints import CheckpointError
 from server.encoding import observation_features, observation_width
 from server.messages import (
     BrainFailed,
     Created,
     Drop,
     RoundFailed,
+    Saved,
+    SaveFailed,
     ToEngine,
     ToLearner,
     Trained,
     Untrained,
 )
+from server.store import BrainStore
 
 log = logging.getLogger("neurostudio.registry")
 
 MAX_REMEMBERED_UNKNOWN_KEYS = 32  # per agent: past it, unknown keys are no longer reported
 MAX_NAMED_UNKNOWN_KEYS = 10  # per warning
+SAVE_TIMEOUT_S = 120.0  # a checkpoint of the largest buffer on a slow disk
 
 
 class Learners(Protocol):
@@ -67,7 +74,8 @@ class Observed:
 
 
 class BrainRegistry:
-    """``notify(agent, payload)`` tells the clients of ``agent`` (a Loss or a Log), later."""
+    """``notify(agent, payload)`` tells the clients of ``agent`` (a Loss or a Log), later;
+    ``store`` keeps the brains on disk (``server/store.py``)."""
 
     def __init__(
         self,
@@ -76,6 +84,8 @@ class BrainRegistry:
         seed: int,
         queue_bytes: int,
         notify: Callable[[str, WireModel], None],
+        store: BrainStore,
+        driven: Callable[[str], bool] = lambda agent: False,
     ):
         if not limits.memory_budget:
             raise ValueError(
@@ -92,6 +102,9 @@ class BrainRegistry:
         self._generations = itertools.count(1)
         self._costs: dict[str, budget.Cost] = {}
         self._reported_unknown: set[str] = set()
+        self.store = store
+        self.driven = driven  # whether a connected client drives the agent (not evicted)
+        self._resuming: dict[str, asyncio.Future] = {}
 
     # -- transitions ----------------------------------------------------------------------
 
@@ -99,7 +112,10 @@ class BrainRegistry:
         """Resolve and check a CallLearningEngine whole; then store it, schedule training, and
         answer."""
         call: CallLearningEngine = decoded.message
-        brain = self.brains.get(call.agent)
+        brain, logs = await self._in_memory(call.agent)
+        if brain is None and len(self.brains) >= self.limits.max_brains:
+            await self._evict_one()
+            brain = self.brains.get(call.agent)  # another call may have made it meanwhile
         given = decoded.hyperparameters
         resent = brain is not None and given == brain.given
         if resent:
@@ -119,8 +135,7 @@ class BrainRegistry:
             cost = self._check_new(call.agent, hp, width)
         elif width != brain.obs_width or (hp is not brain.hp and hp != brain.hp):
             cost = self._check_change(brain, hp, width)
-        # Everything is checked: from here on, state changes.
-        logs: list[Log] = []
+        # Everything is checked: from here on, state changes (with no await until the answer).
         if brain is None:
             brain = self._create(call.agent, hp, width)
             logs.append(Log(level="info", message=_describe_new(brain), agent=brain.name))
@@ -144,6 +159,7 @@ class BrainRegistry:
                 for _ in range(brain.rounds_due()):
                     brain.schedule(self.limits.max_pending_rounds)
         self._flush(brain)
+        brain.last_used = time.monotonic()
         prediction = brain.explore(brain.predict_features(new, call.action_selected))
         return Observed(prediction, logs)
 
@@ -152,7 +168,8 @@ class BrainRegistry:
             raise ProtocolError.single(
                 "Agent",
                 f"cannot create brain '{name}': this engine holds its limit of "
-                f"{self.limits.max_brains} brains (--max-brains); DeleteBrain removes one",
+                f"{self.limits.max_brains} brains (--max-brains) and none of them is idle "
+                "(each is driven by a connected client): DeleteBrain removes one",
             )
         return self._check_budgets(
             name, hp, width, hp.buffer_size, self.memory_used, len(self.brains)
@@ -180,7 +197,7 @@ class BrainRegistry:
     def _create(self, name: str, hp: Hyperparameters, width: int) -> Brain:
         # A per-name seed: the same engine seed gives each agent the same first weights.
         seed = zlib.crc32(f"{self.seed}:{name}".encode())
-        brain = Brain(name, hp, width, seed, lambda: next(self._generations))
+        brain = Brain(name, hp, width, seed, self._next_generation)
         self.brains[name] = brain
         log.info("%s", _describe_new(brain))
         return brain
@@ -224,30 +241,57 @@ class BrainRegistry:
                 brain.untrained(message)
             case RoundFailed():
                 return brain.round_failed(message)
+            case BrainFailed() if brain.loading and message.generation == brain.generation:
+                # The checkpoint's learner did not read: keep it for a person, go on from the
+                # weights the brain answers with.
+                aside = self.store.move_aside(brain.name, brain.checkpoint)
+                note = brain.load_failed(message.problem, aside)
+                self._flush(brain)
+                return note
             case BrainFailed():
                 return brain.brain_failed(message)
+            case Saved() | SaveFailed():
+                pending = self.store.answered(message.request, message)
+                brain.saving = False
+                if isinstance(message, Saved) and pending is not None:
+                    brain.saved(message, pending.saved_at)
+                    log.info(
+                        "brain '%s' saved: %s (%d bytes)",
+                        brain.name,
+                        message.checkpoint,
+                        message.bytes,
+                    )
+                elif isinstance(message, SaveFailed):
+                    brain.unsaved = True  # the next autosave tries again
+                    return Note(
+                        "warning", f"brain '{brain.name}' could not be saved: {message.problem}"
+                    )
         return None
 
     def trainer_lost(self, index: int, reason: str) -> None:
         """Training process ``index`` was lost: each brain it held asks its replacement for a
         learner from the weights it answers from, and its clients are told."""
-        for brain in self.brains.values():
-            if self.learners.place(brain.name) == index:
-                self.notify(brain.name, self._log(brain.name, brain.restore(reason)))
-                self._flush(brain)
+        lost = {name for name in self.brains if self.learners.place(name) == index}
+        self.store.abandon(lost, f"its training process was lost ({reason})")
+        for name in lost:
+            brain = self.brains[name]
+            brain.saving = False
+            self.notify(brain.name, self._log(brain.name, brain.restore(reason)))
+            self._flush(brain)
 
     # -- the other events -----------------------------------------------------------------
 
     async def predict(self, decoded: Decoded) -> Observed:
         request: Predict = decoded.message
-        brain = self.get(request.agent)
+        brain, logs = await self._resident(request.agent)
         check_predict(request, brain.hp, self.limits)
         brain.check_observation(request.observations)
-        logs = self.unknown_keys(brain.name, decoded.unknown_keys)
+        logs += self.unknown_keys(brain.name, decoded.unknown_keys)
+        brain.last_used = time.monotonic()
         return Observed(brain.predict(request.observations, request.last_action), logs)
 
     async def reset(self, agent: str) -> Log:
-        brain = self.get(agent)
+        brain, _ = await self._resident(agent)
         brain.reset()
         self._costs[agent] = budget.cost_of(brain.hp, brain.obs_width, brain.replay_room)
         self._flush(brain)
@@ -265,20 +309,166 @@ class BrainRegistry:
         )
 
     async def delete(self, agent: str) -> Log:
-        self.get(agent)
-        del self.brains[agent]
-        self._costs.pop(agent, None)
-        self.learners.send(agent, [Drop(agent)])
+        if agent not in self.brains and self.store.newest(agent) is None:
+            self.get(agent)  # the error for an unknown agent
+        self._forget(agent)
+        self.store.remove(agent)
         log.info("brain '%s' deleted", agent)
         return Log(
             level="info",
-            message=f"brain '{agent}' deleted: its weights and replay buffer are gone; a "
-            "CallLearningEngine with its name starts a new brain",
+            message=f"brain '{agent}' deleted: its weights, replay buffer and checkpoints are "
+            "gone; a CallLearningEngine with its name starts a new brain",
             agent=agent,
         )
 
+    async def save(self, agent: str) -> Log:
+        """SaveBrain: a checkpoint now; answered once it is written."""
+        brain = self.brains.get(agent)
+        if brain is None:
+            checkpoint = self.store.newest(agent)
+            if checkpoint is None:
+                self.get(agent)  # the error for an unknown agent
+            return Log(
+                level="info",
+                message=f"brain '{agent}' is not in memory: its newest checkpoint, {checkpoint}, "
+                "is all there is to save",
+                agent=agent,
+            )
+        answer = await asyncio.wait_for(self._save(brain).done, SAVE_TIMEOUT_S)
+        if not isinstance(answer, Saved):
+            problem = answer.problem if isinstance(answer, SaveFailed) else answer
+            raise ProtocolError.single("Agent", f"brain '{agent}' could not be saved: {problem}")
+        return Log(
+            level="info",
+            message=f"brain '{agent}' saved to {answer.checkpoint} ({answer.bytes:,} bytes in "
+            f"{answer.seconds:.2f} s)",
+            agent=agent,
+        )
+
+    async def load(self, agent: str) -> Log:
+        """LoadBrain: the brain in memory replaced by its newest checkpoint."""
+        if self.store.newest(agent) is None:
+            raise ProtocolError.single(
+                "Agent",
+                f"no checkpoint of brain '{agent}' in {self.store.state_dir} (SaveBrain writes "
+                "one; the engine also saves every --autosave-seconds and when it stops)",
+            )
+        self._forget(agent)
+        brain, logs = await self._in_memory(agent)
+        if brain is None:  # the checkpoint did not read: it was moved aside, as logs say
+            raise ProtocolError.single("Agent", logs[-1].message if logs else "did not load")
+        return Log(level="info", message=logs[-1].message, agent=agent)
+
+    def autosave(self) -> int:
+        """A checkpoint for every brain that changed since its last: the autosave's round, and
+        the last one at shutdown. Returns how many were asked for (not waited for)."""
+        asked = 0
+        for brain in self.brains.values():
+            if brain.unsaved and not brain.saving and brain.failed is None:
+                self._save(brain)
+                asked += 1
+        return asked
+
+    def _save(self, brain: Brain):
+        message, pending = self.store.save(brain.name, brain.generation, brain.loop_state())
+        brain.saving, brain.unsaved = True, False
+        brain.messages.append(message)
+        self._flush(brain)
+        return pending
+
+    def _forget(self, agent: str) -> None:
+        """The brain leaves memory (its checkpoints stay)."""
+        if self.brains.pop(agent, None) is not None:
+            self._costs.pop(agent, None)
+            self.learners.send(agent, [Drop(agent)])
+
+    async def _resident(self, agent: str) -> tuple[Brain, list[Log]]:
+        """The brain, in memory or resumed from its checkpoint; ProtocolError if neither."""
+        brain, logs = await self._in_memory(agent)
+        return brain or self.get(agent), logs
+
+    async def _in_memory(self, agent: str) -> tuple[Brain | None, list[Log]]:
+        """The brain in memory; or, the first time its name is used since it was last in
+        memory, resumed from its newest checkpoint (never a fresh one while a checkpoint
+        exists). None if it has none. A checkpoint that does not read is moved aside, and the
+        logs say so."""
+        brain = self.brains.get(agent)
+        if brain is not None:
+            return brain, []
+        waiting = self._resuming.get(agent)
+        if waiting is not None:  # another call is resuming it
+            await waiting
+            return self.brains.get(agent), []
+        checkpoint = self.store.newest(agent)
+        if checkpoint is None:
+            return None, []
+        done = self._resuming[agent] = asyncio.get_running_loop().create_future()
+        try:
+            return await self._resume(agent, checkpoint)
+        finally:
+            del self._resuming[agent]
+            done.set_result(None)
+
+    async def _resume(self, agent: str, checkpoint) -> tuple[Brain | None, list[Log]]:
+        try:
+            stored = await self.store.read(checkpoint)
+            hp = resolve_hyperparameters(
+                DEFAULT_HYPERPARAMETERS, stored.meta["hyperparameters"], self.limits
+            )
+            width = int(stored.meta["obs_width"])
+            brain = Brain(
+                agent, hp, width, int(stored.meta["seed"]), self._next_generation, checkpoint
+            )
+            brain.resume(stored.meta)
+        except CheckpointError as error:
+            if not error.damaged:  # whole, but not for this engine: refuse, and keep it
+                raise ProtocolError.single("Agent", str(error)) from None
+            return None, [self._aside(agent, checkpoint, str(error))]
+        except (ProtocolError, KeyError, TypeError, ValueError) as error:
+            problem = error.message if isinstance(error, ProtocolError) else str(error)
+            return None, [
+                self._aside(agent, checkpoint, f"it does not describe a brain ({problem})")
+            ]
+        if len(self.brains) >= self.limits.max_brains:
+            await self._evict_one()
+        brain.snapshot = stored.snapshot
+        self.brains[agent] = brain
+        self._costs[agent] = budget.cost_of(brain.hp, brain.obs_width, brain.replay_room)
+        self._flush(brain)
+        note = Note(
+            "info",
+            f"brain '{agent}' resumed from its checkpoint of {brain.saved_at} (Step "
+            f"{brain.step}, ModelVersion {brain.model_version}): {checkpoint}",
+        )
+        return brain, [self._log(agent, note)]
+
+    def _aside(self, agent: str, checkpoint, problem: str) -> Log:
+        aside = self.store.move_aside(agent, checkpoint)
+        note = Note(
+            "warning",
+            f"brain '{agent}': its checkpoint did not read ({problem}); it was moved aside to "
+            f"{aside}, and the brain starts afresh",
+        )
+        return self._log(agent, note)
+
+    async def _evict_one(self) -> None:
+        """Make room for a brain past --max-brains: save the least recently used brain that no
+        connected client drives, then let it leave memory (its next call brings it back).
+        Nothing, if every brain is driven (the caller's checks then refuse the new one)."""
+        idle = [b for b in self.brains.values() if not self.driven(b.name) and b.failed is None]
+        if not idle:
+            return
+        brain = min(idle, key=lambda b: b.last_used)
+        answer = await asyncio.wait_for(self._save(brain).done, SAVE_TIMEOUT_S)
+        if isinstance(answer, Saved) and self.brains.get(brain.name) is brain:
+            self._forget(brain.name)
+            log.info("brain '%s' evicted to %s to make room", brain.name, answer.checkpoint)
+
+    def _next_generation(self) -> int:
+        return next(self._generations)
+
     async def status(self, agent: str | None, clients: dict[str, int]) -> list[BrainStatus]:
-        brains = [self.get(agent)] if agent is not None else list(self.brains.values())
+        brains = [(await self._resident(agent))[0]] if agent is not None else self.brains.values()
         return [
             b.status(
                 clients.get(b.name, 0),

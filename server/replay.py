@@ -176,6 +176,42 @@ class ReplayBuffer:
         if self._alpha is not None:
             self._retree(self._alpha)
 
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The ring as it is, for a checkpoint: views (no copy), up to the last slot written
+        unless the ring has wrapped, with where the window lies."""
+        length = self.room if self._size == self.room or self._next < self._size else self._next
+        arrays = {name: array[:length] for name, array in self._arrays._asdict().items()}
+        arrays["priority"] = self._priority[:length]
+        arrays["ring"] = np.array([self._next, self._size, self._max_priority], np.float64)
+        return arrays
+
+    def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Refill an empty buffer from ``to_arrays``: the ring as it was, so that sampling goes
+        on as it would have; or, if it held more than this buffer's capacity, the newest that
+        fit. ValueError if the arrays are not a buffer of this width."""
+        try:
+            ring = arrays["ring"]
+            next_, size, max_priority = int(ring[0]), int(ring[1]), float(ring[2])
+            length = len(arrays["reward"])
+            if length <= self.room and size <= self.capacity:
+                order = np.arange(length)  # slot by slot
+                self._size, self._next = size, next_ % self.room
+            else:
+                order = (np.arange(size) + next_ - size) % max(length, 1)
+                order = order[max(0, len(order) - self.capacity) :]  # oldest first, the newest
+                self._size, self._next = len(order), len(order) % self.room
+            for name, array in self._arrays._asdict().items():
+                source = arrays[name]
+                if source.shape[1:] != array.shape[1:] or len(source) != length:
+                    raise ValueError(f"its {name} has shape {source.shape}")
+                array[: len(order)] = source[order]
+            self._priority[: len(order)] = arrays["priority"][order]
+        except (KeyError, IndexError, TypeError) as error:
+            raise ValueError(f"not a replay buffer: {error!r}") from None
+        self._max_priority = max_priority
+        if self._alpha is not None:
+            self._retree(self._alpha)
+
     def _retree(self, alpha: float) -> None:
         """Rebuild the sum tree for ``alpha`` (first prioritized draw, or alpha changed)."""
         self._alpha = alpha

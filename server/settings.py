@@ -3,6 +3,7 @@
 import os
 from pathlib import Path
 
+import platformdirs
 from pydantic import BaseModel, ByteSize, ConfigDict, Field
 
 from protocol.limits import Limits
@@ -22,8 +23,19 @@ class EngineSettings(BaseModel):
         False, description="NeuroStudio's verbose mode: a line per transition and training round"
     )
     state_dir: Path = Field(
-        Path("neurostudio-state"),
-        description="folder for saved brains (accepted now; SaveBrain/LoadBrain will use it)",
+        Path(platformdirs.user_data_dir("neurostudio-engine")),
+        description="folder of saved brains (checkpoints): this user's data folder for the engine",
+    )
+    autosave_seconds: float = Field(
+        30.0,
+        ge=0,
+        description="seconds between checkpoints of every brain that changed (0: none but "
+        "SaveBrain's and the one at a clean stop)",
+    )
+    no_save_buffer: bool = Field(
+        False,
+        description="leave replay buffers out of checkpoints: smaller files, and a resumed "
+        "brain fills its buffer afresh",
     )
     seed: int = Field(0, description="seed of every brain's initial weights and sampling")
     trainers: int = Field(

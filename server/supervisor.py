@@ -7,8 +7,9 @@ lead at once to the same "lost" path, which tells the registry (so brains go on 
 their clients are told, and their learners are asked for again from the weights the loop
 holds) and starts a new process. A process that keeps dying is restarted after a growing
 pause. Nothing here can block the event loop on the other side: no locks shared with a child,
-no joins; shutdown asks (Stop, then SIGTERM for a round in progress), waits on the process's
-sentinel for a bounded time, then kills.
+no joins; shutdown asks (Stop, after which a process writes the checkpoints asked of it and
+ends, and SIGTERM, which gives up a round in progress), waits on the process's sentinel for a
+bounded time, then kills.
 """
 
 import asyncio
@@ -143,15 +144,21 @@ class TrainerProcess:
             self.process.kill()
         self._on_lost(self, reason)
 
-    async def stop(self, timeout: float) -> bool:
-        """Ask the process to end, and wait up to ``timeout`` s; then kill it. True if it
-        ended when asked."""
+    def ask_to_stop(self) -> None:
+        """Stop: the process writes the checkpoints it was asked for, then ends; SIGTERM makes
+        it give up a round in progress first. Its answers are still heard until it ends."""
+        if self.exited is None:
+            return
+        self.lost = True  # what follows is no loss
+        self.channel.send([Stop()])
+        if self.process.is_alive():
+            self.process.terminate()
+
+    async def wait_stopped(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for the process to end; then kill it. True if it ended
+        in time."""
         if self.exited is None:
             return True
-        self.lost = True  # what follows is no loss
-        self.channel.send([Stop()])  # an idle process ends at once
-        if self.process.is_alive():
-            self.process.terminate()  # a busy one after its gradient step in hand
         try:
             await asyncio.wait_for(asyncio.shield(self.exited), timeout)
             ended = True
@@ -283,15 +290,24 @@ class Trainers:
             return
         log.info("training process %d is back (pid %s)", new.index, new.pid)
 
-    async def stop(self, timeout: float) -> bool:
-        """End every process within ``timeout`` s (killing what will not). True if all
-        ended when asked."""
+    def ask_to_stop(self) -> None:
+        """Every process is asked to end (``TrainerProcess.ask_to_stop``); none restarts."""
         self._stopping = True
         for task in self._restarting:
             task.cancel()
+        for process in self.processes:
+            process.ask_to_stop()
+
+    async def wait_stopped(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s for every process to end, killing what will not. True if
+        all ended in time."""
         await asyncio.gather(*self._restarting, return_exceptions=True)
-        ended = await asyncio.gather(*(p.stop(timeout) for p in self.processes))
+        ended = await asyncio.gather(*(p.wait_stopped(timeout) for p in self.processes))
         return all(ended)
+
+    async def stop(self, timeout: float) -> bool:
+        self.ask_to_stop()
+        return await self.wait_stopped(timeout)
 
     def status(self, brains_on: Callable[[int], int]) -> list[TrainerStatus]:
         return [

@@ -28,8 +28,10 @@ import os
 import signal
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
+from server import checkpoints
 from server.channel import BlockingEnd
 from server.messages import (
     Add,
@@ -38,8 +40,12 @@ from server.messages import (
     Create,
     Created,
     Drop,
+    Load,
     Ready,
     RoundFailed,
+    Save,
+    Saved,
+    SaveFailed,
     Stop,
     ToEngine,
     ToLearner,
@@ -85,32 +91,56 @@ class Trainer:
         self._clock = clock
         self.slots: dict[str, Slot] = {}
         self.queue = FairQueue()
+        self.closing = False
 
     @property
     def has_work(self) -> bool:
         return bool(self.queue)
 
-    def accept(self, message: ToLearner) -> None:
-        """File a message in its brain's queue (a Drop acts at once)."""
+    def accept(self, message: ToLearner) -> list[ToEngine]:
+        """File a message in its brain's queue (a Drop acts at once). Answers a Save that no
+        learner can take at once."""
         match message:
-            case Create(agent=agent, generation=generation):
+            case (
+                Create(agent=agent, generation=generation)
+                | Load(agent=agent, generation=generation)
+            ):
                 slot = self.slots[agent] = Slot(generation)  # the old learner goes now
             case Drop(agent=agent):
                 self.slots.pop(agent, None)
                 self.queue.forget(agent)
-                return
+                return []
             case (
                 Add(agent=agent, generation=generation)
                 | Configure(agent=agent, generation=generation)
                 | Train(agent=agent, generation=generation)
+                | Save(agent=agent, generation=generation)
             ):
                 slot = self.slots.get(agent)
                 if slot is None or slot.generation != generation or slot.failed:
-                    return  # for a learner that is gone or failed: the engine knows
+                    # For a learner that is gone or failed, which the engine knows (or will).
+                    if isinstance(message, Save):
+                        return [SaveFailed(agent, generation, message.request, "no learner")]
+                    return []
+                if self.closing and isinstance(message, Train):
+                    return []
             case _:
                 raise TypeError(f"not a message for a learner: {message!r}")
         slot.queue.append(message)
         self.queue.ready(agent)
+        return []
+
+    def close(self) -> None:
+        """The process is to end: rounds are given up (in progress and queued), and what is
+        left is every brain's work up to its last Save, so those checkpoints are written."""
+        self.closing = True
+        for agent, slot in self.slots.items():
+            slot.round = None
+            kept = [m for m in slot.queue if not isinstance(m, Train)]
+            last_save = max((i for i, m in enumerate(kept) if isinstance(m, Save)), default=-1)
+            slot.queue = collections.deque(kept[: last_save + 1])
+            if not slot.queue:
+                self.queue.forget(agent)
 
     def work(self, stopping: Callable[[], bool] = lambda: False) -> list[ToEngine]:
         """One unit of the next brain's work; what the engine should hear of it."""
@@ -129,9 +159,11 @@ class Trainer:
                 return self._continue(agent, slot, stopping)
             while slot.queue:
                 match slot.queue.popleft():
-                    case Create() as create:
-                        slot.learner = self._make_learner(create)
+                    case Create() | Load() as build:
+                        slot.learner = self._make_learner(build)
                         return [Created(agent, slot.generation, slot.learner.weights())]
+                    case Save() as save:
+                        return [self._save(agent, slot, save)]
                     case Add(transition=transition):
                         slot.learner.add(transition)
                     case Configure(hyperparameters=hp):
@@ -185,6 +217,20 @@ class Trainer:
             )
         ]
 
+    def _save(self, agent: str, slot: Slot, save: Save) -> ToEngine:
+        """A checkpoint of the brain; a failure to write one fails the save, not the brain."""
+        started = self._clock()
+        try:
+            answer, learner, buffer, facts = slot.learner.checkpoint(save.buffer)
+            meta = {**save.meta, "learner": facts}
+            path, size = checkpoints.write(Path(save.folder), meta, answer, learner, buffer)
+        except Exception as error:  # a full disk, a folder not writable
+            log.warning("brain '%s' could not be saved: %s", agent, describe(error))
+            return SaveFailed(agent, slot.generation, save.request, describe(error))
+        seconds = self._clock() - started
+        fill = facts["buffer_fill"]
+        return Saved(agent, slot.generation, save.request, str(path), size, seconds, fill)
+
 
 def describe(error: BaseException) -> str:
     text = str(error) or type(error).__name__
@@ -226,23 +272,42 @@ def trainer_main(inbox: Any, outbox: Any, device: str, threads: int, niceness: i
     gc.collect()
     gc.freeze()  # as in the engine (server/app.py): rounds without long collections
 
-    def make_learner(create: Create) -> Learner:
-        hp = Hyperparameters.model_validate(create.hyperparameters)
-        return Learner(hp, create.obs_width, torch_device, create.seed, create.weights)
+    def make_learner(build: Create | Load) -> Learner:
+        hp = Hyperparameters.model_validate(build.hyperparameters)
+        if isinstance(build, Create):
+            return Learner(hp, build.obs_width, torch_device, build.seed, build.weights)
+        checkpoint = Path(build.checkpoint)
+        meta = checkpoints.read_meta(checkpoint)
+        return Learner.from_checkpoint(
+            hp,
+            build.obs_width,
+            torch_device,
+            build.seed,
+            checkpoints.read_tensors(checkpoint, meta, checkpoints.LEARNER),
+            checkpoints.read_buffer(checkpoint, meta),
+            meta["learner"],
+        )
 
     channel = BlockingEnd(inbox.fileno(), outbox.fileno())
     trainer = Trainer(make_learner, Hyperparameters.model_validate)
     try:
         channel.send([Ready(os.getpid())])
-        while not stopping():
+        while True:
             # Take everything that has arrived, so a round sees every stored transition;
             # wait for messages only when there is no work.
-            messages = channel.receive(wait=not trainer.has_work)
-            for message in messages:
+            answers = []
+            for message in channel.receive(wait=not trainer.has_work):
                 if isinstance(message, Stop):
-                    return
-                trainer.accept(message)
+                    trainer.close()
+                else:
+                    answers += trainer.accept(message)
+            if stopping() and not trainer.closing:  # SIGTERM without Stop: end all the same
+                trainer.close()
             if trainer.has_work:
-                channel.send(trainer.work(stopping))
+                answers += trainer.work(stopping)
+            if answers:
+                channel.send(answers)
+            if trainer.closing and not trainer.has_work:
+                return
     except (EOFError, BrokenPipeError):  # the engine has gone
         return

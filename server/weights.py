@@ -53,3 +53,40 @@ _NUMPY_ACTIVATIONS = {
     "elu": lambda x: np.where(x > 0.0, x, np.expm1(np.minimum(x, 0.0))),
     "tanh": lambda x: np.tanh(x, out=x),
 }
+
+
+def to_arrays(snapshot: Snapshot) -> dict[str, np.ndarray]:
+    """A snapshot as named arrays (for a checkpoint's answer.safetensors)."""
+    arrays = {}
+    for part, weights in (("weights", snapshot.weights), ("greedy", snapshot.greedy_weights)):
+        if weights is None:
+            continue
+        for i, (matrix, bias) in enumerate(zip(weights.matrices, weights.biases, strict=True)):
+            arrays[f"{part}.{i}.matrix"] = matrix
+            arrays[f"{part}.{i}.bias"] = bias
+    return arrays
+
+
+def from_arrays(arrays: dict[str, np.ndarray], activation: str) -> Snapshot:
+    """The inverse of ``to_arrays``. ValueError if the arrays do not make a network."""
+    parts = {}
+    for part in ("weights", "greedy"):
+        layers = sum(1 for key in arrays if key.startswith(f"{part}.") and key.endswith(".matrix"))
+        if not layers:
+            continue
+        try:
+            matrices = tuple(
+                np.asarray(arrays[f"{part}.{i}.matrix"], np.float32) for i in range(layers)
+            )
+            biases = tuple(
+                np.asarray(arrays[f"{part}.{i}.bias"], np.float32) for i in range(layers)
+            )
+        except KeyError as missing:
+            raise ValueError(f"no {missing} among the weights") from None
+        for i in range(1, layers):
+            if matrices[i].shape[0] != matrices[i - 1].shape[1]:
+                raise ValueError(f"layer {i} of the weights does not follow layer {i - 1}")
+        parts[part] = Weights(matrices, biases, activation)
+    if "weights" not in parts or activation not in _NUMPY_ACTIVATIONS:
+        raise ValueError("the arrays hold no weights to answer with")
+    return Snapshot(parts["weights"], parts.get("greedy"))

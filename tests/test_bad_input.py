@@ -314,13 +314,15 @@ async def test_oversized_payload_is_refused(small) -> None:
     assert ack["Step"] == before["Step"] + 1
 
 
-async def test_too_many_brains(small) -> None:
+async def test_too_many_brains_driven_by_clients(small) -> None:
+    for keeper in KEEPERS:  # both driven by this connected client: neither may leave
+        await small.learn(transition(keeper, PreviousObservations=None))
     name = unique_agent("third")
     error = await small.refused("CallLearningEngine", transition(name), "Agent")
-    assert "2" in error["Errors"][0]["Problem"]
+    problem = error["Errors"][0]["Problem"]
+    assert "2" in problem and "DeleteBrain" in problem and "driven" in problem
     status = await small.status()
     assert sorted(b["Agent"] for b in status["Brains"]) == sorted(KEEPERS)
-    assert "DeleteBrain" in error["Errors"][0]["Problem"]
     # The existing brains keep learning.
     for keeper in KEEPERS:
         before = await small.brain(keeper)
@@ -331,6 +333,29 @@ async def test_too_many_brains(small) -> None:
     await small.learn(transition(name))
     await small.call("DeleteBrain", {"Agent": name})
     await small.learn(transition(KEEPERS[1]))
+
+
+async def test_past_max_brains_an_idle_brain_is_evicted_to_disk_and_comes_back(
+    small_engine, recorder_factory
+) -> None:
+    # A client that has driven no brain: both keepers are idle.
+    game = await recorder_factory(small_engine.url)
+    before = {k: await game.brain(k) for k in KEEPERS}
+    newcomer = unique_agent("newcomer")
+    await game.learn(transition(newcomer))
+    status = await game.status()
+    resident = {b["Agent"] for b in status["Brains"]}
+    assert len(resident) == 2 and newcomer in resident
+    [evicted] = set(KEEPERS) - resident  # the least recently used, saved first
+    assert status["SavedBrains"] == [evicted]
+    # Its next call brings it back as it was (evicting the other idle keeper).
+    ack = await game.learn(transition(evicted, PreviousObservations=None))
+    assert ack["Step"] == before[evicted]["Step"] + 1
+    logs = game.pending("ReceiveLog")
+    assert any("resumed from its checkpoint" in log["Message"] for log in logs), logs
+    brain = await game.brain(evicted)
+    assert brain["BufferFill"] == before[evicted]["BufferFill"] + 1
+    await game.call("DeleteBrain", {"Agent": newcomer})
 
 
 # -- the remembered observation is checked under the call's hyperparameters -----------------

@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import platformdirs
 import pytest
 
 from protocol.limits import Limits
@@ -14,7 +15,8 @@ def test_defaults() -> None:
     assert isinstance(settings, EngineSettings)
     assert (settings.host, settings.port, settings.device) == ("127.0.0.1", 3000, "cpu")
     assert settings.verbose is False
-    assert settings.state_dir == Path("neurostudio-state")
+    assert settings.state_dir == Path(platformdirs.user_data_dir("neurostudio-engine"))
+    assert (settings.autosave_seconds, settings.no_save_buffer) == (30.0, False)
     assert settings.seed == 0 and settings.torch_threads == 1
     assert settings.limits == Limits()
 

@@ -338,15 +338,30 @@ async def test_reset_of_an_unknown_brain_is_an_error(rec) -> None:
     await rec.refused("ResetBrain", {"Agent": unique_agent("nobody")}, "Agent")
 
 
-@pytest.mark.parametrize("event", ["SaveBrain", "LoadBrain"])
-async def test_save_and_load_answer_a_clear_error_for_now(rec, agent, event) -> None:
+async def test_save_brain_then_load_brain(rec, agent) -> None:
     await rec.learn(transition(agent))
-    error = await rec.refused(event, {"Agent": agent})
-    assert "not available" in error["Message"]
-    # The connection stays open and the brain is untouched.
-    assert (await rec.brain(agent))["Step"] == 1
-    ack = await rec.learn(transition(agent, PreviousObservations=None))
-    assert ack["Step"] == 2
+    rec.pending("ReceiveLog")  # its "new brain"
+    saved = await rec.call("SaveBrain", {"Agent": agent})
+    assert saved["Level"] == "info" and "saved to" in saved["Message"]
+    assert await rec.next("ReceiveLog") == saved
+    assert (await rec.brain(agent))["SavedAt"]
+    await rec.learn(transition(agent, PreviousObservations=None))  # past the checkpoint
+    loaded = await rec.call("LoadBrain", {"Agent": agent})
+    assert loaded["Level"] == "info" and "checkpoint" in loaded["Message"]
+    assert (await rec.brain(agent))["Step"] == 1  # as it was saved
+
+
+@pytest.mark.parametrize("event", ["SaveBrain", "LoadBrain", "ResetBrain", "DeleteBrain"])
+async def test_brain_events_for_an_unknown_agent_are_errors_naming_agent(rec, event) -> None:
+    error = await rec.refused(event, {"Agent": unique_agent("nobody")}, "Agent")
+    assert "no " in error["Errors"][0]["Problem"]
+
+
+async def test_load_brain_without_a_checkpoint_says_so(rec, agent) -> None:
+    await rec.learn(transition(agent))
+    error = await rec.refused("LoadBrain", {"Agent": agent}, "Agent")
+    assert "no checkpoint" in error["Errors"][0]["Problem"]
+    assert (await rec.brain(agent))["Step"] == 1  # untouched
 
 
 # -- training results ----------------------------------------------------------------------

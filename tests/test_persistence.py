@@ -1,0 +1,214 @@
+"""Brains that last, on real engine processes sharing a state folder: kill -9 and resume, a
+clean stop, damaged and foreign checkpoints, a restarted trainer, autosave."""
+
+import asyncio
+import json
+import os
+import signal
+from pathlib import Path
+
+import pytest
+from harness import Recorder, engine_failures, stop_engine, transition, unique_agent
+
+from clients.embedded import EmbeddedEngine
+from server import checkpoints
+
+SMALL = {"BatchSize": 4, "Epochs": 1}
+PROBE = {"Observations": "0110", "LastAction": 2}
+RESTART_S = 60.0
+
+
+@pytest.fixture
+async def engines(tmp_path, recorder_factory):
+    """``await engines(*flags)``: an engine on this test's state folder, and a client of it.
+    Each is stopped (cleanly, or it was killed) when the test ends."""
+    made: list[EmbeddedEngine] = []
+
+    async def start(*flags: str) -> tuple[EmbeddedEngine, Recorder]:
+        engine = EmbeddedEngine(["--state-dir", str(tmp_path), *flags])
+        engine.start()
+        made.append(engine)
+        return engine, await recorder_factory(engine.url)
+
+    yield start
+    for engine in made:
+        killed = engine.process.poll() == -signal.SIGKILL
+        code = stop_engine(engine)  # also what a killed one leaves open
+        assert killed or code == 0, "".join(engine.output[-20:])
+        unexpected = [line for line in engine_failures(engine) if "lost: it was killed" not in line]
+        assert unexpected == []
+
+
+async def trained(rec: Recorder, agent: str, calls: int = 12) -> dict:
+    """``calls`` transitions in lockstep, so no round is left running; the brain's status."""
+    for i in range(calls):
+        previous = "1011" if i == 0 else None
+        ack = await rec.learn(transition(agent, PreviousObservations=previous, **SMALL))
+        if ack["PendingRounds"]:
+            await rec.next("ReceiveLoss")
+    return await rec.brain(agent)
+
+
+async def all_saved(rec: Recorder, agent: str, timeout: float = 30) -> dict:
+    """Wait until a checkpoint holds everything the brain has (an autosave's); its status."""
+    async with asyncio.timeout(timeout):
+        while True:
+            brain = await rec.brain(agent)
+            if not brain["Unsaved"]:
+                return brain
+            await asyncio.sleep(0.05)
+
+
+def kill(engine: EmbeddedEngine) -> None:
+    engine.process.send_signal(signal.SIGKILL)
+    engine.process.wait()
+
+
+async def test_after_kill_9_a_restart_resumes_from_the_last_autosave(engines) -> None:
+    engine, rec = await engines("--autosave-seconds", "1")
+    agent = unique_agent("durable")
+    before = await trained(rec, agent)
+    brain = await all_saved(rec, agent)
+    assert brain["SavedAt"] and brain["Step"] == before["Step"]
+    answer = await rec.call("Predict", {"Agent": agent, **PROBE})
+    kill(engine)  # no clean stop: only what autosave wrote survives
+
+    engine, rec = await engines()
+    assert agent in (await rec.status())["SavedBrains"]
+    again = await rec.call("Predict", {"Agent": agent, **PROBE})  # its first use resumes it
+    assert again["Action"] == answer["Action"]
+    assert again["QValues"] == pytest.approx(answer["QValues"], abs=1e-6)
+    assert (again["Step"], again["ModelVersion"]) == (answer["Step"], answer["ModelVersion"])
+    [resumed] = rec.pending("ReceiveLog")
+    assert "resumed from its checkpoint" in resumed["Message"]
+    # It goes on learning: its buffer came back with it.
+    status = await rec.brain(agent)
+    assert status["BufferFill"] == before["BufferFill"]
+    rec.pending("ReceivePrediction")  # Predict's
+    await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
+    assert (await rec.next("ReceiveLoss"))["ModelVersion"] == before["ModelVersion"] + 1
+
+
+async def test_a_clean_stop_saves_every_brain_that_changed(engines) -> None:
+    engine, rec = await engines("--autosave-seconds", "0")
+    agents = [unique_agent("stopping") for _ in range(3)]
+    steps = {}
+    for k, agent in enumerate(agents):
+        steps[agent] = (await trained(rec, agent, calls=5 + k))["Step"]
+    for agent in agents:
+        assert (await rec.brain(agent))["SavedAt"] is None  # no autosave
+    assert stop_engine(engine) == 0
+    assert any("stopping: 3 brains to save" in line for line in engine.output)
+
+    engine, rec = await engines()
+    assert sorted((await rec.status())["SavedBrains"]) == sorted(agents)
+    for agent in agents:
+        ack = await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
+        assert ack["Step"] == steps[agent] + 1  # the remembered observation came back too
+
+
+async def test_a_damaged_checkpoint_is_moved_aside_and_the_brain_starts_afresh(
+    engines, tmp_path
+) -> None:
+    engine, rec = await engines()
+    agent, other = unique_agent("damaged"), unique_agent("intact")
+    await trained(rec, agent, calls=6)
+    await trained(rec, other, calls=6)
+    for name in (agent, other):
+        await rec.call("SaveBrain", {"Agent": name})
+    assert stop_engine(engine) == 0
+    checkpoint = checkpoints.newest(checkpoints.folder_for(tmp_path, agent))
+    answer = checkpoint / checkpoints.ANSWER
+    answer.write_bytes(answer.read_bytes()[:-10])  # truncated
+
+    engine, rec = await engines()  # one bad file never keeps the engine from starting
+    ack = await rec.learn(transition(agent))
+    assert ack["Step"] == 1  # afresh
+    [warning] = [log for log in rec.pending("ReceiveLog") if log["Level"] == "warning"]
+    assert "did not read" in warning["Message"] and "moved aside" in warning["Message"]
+    assert not checkpoint.exists() and list(checkpoint.parent.glob("ckpt-*.aside-*"))
+    assert (await rec.learn(transition(other)))["Step"] == 7  # the other one resumed
+
+
+async def test_a_learner_that_does_not_read_falls_back_to_the_answering_weights(
+    engines, tmp_path
+) -> None:
+    engine, rec = await engines()
+    agent = unique_agent("halfdamaged")
+    await trained(rec, agent, calls=8)
+    await rec.call("SaveBrain", {"Agent": agent})
+    answer = await rec.call("Predict", {"Agent": agent, **PROBE})
+    assert stop_engine(engine) == 0
+    checkpoint = checkpoints.newest(checkpoints.folder_for(tmp_path, agent))
+    buffer = checkpoint / checkpoints.BUFFER
+    data = bytearray(buffer.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # same size: only the trainer's read finds it
+    buffer.write_bytes(bytes(data))
+
+    engine, rec = await engines()
+    # A call that drives the brain (so its client hears of it), in the state PROBE names.
+    again = await rec.learn(transition(agent, Observations="0110", ActionSelected=2))
+    assert again["QValues"] == pytest.approx(answer["QValues"], abs=1e-6)
+    async with asyncio.timeout(30):
+        while True:
+            warnings = [w for w in rec.pending("ReceiveLog") if w["Level"] == "warning"]
+            if warnings:
+                break
+            await asyncio.sleep(0.05)
+    assert (
+        "did not read" in warnings[0]["Message"] and "empty replay buffer" in warnings[0]["Message"]
+    )
+    brain = await rec.brain(agent)
+    assert brain["Step"] == 9 and brain["BufferFill"] == 0  # the one transition since: lost
+    assert list(checkpoint.parent.glob("ckpt-*.aside-*"))
+
+
+async def test_a_checkpoint_of_another_format_is_refused_and_kept(engines, tmp_path) -> None:
+    engine, rec = await engines()
+    agent = unique_agent("foreign")
+    await trained(rec, agent, calls=3)
+    await rec.call("SaveBrain", {"Agent": agent})
+    assert stop_engine(engine) == 0
+    checkpoint = checkpoints.newest(checkpoints.folder_for(tmp_path, agent))
+    meta = json.loads((checkpoint / checkpoints.META).read_text())
+    (checkpoint / checkpoints.META).write_text(json.dumps({**meta, "format": 2}))
+
+    engine, rec = await engines()
+    error = await rec.refused("CallLearningEngine", transition(agent), "Agent")
+    assert "format 2" in error["Errors"][0]["Problem"]
+    assert checkpoint.exists()  # not ours to move: a newer engine may read it
+    await rec.learn(transition(unique_agent("bystander")))  # the engine serves the rest
+
+
+async def test_a_restarted_trainer_gets_its_brains_back_from_their_checkpoints(engines) -> None:
+    engine, rec = await engines("--autosave-seconds", "0")
+    agent = unique_agent("restored")
+    before = await trained(rec, agent, calls=10)
+    await rec.call("SaveBrain", {"Agent": agent})
+    [pid] = [t["Pid"] for t in (await rec.status())["Trainers"]]
+    rec.pending("ReceiveLog")
+    os.kill(pid, signal.SIGKILL)
+    async with asyncio.timeout(RESTART_S):
+        while not any("trains again" in log["Message"] for log in rec.pending("ReceiveLog")):
+            await asyncio.sleep(0.05)
+    brain = await rec.brain(agent)
+    assert brain["Training"] and brain["BufferFill"] == before["BufferFill"]  # not lost
+
+
+async def test_reset_keeps_the_checkpoint_until_the_next_save(engines, tmp_path) -> None:
+    engine, rec = await engines()
+    agent = unique_agent("reset")
+    await trained(rec, agent, calls=5)
+    await rec.call("SaveBrain", {"Agent": agent})
+    await rec.call("ResetBrain", {"Agent": agent})
+    assert (await rec.brain(agent))["Step"] == 0
+    loaded = await rec.call("LoadBrain", {"Agent": agent})  # the checkpoint is still there
+    assert "checkpoint" in loaded["Message"] and (await rec.brain(agent))["Step"] == 5
+    await rec.call("DeleteBrain", {"Agent": agent})
+    assert not checkpoints.folder_for(tmp_path, agent).exists()
+    assert await rec.brain(agent) is None
+
+
+def test_agent_names_map_to_their_own_folders(tmp_path) -> None:
+    folders = {checkpoints.folder_for(tmp_path, n) for n in ("Guard", "guard", "GUARD")}
+    assert len(folders) == 3 and all(f.parent == Path(tmp_path) / "brains" for f in folders)
