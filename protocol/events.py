@@ -10,6 +10,7 @@ SAVE_BRAIN = "SaveBrain"
 LOAD_BRAIN = "LoadBrain"
 RESET_BRAIN = "ResetBrain"
 DELETE_BRAIN = "DeleteBrain"
+WATCH_DASHBOARD = "WatchDashboard"  # an extension: a second-by-second ReceiveDashboard
 
 # Engine to client.
 RECEIVE_PREDICTION = "ReceivePrediction"
@@ -18,6 +19,7 @@ RECEIVE_LOG = "ReceiveLog"
 RECEIVE_ERROR = "ReceiveError"
 RECEIVE_STATUS = "ReceiveStatus"
 RECEIVE_ENGINE_INFO = "ReceiveEngineInfo"
+RECEIVE_DASHBOARD = "ReceiveDashboard"
 
 INBOUND_EVENTS = (
     CALL_LEARNING_ENGINE,
@@ -27,4 +29,5 @@ INBOUND_EVENTS = (
     LOAD_BRAIN,
     RESET_BRAIN,
     DELETE_BRAIN,
+    WATCH_DASHBOARD,
 )

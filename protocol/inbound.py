@@ -96,6 +96,10 @@ class AgentRequest(WireModel):
     agent: AgentName = DEFAULT_AGENT
 
 
+class WatchRequest(WireModel):
+    """WatchDashboard: no keys."""
+
+
 class GetStatus(WireModel):
     """Status of the engine, or of one brain when ``Agent`` is given."""
 

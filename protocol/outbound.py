@@ -123,6 +123,33 @@ class Status(WireModel):
     brains: list[BrainStatus]
 
 
+class BrainSecond(WireModel):
+    """One brain's last second, in ``ReceiveDashboard``: means over it (none when nothing of
+    that kind happened), and the episodes that ended in it."""
+
+    agent: str
+    step: int = Field(description="transitions seen, at the second's end")
+    model_version: int
+    transitions: int = Field(description="transitions in the second")
+    reward: float | None = Field(description="mean reward per transition")
+    max_q: float | None = Field(description="mean of the answers' largest Q-value")
+    rounds: int = Field(description="training rounds in the second")
+    loss: float | None = Field(description="mean loss of those rounds")
+    round_ms: float | None
+    buffer_fill: int
+    epsilon: float
+    episodes: list[tuple[int, float, int]] = Field(
+        description="[Step at its end, return, length] of each episode that ended"
+    )
+
+
+class Dashboard(WireModel):
+    """``ReceiveDashboard``: every second, to connections that sent ``WatchDashboard``."""
+
+    uptime_s: float
+    brains: list[BrainSecond]
+
+
 class EngineInfo(WireModel):
     """``ReceiveEngineInfo``: sent on connect."""
 

@@ -20,10 +20,18 @@ from aiohttp import web
 
 from protocol import codec, events
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS
-from protocol.inbound import AgentRequest, CallLearningEngine, GetStatus, Predict, decode
-from protocol.outbound import EngineInfo, ErrorReply, Log, Loss, Status
+from protocol.inbound import (
+    AgentRequest,
+    CallLearningEngine,
+    GetStatus,
+    Predict,
+    WatchRequest,
+    decode,
+)
+from protocol.outbound import BrainSecond, Dashboard, EngineInfo, ErrorReply, Log, Loss, Status
 from protocol.wire import FieldProblem, ProtocolError, WireModel
-from server import ENGINE_NAME, __version__
+from server import ENGINE_NAME, __version__, dashboard
+from server.metrics import TensorBoard, scalars
 from server.monitor import LoopLag
 from server.registry import BrainRegistry, Observed
 from server.settings import EngineSettings
@@ -55,6 +63,10 @@ def _room(agent: str) -> str:
     return f"agent:{agent}"
 
 
+DASHBOARD = "dashboard"  # the room of the connections that watch (WatchDashboard)
+METRICS_S = 1.0
+
+
 class Engine:
     """The engine's parts and their wiring. ``app`` is what aiohttp serves."""
 
@@ -73,6 +85,7 @@ class Engine:
         )
         self.app = web.Application()
         self.sio.attach(self.app)
+        dashboard.add_routes(self.app)
         self.trainers = Trainers(
             settings.trainers,
             str(self.device),
@@ -100,6 +113,8 @@ class Engine:
         self.loop_lag = LoopLag()
         self._monitor: asyncio.Task | None = None
         self._autosave: asyncio.Task | None = None
+        self._metrics: asyncio.Task | None = None
+        self.tensorboard = TensorBoard(settings.logdir) if settings.logdir else None
         self._stopping_since = 0.0
         self.app.on_startup.append(self._start)
         self.app.on_shutdown.append(self._stop)
@@ -114,6 +129,7 @@ class Engine:
             events.DELETE_BRAIN: self._delete_brain,
             events.SAVE_BRAIN: self._save_brain,
             events.LOAD_BRAIN: self._load_brain,
+            events.WATCH_DASHBOARD: self._watch_dashboard,
         }.items():
             self.sio.on(event, self._guarded(event, handler))
 
@@ -130,6 +146,7 @@ class Engine:
         self._monitor = asyncio.create_task(self.loop_lag.run(), name="loop-lag")
         if self.settings.autosave_seconds > 0:
             self._autosave = asyncio.create_task(self._autosaves(), name="autosave")
+        self._metrics = asyncio.create_task(self._seconds(), name="metrics")
         await asyncio.to_thread(self.registry.store.scan)
         log.info(
             "brains are kept in %s (%d saved; autosave %s)",
@@ -149,13 +166,18 @@ class Engine:
         # not to reconnect, and games should find the engine again when it restarts. aiohttp
         # drops them when its shutdown timeout ends.
         await self.sio.shutdown()
-        tasks = [task for task in (self._publisher, self._monitor, self._autosave) if task]
+        tasks = [
+            task for task in (self._publisher, self._monitor, self._autosave, self._metrics) if task
+        ]
         for task in tasks:
             task.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
         gc.unfreeze()  # an engine that stops takes its start-up objects' exemption with it
 
     async def _stopped(self, _app: web.Application) -> None:
+        if self.tensorboard is not None:
+            self._take_seconds()  # the last one
+            self.tensorboard.close()
         left = max(0.5, TRAINERS_STOP_S - (time.monotonic() - self._stopping_since))
         if not await self.trainers.wait_stopped(left):
             log.warning(
@@ -163,6 +185,32 @@ class Engine:
                 "(a checkpoint it was writing is not used; its brain's previous one stays)",
                 TRAINERS_STOP_S,
             )
+
+    async def _seconds(self) -> None:
+        """Once a second: every brain's second for TensorBoard and the dashboards watching."""
+        while True:
+            await asyncio.sleep(METRICS_S)
+            try:
+                seconds = self._take_seconds()
+                if seconds:
+                    payload = Dashboard(
+                        uptime_s=round(time.monotonic() - self.started, 3), brains=seconds
+                    )
+                    await self.sio.emit(events.RECEIVE_DASHBOARD, payload.to_wire(), room=DASHBOARD)
+            except Exception:  # one bad second must not end them
+                log.exception("could not report a second of training")
+
+    def _take_seconds(self) -> list[BrainSecond]:
+        seconds = [s for brain in self.registry.brains.values() if (s := brain.second())]
+        if self.tensorboard is not None:
+            for second in seconds:
+                self.tensorboard.add(second.agent, scalars(second, METRICS_S))
+        return seconds
+
+    async def _watch_dashboard(self, sid: str, payload: Any) -> WireModel:
+        decode(WatchRequest, payload, self.limits)
+        await self.sio.enter_room(sid, DASHBOARD)
+        return Log(level="info", message="this connection receives ReceiveDashboard every second")
 
     async def _autosaves(self) -> None:
         while True:

@@ -20,7 +20,7 @@ import numpy as np
 
 from protocol.hyperparameters import Change, Hyperparameters, changes
 from protocol.inbound import CallLearningEngine, Observation
-from protocol.outbound import BrainStatus, Loss, Prediction
+from protocol.outbound import BrainSecond, BrainStatus, Loss, Prediction
 from protocol.wire import ProtocolError
 from server.encoding import encode_state, observation_features, observation_width
 from server.messages import (
@@ -38,6 +38,7 @@ from server.messages import (
     Transition,
     Untrained,
 )
+from server.metrics import Tally
 from server.nstep import NStepAccumulator
 from server.weights import Snapshot, Weights, q_values
 
@@ -92,6 +93,7 @@ class Brain:
         self.saving = False  # a checkpoint of it is being written
         self._checkpoint_fill = 0  # what its checkpoint holds of its buffer
         self.last_used = time.monotonic()
+        self.tally = Tally()  # for TensorBoard and the dashboard (server/metrics.py)
         if checkpoint is None:
             self._fresh_learner(obs_width)
         else:
@@ -120,6 +122,7 @@ class Brain:
             for stored in self._nstep.push(transition, self.hp.n_steps, self.hp.gamma, ends):
                 self._store(stored, keep)
             self.step += 1
+            self.tally.transition(call.reward, ends, self.step)
         # After an episode ends, nothing carries over: the next call says where it starts.
         self.last_observations = None if call.done or call.truncated else call.observations
 
@@ -160,6 +163,7 @@ class Brain:
         else:
             weights = self.snapshot.greedy if greedy else self.snapshot.weights
             q = q_values(weights, encode_state(features, last_action, self.hp))[0]
+            self.tally.answered(float(q.max()))
         return Prediction(
             agent=self.name,
             action=int(np.argmax(q)) + 1,
@@ -234,6 +238,7 @@ class Brain:
         self.train_step += message.epochs
         self.last_loss = message.loss
         self.unsaved = True
+        self.tally.round(message.loss, message.seconds * 1000)
         return Loss(
             agent=self.name,
             loss=message.loss,
@@ -367,6 +372,12 @@ class Brain:
             "warning",
             f"brain '{self.name}': its training process was lost ({reason}) and is "
             f"restarting; {since}",
+        )
+
+    def second(self) -> BrainSecond | None:
+        """What it did since the last look (``server/metrics.py``); None if nothing."""
+        return self.tally.take(
+            self.name, self.step, self.model_version, self.buffer_fill, self.epsilon()
         )
 
     def loop_state(self) -> dict[str, Any]:

@@ -32,6 +32,11 @@ class EngineSettings(BaseModel):
         description="seconds between checkpoints of every brain that changed (0: none but "
         "SaveBrain's and the one at a clean stop)",
     )
+    logdir: Path | None = Field(
+        None,
+        description="write TensorBoard event files here, one run per brain (tensorboard "
+        "--logdir DIR shows them)",
+    )
     no_save_buffer: bool = Field(
         False,
         description="leave replay buffers out of checkpoints: smaller files, and a resumed "
