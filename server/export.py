@@ -1,0 +1,184 @@
+"""Export a saved brain's greedy policy as ONNX, for inference inside a game build.
+
+    neurostudio-export --state-dir DIR --agent NAME --out FILE.onnx
+    python -m server.export --state-dir DIR --agent NAME --out FILE.onnx
+
+The file has one input, ``observations`` (float32, batch x inputs: the brain's own encoding
+of an observation followed by its encoding of the last action, as docs/EXPORT.md spells out),
+and two outputs: ``q_values`` (batch x MaxActions) and ``action`` (int64, 1-based, as the
+engine answers). It is the network the engine's Predict answers with: a dueling head folded
+into one layer, noisy layers as their means.
+
+Why the graph is written here, layer by layer, rather than traced by ``torch.onnx.export``:
+PyTorch 2.9 and later export through the dynamo exporter, which needs onnxscript and traces
+torch code; the engine's answering weights are plain matrices already (``server/weights.py``),
+so a graph of Gemm and activation nodes built with onnx's own helpers is exactly them, needs
+only the ``onnx`` package, and cannot drift from what the engine computes. The command then
+checks the file (onnx.checker) and runs it in onnxruntime against the engine's own NumPy
+forward pass on a set of states, and says how they compare.
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from protocol.hyperparameters import ActionEncoding, Hyperparameters, ObsEncoding
+from server import ENGINE_NAME, __version__, checkpoints
+from server.encoding import action_width, encode_states
+from server.weights import Weights, from_arrays, q_values
+
+OPSET = 15  # Unity Sentis reads opsets 7-15; these ops are unchanged since 13
+CHECK_STATES = 256
+TOLERANCE = 1e-5
+
+
+def build_model(weights: Weights, hp: Hyperparameters, obs_width: int) -> onnx.ModelProto:
+    """The greedy policy of ``weights`` as an ONNX model."""
+    inputs = obs_width + action_width(hp)
+    nodes, initializers, x = [], [], "observations"
+    last = len(weights.matrices) - 1
+    for i, (matrix, bias) in enumerate(zip(weights.matrices, weights.biases, strict=True)):
+        initializers += [
+            numpy_helper.from_array(np.asarray(matrix, np.float32), f"W{i}"),
+            numpy_helper.from_array(np.asarray(bias, np.float32), f"b{i}"),
+        ]
+        out = "q_values" if i == last else f"z{i}"
+        nodes.append(helper.make_node("Gemm", [x, f"W{i}", f"b{i}"], [out]))
+        if i < last:
+            x = f"h{i}"
+            nodes.append(_activation(weights.activation, out, x))
+    initializers.append(numpy_helper.from_array(np.array(1, np.int64), "one"))
+    nodes += [
+        helper.make_node("ArgMax", ["q_values"], ["best"], axis=1, keepdims=0),
+        helper.make_node("Add", ["best", "one"], ["action"]),  # keys are 1..MaxActions
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "neurostudio_policy",
+        [helper.make_tensor_value_info("observations", TensorProto.FLOAT, ["batch", inputs])],
+        [
+            helper.make_tensor_value_info("q_values", TensorProto.FLOAT, ["batch", hp.max_actions]),
+            helper.make_tensor_value_info("action", TensorProto.INT64, ["batch"]),
+        ],
+        initializers,
+    )
+    model = helper.make_model(
+        graph,
+        producer_name=ENGINE_NAME,
+        producer_version=__version__,
+        opset_imports=[helper.make_opsetid("", OPSET)],
+    )
+    model.ir_version = 8  # what onnxruntime and game engines' runtimes (NNE, Sentis) read
+    helper.set_model_props(model, {"neurostudio.input": json.dumps(input_layout(hp, obs_width))})
+    return model
+
+
+def _activation(name: str, x: str, out: str) -> onnx.NodeProto:
+    if name == "elu":
+        return helper.make_node("Elu", [x], [out], alpha=1.0)
+    return helper.make_node({"relu": "Relu", "tanh": "Tanh"}[name], [x], [out])
+
+
+def input_layout(hp: Hyperparameters, obs_width: int) -> dict:
+    """How a game builds the ``observations`` row: written into the file's metadata too."""
+    if hp.obs_encoding is ObsEncoding.REDUCED:
+        observation = f"1 input: int(digits) / {hp.obs_reducer} (lists of numbers: as given)"
+    else:
+        observation = f"{obs_width} inputs: each digit as a number 0..9, or each number as given"
+    last = {
+        ActionEncoding.ONEHOT: f"{hp.max_actions + 1} inputs: 1 at LastAction (0 = none yet)",
+        ActionEncoding.SCALAR: f"1 input: LastAction / {hp.max_actions}",
+        ActionEncoding.NONE: "none",
+    }[hp.action_encoding]
+    return {
+        "inputs": obs_width + action_width(hp),
+        "observation": observation,
+        "last_action": last,
+        "max_actions": hp.max_actions,
+    }
+
+
+def check(model: onnx.ModelProto, weights: Weights, hp: Hyperparameters, obs_width: int):
+    """onnx.checker, then onnxruntime against the engine's forward pass on random states:
+    (states, actions that differ, largest Q-value difference)."""
+    import onnxruntime
+
+    onnx.checker.check_model(model, full_check=True)
+    rng = np.random.default_rng(0)
+    features = rng.integers(0, 10, (CHECK_STATES, obs_width)).astype(np.float32)
+    if obs_width == 1 and hp.obs_encoding is ObsEncoding.REDUCED:
+        features = rng.random((CHECK_STATES, 1), dtype=np.float32)
+    last_actions = rng.integers(0, hp.max_actions + 1, CHECK_STATES)
+    states = encode_states(features, last_actions, hp)
+    session = onnxruntime.InferenceSession(
+        model.SerializeToString(), providers=["CPUExecutionProvider"]
+    )
+    q, action = session.run(["q_values", "action"], {"observations": states})
+    expected = q_values(weights, states)
+    differing = int(np.sum(action != np.argmax(expected, axis=1) + 1))
+    return CHECK_STATES, differing, float(np.max(np.abs(q - expected)))
+
+
+def export(state_dir: Path, agent: str, out: Path) -> str:
+    """Write ``out`` from the agent's newest checkpoint; the check's result, in words.
+    CheckpointError or ValueError if there is nothing to export or it does not check."""
+    checkpoint = checkpoints.newest(checkpoints.folder_for(state_dir, agent))
+    if checkpoint is None:
+        raise ValueError(f"no checkpoint of brain '{agent}' in {state_dir}")
+    meta = checkpoints.read_meta(checkpoint)
+    hp = Hyperparameters.model_validate(meta["hyperparameters"])
+    obs_width = int(meta["obs_width"])
+    snapshot = from_arrays(
+        checkpoints.read_tensors(checkpoint, meta, checkpoints.ANSWER), hp.activation.value
+    )
+    model = build_model(snapshot.greedy, hp, obs_width)
+    states, differing, largest = check(model, snapshot.greedy, hp, obs_width)
+    if differing or largest > TOLERANCE:
+        raise ValueError(
+            f"the exported model does not match the engine: {differing} of {states} actions "
+            f"differ, Q-values by up to {largest:.2e}"
+        )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(model, out)
+    layout = input_layout(hp, obs_width)
+    return (
+        f"wrote {out} ({out.stat().st_size:,} bytes) from {checkpoint}: brain '{agent}', "
+        f"Step {meta['step']}, ModelVersion {meta['model_version']}.\n"
+        f"checked: onnx.checker passed; on {states} states onnxruntime picks the engine's "
+        f"action on all of them, Q-values within {largest:.1e} (tolerance {TOLERANCE:g}).\n"
+        f"input 'observations': float32 [batch, {layout['inputs']}] = the observation "
+        f"({layout['observation']}) then the last action ({layout['last_action']}); outputs "
+        f"'q_values' [batch, {hp.max_actions}] and 'action' (int64, 1..{hp.max_actions})."
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    from server.settings import EngineSettings
+
+    parser = argparse.ArgumentParser(
+        prog="neurostudio-export", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument(
+        "--state-dir",
+        type=Path,
+        default=EngineSettings.model_fields["state_dir"].default,
+        help="the engine's --state-dir (default: %(default)s)",
+    )
+    parser.add_argument("--agent", required=True, help="the brain's name")
+    parser.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
+    args = parser.parse_args(argv)
+    try:
+        print(export(args.state_dir, args.agent, args.out))
+    except (checkpoints.CheckpointError, ValueError) as error:
+        print(f"neurostudio-export: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,98 @@
+"""neurostudio-export: a saved brain as ONNX, checked by the command and against Predict."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime
+import pytest
+from harness import Recorder, stop_cleanly, transition, unique_agent
+
+from clients.embedded import EmbeddedEngine
+
+ROOT = Path(__file__).resolve().parent.parent
+OBSERVATIONS = ["0000", "0110", "1011", "1111", "2963", "9000"]
+
+
+def encoded(observation: str, last_action: int, max_actions: int) -> np.ndarray:
+    """The input row as docs/EXPORT.md tells a game to build it (digits, one-hot action)."""
+    row = [float(d) for d in observation] + [0.0] * (max_actions + 1)
+    row[len(observation) + last_action] = 1.0
+    return np.array([row], np.float32)
+
+
+@pytest.mark.parametrize(
+    "options", [{}, {"Dueling": True, "Activation": "relu"}, {"NoisyNets": True}]
+)
+async def test_an_exported_brain_answers_as_predict_does(tmp_path, options) -> None:
+    engine = EmbeddedEngine(["--state-dir", str(tmp_path / "state")])
+    engine.start()
+    agent = unique_agent("shipped")
+    try:
+        rec = await Recorder(engine.url).connect()
+        for i in range(30):
+            payload = transition(agent, ActionSelected=i % 8 + 1, Reward=float(i % 2), BatchSize=8)
+            await rec.learn({**payload, **options, "PreviousObservations": OBSERVATIONS[i % 6]})
+        await rec.call("SaveBrain", {"Agent": agent})
+        answers = {
+            (obs, last): await rec.call(
+                "Predict", {"Agent": agent, "Observations": obs, "LastAction": last}
+            )
+            for obs in OBSERVATIONS
+            for last in (0, 3, 8)
+        }
+        await rec.disconnect()
+    finally:
+        stop_cleanly(engine)
+    out = tmp_path / "guard.onnx"
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "server.export",
+            "--state-dir",
+            str(tmp_path / "state"),
+            "--agent",
+            agent,
+            "--out",
+            str(out),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    assert "onnx.checker passed" in done.stdout and "on all of them" in done.stdout
+    model = onnx.load(out)
+    assert [i.name for i in model.graph.input] == ["observations"]
+    assert [o.name for o in model.graph.output] == ["q_values", "action"]
+    session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    for (obs, last), answer in answers.items():
+        q, action = session.run(None, {"observations": encoded(obs, last, 8)})
+        assert int(action[0]) == answer["Action"]
+        np.testing.assert_allclose(q[0], answer["QValues"], atol=1e-5)
+
+
+def test_export_of_a_brain_that_was_never_saved_says_so(tmp_path) -> None:
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "server.export",
+            "--state-dir",
+            str(tmp_path),
+            "--agent",
+            "x",
+            "--out",
+            str(tmp_path / "x.onnx"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 1 and "no checkpoint of brain 'x'" in done.stderr
+    assert "Traceback" not in done.stderr
