@@ -18,7 +18,15 @@ from pydantic.fields import FieldInfo
 from protocol.hyperparameters import Change, Hyperparameters, change_of, limit_of
 from protocol.inbound import CallLearningEngine
 from protocol.limits import Limits
-from protocol.outbound import BrainStatus, ErrorReply, Log, Loss, Prediction, TrainerStatus
+from protocol.outbound import (
+    BrainSecond,
+    BrainStatus,
+    ErrorReply,
+    Log,
+    Loss,
+    Prediction,
+    TrainerStatus,
+)
 from protocol.wire import WireModel
 
 
@@ -101,6 +109,7 @@ SECTIONS = {
     "receive-error": lambda: fields_table(ErrorReply),
     "brain-status": lambda: fields_table(BrainStatus),
     "trainer-status": lambda: fields_table(TrainerStatus),
+    "brain-second": lambda: fields_table(BrainSecond),
 }
 
 

@@ -131,13 +131,15 @@ class BrainSecond(WireModel):
     step: int = Field(description="transitions seen, at the second's end")
     model_version: int
     transitions: int = Field(description="transitions in the second")
-    reward: float | None = Field(description="mean reward per transition")
-    max_q: float | None = Field(description="mean of the answers' largest Q-value")
+    reward: float | None = Field(description="mean reward per transition (null: none came)")
+    max_q: float | None = Field(
+        description="mean of the answers' largest Q-value (null: no answer from a network)"
+    )
     rounds: int = Field(description="training rounds in the second")
-    loss: float | None = Field(description="mean loss of those rounds")
-    round_ms: float | None
-    buffer_fill: int
-    epsilon: float
+    loss: float | None = Field(description="mean loss of those rounds (null: none)")
+    round_ms: float | None = Field(description="mean time of those rounds in the trainer")
+    buffer_fill: int = Field(description="transitions in the replay buffer")
+    epsilon: float = Field(description="the exploration schedule's epsilon now (0: none)")
     episodes: list[tuple[int, float, int]] = Field(
         description="[Step at its end, return, length] of each episode that ended"
     )

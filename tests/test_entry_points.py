@@ -1,5 +1,6 @@
 """Every runnable entry point, run as a user would, on a tiny budget (smoke tests)."""
 
+import re
 import socket
 import subprocess
 import sys
@@ -227,3 +228,18 @@ def test_ipc_benchmark_smoke() -> None:
     out = run("benchmarks/ipc.py", "--messages", "300", "--repeats", "1").stdout
     for end in ("transport", "reader", "connection"):
         assert f"| {end} |" in out, out
+
+
+def test_checkpoints_benchmark_smoke() -> None:
+    out = run(
+        "benchmarks/checkpoints.py",
+        *("--transitions", "600", "--calls", "50", "--repeats", "1", "--large-mib", "8"),
+    ).stdout
+    for row in ("| autosave every 1 s |", "| autosave off |"):
+        assert row in out, out
+    saved = int(re.search(r"SaveBrain: .* buffer ([\d,]+) transitions", out)[1].replace(",", ""))
+    resumed = int(re.search(r"after a restart: .* buffer ([\d,]+)", out)[1].replace(",", ""))
+    assert saved >= 600 and "exit code 0" in out, out
+    # The 50 calls before SIGTERM, which the stop saved, and the first call after the restart.
+    assert resumed == saved + 50 + 1, out
+    assert "a 8 MiB buffer: written" in out, out
