@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from clients.client import EngineClient  # noqa: E402
 from clients.embedded import EmbeddedEngine  # noqa: E402
 from clients.gym_bridge import add_set_option  # noqa: E402
+from clients.match_to_sample import VARIANTS  # noqa: E402
 from clients.match_to_sample_demo import (  # noqa: E402
     EXPLOIT_STEPS,
     EXPLORE_STEPS,
@@ -43,7 +44,13 @@ SUCCESS = 14  # of the 15 rewards 30 exploitation steps can earn
 
 
 async def engine_seeds(
-    url: str, seeds: range, explore: int, label: str, overrides: dict, **hp_changes
+    url: str,
+    seeds: range,
+    explore: int,
+    label: str,
+    overrides: dict,
+    variant: str = "cone",
+    **hp_changes,
 ) -> list[int]:
     """Exploitation rewards per seed; the seeds play at once, each with a brain of its own.
 
@@ -58,8 +65,9 @@ async def engine_seeds(
                     engine,
                     seed=seed,
                     explore_steps=explore,
-                    agent=f"{label}-e{explore}-s{seed}",
+                    agent=f"{label}-{variant}-e{explore}-s{seed}",
                     hyperparameters=hp,
+                    variant=variant,
                 )
                 for seed in seeds
             )
@@ -87,14 +95,25 @@ def main() -> int:
     parser.add_argument("--no-curve", action="store_true", help="only the bar at 304")
     parser.add_argument("--encodings", action="store_true", help="also compare the encodings")
     parser.add_argument("--tabular-seeds", type=int, default=100)
+    parser.add_argument(
+        "--variant",
+        choices=sorted(VARIANTS),
+        default="cone",
+        help="the world's variant (clients/match_to_sample.py, 'World variants')",
+    )
     add_set_option(parser, "an engine key on top of every brain's, for ablations")
     args = parser.parse_args()
     overrides = dict(args.overrides)
     seeds = range(args.seeds)
     started = time.perf_counter()
     with EmbeddedEngine() as engine:
-        bar = asyncio.run(engine_seeds(engine.url, seeds, args.explore, "bar", overrides))
-        print(f"# The bar: {args.explore} explorations, then {EXPLOIT_STEPS} exploitation steps")
+        bar = asyncio.run(
+            engine_seeds(engine.url, seeds, args.explore, "bar", overrides, args.variant)
+        )
+        print(
+            f"# The bar: {args.explore} explorations, then {EXPLOIT_STEPS} exploitation steps, "
+            f"world variant {args.variant}"
+        )
         print("seed | exploitation rewards (of 15)")
         for seed, rewards in zip(seeds, bar, strict=True):
             print(f"{seed:4d} | {rewards}")
@@ -111,7 +130,7 @@ def main() -> int:
             for budget in args.budgets:
                 ours = bar if budget == args.explore else None
                 ours = ours or asyncio.run(
-                    engine_seeds(engine.url, seeds, budget, "curve", overrides)
+                    engine_seeds(engine.url, seeds, budget, "curve", overrides, args.variant)
                 )
                 theirs = tabular_seeds(range(args.tabular_seeds), budget)
                 print(f"{budget:12d} | {summary(ours)} | {summary(theirs)}")
@@ -128,6 +147,7 @@ def main() -> int:
                             args.explore,
                             f"enc-{obs}-{action}",
                             overrides,
+                            args.variant,
                             obs_encoding=obs,
                             action_encoding=action,
                         )
@@ -141,7 +161,9 @@ def main() -> int:
                 ("ns-ours", "NeuroStudio's learner, our encodings", {**profile, **ours}),
             ):
                 rewards = asyncio.run(
-                    engine_seeds(engine.url, seeds, args.explore, name, overrides, **changes)
+                    engine_seeds(
+                        engine.url, seeds, args.explore, name, overrides, args.variant, **changes
+                    )
                 )
                 print(f"{label:<41}: {summary(rewards)}")
     print(f"\n(wall time {time.perf_counter() - started:.0f} s)")

@@ -93,6 +93,34 @@ BRIDGE_SETTINGS = {
 }
 
 
+# What a game would plausibly send for a control task of its own (issue 13's client): the
+# NeuroStudio keys with the task's gamma and sizes, and nothing of the engine's options. Used
+# with ClientExploration: the game explores by itself, the engine only answers greedily.
+GAME_SETTINGS = {
+    "Gamma": 0.99,
+    "BufferSize": 50_000,
+    "BatchSize": 64,
+    "LearningRate": 0.001,
+    "Nodes": 128,
+    "Layers": 2,
+    "Epochs": 1,
+}
+
+
+@dataclass(frozen=True)
+class ClientExploration:
+    """Epsilon-greedy on the game's side: a random action with probability epsilon, which
+    falls linearly from ``start`` to ``end`` over the first ``steps`` steps; else the
+    engine's answer. The engine is told only what was done (``ActionSelected``)."""
+
+    start: float = 1.0
+    end: float = 0.05
+    steps: int = 10_000
+
+    def epsilon(self, step: int) -> float:
+        return self.start + (self.end - self.start) * min(1.0, step / self.steps)
+
+
 @dataclass(frozen=True)
 class EvalPoint:
     step: int
@@ -160,11 +188,14 @@ async def train_gym(
     lockstep: bool = True,
     lag: int = 0,
     progress: Callable[[int, GymResult], None] | None = None,
+    client_exploration: ClientExploration | None = None,
 ) -> GymResult:
     """Train ``env_id`` for ``steps`` environment steps; evaluate greedily along the way.
 
-    The engine's keys are ``settings`` (by default the zoo's for ``env_id``), then
-    ``overrides`` on top of them.
+    The engine's keys are the bridge's, then ``settings`` (by default the zoo's for
+    ``env_id``), then ``overrides`` on top of them. With ``client_exploration`` the client
+    plays as a game would instead: it explores by itself and sends ``settings`` (by default
+    GAME_SETTINGS) and ``overrides`` only.
     """
     import gymnasium as gym
 
@@ -172,11 +203,20 @@ async def train_gym(
     if not isinstance(env.action_space, gym.spaces.Discrete):
         raise ValueError(f"{env_id} has a {env.action_space} action space: only Discrete works")
     agent = agent or f"gym-{env_id}-s{seed}"
-    hp = hyperparameter_payload(
-        {**BRIDGE_SETTINGS, **(settings or ZOO_SETTINGS.get(env_id, {})), **(overrides or {})},
-        MaxActions=int(env.action_space.n),
-    )
+    if client_exploration is None:
+        keys = {**BRIDGE_SETTINGS, **(settings or ZOO_SETTINGS.get(env_id, {}))}
+    else:
+        keys = dict(settings or GAME_SETTINGS)
+    hp = hyperparameter_payload({**keys, **(overrides or {})}, MaxActions=int(env.action_space.n))
     rng = np.random.default_rng(seed)
+    actions = int(env.action_space.n)
+
+    def explored(step: int) -> int | None:
+        """The game's own random action, when its epsilon says so (None: the engine's)."""
+        if client_exploration and rng.random() < client_exploration.epsilon(step):
+            return int(rng.integers(1, actions + 1))
+        return None
+
     result = GymResult(env_id, seed, steps)
     started = time.perf_counter()
     obs, _ = env.reset(seed=seed)
@@ -202,9 +242,12 @@ async def train_gym(
             last_action = 0
             # The first action of an episode: the engine's greedy choice for the start state
             # (its exploration schedule applies to CallLearningEngine answers, every step after).
-            action = (await engine.predict(_observation(obs), agent=agent)).action
+            action = explored(step) or (
+                (await engine.predict(_observation(obs), agent=agent)).action
+            )
         else:
-            obs, last_action, action = new_obs, action, prediction.action
+            obs, last_action = new_obs, action
+            action = explored(step) or prediction.action
         if step % eval_every == 0 or step == steps:
             eval_started = time.perf_counter()
             returns = await evaluate(engine, eval_env, agent, eval_episodes, seed + 10_000)

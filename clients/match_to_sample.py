@@ -26,6 +26,26 @@ Rules
   The trailing 1 keeps leading zeros meaningful when NeuroStudio turns the string into
   a number: it feeds ``int(observations) / OBS_REDUCER`` to its network.
 
+World variants
+--------------
+NeuroStudio's description leaves some rules open ("lights periodically turn on and off"), so
+the world comes in variants (:data:`VARIANTS`), each a :class:`WorldVariant`; the rules above
+are ``cone``. In all of them the reward uses the lights the agent saw when it chose its move,
+and a random explorer still needs a cone touch followed by the right Bowl3 move (1/64 per
+step) to see a rewarded example:
+
+* ``cone``: lights are redrawn only at a cone touch (the rules above).
+* ``random``: also, after every move, with probability :data:`RANDOM_REDRAW_CHANCE`, all
+  three lights are redrawn, whatever the move was.
+* ``period``: also, every :data:`REDRAW_PERIOD` moves (counted from the world's start, not
+  reset by cone touches), all three lights are redrawn: a clock the agent cannot see.
+* ``green-moves``: which of the three lights is the green one is drawn once per world, from
+  its seed, instead of always being the first digit; the agent must find which light
+  matters. Lights are redrawn at a cone touch, as in ``cone``.
+
+A redraw of any kind happens after the move has been rewarded, so the observation a move
+is chosen from always shows the lights that reward it.
+
 Why the state is (lights, last action)
 --------------------------------------
 Because lights only change at a cone touch, and then independently of everything before,
@@ -33,7 +53,10 @@ the next lights depend only on the current lights and the current action. The re
 depends only on the current lights, the current action and whether the last action was
 the cone. So ``(lights, last action)`` is a Markov state: the task is a Markov decision
 problem, which is what lets a one-step learner (tabular Q-learning or a DQN fed the
-observations plus the last action) solve it.
+observations plus the last action) solve it. The ``random`` and ``green-moves`` variants keep
+that; under ``period`` the clock is hidden, so future lights depend a little on time, but
+the reward still depends only on the lights in view, the move and the last move, and the
+optimal policy is the same.
 """
 
 from __future__ import annotations
@@ -54,6 +77,30 @@ OPTIMAL_REWARD_RATE = 0.5
 OBS_REDUCER = 10000
 N_LIGHTS = 3
 GREEN = 0  # index of the green light in ``lights`` and in the observation string
+
+RANDOM_REDRAW_CHANCE = 0.1  # the ``random`` variant: a redraw after about one move in ten
+REDRAW_PERIOD = 7  # the ``period`` variant: a redraw every seventh move
+
+
+@dataclass(frozen=True)
+class WorldVariant:
+    """When lights change, and where the green light hangs (module docstring, "World variants")."""
+
+    name: str
+    redraw_chance: float = 0.0  # after each move, the chance of a redraw whatever the move
+    redraw_period: int = 0  # a redraw every this many moves (0: none)
+    green_moves: bool = False  # the green light's position is drawn per world
+
+
+VARIANTS: dict[str, WorldVariant] = {
+    v.name: v
+    for v in (
+        WorldVariant("cone"),
+        WorldVariant("random", redraw_chance=RANDOM_REDRAW_CHANCE),
+        WorldVariant("period", redraw_period=REDRAW_PERIOD),
+        WorldVariant("green-moves", green_moves=True),
+    )
+}
 
 CONE_WALK = ACTION_SPACE.key(Location="Cone", Body="Walk")
 BOWL3_WALK = ACTION_SPACE.key(Location="Bowl3", Body="Walk")
@@ -98,11 +145,20 @@ def random_action(rng: random.Random) -> int:
 class MatchToSampleWorld:
     """The match-to-sample world; all randomness comes from ``random.Random(seed)``."""
 
-    def __init__(self, seed: int | None = None) -> None:
+    def __init__(self, seed: int | None = None, variant: str | WorldVariant = "cone") -> None:
         """Create the world and :meth:`reset` it (draw lights, no last action)."""
+        self.variant = VARIANTS[variant] if isinstance(variant, str) else variant
         self._rng = random.Random(seed)
+        # Drawn from a stream of its own, so that the other variants' lights stay those of
+        # ``cone`` for the same seed.
+        self.green_index = (
+            random.Random(f"green-{seed}").randrange(N_LIGHTS)
+            if (self.variant.green_moves)
+            else GREEN
+        )
         self.lights: tuple[bool, bool, bool] = (False, False, False)
         self.last_action: int = NO_ACTION
+        self.moves = 0
         self.reset()
 
     @property
@@ -113,7 +169,7 @@ class MatchToSampleWorld:
     @property
     def green(self) -> bool:
         """Whether the green light is on."""
-        return self.lights[GREEN]
+        return self.lights[self.green_index]
 
     def reset(self) -> str:
         """Draw fresh lights, forget the last action and return the observations."""
@@ -127,7 +183,8 @@ class MatchToSampleWorld:
         previous_observations = self.observations
         last_action = self.last_action
         reward = self.reward_for(action)
-        if location == "Cone":
+        self.moves += 1
+        if location == "Cone" or self._redraw_anyway():
             self._draw_lights()
         self.last_action = action
         return StepResult(
@@ -153,6 +210,14 @@ class MatchToSampleWorld:
     def _correct_bowl3(self) -> int:
         # Green on -> jump at Bowl3, green off -> walk to it.
         return BOWL3_JUMP if self.green else BOWL3_WALK
+
+    def _redraw_anyway(self) -> bool:
+        """The variant's own redraws: on its clock, or by chance (drawn only where it has one,
+        so that ``cone`` draws exactly as it always has)."""
+        variant = self.variant
+        if variant.redraw_period and self.moves % variant.redraw_period == 0:
+            return True
+        return variant.redraw_chance > 0 and self._rng.random() < variant.redraw_chance
 
     def _draw_lights(self) -> None:
         self.lights = (

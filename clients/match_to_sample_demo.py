@@ -25,6 +25,7 @@ from clients.match_to_sample import (
     ACTION_SPACE,
     OBS_REDUCER,
     OPTIMAL_REWARD_RATE,
+    VARIANTS,
     MatchToSampleWorld,
     random_action,
 )
@@ -67,11 +68,13 @@ async def run_match_to_sample(
     lockstep: bool = True,
     display: bool = False,
     out: Callable[[str], None] = print,
+    variant: str = "cone",
 ) -> DemoResult:
-    """Play one seed: ``explore_steps`` random moves, then ``exploit_steps`` predicted ones."""
+    """Play one seed: ``explore_steps`` random moves, then ``exploit_steps`` predicted ones,
+    in the world ``variant`` (``clients.match_to_sample.VARIANTS``)."""
     agent = agent or f"MatchToSample-{seed}"
     hp = hyperparameters or blueprint_hyperparameters()
-    world = MatchToSampleWorld(seed)
+    world = MatchToSampleWorld(seed, variant)
     rng = random.Random(f"explore-{seed}")
     rewards = {"explore": 0, "exploit": 0}
     prediction = None
@@ -127,6 +130,12 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--explore", type=int, default=EXPLORE_STEPS, help="exploration steps")
     parser.add_argument("--exploit", type=int, default=EXPLOIT_STEPS, help="exploitation steps")
     parser.add_argument(
+        "--variant",
+        choices=sorted(VARIANTS),
+        default="cone",
+        help="when the lights change (clients/match_to_sample.py, 'World variants')",
+    )
+    parser.add_argument(
         "--display", action="store_true", help="print every move (DisplayAgentActions)"
     )
     parser.add_argument("--verbose", action="store_true", help="print the loss of every round")
@@ -156,6 +165,7 @@ async def _play(url: str, args: argparse.Namespace) -> list[DemoResult]:
                 exploit_steps=args.exploit,
                 lockstep=not args.no_lockstep,
                 display=args.display,
+                variant=args.variant,
             )
             results.append(r)
             print(

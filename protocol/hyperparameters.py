@@ -167,14 +167,16 @@ class Hyperparameters(WireModel):
         0,
         ge=0,
         description="rounds between hard copies into a target network that gives the TD "
-        "targets; 0 = none (targets from the online network, fixed for the round)",
+        "targets (above 0 it replaces Tau's soft updates); 0 = none, unless Tau asks for one",
     )
     tau: float = _field(
         0.0,
         ge=0,
         le=1,
-        description="Polyak rate of a target network, applied after every round; above 0 it "
-        "replaces TargetUpdate's hard copies",
+        description="Polyak rate of a target network per gradient step (a round of n epochs "
+        "moves it 1 - (1 - Tau)^n of the way, after the round), unless TargetUpdate asks for "
+        "hard copies; 0 with TargetUpdate 0 = no target network (targets from the online "
+        "network, fixed for the round)",
     )
     double_dqn: bool = _field(
         False,

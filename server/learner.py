@@ -166,10 +166,11 @@ class Learner:
         if hp.prioritized_replay:
             self.buffer.update_priorities(round_.index, round_.td_error)
         if self.target_net is not None:
-            if hp.tau > 0:
-                qnet.polyak(self.target_net, self.net, hp.tau)
-            elif self.rounds % hp.target_update == 0:
-                self.target_net.load_state_dict(self.net.state_dict())
+            if hp.target_update > 0:  # a game's hard copies win over the soft default
+                if self.rounds % hp.target_update == 0:
+                    self.target_net.load_state_dict(self.net.state_dict())
+            else:  # Tau is per gradient step, so one value suits any Epochs
+                qnet.polyak(self.target_net, self.net, 1.0 - (1.0 - hp.tau) ** len(round_.losses))
         return RoundOutcome(
             loss=sum(round_.losses) / len(round_.losses),
             epochs=len(round_.losses),

@@ -243,3 +243,11 @@ def test_checkpoints_benchmark_smoke() -> None:
     # The 50 calls before SIGTERM, which the stop saved, and the first call after the restart.
     assert resumed == saved + 50 + 1, out
     assert "a 8 MiB buffer: written" in out, out
+
+
+def test_suite_benchmark_smoke() -> None:
+    out = run("benchmarks/suite.py", "--quick", timeout=400).stdout
+    table = out.split("\n\n")[-1]
+    for task in ("cone", "random", "period", "green-moves", "CartPole-v1", "Acrobot-v1"):
+        assert task in table, out
+    assert "| LunarLander-v3 |" in table and "limit" in table, out

@@ -82,7 +82,9 @@ def test_gradient_clipping_bounds_the_step() -> None:
 
 
 def learner(**changes) -> Learner:
-    hp = Hyperparameters(batch_size=1, buffer_size=4, epochs=1, nodes=4, layers=1, **changes)
+    hp = Hyperparameters(
+        **{"batch_size": 1, "buffer_size": 4, "epochs": 1, "nodes": 4, "layers": 1, **changes}
+    )
     made = Learner(hp, 2, CPU, seed=0)
     f = np.ones(2, np.float32)
     made.add(Transition(f, 0, 1, 1.0, f, False))
@@ -110,6 +112,23 @@ def test_tau_moves_the_target_a_little_every_round() -> None:
     made.train_round()
     for t, b, o in zip(made.target_net.parameters(), before, made.net.parameters(), strict=True):
         torch.testing.assert_close(t, 0.5 * b + 0.5 * o)
+
+
+def test_tau_is_per_gradient_step_so_a_round_of_three_epochs_moves_it_three_steps() -> None:
+    made = learner(tau=0.5, epochs=3)
+    before = [p.detach().clone() for p in made.target_net.parameters()]
+    made.train_round()
+    for t, b, o in zip(made.target_net.parameters(), before, made.net.parameters(), strict=True):
+        torch.testing.assert_close(t, 0.125 * b + 0.875 * o)  # (1 - 0.5)^3 of the old left
+
+
+def test_target_update_wins_over_tau() -> None:
+    made = learner(tau=0.5, target_update=2)
+    start = [p.detach().clone() for p in made.target_net.parameters()]
+    made.train_round()  # no soft step: the target waits for its hard copy
+    assert all(torch.equal(p, s) for p, s in zip(made.target_net.parameters(), start, strict=True))
+    made.train_round()
+    assert same(made.target_net, made.net)
 
 
 def test_no_target_network_unless_asked_and_one_when_asked_later() -> None:
