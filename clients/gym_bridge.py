@@ -90,6 +90,7 @@ BRIDGE_SETTINGS = {
     "EpsilonEnd": 0.05,
     "EpsilonDecaySteps": 10_000,
     "NSteps": 3,
+    "DoubleDqn": False,  # SB3's DQN is not Double: the comparison stays like for like
 }
 
 

@@ -170,7 +170,7 @@ class Hyperparameters(WireModel):
         "targets (above 0 it replaces Tau's soft updates); 0 = none, unless Tau asks for one",
     )
     tau: float = _field(
-        0.0,
+        0.005,
         ge=0,
         le=1,
         description="Polyak rate of a target network per gradient step (a round of n epochs "
@@ -179,16 +179,16 @@ class Hyperparameters(WireModel):
         "network, fixed for the round)",
     )
     double_dqn: bool = _field(
-        False,
+        True,
         description="Double DQN: the online network picks the next action, the target "
         "network values it (needs TargetUpdate or Tau)",
     )
     loss_function: LossFunction = _field(
-        LossFunction.MSE,
+        LossFunction.HUBER,
         description="TD regression loss: `mse` (NeuroStudio's) or `huber` (linear beyond 1)",
     )
     grad_clip: float = _field(
-        0.0, ge=0, description="largest gradient norm per step; 0 = no clipping"
+        10.0, ge=0, description="largest gradient norm per step; 0 = no clipping"
     )
     learning_rate_decay: float = _field(
         1.0,
@@ -257,6 +257,13 @@ NEUROSTUDIO_PROFILE = {
     "PrioritizedReplay": False,
     "ObsEncoding": "reduced",
     "ActionEncoding": "scalar",
+    # The target network, Double DQN, Huber loss and clipping are the engine's (issue 13's
+    # suite chose them); NeuroStudio fitted the online network's own targets with MSE.
+    "Tau": 0.0,
+    "TargetUpdate": 0,
+    "DoubleDqn": False,
+    "LossFunction": "mse",
+    "GradClip": 0.0,
 }
 
 
@@ -291,7 +298,13 @@ def resolve_hyperparameters(
                 ),
             )
         )
-    if resolved.double_dqn and not (resolved.target_update or resolved.tau):
+    # Asked for in this message with no target network: say so. (Where DoubleDqn is the
+    # default and a game turns the target network off, it is plain DQN, as documented.)
+    if (
+        "DoubleDqn" in given
+        and resolved.double_dqn
+        and not (resolved.target_update or resolved.tau)
+    ):
         problems.append(
             FieldProblem(
                 field="DoubleDqn",

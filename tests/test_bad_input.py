@@ -96,7 +96,10 @@ BAD_CALLS = {
     ),
     "Epochs-above-limit": (lambda a: transition(a, Epochs=101), "Epochs"),
     "Epochs-of-a-starving-round": (lambda a: transition(a, Epochs=10**12), "Epochs"),
-    "DoubleDqn-without-a-target-network": (lambda a: transition(a, DoubleDqn=True), "DoubleDqn"),
+    "DoubleDqn-without-a-target-network": (
+        lambda a: transition(a, DoubleDqn=True, Tau=0),
+        "DoubleDqn",
+    ),
     "parameters-over-budget": (lambda a: transition(a, Nodes=1024, Layers=3), "Nodes"),
     "round-over-budget": (
         lambda a: transition(a, Nodes=1024, Layers=1, BatchSize=4096, BufferSize=4096, Epochs=100),

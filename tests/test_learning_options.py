@@ -131,8 +131,9 @@ def test_target_update_wins_over_tau() -> None:
     assert same(made.target_net, made.net)
 
 
-def test_no_target_network_unless_asked_and_one_when_asked_later() -> None:
-    made = learner()
+def test_a_target_network_by_default_none_when_turned_off_and_one_when_asked_later() -> None:
+    assert learner().target_net is not None  # the default Tau
+    made = learner(tau=0.0)
     assert made.target_net is None
     made.configure(made.hp.model_copy(update={"target_update": 10}))
     assert made.target_net is not None and same(made.target_net, made.net)

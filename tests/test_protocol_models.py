@@ -566,13 +566,20 @@ def test_each_hyperparameter_declares_what_a_change_does() -> None:
     assert changes(old, old) == {Change.REBUILD: [], Change.TUNE: []}
 
 
-def test_double_dqn_needs_a_target_network() -> None:
+def test_double_dqn_asked_for_needs_a_target_network() -> None:
+    no_target = {"Tau": 0.0, "TargetUpdate": 0}
     with pytest.raises(ProtocolError) as caught:
-        resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, {"DoubleDqn": True}, LIMITS)
+        resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, {"DoubleDqn": True, **no_target}, LIMITS)
     assert "target network" in problems(caught.value)["DoubleDqn"]
-    for target in ({"TargetUpdate": 100}, {"Tau": 0.01}):
+    for target in ({"TargetUpdate": 100}, {"Tau": 0.01}, {}):  # {}: the default Tau
         hp = resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, {"DoubleDqn": True, **target}, LIMITS)
         assert hp.double_dqn
+
+
+def test_a_game_that_turns_the_target_network_off_keeps_the_default_double_dqn_harmless() -> None:
+    # DoubleDqn is on by default; without a target network it is plain DQN, not an error.
+    hp = resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, {"Tau": 0.0}, LIMITS)
+    assert hp.double_dqn and hp.tau == 0 and hp.target_update == 0
 
 
 def test_unknown_keys_of_any_length_are_cut_and_never_normalised() -> None:
