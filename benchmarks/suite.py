@@ -33,6 +33,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from match_to_sample import SUCCESS, engine_seeds  # noqa: E402 (benchmarks/match_to_sample.py)
+
 from clients.client import EngineClient  # noqa: E402
 from clients.embedded import EmbeddedEngine  # noqa: E402
 from clients.gym_bridge import ClientExploration, add_set_option, train_gym  # noqa: E402
@@ -41,14 +43,8 @@ from clients.match_to_sample import (  # noqa: E402
     MatchToSampleWorld,
     random_action,
 )
-from clients.match_to_sample_demo import (  # noqa: E402
-    EXPLORE_STEPS,
-    blueprint_hyperparameters,
-    run_match_to_sample,
-)
-from protocol.hyperparameters import Hyperparameters  # noqa: E402
+from clients.match_to_sample_demo import EXPLORE_STEPS  # noqa: E402
 
-SUCCESS = 14  # of the 15 rewards 30 exploitation steps can earn
 CURVE_BUDGETS = (150, 200)  # besides EXPLORE_STEPS
 
 
@@ -105,27 +101,6 @@ def information_limit(seed: int, explore: int, variant: str) -> bool:
     return seen == {True, False}
 
 
-async def match_to_sample_bar(
-    url: str, seeds: range, explore: int, variant: str, overrides: dict
-) -> list[int]:
-    hp = Hyperparameters.model_validate({**blueprint_hyperparameters().to_wire(), **overrides})
-    async with EngineClient(url, timeout=120) as engine:
-        results = await asyncio.gather(
-            *(
-                run_match_to_sample(
-                    engine,
-                    seed=seed,
-                    explore_steps=explore,
-                    agent=f"suite-{variant}-e{explore}-s{seed}",
-                    hyperparameters=hp,
-                    variant=variant,
-                )
-                for seed in seeds
-            )
-        )
-    return [r.exploit.rewards for r in results]
-
-
 def match_to_sample_rows(args: argparse.Namespace, overrides: dict) -> list[Row]:
     rows = []
     seeds = range(args.mts_seeds)
@@ -134,7 +109,7 @@ def match_to_sample_rows(args: argparse.Namespace, overrides: dict) -> list[Row]
         started = time.perf_counter()
         with EmbeddedEngine() as engine:
             curve = {
-                b: asyncio.run(match_to_sample_bar(engine.url, seeds, b, variant, overrides))
+                b: asyncio.run(engine_seeds(engine.url, seeds, b, "suite", overrides, variant))
                 for b in budgets
             }
         wall = time.perf_counter() - started
