@@ -13,10 +13,12 @@ the Unreal SocketIO Client plugin: brains live in the engine, not in the connect
 """
 
 import asyncio
+import copy
 import threading
 from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
 
+import pydantic
 import socketio
 
 from protocol import events
@@ -28,6 +30,25 @@ from protocol.outbound import EngineInfo, ErrorReply, Log, Loss, Prediction, Sta
 T = TypeVar("T")
 DEFAULT_URL = "http://127.0.0.1:3000"
 _HYPERPARAMETER_INDEX = key_index(HYPERPARAMETER_KEYS)
+
+
+def from_engine(model: type[T], data: Any) -> T:
+    """``data`` from the engine as ``model``, leaving out keys this library does not know: a
+    newer engine adds keys (a hyperparameter in EngineInfo's Defaults, a field of an answer),
+    and an older client must keep working with it. Anything else wrong still raises."""
+    try:
+        return model.model_validate(data)
+    except pydantic.ValidationError as error:
+        extra = [e["loc"] for e in error.errors() if e["type"] == "extra_forbidden"]
+        if not extra or len(extra) != error.error_count():
+            raise
+    known = copy.deepcopy(data)
+    for *parents, key in extra:
+        holder = known
+        for step in parents:
+            holder = holder[step]
+        del holder[key]
+    return model.model_validate(known)
 
 
 class EngineError(Exception):
@@ -210,8 +231,8 @@ class EngineClient:
     async def _call(self, event: str, payload: dict, model: type[T]) -> T:
         reply = await self._sio.call(event, payload, timeout=self.timeout)
         if isinstance(reply, dict) and "Errors" in reply and "Event" in reply:
-            raise EngineError(ErrorReply.model_validate(reply))
-        return model.model_validate(reply)
+            raise EngineError(from_engine(ErrorReply, reply))
+        return from_engine(model, reply)
 
     def _seen(self, prediction: Prediction) -> Prediction:
         agent = prediction.agent
@@ -219,11 +240,11 @@ class EngineClient:
         return prediction
 
     async def _on_engine_info(self, data: dict) -> None:
-        self.engine_info = EngineInfo.model_validate(data)
+        self.engine_info = from_engine(EngineInfo, data)
         self._info_received.set()
 
     async def _on_loss(self, data: dict) -> None:
-        loss = Loss.model_validate(data)
+        loss = from_engine(Loss, data)
         async with self._trained:
             self._versions[loss.agent] = max(self._versions.get(loss.agent, 0), loss.model_version)
             self._trained.notify_all()
@@ -231,7 +252,7 @@ class EngineClient:
             await _maybe_await(handler(loss))
 
     async def _on_log(self, data: dict) -> None:
-        entry = Log.model_validate(data)
+        entry = from_engine(Log, data)
         if entry.level == "warning" and entry.agent:
             async with self._trained:
                 self._warned.add(entry.agent)
@@ -241,7 +262,7 @@ class EngineClient:
 
     def _dispatch(self, model: type, handlers: list) -> Callable[[dict], Coroutine]:
         async def receive(data: dict) -> None:
-            message = model.model_validate(data)
+            message = from_engine(model, data)
             for handler in handlers:
                 await _maybe_await(handler(message))
 

@@ -3,13 +3,15 @@
 import asyncio
 import socket
 
+import pydantic
 import pytest
 from harness import unique_agent
 
-from clients.client import EngineClient, EngineError, hyperparameter_payload
+from clients.client import EngineClient, EngineError, from_engine, hyperparameter_payload
 from clients.embedded import EmbeddedEngine
 from clients.match_to_sample_demo import blueprint_hyperparameters, run_match_to_sample
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS, Hyperparameters
+from protocol.outbound import EngineInfo
 
 
 def test_hyperparameter_payload_takes_any_spelling_and_models() -> None:
@@ -27,6 +29,15 @@ def test_blueprint_messages_carry_every_hyperparameter() -> None:
     hp = blueprint_hyperparameters()
     assert set(hyperparameter_payload(hp)) == set(DEFAULT_HYPERPARAMETERS.to_wire())
     assert (hp.max_actions, hp.obs_reducer) == (8, 10000)
+
+
+async def test_the_client_reads_a_newer_engine_that_sends_keys_it_does_not_know(client) -> None:
+    info = client.engine_info.to_wire()
+    newer = {**info, "Cluster": "eu-1", "Defaults": {**info["Defaults"], "FutureOption": 3}}
+    assert from_engine(EngineInfo, newer) == client.engine_info
+    wrong = {**newer, "ProtocolVersion": "one"}  # a known key of the wrong type still fails
+    with pytest.raises(pydantic.ValidationError, match="ProtocolVersion"):
+        from_engine(EngineInfo, wrong)
 
 
 async def test_the_whole_match_to_sample_loop_runs_in_lockstep(client) -> None:
