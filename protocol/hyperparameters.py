@@ -163,6 +163,12 @@ class Hyperparameters(WireModel):
         "rewards and bootstrap n steps later (cut at Done and Truncated; a change stores the "
         "partial sums so far, bootstrapped, and the new n applies from the next transition)",
     )
+    n_step_cut: bool = _field(
+        True,
+        description="end an n-step chain where the game's ActionSelected departs from the "
+        "engine's answer for that state (Watkins's cut), so returns stay the learned "
+        "policy's under the game's own exploration; false: sum whatever the game did",
+    )
     target_update: int = _field(
         0,
         ge=0,

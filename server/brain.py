@@ -86,6 +86,7 @@ class Brain:
         self.snapshot: Snapshot | None = None  # None until its learner's first weights arrive
         self._explore_rng = np.random.default_rng(seed)
         self._nstep = NStepAccumulator()
+        self._answered: int | None = None  # the policy's action in the last answer, if any
         self._step_credit = 0.0  # gradient steps owed under ReplayRatio
         self.saved_at: str | None = None  # when its newest checkpoint was written (UTC)
         self.checkpoint: Path | None = None  # that checkpoint, while it is of this network
@@ -119,7 +120,8 @@ class Brain:
                 old, call.last_action, call.action_selected, call.reward, new, call.done
             )
             ends = call.done or call.truncated
-            for stored in self._nstep.push(transition, self.hp.n_steps, self.hp.gamma, ends):
+            cut = self.hp.n_step_cut and call.action_selected != self._answered
+            for stored in self._nstep.push(transition, self.hp.n_steps, self.hp.gamma, ends, cut):
                 self._store(stored, keep)
             self.step += 1
             self.tally.transition(call.reward, ends, self.step)
@@ -172,6 +174,14 @@ class Brain:
             step=self.step,
             pending_rounds=self.pending_rounds,
         )
+
+    def answer(self, features: np.ndarray, last_action: int) -> Prediction:
+        """A CallLearningEngine's answer for its new state: the policy's action, remembered so
+        that the next transition tells whether the game followed it (NStepCut), or the
+        exploration schedule's random one."""
+        prediction = self.predict_features(features, last_action)
+        self._answered = prediction.action
+        return self.explore(prediction)
 
     def epsilon(self) -> float:
         """The exploration schedule's chance of a random answer now (linear in transitions)."""

@@ -6,6 +6,13 @@ the state n actions later. When the episode ends (Done: no bootstrap; Truncated:
 every transition left is stored with the rewards it has. A transition that does not continue
 the chain (another NPC on the same agent name, a game that jumped) first ends the chain as if
 truncated.
+
+Under a game's own exploration the rewards that follow a random action are not those of the
+policy being learned, and an n-step return across them values the explorer (match-to-sample
+fell from 10/10 to 0/10 seeds with 3-step returns after random play). So a transition whose
+action departs from the engine's answer can cut the chain, as Watkins's Q(lambda) does: the
+transitions before it bootstrap from the state where the game departed, and the departing
+transition starts a new chain (its own first reward is still its own).
 """
 
 import collections
@@ -22,14 +29,19 @@ class NStepAccumulator:
     def __len__(self) -> int:
         return len(self._chain)
 
-    def push(self, transition: Transition, n: int, gamma: float, ends: bool) -> list[Transition]:
-        """The transitions to store once ``transition`` joins the chain of the last ``n``."""
+    def push(
+        self, transition: Transition, n: int, gamma: float, ends: bool, cut: bool = False
+    ) -> list[Transition]:
+        """The transitions to store once ``transition`` joins the chain of the last ``n``;
+        ``cut``: the chain so far ends at ``transition``'s state (its action was not the
+        policy's), bootstrapping from there."""
         if n == 1 and not self._chain:
             return [transition]
         chain, stored = self._chain, []
-        if chain and not (
-            transition.last_action == chain[-1].action
-            and np.array_equal(transition.obs, chain[-1].next_obs)
+        if chain and (
+            cut
+            or transition.last_action != chain[-1].action
+            or not np.array_equal(transition.obs, chain[-1].next_obs)
         ):
             stored += self.flush(gamma)
         chain.append(transition)

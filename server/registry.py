@@ -160,7 +160,7 @@ class BrainRegistry:
                     brain.schedule(self.limits.max_pending_rounds)
         self._flush(brain)
         brain.last_used = time.monotonic()
-        prediction = brain.explore(brain.predict_features(new, call.action_selected))
+        prediction = brain.answer(new, call.action_selected)
         return Observed(prediction, logs)
 
     def _check_new(self, name: str, hp: Hyperparameters, width: int) -> budget.Cost:

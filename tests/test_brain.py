@@ -228,17 +228,60 @@ def test_obs_reducer_is_a_rebuild_so_no_buffer_mixes_two_scales() -> None:
     assert "rebuilt (ObsReducer 10000.0 -> 10.0)" in note.message
 
 
+def answered_and_taken(b: Brain, observations: str, last_action: int) -> int:
+    """The brain's answer for a state, as a CallLearningEngine gets it: the action a game
+    that follows the engine takes next."""
+    return b.answer(observation_features(observations, b.hp), last_action).action
+
+
 def test_an_n_steps_change_stores_the_partial_sums_first() -> None:
     hp = HP.model_copy(update={"n_steps": 3, "gamma": 0.5})
     b, _ = started(hp)
     observe(b, "0000", observations="0001", reward=1.0)
-    observe(b, "0001", observations="0011", reward=2.0, last_action=1)
+    followed = answered_and_taken(b, "0001", 1)
+    observe(b, "0001", observations="0011", reward=2.0, last_action=1, action_selected=followed)
     assert sent(b, Add) == []  # a chain of two, waiting for a third
     [note] = b.apply(hp.model_copy(update={"n_steps": 1}), 4)
     assert "NSteps 3 -> 1" in note.message
     stored = [m.transition for m in sent(b, Add)]
     assert [(t.reward, t.steps) for t in stored] == [(1.0 + 0.5 * 2.0, 2), (2.0, 1)]
     assert b.buffer_fill == 2
+
+
+def test_n_step_chains_run_while_the_game_follows_the_answers() -> None:
+    b, _ = started(HP.model_copy(update={"n_steps": 2, "gamma": 0.5}))
+    observe(b, "0000", observations="0001", reward=1.0)
+    followed = answered_and_taken(b, "0001", 1)
+    observe(b, "0001", observations="0011", reward=2.0, last_action=1, action_selected=followed)
+    [two_step] = [m.transition for m in sent(b, Add)]
+    assert (two_step.reward, two_step.steps, two_step.next_last_action) == (2.0, 2, followed)
+
+
+def test_a_game_that_departs_from_the_answer_cuts_the_chain_there() -> None:
+    b, _ = started(HP.model_copy(update={"n_steps": 3, "gamma": 0.5}))
+    observe(b, "0000", observations="0001", reward=1.0)
+    departed = answered_and_taken(b, "0001", 1) % HP.max_actions + 1  # any other action
+    observe(b, "0001", observations="0011", reward=2.0, last_action=1, action_selected=departed)
+    # The first transition bootstraps from where the game departed, one step on: the reward
+    # after the departure is not the policy's.
+    [cut] = [m.transition for m in sent(b, Add)]
+    assert (cut.reward, cut.steps, cut.next_last_action) == (1.0, 1, 1)
+    assert cut.unpacked().next_obs.tolist() == observation_features("0001", b.hp).tolist()
+    b.messages.clear()
+    followed = answered_and_taken(b, "0011", departed)
+    observe(
+        b, "0011", observations="0111", reward=4.0, last_action=departed, action_selected=followed
+    )
+    assert sent(b, Add) == []  # the departing transition heads a chain of its own
+
+
+def test_without_n_step_cut_the_chain_sums_what_the_game_did() -> None:
+    b, _ = started(HP.model_copy(update={"n_steps": 2, "gamma": 0.5, "n_step_cut": False}))
+    observe(b, "0000", observations="0001", reward=1.0)
+    departed = answered_and_taken(b, "0001", 1) % HP.max_actions + 1
+    observe(b, "0001", observations="0011", reward=2.0, last_action=1, action_selected=departed)
+    [two_step] = [m.transition for m in sent(b, Add)]
+    assert (two_step.reward, two_step.steps) == (2.0, 2)
 
 
 def test_answers_for_an_older_generation_are_ignored() -> None:

@@ -303,6 +303,7 @@ def test_hyperparameter_keys_and_defaults() -> None:
         "PriorityBeta",
         "PriorityBetaRounds",
         "NSteps",
+        "NStepCut",
         "ReplayRatio",
         "LearningStarts",
         "Dueling",
