@@ -80,16 +80,19 @@ ZOO_SETTINGS: dict[str, dict[str, Any]] = {
     },
 }
 ZOO_SETTINGS["LunarLander-v3"] = ZOO_SETTINGS["Acrobot-v1"]  # the zoo tunes both alike
-# What the bridge sends for every task, under the task's own settings. 3-step returns are the
-# engine's choice for Gym tasks, measured by benchmarks/gym_vs_sb3.py (README, "Against
-# Stable-Baselines3"): CartPole reached 475 in half the steps. They are not an engine default:
-# under a game's own random exploration (match-to-sample's 304 random steps) n-step returns
-# value the random policy, and the match-to-sample bar fell from 9/10 seeds to 0/10.
+# What the bridge sends for every task, under the task's own settings. 3-step returns,
+# measured by benchmarks/gym_vs_sb3.py (README, "Against Stable-Baselines3"): CartPole reached
+# 475 in half the steps. Not an engine default (README "Learning defaults"): under a game's
+# own random exploration uncut n-step returns value the random policy, and a game that sets
+# NSteps gets chains cut where it departs from the engine's answers (NStepCut).
 BRIDGE_SETTINGS = {
     "EpsilonStart": 1.0,
     "EpsilonEnd": 0.05,
     "EpsilonDecaySteps": 10_000,
     "NSteps": 3,
+    # As measured against SB3: the chain is not cut at the engine's own epsilon-greedy
+    # answers (NStepCut is the engine's default for games that explore by themselves).
+    "NStepCut": False,
     "DoubleDqn": False,  # SB3's DQN is not Double: the comparison stays like for like
 }
 

@@ -153,8 +153,10 @@ class Hyperparameters(WireModel):
         description="gradient steps per transition, kept to by scheduling a round of Epochs "
         "steps whenever enough have built up; 0 = one round per transition (NeuroStudio's)",
     )
-    # 1, not the 3 the Gym bridge sends: after a game's own random exploration, n-step returns
-    # value the random policy (match-to-sample fell to 0/10 seeds at the bar with 3).
+    # 1 (README "Learning defaults"): 2 with NStepCut took CartPole under a game's own
+    # exploration from a median 25000 steps to 475 down to 17500, but cost match-to-sample
+    # seeds, and a transition would no longer be stored when it arrives. Uncut, n-step
+    # returns value a game's random exploration (match-to-sample: 2/20 seeds with 3).
     n_steps: int = _field(
         1,
         ge=1,

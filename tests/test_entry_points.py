@@ -169,6 +169,7 @@ def test_gym_bridge_command_writes_its_curve(engine_url, tmp_path) -> None:
     assert brain.hyperparameters.noisy_nets and brain.hyperparameters.nodes == 32
     assert brain.hyperparameters.target_update == ZOO_SETTINGS["CartPole-v1"]["TargetUpdate"]
     assert brain.hyperparameters.n_steps == BRIDGE_SETTINGS["NSteps"] == 3
+    assert not brain.hyperparameters.n_step_cut
 
 
 def test_gym_vs_sb3_benchmark_smoke() -> None:

@@ -332,6 +332,7 @@ def test_neurostudio_profile_is_neurostudios_learner() -> None:
     assert (hp.buffer_size, hp.batch_size, hp.epochs, hp.learning_rate) == (200, 32, 5, 0.001)
     assert (hp.activation, hp.prioritized_replay) == ("relu", False)
     assert (hp.obs_encoding, hp.action_encoding) == ("reduced", "scalar")
+    assert (hp.n_steps, hp.tau, hp.target_update, hp.loss_function) == (1, 0.0, 0, "mse")
 
 
 def test_resolve_merges_given_keys_over_current_values() -> None:
