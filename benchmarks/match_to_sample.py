@@ -11,6 +11,10 @@ Prints three tables (one run, one machine, one engine):
     python benchmarks/match_to_sample.py              # the README's figures (about 3 minutes)
     python benchmarks/match_to_sample.py --seeds 2 --explore 70 --budgets 70 --tabular-seeds 5
     python benchmarks/match_to_sample.py --no-curve --set NSteps=3   # one option, ablated
+    python benchmarks/match_to_sample.py --brains-bar A B --seeds 20   # the 160-brain bar
+
+A brain seeds its network from its agent name, so ``--brains-bar`` plays the bar on every world
+variant under each set of names it is given, and prints the count over all of them.
 """
 
 import argparse
@@ -85,6 +89,25 @@ def summary(rewards: list[int]) -> str:
     return f"{ok:2d}/{len(rewards)} seeds >= {SUCCESS}/15, mean {mean:4.0%} of optimal"
 
 
+def brains_bar(args: argparse.Namespace, overrides: dict, seeds: range, started: float) -> int:
+    """The bar on every variant under every label: seeds at it, per variant and label."""
+    passed, played, parts = 0, 0, []
+    with EmbeddedEngine() as engine:
+        for variant in sorted(VARIANTS):
+            for label in args.brains_bar:
+                rewards = asyncio.run(
+                    engine_seeds(engine.url, seeds, args.explore, label, overrides, variant)
+                )
+                ok = sum(r >= SUCCESS for r in rewards)
+                passed, played = passed + ok, played + len(rewards)
+                parts.append(f"{variant}/{label} {ok}/{len(rewards)}")
+    changed = "".join(f", {k}={v}" for k, v in overrides.items())
+    print(f"# The bar at {args.explore} explorations, engine defaults{changed}")
+    print(f"{passed}/{played} brains >= {SUCCESS}/15 ({passed / played:.0%}): {', '.join(parts)}")
+    print(f"\n(wall time {time.perf_counter() - started:.0f} s)")
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=10)
@@ -101,11 +124,19 @@ def main() -> int:
         default="cone",
         help="the world's variant (clients/match_to_sample.py, 'World variants')",
     )
+    parser.add_argument(
+        "--brains-bar",
+        nargs="+",
+        metavar="LABEL",
+        help="only the bar at --explore, on every variant, under each label's agent names",
+    )
     add_set_option(parser, "an engine key on top of every brain's, for ablations")
     args = parser.parse_args()
     overrides = dict(args.overrides)
     seeds = range(args.seeds)
     started = time.perf_counter()
+    if args.brains_bar:
+        return brains_bar(args, overrides, seeds, started)
     with EmbeddedEngine() as engine:
         bar = asyncio.run(
             engine_seeds(engine.url, seeds, args.explore, "bar", overrides, args.variant)

@@ -10,6 +10,7 @@ import pytest
 
 from clients.client import SyncEngineClient
 from clients.gym_bridge import BRIDGE_SETTINGS, ZOO_SETTINGS
+from clients.match_to_sample import VARIANTS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -111,6 +112,19 @@ def test_match_to_sample_benchmark_smoke() -> None:
     # One summary for the bar, two per budget (engine, tabular), 2 x 3 encodings, 2 profiles.
     assert out.count("seeds >= 14/15") == 1 + 2 * 2 + 2 * 3 + 2
     assert "NeuroStudio's learner, its encodings" in out
+
+
+def test_match_to_sample_brains_bar_smoke() -> None:
+    out = run(
+        "benchmarks/match_to_sample.py", "--brains-bar", "A", "B", "--seeds", "1", "--explore", "40"
+    ).stdout
+    # Every variant under both labels, one brain each, and the count over all of them.
+    assert "# The bar at 40 explorations, engine defaults" in out
+    [count] = [line for line in out.splitlines() if "brains >= 14/15" in line]
+    assert count.startswith(
+        ("0/8 ", "1/8 ", "2/8 ", "3/8 ", "4/8 ", "5/8 ", "6/8 ", "7/8 ", "8/8 ")
+    )
+    assert all(f"{v}/{label} " in count for v in VARIANTS for label in "AB")
 
 
 @pytest.mark.parametrize(
