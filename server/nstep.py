@@ -10,10 +10,10 @@ truncated.
 Under a game's own exploration the rewards that follow a random action are not those of the
 policy being learned, and an n-step return across them values the explorer (match-to-sample
 after 304 random moves: 2 of 20 seeds at the bar with 3-step returns uncut, 19 of 20 cut, as
-with one step). So a transition whose
-action departs from the engine's answer can cut the chain, as Watkins's Q(lambda) does: the
-transitions before it bootstrap from the state where the game departed, and the departing
-transition starts a new chain (its own first reward is still its own).
+with one step). So a transition whose action departs from the engine's answer can cut the
+chain, as Watkins's Q(lambda) does: the transitions before it bootstrap from the state where
+the game departed, and the departing transition starts a new chain (its own first reward is
+still its own).
 """
 
 import collections
