@@ -89,6 +89,11 @@ def summary(rewards: list[int]) -> str:
     return f"{ok:2d}/{len(rewards)} seeds >= {SUCCESS}/15, mean {mean:4.0%} of optimal"
 
 
+def keys_set(overrides: dict) -> str:
+    """``--set`` keys as the tables name them after "engine defaults"."""
+    return "".join(f", {k}={v}" for k, v in overrides.items())
+
+
 def brains_bar(args: argparse.Namespace, overrides: dict, seeds: range, started: float) -> int:
     """The bar on every variant under every label: seeds at it, per variant and label."""
     passed, played, parts = 0, 0, []
@@ -101,8 +106,7 @@ def brains_bar(args: argparse.Namespace, overrides: dict, seeds: range, started:
                 ok = sum(r >= SUCCESS for r in rewards)
                 passed, played = passed + ok, played + len(rewards)
                 parts.append(f"{variant}/{label} {ok}/{len(rewards)}")
-    changed = "".join(f", {k}={v}" for k, v in overrides.items())
-    print(f"# The bar at {args.explore} explorations, engine defaults{changed}")
+    print(f"# The bar at {args.explore} explorations, engine defaults{keys_set(overrides)}")
     print(f"{passed}/{played} brains >= {SUCCESS}/15 ({passed / played:.0%}): {', '.join(parts)}")
     print(f"\n(wall time {time.perf_counter() - started:.0f} s)")
     return 0
@@ -148,8 +152,7 @@ def main() -> int:
         print("seed | exploitation rewards (of 15)")
         for seed, rewards in zip(seeds, bar, strict=True):
             print(f"{seed:4d} | {rewards}")
-        changed = "".join(f", {k}={v}" for k, v in overrides.items())
-        print(f"engine defaults{changed}: {summary(bar)}")
+        print(f"engine defaults{keys_set(overrides)}: {summary(bar)}")
         passed = sum(r >= SUCCESS for r in bar) >= 0.9 * len(bar)
         print(f"bar (>= 90% of seeds at >= {SUCCESS}/15): {'MET' if passed else 'NOT MET'}\n")
 

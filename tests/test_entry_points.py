@@ -121,9 +121,7 @@ def test_match_to_sample_brains_bar_smoke() -> None:
     # Every variant under both labels, one brain each, and the count over all of them.
     assert "# The bar at 40 explorations, engine defaults" in out
     [count] = [line for line in out.splitlines() if "brains >= 14/15" in line]
-    assert count.startswith(
-        ("0/8 ", "1/8 ", "2/8 ", "3/8 ", "4/8 ", "5/8 ", "6/8 ", "7/8 ", "8/8 ")
-    )
+    assert re.match(r"[0-8]/8 brains >= 14/15 \(\d+%\): ", count)
     assert all(f"{v}/{label} " in count for v in VARIANTS for label in "AB")
 
 
