@@ -30,12 +30,14 @@ from server.messages import (
     Add,
     BrainFailed,
     Configure,
+    Counters,
     Create,
     Created,
     Load,
     RoundFailed,
     Saved,
     ToLearner,
+    Totals,
     Train,
     Trained,
     Transition,
@@ -317,6 +319,8 @@ class Brain:
         if message.generation != self.generation:
             return None
         self.snapshot = message.snapshot
+        if message.counters is not None:  # a learner that other engines share: its counters
+            self._take(message.counters)
         restored, self._restoring = self._restoring, False
         self.problem = None
         self.loading = False
@@ -325,9 +329,9 @@ class Brain:
         return None
 
     def trained(self, message: Trained) -> Loss | None:
-        """A round of its learner ran. Returns the round's ReceiveLoss, if it was this
-        generation's."""
-        if not self._settle(message.generation, message.snapshot):
+        """A round of its learner ran (one this engine asked for, or another engine that shares
+        the learner). Returns the round's ReceiveLoss, if it was this generation's."""
+        if not self._settle(message):
             return None
         self.model_version += 1
         self.train_step += message.epochs
@@ -346,11 +350,12 @@ class Brain:
         )
 
     def untrained(self, message: Untrained) -> None:
-        self._settle(message.generation, message.snapshot)
+        self._settle(message)
 
     def round_failed(self, message: RoundFailed) -> Note | None:
-        """A round failed; its learner's weights are finite. A Note for its clients."""
-        if not self._settle(message.generation, message.snapshot):
+        """A round failed; its learner's weights are finite. A Note for its clients, if it was
+        a round this engine asked for."""
+        if not self._settle(message) or not message.asked:
             return None
         return Note("warning", f"brain '{self.name}': a training round failed: {message.problem}")
 
@@ -385,13 +390,37 @@ class Brain:
             "with an empty replay buffer and a fresh optimizer",
         )
 
-    def _settle(self, generation: int, snapshot: Snapshot | None) -> bool:
-        """One of its rounds was answered. True if it was this generation's."""
-        if generation != self.generation:
+    def totals(self, message: Totals) -> None:
+        """What a learner that other engines share says of the brain's counters."""
+        if message.generation == self.generation and self.failed is None:
+            self._take(message.counters)
+
+    def _take(self, counters: Counters) -> None:
+        """A shared learner's counters: they include this engine's transitions and rounds up to
+        some moment, and this engine's own since then come on top, so the larger is the newer."""
+        self.step = max(self.step, counters.step)
+        self.model_version = max(self.model_version, counters.model_version)
+        self.train_step = max(self.train_step, counters.train_step)
+        self.buffer_fill = min(max(self.buffer_fill, counters.buffer_fill), self.hp.buffer_size)
+        self.stored_since_build = max(self.stored_since_build, counters.stored)
+
+    def counters(self) -> Counters:
+        return Counters(
+            self.step,
+            self.model_version,
+            self.train_step,
+            self.buffer_fill,
+            self.stored_since_build,
+        )
+
+    def _settle(self, message: Trained | Untrained | RoundFailed) -> bool:
+        """One of its learner's rounds was answered. True if it was this generation's."""
+        if message.generation != self.generation:
             return False  # rebuilt, reset or restored since: those rounds were forgotten
-        self.pending_rounds = max(0, self.pending_rounds - 1)
-        if snapshot is not None:
-            self.snapshot = snapshot
+        if message.asked:  # a round another engine asked for is not one this one waits for
+            self.pending_rounds = max(0, self.pending_rounds - 1)
+        if message.snapshot is not None:
+            self.snapshot = message.snapshot
         return True
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -450,9 +479,9 @@ class Brain:
 
     def reset(self) -> None:
         """Fresh weights, empty buffer, counters at zero; same name and hyperparameters."""
-        self._fresh_learner(self.obs_width)
         self.step = self.train_step = self.model_version = self.rounds_skipped = 0
         self.transitions_dropped = 0
+        self._fresh_learner(self.obs_width)  # after the counters: its Create carries them
         self.last_loss = None
         self.last_observations = None
         self._predict_stacks.clear()
@@ -540,6 +569,11 @@ class Brain:
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"its counters do not read ({error!r})") from None
         self.unsaved = False
+        # Its Load, asked for before these were known, carries them to a shared learner.
+        self.messages = [
+            m._replace(counters=self.counters()) if isinstance(m, Load) else m
+            for m in self.messages
+        ]
 
     def status(self, clients: int, memory_bytes: int, trainer: int) -> BrainStatus:
         return BrainStatus(
@@ -600,6 +634,7 @@ class Brain:
                     seed,
                     str(checkpoint),
                     self.frame_shape,
+                    self.counters(),
                 )
             )
         else:
@@ -612,5 +647,6 @@ class Brain:
                     seed,
                     weights,
                     self.frame_shape,
+                    self.counters(),
                 )
             )

@@ -8,14 +8,19 @@ as on the local pipes (``server/channel.encode``) and batched: one actor call ca
 sent for that actor within FLUSH_S. Back come the answers, long-polled: each actor's
 ``collect`` returns this engine's answers as soon as there are some, or after POLL_S.
 
-An actor is named (``learner-<i>``) in the Ray namespace ``--cluster-name``, where one engine
-at a time may hold learners (engines do not share brains yet), and is owned by the engine:
-Ray ends it with the engine. Ray restarts an actor whose process dies; it comes back empty,
-with a new incarnation, which this side sees in its next answer and treats as the local
-supervisor treats a lost training process: the brains placed on it ask for their learners again
-(from their checkpoint, or from the weights they answer from), and their clients are told.
-Meanwhile they go on answering. Checkpoints are written by the actors into the engine's
-``--state-dir``, which must be a folder every node of the cluster reaches at the same path.
+An actor is named (``learner-<i>``) in the Ray namespace ``--cluster-name``, and is the
+cluster's, not an engine's (detached): every engine (gateway) started with that cluster name
+finds the same actors, places each brain on the same one by name, and so shares its learner
+with the others (``server/sharing.py``): the brain trains on every gateway's transitions, and
+each gateway answers from the weights its rounds bring. The actors outlive the engines; a
+brain no engine holds is dropped from its actor after ``sharing.ORPHAN_S``.
+
+Ray restarts an actor whose process dies; it comes back empty, with a new incarnation, which
+this side sees in its next answer and treats as the local supervisor treats a lost training
+process: the brains placed on it ask for their learners again (from their checkpoint, or from
+the weights they answer from), and their clients are told. Meanwhile they go on answering.
+Checkpoints are written by the actors into the engines' ``--state-dir``, which must be one
+folder that every node of the cluster and every gateway reach at the same path.
 
 Ray is optional (``pip install ".[ray]"``): nothing imports it until an engine starts with
 ``--ray``.
@@ -37,7 +42,8 @@ from typing import Any
 
 from protocol.outbound import TrainerStatus
 from server.channel import FrameDecoder, encode
-from server.messages import Create, Drop, Load, Stop, ToEngine, ToLearner
+from server.messages import Stop, ToEngine, ToLearner
+from server.sharing import ENGINE_SILENT_S, SharedBrains
 from server.supervisor import stop_deadline
 
 log = logging.getLogger("neurostudio.cluster")
@@ -47,9 +53,9 @@ POLL_S = 1.0  # how long an actor holds a collect that has nothing to return yet
 RETRY_S = 1.0  # between calls to an actor that cannot be reached
 CONNECT_S = 5.0  # for the cluster's head to take a connection at start
 START_WARNING_S = 60.0  # a learner actor imports torch first: seconds, more on a busy node
+TOTALS_S = 0.25  # how often a learner tells engines the counters of the brains they share
 ACTOR_NAME = "learner-{index}"
-CLAIM_NAME = "engine"
-NAMES_FREED_S = 10.0
+LAYOUT_NAME = "layout"
 
 
 def _ray() -> Any:
@@ -63,19 +69,22 @@ def _ray() -> Any:
 
 
 class LearnerHost:
-    """A learner actor's body: a Trainer (``server/trainer.py``) for many brains, worked in a
-    thread of its own so that the actor's event loop stays free to take deliveries and hold
-    collects. The answers about a brain go to the engine that built its learner."""
+    """A learner actor's body: a Trainer (``server/trainer.py``) for many brains, shared by the
+    engines of its cluster name (``server/sharing.py``), worked in a thread of its own so
+    that the actor's event loop stays free to take deliveries and hold collects."""
 
     def __init__(self, device: str, threads: int):
+        from protocol.hyperparameters import Hyperparameters
         from server.trainer import new_trainer, warmed_up
 
         self.incarnation = uuid.uuid4().hex
         self._trainer = new_trainer(warmed_up(device, threads))
+        self._brains = SharedBrains(self._trainer, Hyperparameters.model_validate)
         self._lock = threading.Condition()
         self._inbox: list[tuple[str, bytes]] = []
         self._inbox_bytes = 0
-        self._owners: dict[str, str] = {}  # agent -> the engine its learner answers
+        self._collected: dict[str, float] = {}  # engine -> when it last collected
+        self._let_go: set[str] = set()  # engines let go of for their silence, to be told
         self._answers: collections.defaultdict[str, list] = collections.defaultdict(list)
         self._events: dict[str, asyncio.Event] = {}  # an engine's collect waits on its event
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -89,66 +98,80 @@ class LearnerHost:
             self._lock.notify()
             return self._inbox_bytes
 
-    async def collect(self, engine: str, wait_s: float) -> tuple[str, int, bytes | None, int]:
+    async def collect(self, engine: str, wait_s: float) -> tuple:
         """``engine``'s answers (one frame; None if none came within ``wait_s``), with the
-        actor's incarnation and process id, and the bytes still waiting for its trainer."""
+        actor's incarnation and process id, the bytes still waiting for its trainer, and
+        whether the actor had let go of the engine's brains (it was silent too long)."""
         self._loop = asyncio.get_running_loop()
         event = self._events.setdefault(engine, asyncio.Event())
         event.clear()
-        if not self._answers.get(engine):
+        with self._lock:
+            self._collected[engine] = time.monotonic()
+            let_go = engine in self._let_go
+            self._let_go.discard(engine)
+        if not self._answers.get(engine) and not let_go:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(event.wait(), wait_s)
         with self._lock:
             answers = self._answers.pop(engine, None)
             backlog = self._inbox_bytes
-        return self.incarnation, os.getpid(), encode(answers) if answers else None, backlog
+        frame = encode(answers) if answers else None
+        return self.incarnation, os.getpid(), frame, backlog, let_go
 
     def _work(self) -> None:
-        trainer = self._trainer
+        trainer, brains = self._trainer, self._brains
+        totals_at = 0.0
         while True:
             with self._lock:
-                while not self._inbox and not trainer.has_work:
-                    self._lock.wait()
+                if not self._inbox and not trainer.has_work:
+                    self._lock.wait(TOTALS_S)
                 taken, self._inbox, self._inbox_bytes = self._inbox, [], 0
-            answers: list[tuple[str | None, ToEngine]] = []  # (to whom, what)
+                collected = list(self._collected.items())
+            routed: list = []  # (to which engine, what)
             try:
+                for engine, at in collected:
+                    brains.hear(engine, at)
                 for engine, frame in taken:
                     for message in FrameDecoder().feed(frame):
-                        if isinstance(message, Stop):  # its engine stops: only saves are left
-                            trainer.close()
-                            continue
-                        if isinstance(message, Create | Load):
-                            self._owners[message.agent] = engine
-                        # A message's own answer (a Save with no learner) goes to its sender.
-                        answers += [(engine, a) for a in trainer.accept(message)]
-                        if isinstance(message, Drop):
-                            self._owners.pop(message.agent, None)
+                        routed += brains.accept(engine, message)
                 if trainer.has_work:
-                    answers += [(None, a) for a in trainer.work()]
+                    routed += brains.answered(trainer.work())
+                if time.monotonic() >= totals_at:
+                    totals_at = time.monotonic() + TOTALS_S
+                    routed += brains.totals()
+                    let_go = brains.sweep()
+                    gone = [e for e, at in collected if totals_at - at > ENGINE_SILENT_S]
+                    with self._lock:
+                        self._let_go |= let_go
+                        for engine in gone:  # its answers will not be collected
+                            self._collected.pop(engine, None)
+                            self._answers.pop(engine, None)
+                            self._events.pop(engine, None)
             except Exception:  # the trainer answers a brain's failure itself: this is a bug
                 log.exception("the learner actor's trainer failed; it goes on")
-            if answers:
-                self._route(answers)
+            if routed:
+                self._route(routed)
 
-    def _route(self, answers: list[tuple[str | None, ToEngine]]) -> None:
-        told: set[str] = set()
+    def _route(self, routed: list) -> None:
         with self._lock:
-            for engine, answer in answers:
-                engine = engine or self._owners.get(answer.agent)
-                if engine is not None:
-                    self._answers[engine].append(answer)
-                    told.add(engine)
+            for engine, answer in routed:
+                self._answers[engine].append(answer)
         loop = self._loop
-        for engine in told:
+        for engine in {engine for engine, _ in routed}:
             event = self._events.get(engine)
             if loop is not None and event is not None:
                 loop.call_soon_threadsafe(event.set)
 
 
-class _Claim:
-    """Held by the one engine of a cluster name, as long as it runs: two would each build the
-    learner of a brain they share afresh, and the other's calls would go unanswered. An actor
-    the engine owns, so Ray ends it when the engine ends, however it ends."""
+class _Layout:
+    """How many learner actors a cluster name has, as its first engine made them: every
+    engine of the name must place brains on the same count, or they would not share them."""
+
+    def __init__(self, count: int):
+        self._count = count
+
+    def count(self) -> int:
+        return self._count
 
 
 class RayLearners:
@@ -190,7 +213,6 @@ class RayLearners:
         self.restarts = [0] * count
         self._tasks: set[asyncio.Task] = set()
         self._heard_at: float | None = None
-        self._claimed: Any = None
         self._closed = False
 
     # -- the Learners protocol (server/registry.py) ---------------------------------------
@@ -218,37 +240,29 @@ class RayLearners:
         address, if the cluster cannot be reached."""
         ray = _ray()
         self._join(ray)  # in the main thread, as Ray wants; before the engine listens
-        # The names of an engine that has just stopped are freed a moment after it ends.
-        until = time.monotonic() + NAMES_FREED_S
-        claim = ray.remote(num_cpus=0)(_Claim).options(name=CLAIM_NAME)
-        self._claimed = await _named(claim.remote, until)
-        if self._claimed is None:
+        # Every engine of the cluster name finds the same actors (or makes them, the first):
+        # they are the cluster's, not an engine's, and outlive the engines (detached).
+        shared = {"lifetime": "detached", "get_if_exists": True}
+        layout = ray.remote(num_cpus=0)(_Layout).options(name=LAYOUT_NAME, **shared)
+        count = await layout.remote(self._count).count.remote()
+        if count != self._count:
             raise ValueError(
-                f"--cluster-name {self.namespace}: another engine already uses the learners of "
-                "this cluster name. Give each engine a cluster name of its own (engines do not "
-                "share brains yet)"
+                f"--learners {self._count}: the cluster name '{self.namespace}' has {count} "
+                f"learner actor(s), as its first engine made them, and every engine of it must "
+                f"place brains on as many (give --learners {count}, or another --cluster-name)"
             )
         remote = ray.remote(LearnerHost)
         device = "cuda" if self._gpus > 0 else "cpu"
         for index in range(self._count):
-            # Owned by this engine: Ray ends them when it ends, however it ends (their brains
-            # are in their checkpoints, which the engine's next start resumes from).
             options = remote.options(
                 name=ACTOR_NAME.format(index=index),
                 max_restarts=-1,
                 max_task_retries=0,  # a delivery lost with an actor is not delivered twice
                 num_cpus=self._cpus,
                 num_gpus=self._gpus,
+                **shared,
             )
-            actor = await _named(
-                lambda options=options: options.remote(device, self._threads), until
-            )
-            if actor is None:
-                raise ValueError(
-                    f"--cluster-name {self.namespace}: its learner actor {index} "
-                    "is still held by an engine that has stopped; try again"
-                )
-            self._actors.append(actor)
+            self._actors.append(options.remote(device, self._threads))
         log.info(
             "learners: %d Ray actor(s) in namespace '%s' of the cluster at %s (%g CPU, %g GPU "
             "each)",
@@ -387,8 +401,8 @@ class RayLearners:
                 await asyncio.sleep(RETRY_S)
                 continue
             try:
-                incarnation, self._pids[index], frame, self._backlog[index] = answer
-                self._arrived(index, incarnation)
+                incarnation, self._pids[index], frame, self._backlog[index], let_go = answer
+                self._arrived(index, incarnation, let_go)
                 if frame is not None:
                     self._heard_at = time.monotonic()
                     self._on_answer(FrameDecoder().feed(frame))
@@ -414,9 +428,10 @@ class RayLearners:
                 )
         return await pending
 
-    def _arrived(self, index: int, incarnation: str) -> None:
-        """An answer of learner ``index``: a new incarnation (Ray restarted it), or messages
-        lost on the way, and its brains ask for their learners again."""
+    def _arrived(self, index: int, incarnation: str, let_go: bool) -> None:
+        """An answer of learner ``index``: a new incarnation (Ray restarted it), messages lost
+        on the way, or its letting go of this engine's brains (``let_go``: it had not heard
+        from the engine for long), and its brains ask for their learners again."""
         known, self._incarnations[index] = self._incarnations[index], incarnation
         lost, self._lost_deliveries[index] = self._lost_deliveries[index], False
         self._running[index] = True
@@ -426,19 +441,13 @@ class RayLearners:
             self.restarts[index] += 1
             log.warning("learner %d was restarted by Ray (pid %s)", index, self._pids[index])
             self._on_lost(index, "its Ray actor was restarted")
+        elif let_go:
+            log.warning("learner %d had let go of this engine's brains", index)
+            self._on_lost(
+                index, f"its Ray actor had not heard from this gateway for {ENGINE_SILENT_S:.0f} s"
+            )
         elif lost:
             self._on_lost(index, "messages to its Ray actor were lost")
-
-
-async def _named(make: Callable[[], Any], until: float) -> Any:
-    """A named actor from ``make()``; None if its name stays taken until ``until``."""
-    while True:
-        try:
-            return make()
-        except ValueError:  # Ray's "the actor name is already taken"
-            if time.monotonic() >= until:
-                return None
-            await asyncio.sleep(0.25)
 
 
 def _short(error: BaseException) -> str:

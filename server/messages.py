@@ -8,7 +8,7 @@ one pickles in about 2 us, which matters on the path of every call.
 
 Engine to learner: Create, Load, Frame, Add, Configure, Train, Save, Drop, Stop.
 Learner to engine: Ready, Created, Trained, Untrained, RoundFailed, BrainFailed, Saved,
-SaveFailed.
+SaveFailed, and Totals (from a learner that several engines share, ``server/sharing.py``).
 
 ``generation`` is a token the engine gives every learner it asks for (a new brain, a rebuild,
 a reset, a restore after the training process was lost); it is unique within the engine, so
@@ -23,6 +23,17 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from server.weights import Snapshot, Weights
+
+
+class Counters(NamedTuple):
+    """A brain's counters, as the learner that several engines (gateways) share knows them:
+    what any of them should show, whoever stored the transitions or asked for the rounds."""
+
+    step: int = 0
+    model_version: int = 0
+    train_step: int = 0
+    buffer_fill: int = 0
+    stored: int = 0  # transitions stored since its network was built (for LearningStarts)
 
 
 class Transition(NamedTuple):
@@ -60,6 +71,7 @@ class Create(NamedTuple):
     seed: int  # initial weights, and the learner's sampling
     weights: Weights | None = None  # start from these (a restore), not from ``seed``'s
     frame_shape: tuple[int, int, int] | None = None  # an image brain's frames (C, H, W)
+    counters: Counters = Counters()  # the brain's so far: a shared learner starts from them
 
 
 class Load(NamedTuple):
@@ -73,6 +85,7 @@ class Load(NamedTuple):
     seed: int
     checkpoint: str  # the ckpt-N folder
     frame_shape: tuple[int, int, int] | None = None
+    counters: Counters = Counters()
 
 
 class Frame(NamedTuple):
@@ -121,9 +134,11 @@ class Save(NamedTuple):
 
 
 class Drop(NamedTuple):
-    """Forget the brain's learner (DeleteBrain)."""
+    """Forget the brain's learner (DeleteBrain). ``forget`` False: the brain only leaves the
+    engine's memory (evicted), and a learner that other engines share goes on for them."""
 
     agent: str
+    forget: bool = True
 
 
 class Stop(NamedTuple):
@@ -139,11 +154,13 @@ class Ready(NamedTuple):
 
 
 class Created(NamedTuple):
-    """The learner exists; its weights, for the brain to answer from."""
+    """The learner exists; its weights, for the brain to answer from. ``counters``: from a
+    learner that other engines built and share, the brain's counters to go on from."""
 
     agent: str
     generation: int
     snapshot: Snapshot
+    counters: Counters | None = None
 
 
 class Trained(NamedTuple):
@@ -157,6 +174,7 @@ class Trained(NamedTuple):
     buffer_fill: int
     seconds: float
     snapshot: Snapshot | None
+    asked: bool = True  # False: a round another engine sharing the learner asked for
 
 
 class Untrained(NamedTuple):
@@ -166,6 +184,7 @@ class Untrained(NamedTuple):
     agent: str
     generation: int
     snapshot: Snapshot | None
+    asked: bool = True
 
 
 class RoundFailed(NamedTuple):
@@ -176,6 +195,7 @@ class RoundFailed(NamedTuple):
     generation: int
     problem: str
     snapshot: Snapshot
+    asked: bool = True
 
 
 class BrainFailed(NamedTuple):
@@ -205,5 +225,16 @@ class SaveFailed(NamedTuple):
     problem: str
 
 
+class Totals(NamedTuple):
+    """A shared learner's counters of the brain changed: transitions that other engines
+    stored count in its Step and its buffer."""
+
+    agent: str
+    generation: int
+    counters: Counters
+
+
 ToLearner = Create | Load | Frame | Add | Configure | Train | Save | Drop | Stop
-ToEngine = Ready | Created | Trained | Untrained | RoundFailed | BrainFailed | Saved | SaveFailed
+ToEngine = (
+    Ready | Created | Trained | Untrained | RoundFailed | BrainFailed | Saved | SaveFailed | Totals
+)

@@ -55,6 +55,7 @@ from server.messages import (
     SaveFailed,
     ToEngine,
     ToLearner,
+    Totals,
     Trained,
     Untrained,
 )
@@ -352,9 +353,11 @@ class BrainRegistry:
                 return brain.created(message)
             case Trained():
                 loss = brain.trained(message)
-                if loss is not None:
+                if loss is not None and message.asked:
                     self.train_rounds += 1
                 return loss
+            case Totals():
+                brain.totals(message)
             case Untrained():
                 brain.untrained(message)
             case RoundFailed():
@@ -519,11 +522,12 @@ class BrainRegistry:
         self._flush(brain)
         return pending
 
-    def _forget(self, agent: str) -> None:
-        """The brain leaves memory (its checkpoints stay)."""
+    def _forget(self, agent: str, evicted: bool = False) -> None:
+        """The brain leaves memory (its checkpoints stay). Its learner goes too, unless it was
+        only ``evicted`` and other engines share that learner (``server/sharing.py``)."""
         if self.brains.pop(agent, None) is not None:
             self._costs.pop(agent, None)
-            self.learners.send(agent, [Drop(agent)])
+            self.learners.send(agent, [Drop(agent, forget=not evicted)])
 
     async def _resident(self, agent: str) -> tuple[Brain, list[Log]]:
         """The brain, in memory or resumed from its checkpoint; ProtocolError if neither."""
@@ -613,7 +617,7 @@ class BrainRegistry:
         brain = min(idle, key=lambda b: b.last_used)
         answer = await asyncio.wait_for(self._save(brain).done, SAVE_TIMEOUT_S)
         if isinstance(answer, Saved) and self.brains.get(brain.name) is brain:
-            self._forget(brain.name)
+            self._forget(brain.name, evicted=True)
             log.info("brain '%s' evicted to %s to make room", brain.name, answer.checkpoint)
 
     def _next_generation(self) -> int:

@@ -140,13 +140,19 @@ class Trainer:
         """The process is to end: rounds are given up (in progress and queued), and what is
         left is every brain's work up to its last Save, so those checkpoints are written."""
         self.closing = True
-        for agent, slot in self.slots.items():
-            slot.round = None
-            kept = [m for m in slot.queue if not isinstance(m, Train)]
-            last_save = max((i for i, m in enumerate(kept) if isinstance(m, Save)), default=-1)
-            slot.queue = collections.deque(kept[: last_save + 1])
-            if not slot.queue:
-                self.queue.forget(agent)
+        for agent in self.slots:
+            self.give_up(agent)
+
+    def give_up(self, agent: str) -> None:
+        """The brain's rounds are given up (in progress and queued) and what is left is its
+        work up to its last Save: no engine waits for the rest."""
+        slot = self.slots[agent]
+        slot.round = None
+        kept = [m for m in slot.queue if not isinstance(m, Train)]
+        last_save = max((i for i, m in enumerate(kept) if isinstance(m, Save)), default=-1)
+        slot.queue = collections.deque(kept[: last_save + 1])
+        if not slot.queue:
+            self.queue.forget(agent)
 
     def work(self, stopping: Callable[[], bool] = lambda: False) -> list[ToEngine]:
         """One unit of the next brain's work; what the engine should hear of it."""

@@ -17,9 +17,11 @@ from server.messages import (
     Add,
     BrainFailed,
     Configure,
+    Counters,
     Create,
     Created,
     RoundFailed,
+    Totals,
     Train,
     Trained,
     Transition,
@@ -379,3 +381,36 @@ def test_schedule_stops_at_the_backlog_and_counts_the_skipped() -> None:
     for _ in range(5):
         b.schedule(max_pending=3)
     assert len(sent(b, Train)) == 3 and b.pending_rounds == 3 and b.rounds_skipped == 2
+
+
+def test_a_round_another_gateway_asked_for_brings_weights_but_leaves_its_own_pending() -> None:
+    """A learner that several engines share (server/sharing.py) answers every round to each."""
+    b, learner = started()
+    for _ in range(3):
+        observe(b)
+    deliver(b, learner)
+    b.pending_rounds = 1  # this engine waits for one round
+    theirs = train(b, learner)._replace(asked=False)
+    b.pending_rounds -= 1  # train() counted it as this engine's
+    loss = b.trained(theirs)
+    assert loss is not None and loss.model_version == 1
+    assert b.pending_rounds == 1 and b.snapshot is theirs.snapshot
+    failed = RoundFailed("b", b.generation, "loss nan", learner.weights(), asked=False)
+    assert b.round_failed(failed) is None  # the engine that asked tells its clients
+    assert b.pending_rounds == 1
+
+
+def test_a_shared_learners_counters_count_where_they_are_ahead() -> None:
+    b, _ = started()
+    for _ in range(3):
+        observe(b)
+    assert b.step == 3
+    b.totals(Totals("b", b.generation, Counters(10, 4, 4, 8, 8)))
+    assert (b.step, b.model_version, b.train_step, b.buffer_fill) == (10, 4, 4, 8)
+    b.totals(Totals("b", b.generation, Counters(2, 1, 1, 1, 1)))  # older: changes nothing
+    assert (b.step, b.model_version, b.buffer_fill, b.stored_since_build) == (10, 4, 8, 8)
+    b.totals(Totals("b", b.generation + 1, Counters(99, 99, 99, 99, 99)))  # another learner's
+    assert b.step == 10
+    b.reset()
+    [create] = sent(b, Create)
+    assert create.counters == Counters()  # a reset's learner starts from zero, for all

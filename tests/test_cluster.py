@@ -5,6 +5,7 @@ installed (an optional part of the engine: ``pip install ".[ray]"``); the engine
 
 import asyncio
 import os
+import signal
 import socket
 
 import pytest
@@ -36,7 +37,9 @@ def ray_head():
 @pytest.fixture
 def engines(ray_head, tmp_path):
     """``engines(*flags)``: an engine joined to the test cluster (its own cluster name unless
-    the flags give one), on this test's state folder; each stopped when the test ends."""
+    the flags give one), on this test's state folder; each stopped when the test ends (but
+    one the test killed), and the learner actors of their cluster names, which outlive the
+    engines, ended."""
     made: list[EmbeddedEngine] = []
     name = f"t{os.getpid()}-{len(os.listdir(tmp_path))}-{unique_agent('c')[-8:]}"
 
@@ -50,8 +53,19 @@ def engines(ray_head, tmp_path):
 
     yield start
     for engine in made:
+        if engine.process.returncode == -signal.SIGKILL:
+            continue
         assert stop_engine(engine) == 0, "".join(engine.output[-30:])
         assert engine.failures() == [], "".join(engine.output[-30:])
+    for namespace in {cluster_name(engine) for engine in made}:
+        end_actors(namespace)
+
+
+def end_actors(namespace: str) -> None:
+    """The detached actors of a cluster name: the test cluster's CPUs are few."""
+    for actor in ray.util.list_named_actors(all_namespaces=True):
+        if actor["namespace"] == namespace:
+            ray.kill(ray.get_actor(actor["name"], namespace=namespace))
 
 
 def cluster_name(engine: EmbeddedEngine) -> str:
@@ -118,14 +132,76 @@ async def test_a_killed_learner_actor_is_restarted_and_its_brains_learn_again(
     await rec.disconnect()
 
 
-async def test_a_second_engine_on_one_cluster_name_is_refused_naming_it(engines, ray_head):
+async def steady(rec: Recorder, agent: str) -> dict:
+    """The brain's status once no round it asked for is left to answer."""
+    async with asyncio.timeout(LEARNER_S):
+        while (brain := await rec.brain(agent))["PendingRounds"]:
+            await asyncio.sleep(0.05)
+    return brain
+
+
+async def test_two_gateways_of_one_cluster_name_share_a_brain_and_one_outlives_the_other(
+    engines,
+) -> None:
+    a = engines()
+    b = engines("--cluster-name", cluster_name(a))
+    on_a, on_b = await Recorder(a.url).connect(), await Recorder(b.url).connect()
+    agent = unique_agent("shared")
+    await trained(on_a, agent, calls=12)  # A makes the brain; B's first call joins it
+    await on_b.learn(transition(agent, PreviousObservations="1011", **SMALL))
+    for _ in range(11):
+        await on_b.learn(transition(agent, PreviousObservations=None, **SMALL))
+
+    # Their Steps add up in the brain, and each gateway shows them.
+    async with asyncio.timeout(LEARNER_S):
+        while (await on_a.brain(agent))["Step"] != 24 or (await on_b.brain(agent))["Step"] != 24:
+            await asyncio.sleep(0.05)
+
+    # Rounds trained from A's transitions reach B: both answer from the same newest weights.
+    for _ in range(8):
+        await on_a.learn(transition(agent, PreviousObservations=None, **SMALL))
+    on_a_now = await steady(on_a, agent)
+    await steady(on_b, agent)
+    probe = {"Agent": agent, "Observations": "0110", "LastAction": 1}
+    async with asyncio.timeout(LEARNER_S):
+        while True:
+            from_a = await on_a.call("Predict", probe)
+            from_b = await on_b.call("Predict", probe)
+            versions = from_b["ModelVersion"], from_a["ModelVersion"], on_a_now["ModelVersion"]
+            steps = from_b["Step"], from_a["Step"]
+            if versions[0] == versions[1] >= versions[2] and steps == (32, 32):
+                break
+            await asyncio.sleep(0.05)
+    assert from_b["QValues"] == from_a["QValues"]
+    [learner] = (await on_b.status())["Trainers"]
+    assert learner["Brains"] == 1
+
+    # Gateway A dies; B goes on: its transitions train the brain, from where both left it.
+    await on_a.disconnect()
+    a.process.kill()
+    assert a.stop() == -signal.SIGKILL
+    on_b.pending("ReceiveLoss")
+    on_b.pending("ReceivePrediction")  # the Predicts' answers
+    await on_b.learn(transition(agent, PreviousObservations=None, **SMALL))
+    loss = await on_b.next("ReceiveLoss", timeout=LEARNER_S)
+    assert loss["Agent"] == agent and loss["ModelVersion"] > from_b["ModelVersion"]
+    assert (await on_b.brain(agent))["Step"] == 33
+    await on_b.disconnect()
+
+
+async def test_an_engine_that_places_brains_on_another_count_of_learners_is_refused(
+    engines, ray_head
+):
     first = engines()
     name = cluster_name(first)
     second = await asyncio.to_thread(
-        run_cli, "--ray", ray_head, "--cluster-name", name, "--port", "0", timeout=LEARNER_S
+        run_cli,
+        *("--ray", ray_head, "--cluster-name", name, "--learners", "2", "--port", "0"),
+        timeout=LEARNER_S,
     )
     assert second.returncode == 2
-    assert f"--cluster-name {name}: another engine already uses" in second.stdout + second.stderr
+    said = second.stdout + second.stderr
+    assert f"--learners 2: the cluster name '{name}' has 1 learner actor(s)" in said, said
 
 
 def test_an_address_where_no_cluster_listens_is_refused_at_once() -> None:

@@ -1,0 +1,215 @@
+"""server/sharing.py: one learner that several engines (gateways) share, driven in-process
+with a real Trainer and real learners, two engine names and a clock the test moves."""
+
+import numpy as np
+import pytest
+import torch
+
+from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS
+from server import sharing
+from server.messages import (
+    Add,
+    BrainFailed,
+    Counters,
+    Create,
+    Created,
+    Drop,
+    Load,
+    Save,
+    Saved,
+    SaveFailed,
+    Stop,
+    Totals,
+    Train,
+    Trained,
+    Transition,
+)
+from server.sharing import SharedBrains
+from server.trainer import new_trainer
+
+HP = DEFAULT_HYPERPARAMETERS.model_copy(update={"batch_size": 4, "epochs": 1}).to_wire()
+WIDTH = 4
+
+
+class Clock:
+    def __init__(self):
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@pytest.fixture
+def clock() -> Clock:
+    return Clock()
+
+
+@pytest.fixture
+def brains(clock) -> SharedBrains:
+    from protocol.hyperparameters import Hyperparameters
+
+    return SharedBrains(new_trainer(torch.device("cpu")), Hyperparameters.model_validate, clock)
+
+
+def create(generation: int, agent: str = "Guard", **changes) -> Create:
+    hp = {**HP, **changes.pop("hp", {})}
+    return Create(agent, generation, hp, changes.pop("obs_width", WIDTH), 7, **changes)
+
+
+def add(generation: int, agent: str = "Guard") -> Add:
+    obs = np.arange(WIDTH, dtype=np.float32)
+    return Add(agent, generation, Transition(obs, 1, 2, 1.0, obs + 1, False).packed())
+
+
+def drain(brains: SharedBrains) -> list:
+    """Work the trainer until it is idle; every answer, routed."""
+    routed = []
+    while brains.trainer.has_work:
+        routed += brains.answered(brains.trainer.work())
+    return routed
+
+
+def to(routed: list, engine: str, kind: type) -> list:
+    return [answer for whom, answer in routed if whom == engine and isinstance(answer, kind)]
+
+
+def joined(brains: SharedBrains) -> None:
+    """Engine A made 'Guard' (its generation 5) and engine B joined it (its generation 9)."""
+    assert brains.accept("A", create(5)) == []
+    [created] = to(drain(brains), "A", Created)
+    assert created.generation == 5
+    [(whom, joined)] = brains.accept("B", create(9))
+    assert whom == "B" and isinstance(joined, Created) and joined.generation == 9
+
+
+def test_a_second_engine_joins_the_learner_and_both_hear_every_round(brains) -> None:
+    joined(brains)
+    for _ in range(3):
+        brains.accept("A", add(5))
+        brains.accept("B", add(9))
+    drain(brains)
+    assert len(brains.trainer.slots) == 1  # one learner for both
+    assert len(brains.trainer.slots["Guard"].learner.buffer) == 6
+
+    brains.accept("A", Train("Guard", 5))
+    routed = drain(brains)
+    [mine], [theirs] = to(routed, "A", Trained), to(routed, "B", Trained)
+    assert (mine.generation, mine.asked) == (5, True)
+    assert (theirs.generation, theirs.asked) == (9, False)
+    assert theirs.snapshot is not None  # B answers from the round's weights
+
+    totals = {whom: t.counters for whom, t in brains.totals() if isinstance(t, Totals)}
+    assert (
+        totals["A"]
+        == totals["B"]
+        == Counters(step=6, model_version=1, train_step=1, buffer_fill=6, stored=6)
+    )
+    assert brains.totals() == []  # told once, until they change again
+
+
+def test_a_joiner_goes_on_from_the_counters_its_creator_brought(brains) -> None:
+    brains.accept("A", create(1, counters=Counters(40, 12, 12, 30, 30)))
+    drain(brains)
+    [(_, joined)] = brains.accept("B", create(2))
+    assert joined.counters == Counters(40, 12, 12, 30, 30)
+
+
+def test_an_engine_that_asks_for_another_network_rebuilds_it_and_the_others_are_told(
+    brains,
+) -> None:
+    joined(brains)
+    told = brains.accept("B", create(10, hp={"Layers": 3}))
+    [(whom, failed)] = told
+    assert whom == "A" and isinstance(failed, BrainFailed) and failed.generation == 5
+    assert "rebuilt through another gateway" in failed.problem and "Layers" in failed.problem
+    [created] = to(drain(brains), "B", Created)
+    assert created.generation == 10
+    assert brains.accept("A", add(5)) == [] and brains.brains["Guard"].counters.step == 0
+    brains.accept("A", create(6, hp={"Layers": 3}))  # A's next call of that shape joins
+    assert brains.brains["Guard"].engines == {"B": 10, "A": 6}
+
+
+def test_a_reset_through_one_engine_is_a_new_learner_for_all(brains) -> None:
+    joined(brains)
+    [(whom, failed)] = brains.accept("A", create(6))  # A holds it, asks for fresh weights
+    assert whom == "B" and "a reset" in failed.problem
+    assert brains.brains["Guard"].engines == {"A": 6}
+
+
+def test_a_restore_of_an_engine_that_holds_the_brain_joins_instead_of_rebuilding(
+    brains, tmp_path
+) -> None:
+    joined(brains)
+    weights = brains.trainer.slots["Guard"].learner.weights().greedy
+    assert brains.accept("A", create(6, weights=weights))[0][1].generation == 6
+    [(_, again)] = brains.accept("B", Load("Guard", 11, HP, WIDTH, 7, str(tmp_path)))
+    assert isinstance(again, Created) and again.generation == 11  # not read: it is live
+    assert brains.brains["Guard"].engines == {"A": 6, "B": 11}
+
+
+def test_image_brains_are_not_shared(brains) -> None:
+    brains.accept("A", create(1, obs_width=0, frame_shape=(1, 8, 8)))
+    [(whom, refused)] = brains.accept("B", create(2, obs_width=0, frame_shape=(1, 8, 8)))
+    assert whom == "B" and isinstance(refused, BrainFailed)
+    assert "image brains are not shared" in refused.problem
+    assert brains.brains["Guard"].engines == {"A": 1}
+
+
+def test_saves_are_answered_to_the_engine_that_asked_in_its_own_numbers(brains, tmp_path) -> None:
+    joined(brains)
+    for engine, generation in (("A", 5), ("B", 9)):
+        brains.accept(engine, Save("Guard", generation, 1, str(tmp_path), {}, True))
+    saved = [(whom, a) for whom, a in drain(brains) if isinstance(a, Saved)]
+    assert sorted((whom, a.request, a.generation) for whom, a in saved) == [
+        ("A", 1, 5),
+        ("B", 1, 9),
+    ]
+    [(whom, stale)] = brains.accept("B", Save("Guard", 8, 2, str(tmp_path), {}, True))
+    assert whom == "B" and isinstance(stale, SaveFailed) and stale.request == 2
+
+
+def test_a_silent_engine_is_let_go_of_and_a_brain_nobody_holds_is_dropped_later(
+    brains, clock
+) -> None:
+    joined(brains)
+    clock.now += sharing.ENGINE_SILENT_S / 2
+    brains.hear("B")
+    clock.now += sharing.ENGINE_SILENT_S / 2 + 1
+    assert brains.sweep() == {"A"}
+    assert brains.brains["Guard"].engines == {"B": 9}
+    brains.accept("B", Stop())
+    assert brains.brains["Guard"].engines == {}
+    clock.now += sharing.ORPHAN_S - 1
+    brains.sweep()
+    assert "Guard" in brains.trainer.slots  # a gateway that restarts finds it
+    clock.now += 2
+    brains.sweep()
+    assert brains.brains == {} and brains.trainer.slots == {}
+
+
+def test_a_stopping_engine_that_held_a_brain_alone_gives_up_its_rounds_but_saves_it(
+    brains, tmp_path
+) -> None:
+    brains.accept("A", create(1))
+    drain(brains)
+    for _ in range(4):
+        brains.accept("A", add(1))
+    for _ in range(3):
+        brains.accept("A", Train("Guard", 1))
+    brains.accept("A", Save("Guard", 1, 3, str(tmp_path), {}, True))
+    brains.accept("A", Train("Guard", 1))
+    brains.accept("A", Stop())
+    routed = drain(brains)
+    assert to(routed, "A", Trained) == []
+    [saved] = to(routed, "A", Saved)
+    assert saved.request == 3 and saved.buffer_fill == 4
+
+
+def test_an_eviction_lets_go_while_a_delete_drops_the_learner_for_every_engine(brains) -> None:
+    joined(brains)
+    assert brains.accept("A", Drop("Guard", forget=False)) == []
+    assert brains.brains["Guard"].engines == {"B": 9}
+    brains.accept("A", create(6))  # its next call brings it back: it joins again
+    [(whom, failed)] = brains.accept("A", Drop("Guard"))
+    assert whom == "B" and "deleted" in failed.problem
+    assert brains.brains == {} and brains.trainer.slots == {}
