@@ -53,6 +53,8 @@ POLL_S = 1.0  # how long an actor holds a collect that has nothing to return yet
 RETRY_S = 1.0  # between calls to an actor that cannot be reached
 CONNECT_S = 5.0  # for the cluster's head to take a connection at start
 START_WARNING_S = 60.0  # a learner actor imports torch first: seconds, more on a busy node
+WATCH_S = 2.0  # how often the head is looked at while a learner cannot be reached
+HEAD_PATIENCE_S = 7 * 24 * 3600  # how long Ray's driver waits for a lost head (default 60 s)
 TOTALS_S = 0.25  # how often a learner tells engines the counters of the brains they share
 ACTOR_NAME = "learner-{index}"
 LAYOUT_NAME = "layout"
@@ -212,6 +214,10 @@ class RayLearners:
         self._pids: list[int | None] = [None] * count
         self.restarts = [0] * count
         self._tasks: set[asyncio.Task] = set()
+        self._polls: list[asyncio.Task] = []
+        self._rejoining = False
+        self._head = address  # the head's GCS address (HOST:PORT), once joined
+        self._delivery_warned = [False] * count  # that deliveries are lost, since it answered
         self._heard_at: float | None = None
         self._closed = False
 
@@ -240,6 +246,22 @@ class RayLearners:
         address, if the cluster cannot be reached."""
         ray = _ray()
         self._join(ray)  # in the main thread, as Ray wants; before the engine listens
+        await self._find_actors(ray)
+        log.info(
+            "learners: %d Ray actor(s) in namespace '%s' of the cluster at %s (%g CPU, %g GPU "
+            "each)",
+            self._count,
+            self.namespace,
+            self.address,
+            self._cpus,
+            self._gpus,
+        )
+        self._start_polls()
+        self._spawn(self._watch_head(), "watch-ray-head")
+        if any(self._outbox):
+            self._flush()
+
+    async def _find_actors(self, ray: Any) -> None:
         # Every engine of the cluster name finds the same actors (or makes them, the first):
         # they are the cluster's, not an engine's, and outlive the engines (detached).
         shared = {"lifetime": "detached", "get_if_exists": True}
@@ -253,6 +275,7 @@ class RayLearners:
             )
         remote = ray.remote(LearnerHost)
         device = "cuda" if self._gpus > 0 else "cpu"
+        actors = []
         for index in range(self._count):
             options = remote.options(
                 name=ACTOR_NAME.format(index=index),
@@ -262,20 +285,65 @@ class RayLearners:
                 num_gpus=self._gpus,
                 **shared,
             )
-            self._actors.append(options.remote(device, self._threads))
-        log.info(
-            "learners: %d Ray actor(s) in namespace '%s' of the cluster at %s (%g CPU, %g GPU "
-            "each)",
-            self._count,
-            self.namespace,
-            self.address,
-            self._cpus,
-            self._gpus,
-        )
+            actors.append(options.remote(device, self._threads))
+        self._actors = actors
+
+    def _start_polls(self) -> None:
+        self._polls = [
+            self._spawn(self._poll(index), f"poll-learner-{index}") for index in range(self._count)
+        ]
+
+    async def _watch_head(self) -> None:
+        """Ray's driver cannot go on with a cluster whose head was lost: when the head's port
+        stops taking connections, say so, and once it takes them again (the head restarted),
+        join the cluster anew and find the learners again; their brains then ask for their
+        learners, from their checkpoints, as after a restart. Answers go on meanwhile."""
+        lost_at = None
+        while not self._closed:
+            await asyncio.sleep(WATCH_S)
+            if all(self._running) and lost_at is None:
+                continue  # the learners answer: the head is there
+            up = await asyncio.to_thread(takes_connections, self._head)
+            if not up and lost_at is None:
+                lost_at = time.monotonic()
+                log.warning(
+                    "the Ray cluster's head at %s cannot be reached: brains answer from their "
+                    "weights, and learn again once it is back",
+                    self._head,
+                )
+            elif up and lost_at is not None and not self._closed:
+                try:
+                    await self._rejoin()
+                except Exception as error:  # not ready yet: try again at the next look
+                    log.warning("could not join the Ray cluster again yet: %s", _short(error))
+                    continue
+                lost_at = None
+
+    async def _rejoin(self) -> None:
+        ray = _ray()
+        for poll in self._polls:
+            poll.cancel()
+        await asyncio.gather(*self._polls, return_exceptions=True)
+        # No actor call meanwhile: one made between the two would start a Ray of its own.
+        self._rejoining = True
+        handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            await asyncio.to_thread(ray.shutdown)
+            await asyncio.to_thread(self._join, ray)  # seconds: off the loop, which answers
+            await self._find_actors(ray)
+        finally:
+            self._rejoining = False
+            for sig, handler in handlers.items():  # Ray's, set in that thread, would end us
+                signal.signal(sig, handler)
+        log.warning("joined the Ray cluster at %s again: its learners start anew", self._head)
+        self._incarnations = [None] * self._count
+        self._lost_deliveries = [False] * self._count
+        self._in_flight = [0] * self._count  # to the old actors: never answered
         for index in range(self._count):
-            self._spawn(self._poll(index), f"poll-learner-{index}")
-        if any(self._outbox):
-            self._flush()
+            self.restarts[index] += 1
+            self._on_lost(index, "the Ray cluster's head was lost, and is back")
+        self._start_polls()
+        self._flush()
 
     def _join(self, ray: Any) -> None:
         options = {
@@ -284,9 +352,14 @@ class RayLearners:
             "log_to_driver": True,
             "configure_logging": False,
         }
+        # Ray's driver ends its process a minute after it lost the cluster's head; the engine
+        # goes on answering instead, and joins again when the head is back (_watch_head).
+        os.environ.setdefault("RAY_gcs_rpc_server_reconnect_timeout_s", str(HEAD_PATIENCE_S))
         # Ray sets handlers of its own, which would end the engine at once; the engine's stop
         # saves its brains first.
-        handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+        main = threading.current_thread() is threading.main_thread()
+        signals = (signal.SIGINT, signal.SIGTERM) if main else ()
+        handlers = {sig: signal.getsignal(sig) for sig in signals}
         try:
             if self.address not in ("local", "auto"):
                 _reachable(self.address)  # ray.init waits minutes for an address that is not
@@ -294,6 +367,7 @@ class RayLearners:
                 ray.init(**options)  # a cluster of this machine, for as long as the engine
             else:
                 ray.init(address=self.address, **options)
+            self._head = ray.get_runtime_context().gcs_address
         except Exception as error:  # ConnectionError, or Ray's own, depending on the version
             raise ValueError(
                 f"--ray {self.address}: cannot join the Ray cluster there ({error}). Start one "
@@ -342,10 +416,11 @@ class RayLearners:
 
     # -- deliveries and answers -----------------------------------------------------------
 
-    def _spawn(self, job, name: str) -> None:
+    def _spawn(self, job, name: str) -> asyncio.Task:
         task = asyncio.get_running_loop().create_task(job, name=name)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
+        return task
 
     def _flush(self) -> None:
         self._flushing = None
@@ -357,7 +432,7 @@ class RayLearners:
         run an async actor's calls out of order, and a brain's messages must keep theirs.
         What is sent meanwhile goes in the next call, when this one is done."""
         messages = self._outbox[index]
-        if not messages or self._in_flight[index] or self._closed:
+        if not messages or self._in_flight[index] or self._closed or self._rejoining:
             return
         self._outbox[index] = []
         frame = encode(messages)
@@ -372,7 +447,9 @@ class RayLearners:
         except ray.exceptions.RayError as error:
             # The messages are gone (their actor died, or they never reached it): its brains
             # ask for their learners again once it answers (_arrived).
-            log.warning("a delivery to learner %d was lost: %s", index, _short(error))
+            if not self._delivery_warned[index]:  # once until it answers: calls go on
+                self._delivery_warned[index] = True
+                log.warning("deliveries to learner %d are lost: %s", index, _short(error))
             self._lost_deliveries[index] = True
         except Exception:
             log.exception("a delivery to learner %d failed", index)
@@ -435,6 +512,7 @@ class RayLearners:
         known, self._incarnations[index] = self._incarnations[index], incarnation
         lost, self._lost_deliveries[index] = self._lost_deliveries[index], False
         self._running[index] = True
+        self._delivery_warned[index] = False
         if known is None:
             log.info("learner %d ready (pid %s)", index, self._pids[index])
         if known is not None and known != incarnation:
@@ -453,6 +531,15 @@ class RayLearners:
 def _short(error: BaseException) -> str:
     text = str(error).strip().splitlines()
     return f"{type(error).__name__}: {text[0] if text else ''}"
+
+
+def takes_connections(address: str) -> bool:
+    """Whether HOST:PORT takes a TCP connection now."""
+    try:
+        _reachable(address)
+    except OSError:
+        return False
+    return True
 
 
 def _reachable(address: str) -> None:

@@ -7,12 +7,17 @@ import asyncio
 import os
 import signal
 import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 from harness import Recorder, run_cli, stop_engine, transition, unique_agent
 
 from benchmarks import scale_out
 from clients.embedded import EmbeddedEngine
+from server.cluster import takes_connections
 
 ray = pytest.importorskip("ray")
 
@@ -209,3 +214,80 @@ def test_an_address_where_no_cluster_listens_is_refused_at_once() -> None:
     assert done.returncode == 2
     said = done.stdout + done.stderr
     assert "--ray 127.0.0.1:" in said and "cannot join the Ray cluster there" in said, said
+
+
+class Head:
+    """A Ray head of its own (``ray start --head --block``, in a session of its own), that a
+    test can kill and start again on the same port: a cluster's head lost and back."""
+
+    def __init__(self, port: int):
+        self.port = port
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        ray_cli = Path(sys.executable).with_name("ray")
+        self.process = subprocess.Popen(
+            [
+                str(ray_cli),
+                *("start", "--head", f"--port={self.port}", "--num-cpus=1"),
+                *("--include-dashboard=false", "--block"),
+            ],
+            start_new_session=True,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        until = time.monotonic() + 60
+        while not takes_connections(f"127.0.0.1:{self.port}"):
+            assert time.monotonic() < until, "the Ray head did not start"
+            time.sleep(0.2)
+
+    def kill(self) -> None:
+        """The head and every process of its cluster, at once."""
+        if self.process is not None and self.process.poll() is None:
+            os.killpg(self.process.pid, signal.SIGKILL)
+            self.process.wait()
+
+
+async def test_an_engine_outlives_a_lost_head_and_joins_the_cluster_again_when_it_is_back(
+    tmp_path,
+) -> None:
+    head = Head(_free_port())
+    head.start()
+    args = ["--ray", f"127.0.0.1:{head.port}", "--cluster-name", "lost-head"]
+    engine = EmbeddedEngine([*args, "--state-dir", str(tmp_path)], timeout=LEARNER_S)
+    try:
+        engine.start()
+        rec = await Recorder(engine.url).connect()
+        agent = unique_agent("head")
+        await trained(rec, agent, calls=8)
+
+        head.kill()
+        # Every call is answered meanwhile, and the engine says what happened.
+        async with asyncio.timeout(LEARNER_S):
+            while not any("cannot be reached: brains answer" in line for line in engine.output):
+                await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
+                await asyncio.sleep(0.2)
+        for _ in range(5):
+            await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
+        assert engine.process.poll() is None
+
+        head.start()
+        told = None
+        async with asyncio.timeout(LEARNER_S):
+            while told is None:
+                await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
+                logs = rec.pending("ReceiveLog")
+                told = next((log for log in logs if "head was lost" in log["Message"]), None)
+                await asyncio.sleep(0.2)
+        assert told["Level"] == "warning" and agent in told["Message"]
+        rec.pending("ReceiveLoss")
+        async with asyncio.timeout(LEARNER_S):  # it learns again, on the new cluster
+            while not rec.pending("ReceiveLoss"):
+                await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
+                await asyncio.sleep(0.1)
+        await rec.disconnect()
+        assert stop_engine(engine) == 0, "".join(engine.output[-30:])
+        assert engine.failures() == [], "".join(engine.output[-30:])
+    finally:
+        engine.stop()
+        head.kill()

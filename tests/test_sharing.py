@@ -1,6 +1,8 @@
 """server/sharing.py: one learner that several engines (gateways) share, driven in-process
 with a real Trainer and real learners, two engine names and a clock the test moves."""
 
+import asyncio
+
 import numpy as np
 import pytest
 import torch
@@ -213,3 +215,23 @@ def test_an_eviction_lets_go_while_a_delete_drops_the_learner_for_every_engine(b
     [(whom, failed)] = brains.accept("A", Drop("Guard"))
     assert whom == "B" and "deleted" in failed.problem
     assert brains.brains == {} and brains.trainer.slots == {}
+
+
+async def test_a_learner_actor_tells_an_engine_it_had_let_go_of_once_it_collects_again() -> None:
+    """The actor's body (server/cluster.LearnerHost) is plain Python: no Ray needed here."""
+    from server.channel import FrameDecoder, encode
+    from server.cluster import LearnerHost
+
+    host = LearnerHost("cpu", 1)
+    host.deliver("A", encode([create(1)]))
+    incarnation, _, frame, _, let_go = await host.collect("A", 30.0)
+    [created] = FrameDecoder().feed(frame)
+    assert isinstance(created, Created) and not let_go
+    host._brains.heard["A"] -= sharing.ENGINE_SILENT_S + 1  # as if A had been silent since
+    host._collected["A"] -= sharing.ENGINE_SILENT_S + 1
+    async with asyncio.timeout(30):  # the actor's next look lets go of it
+        while host._brains.brains["Guard"].engines:
+            await asyncio.sleep(0.02)
+    again = await host.collect("A", 5.0)
+    assert again[0] == incarnation and again[4] is True  # told, once
+    assert (await host.collect("A", 0.0))[4] is False
