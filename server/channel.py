@@ -35,6 +35,7 @@ _OUT_OF_BAND_BYTES = 4096  # smaller buffers stay in the pickle: a view costs mo
 MAX_FRAME_BYTES = 1 << 32  # far above any message: a longer frame means a broken stream
 _READ_CHUNK = 1 << 20
 _PIPE_BYTES = 1 << 20  # room for a big network's weights in one write, where Linux allows it
+FLUSH_S = 0.002  # how long a message to a training process waits for the others of its frame
 
 
 def encode(messages: list[Any]) -> bytes:
@@ -140,6 +141,8 @@ class LoopChannel:
         self._on_lost = on_lost
         self._early: list[bytes] = []
         self._early_bytes = 0
+        self._pending: list[Any] = []  # sent in this turn of the loop
+        self._flushing = False
         self._decoder = FrameDecoder()
         self._reader: asyncio.ReadTransport | None = None
         self._writer: asyncio.WriteTransport | None = None
@@ -163,10 +166,28 @@ class LoopChannel:
         self._early.clear()
         self._early_bytes = 0
 
-    def send(self, messages: list[Any]) -> None:
+    def send(self, messages: list[Any], now: bool = False) -> None:
+        """Messages go within FLUSH_S, with all that is sent meanwhile, as one frame: one
+        pickling and one write for many calls, where a write to a pipe costs about a tenth
+        of a call's CPU. ``now``: with what waits, at once."""
         if self.closed:
             return
-        frame = encode(messages)
+        self._pending.extend(messages)
+        if now:
+            self.flush()
+        elif not self._flushing:
+            try:
+                asyncio.get_running_loop().call_later(FLUSH_S, self.flush)
+                self._flushing = True
+            except RuntimeError:  # no loop runs (a test's own calls): at once
+                self.flush()
+
+    def flush(self) -> None:
+        self._flushing = False
+        if self.closed or not self._pending:
+            return
+        frame = encode(self._pending)
+        self._pending = []
         if self._writer is None:
             self._early.append(frame)
             self._early_bytes += len(frame)
@@ -175,6 +196,7 @@ class LoopChannel:
 
     @property
     def queued_bytes(self) -> int:
+        """Bytes that wait to be written (not counting the last FLUSH_S's messages)."""
         if self._writer is None:
             return self._early_bytes
         return self._writer.get_write_buffer_size()
@@ -199,6 +221,7 @@ class LoopChannel:
         self.closed = True
         self._early.clear()
         self._early_bytes = 0
+        self._pending.clear()
         if self._reader is not None and not self._reader.is_closing():
             self._reader.close()
         if self._writer is not None and not self._writer.is_closing():

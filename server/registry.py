@@ -14,6 +14,7 @@ rebuilt, resized and stored nothing.
 import asyncio
 import itertools
 import logging
+import math
 import time
 import zlib
 from collections.abc import Callable
@@ -145,7 +146,12 @@ class BrainRegistry:
             )
             width = observation_width(call.observations, hp)
             new = observation_features(call.observations, hp)
-            old = None if previous is None else observation_features(previous, hp)
+            if previous is None:
+                old = None
+            elif _continues(brain, hp, previous, width):
+                old = brain.newest_features  # encoded (and checked) by the last call
+            else:
+                old = observation_features(previous, hp)
             _check_finite(new, old)
         else:
             frames = self._frames_under(call, hp, decoded_frames, brain)
@@ -686,11 +692,23 @@ class BrainRegistry:
         return Log(level=note.level, message=note.message, agent=agent)
 
 
+def _continues(brain: Brain | None, hp: Hyperparameters, previous, width: int) -> bool:
+    """Whether a call's old observation is the brain's last one, under the same encoding:
+    the features the last call encoded for it are then this call's old features."""
+    return (
+        brain is not None
+        and hp is brain.hp
+        and len(brain.newest_features) == width
+        and previous == brain.last_observations
+    )
+
+
 def _check_finite(*features: np.ndarray | None) -> None:
     """The last guard before a buffer: validation keeps inputs within 1e9, so this never
-    refuses what the checks let through, unless they have a hole."""
+    refuses what the checks let through, unless they have a hole. (A sum of such values
+    cannot overflow, and is not finite exactly when one of them is not: one pass.)"""
     for array in features:
-        if array is not None and not np.isfinite(array).all():
+        if array is not None and not math.isfinite(array.sum()):
             raise ProtocolError.single(
                 "Observations", "encodes to values that are not finite: nothing was stored"
             )

@@ -152,7 +152,7 @@ class TrainerProcess:
         if self.exited is None:
             return
         self.lost = True  # what follows is no loss
-        self.channel.send([Stop()])
+        self.channel.send([Stop()], now=True)  # before the signal, behind what waits
         # Not yet ready (still importing torch): Stop waits in its channel behind what it was
         # sent, saves included, and SIGTERM now would end it before it could write them.
         if self.process.is_alive() and self.ready is not None and self.ready.done():

@@ -67,6 +67,7 @@ async def test_more_than_a_pipe_holds_waits_in_memory_and_arrives_in_order() -> 
         # Sent before the channel is open, and more than the pipe takes: nothing blocks.
         channel.send([("weights", big)])
         channel.send([("after", 1)])
+        channel.flush()  # as FLUSH_S later
         assert channel.queued_bytes > big.nbytes
         await channel.open(to_loop_r, to_child_w)
 

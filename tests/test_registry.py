@@ -1,0 +1,68 @@
+"""server/registry.py in-process: what a CallLearningEngine stores, seen in the messages the
+registry hands the learner service (a recorder here: this is about what is sent, not how)."""
+
+import numpy as np
+import pytest
+
+from protocol.inbound import CallLearningEngine, decode
+from protocol.limits import Limits
+from server.messages import Add
+from server.registry import BrainRegistry
+from server.store import BrainStore
+
+LIMITS = Limits(memory_budget=1 << 30)
+
+
+class Recorded:
+    """The learner service's seam (registry.Learners), keeping what it is sent."""
+
+    def __init__(self):
+        self.sent: list = []
+
+    def place(self, agent: str) -> int:
+        return 0
+
+    def send(self, agent: str, messages: list) -> None:
+        self.sent += messages
+
+    def queued_bytes(self, agent: str) -> int:
+        return 0
+
+    def running(self, index: int) -> bool:
+        return True
+
+
+@pytest.fixture
+def registry(tmp_path) -> tuple[BrainRegistry, Recorded]:
+    learners = Recorded()
+    store = BrainStore(tmp_path, with_buffer=True)
+    registry = BrainRegistry(LIMITS, learners, 0, 1 << 20, lambda *_: None, store)
+    return registry, learners
+
+
+async def stored(registry: BrainRegistry, learners: Recorded, **payload) -> tuple:
+    """One call's stored transition: its old and new observations, as the learner gets them."""
+    call = {"Agent": "Guard", "LastAction": 1, "ActionSelected": 2, "Reward": 0.0, **payload}
+    learners.sent.clear()
+    await registry.observe(decode(CallLearningEngine, call, LIMITS))
+    [add] = [m for m in learners.sent if isinstance(m, Add)]
+    transition = add.transition.unpacked()
+    return transition.obs.tolist(), transition.next_obs.tolist()
+
+
+async def test_the_old_observation_is_the_remembered_one_or_the_one_sent_under_the_new_encoding(
+    registry,
+) -> None:
+    registry, learners = registry
+    old, new = await stored(registry, learners, Observations="1011", PreviousObservations="0000")
+    assert (old, new) == ([0, 0, 0, 0], [1, 0, 1, 1])
+    old, new = await stored(registry, learners, Observations="1100")  # the remembered one
+    assert (old, new) == ([1, 0, 1, 1], [1, 1, 0, 0])
+    old, _ = await stored(registry, learners, Observations="0110", PreviousObservations="0101")
+    assert old == [0, 1, 0, 1]  # sent, and not the remembered one
+    # A new encoding in the call: its old observation is encoded anew under it.
+    reduced = {"ObsEncoding": "reduced", "ObsReducer": 100}
+    old, new = await stored(registry, learners, Observations="0111", **reduced)
+    assert old == pytest.approx([1.1]) and new == pytest.approx([1.11])
+    old, _ = await stored(registry, learners, Observations="0001", **reduced)
+    assert old == pytest.approx([np.float32(1.11)])
