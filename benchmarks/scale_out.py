@@ -7,10 +7,12 @@ For the engine with its local training process, and joined to a Ray head (starte
   16 games   free-running games, each with its own brain: answered calls/s (each forwards one
              transition to the learners), gradient steps/s, the serving process's CPU, and
              the transitions the engine had to drop because the learners were behind
+Then two gateways (engines of one cluster name) with half the games each, driving the same
+agents: their calls/s together, and whether both show each brain's Step as the sum.
 And the hop itself: one awaited delivery of a batch of N transitions to a learner actor (the
 messages framed as on the local pipes), and one collect that finds nothing.
 
-    python benchmarks/scale_out.py                           # about four minutes
+    python benchmarks/scale_out.py                           # about five minutes
     python benchmarks/scale_out.py --calls 300 --seconds 2   # quicker
 """
 
@@ -21,6 +23,7 @@ import statistics
 import sys
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -32,6 +35,7 @@ from benchmarks.load import run_load  # noqa: E402
 from clients.client import EngineClient  # noqa: E402
 from clients.embedded import EmbeddedEngine  # noqa: E402
 from server.channel import encode  # noqa: E402
+from server.cluster import TOTALS_S  # noqa: E402
 from server.messages import Add, Create, Transition  # noqa: E402
 
 GAMES = 16
@@ -46,7 +50,8 @@ def ray_head() -> Iterator[str]:
     others of the machine (as ``ray stop`` would)."""
     import ray
 
-    ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False)
+    # A new cluster, even where one runs (or a dead one is remembered) on this machine.
+    ray.init(address="local", include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         yield ray.get_runtime_context().gcs_address
     finally:
@@ -73,6 +78,38 @@ def _engine_row(name: str, flags: list[str], calls: int, seconds: float) -> dict
         many = run_load(engine.url, prefix, GAMES, seconds, None, [engine.process.pid])
         dropped = asyncio.run(_dropped(engine.url, prefix))
     return {"name": name, "one": one, "many": many, "dropped": dropped}
+
+
+async def _steps(url: str, prefix: str) -> dict[str, int]:
+    async with EngineClient(url) as client:
+        status = await client.status()
+    return {b.agent: b.step for b in status.brains if b.agent.startswith(prefix + "-")}
+
+
+def _shared_row(address: str, seconds: float) -> dict:
+    """Two gateways of one cluster name, half the games on each, driving the same agents:
+    the calls/s of both together, and whether each brain's Step, as both show it once the
+    games have stopped, is the sum of what both stored."""
+    flags = ["--ray", address, "--cluster-name", "scale-shared", "--learners", "1"]
+    prefix = "shared"
+    with EmbeddedEngine(flags, timeout=180) as a, EmbeddedEngine(flags, timeout=180) as b:
+        for engine in (a, b):
+            asyncio.run(_learners_ready(engine.url))
+        with ThreadPoolExecutor(2) as pool:
+            loads = [
+                pool.submit(run_load, e.url, prefix, GAMES // 2, seconds, None, [e.process.pid])
+                for e in (a, b)
+            ]
+            many = [load.result() for load in loads]
+        time.sleep(2 * TOTALS_S)  # the gateways hear each other's last transitions
+        on_a, on_b = asyncio.run(_steps(a.url, prefix)), asyncio.run(_steps(b.url, prefix))
+    return {
+        "calls_s": sum(m["calls_s"] for m in many),
+        "steps_s": max(m["steps_s"] for m in many),  # the brains' own: both see every round
+        "agree": sum(on_a[agent] == on_b.get(agent) for agent in on_a),
+        "brains": len(on_a),
+        "step_total": sum(on_a.values()),
+    }
 
 
 def _hops() -> dict[str, float]:
@@ -131,6 +168,7 @@ def main() -> int:
                 args.seconds,
             ),
         ]
+        shared = _shared_row(address, args.seconds)
         hops = _hops()
     print(f"one game ({args.calls} calls) and {GAMES} free-running games ({args.seconds:g} s)")
     print(
@@ -144,6 +182,12 @@ def main() -> int:
             f"| {many['calls_s']:16.0f} | {many['steps_s']:12.0f} | {many['cpu']:13.0f} | "
             f"{row['dropped']}"
         )
+    print(
+        f"2 gateways, 1 learner actor, {GAMES // 2} games on each driving the same "
+        f"{GAMES // 2} agents: {shared['calls_s']:.0f} calls/s together, "
+        f"{shared['steps_s']:.0f} grad steps/s; Step the same on both gateways for "
+        f"{shared['agree']} of {shared['brains']} brains ({shared['step_total']} in all)"
+    )
     print("a hop to a learner actor (median of", HOPS, "awaited calls, ms):")
     for name, ms in hops.items():
         print(f"  {name:<28} {ms:7.3f}")

@@ -363,10 +363,9 @@ class RayLearners:
         try:
             if self.address not in ("local", "auto"):
                 _reachable(self.address)  # ray.init waits minutes for an address that is not
-            if self.address == "local":
-                ray.init(**options)  # a cluster of this machine, for as long as the engine
-            else:
-                ray.init(address=self.address, **options)
+            # "local" starts a cluster of this machine for as long as the engine, even where
+            # another one runs here (Ray's default would join that one).
+            ray.init(address=self.address, **options)
             self._head = ray.get_runtime_context().gcs_address
         except Exception as error:  # ConnectionError, or Ray's own, depending on the version
             raise ValueError(
