@@ -77,7 +77,20 @@ def _engine_row(name: str, flags: list[str], calls: int, seconds: float) -> dict
         prefix = f"scale-{len(flags)}"
         many = run_load(engine.url, prefix, GAMES, seconds, None, [engine.process.pid])
         dropped = asyncio.run(_dropped(engine.url, prefix))
+    if "--cluster-name" in flags:
+        end_actors(flags[flags.index("--cluster-name") + 1])
     return {"name": name, "one": one, "many": many, "dropped": dropped}
+
+
+def end_actors(namespace: str) -> None:
+    """End the learner actors of a cluster name: they outlive its engines (detached) and
+    keep the CPUs they reserved, which the next row's actors need. From a driver of the
+    cluster (``ray_head``)."""
+    import ray
+
+    for actor in ray.util.list_named_actors(all_namespaces=True):
+        if actor["namespace"] == namespace:
+            ray.kill(ray.get_actor(actor["name"], namespace=namespace))
 
 
 async def _steps(url: str, prefix: str) -> dict[str, int]:
@@ -103,6 +116,7 @@ def _shared_row(address: str, seconds: float) -> dict:
             many = [load.result() for load in loads]
         time.sleep(2 * TOTALS_S)  # the gateways hear each other's last transitions
         on_a, on_b = asyncio.run(_steps(a.url, prefix)), asyncio.run(_steps(b.url, prefix))
+    end_actors("scale-shared")
     return {
         "calls_s": sum(m["calls_s"] for m in many),
         "steps_s": max(m["steps_s"] for m in many),  # the brains' own: both see every round

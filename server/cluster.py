@@ -55,6 +55,7 @@ CONNECT_S = 5.0  # for the cluster's head to take a connection at start
 START_WARNING_S = 60.0  # a learner actor imports torch first: seconds, more on a busy node
 WATCH_S = 2.0  # how often the head is looked at while a learner cannot be reached
 HEAD_PATIENCE_S = 7 * 24 * 3600  # how long Ray's driver waits for a lost head (default 60 s)
+RETIRE_S = 5.0  # for the learners' answer to a stopping engine's retire
 TOTALS_S = 0.25  # how often a learner tells engines the counters of the brains they share
 ACTOR_NAME = "learner-{index}"
 LAYOUT_NAME = "layout"
@@ -119,6 +120,28 @@ class LearnerHost:
             backlog = self._inbox_bytes
         frame = encode(answers) if answers else None
         return self.incarnation, os.getpid(), frame, backlog, let_go
+
+    async def retire(self, engine: str) -> bool:
+        """Asked by an engine at the end of its stop: once what it sent is worked (its stop's
+        checkpoints among it), end this actor for good (Ray does not restart it) if no other
+        engine holds a brain here or was heard from within ENGINE_SILENT_S. False if it
+        goes on."""
+        until = time.monotonic() + RETIRE_S / 2
+        while (self._inbox or self._trainer.has_work) and time.monotonic() < until:
+            await asyncio.sleep(0.05)
+        now = time.monotonic()
+        with self._lock:
+            heard = [e for e, at in self._collected.items() if now - at < ENGINE_SILENT_S]
+        try:
+            held = [e for b in list(self._brains.brains.values()) for e in list(b.engines)]
+        except RuntimeError:  # changed meanwhile by the trainer's thread: someone uses it
+            return False
+        if set(heard + held) - {engine}:
+            return False
+        import ray
+
+        ray.actor.exit_actor()
+        return True
 
     def _work(self) -> None:
         trainer, brains = self._trainer, self._brains
@@ -264,8 +287,9 @@ class RayLearners:
     async def _find_actors(self, ray: Any) -> None:
         # Every engine of the cluster name finds the same actors (or makes them, the first):
         # they are the cluster's, not an engine's, and outlive the engines (detached).
-        shared = {"lifetime": "detached", "get_if_exists": True}
-        layout = ray.remote(num_cpus=0)(_Layout).options(name=LAYOUT_NAME, **shared)
+        layout = ray.remote(num_cpus=0)(_Layout).options(
+            name=LAYOUT_NAME, lifetime="detached", get_if_exists=True
+        )
         count = await layout.remote(self._count).count.remote()
         if count != self._count:
             raise ValueError(
@@ -273,20 +297,21 @@ class RayLearners:
                 f"learner actor(s), as its first engine made them, and every engine of it must "
                 f"place brains on as many (give --learners {count}, or another --cluster-name)"
             )
-        remote = ray.remote(LearnerHost)
-        device = "cuda" if self._gpus > 0 else "cpu"
-        actors = []
-        for index in range(self._count):
-            options = remote.options(
-                name=ACTOR_NAME.format(index=index),
-                max_restarts=-1,
-                max_task_retries=0,  # a delivery lost with an actor is not delivered twice
-                num_cpus=self._cpus,
-                num_gpus=self._gpus,
-                **shared,
-            )
-            actors.append(options.remote(device, self._threads))
-        self._actors = actors
+        self._actors = [self._actor(ray, index) for index in range(self._count)]
+
+    def _actor(self, ray: Any, index: int) -> Any:
+        """Learner ``index`` of the cluster name: found, or made (by the first engine, or
+        again after it ended)."""
+        options = ray.remote(LearnerHost).options(
+            name=ACTOR_NAME.format(index=index),
+            max_restarts=-1,
+            max_task_retries=0,  # a delivery lost with an actor is not delivered twice
+            num_cpus=self._cpus,
+            num_gpus=self._gpus,
+            lifetime="detached",  # the cluster's: it outlives the engine that made it
+            get_if_exists=True,
+        )
+        return options.remote("cuda" if self._gpus > 0 else "cpu", self._threads)
 
     def _start_polls(self) -> None:
         self._polls = [
@@ -400,7 +425,8 @@ class RayLearners:
     async def wait_stopped(self, deadline: float, patience: float, limit: float) -> bool:
         """Wait for the checkpoints asked for to be answered: until ``deadline``, which each
         answer moves to ``patience`` s after it, up to ``limit`` (as ``TrainerProcess``).
-        Then leave the cluster, which ends the actors. True if every one was answered."""
+        Then end the learners no other engine uses, and leave the cluster. True if every
+        checkpoint asked for was answered."""
         while self._saves_pending():
             if time.monotonic() >= stop_deadline(deadline, self._heard_at, patience, limit):
                 break
@@ -410,8 +436,21 @@ class RayLearners:
         for task in list(self._tasks):
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self.address != "local":  # a cluster of its own ends with it anyway
+            await self._retire()
         _ray().shutdown()
         return answered
+
+    async def _retire(self) -> None:
+        """Ask each learner to end if no other engine uses it: an idle actor would keep the
+        CPUs and GPUs it reserved. One that another engine still uses goes on."""
+        calls = [asyncio.ensure_future(a.retire.remote(self.engine_id)) for a in self._actors]
+        done = await asyncio.gather(
+            *(asyncio.wait_for(call, RETIRE_S) for call in calls), return_exceptions=True
+        )
+        ended = sum(1 for d in done if d is not False)  # True, or the error of its exit
+        if ended:
+            log.info("%d learner actor(s) no other engine uses were ended", ended)
 
     # -- deliveries and answers -----------------------------------------------------------
 
@@ -464,6 +503,10 @@ class RayLearners:
             wait_s = POLL_S if self._running[index] else 0.0  # the first answer: at once
             try:
                 answer = await self._collect(index, actor, wait_s)
+            except ray.exceptions.ActorDiedError:  # for good: it retired, or was ended
+                actor = self._actors[index] = self._actor(ray, index)  # made anew
+                await asyncio.sleep(RETRY_S)
+                continue
             except ray.exceptions.RayError as error:
                 if self._running[index] or not self._warned[index]:
                     self._warned[index] = True

@@ -63,14 +63,7 @@ def engines(ray_head, tmp_path):
         assert stop_engine(engine) == 0, "".join(engine.output[-30:])
         assert engine.failures() == [], "".join(engine.output[-30:])
     for namespace in {cluster_name(engine) for engine in made}:
-        end_actors(namespace)
-
-
-def end_actors(namespace: str) -> None:
-    """The detached actors of a cluster name: the test cluster's CPUs are few."""
-    for actor in ray.util.list_named_actors(all_namespaces=True):
-        if actor["namespace"] == namespace:
-            ray.kill(ray.get_actor(actor["name"], namespace=namespace))
+        scale_out.end_actors(namespace)  # the test cluster's CPUs are few
 
 
 def cluster_name(engine: EmbeddedEngine) -> str:
@@ -99,6 +92,11 @@ async def test_an_engine_trains_on_ray_learners_and_its_restart_resumes_the_brai
     await rec.disconnect()
     assert stop_engine(engine) == 0  # its clean stop saves the brain, as without Ray
     assert any("brain '" + agent + "' saved" in line for line in engine.output)
+    # No other engine uses its learner: it ended, and gave the cluster its CPU back.
+    named = ray.util.list_named_actors(all_namespaces=True)
+    assert not [
+        a for a in named if a["namespace"] == cluster_name(engine) and "learner" in a["name"]
+    ]
 
     again = engines("--cluster-name", cluster_name(engine))
     rec = await Recorder(again.url).connect()
