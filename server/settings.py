@@ -107,10 +107,15 @@ class EngineSettings(BaseModel):
     cluster_name: str = Field(
         "neurostudio",
         pattern=r"^[A-Za-z0-9_.\-]{1,64}$",
-        description="with --ray: the Ray namespace of the learner actors",
+        description="with --ray: the Ray namespace of the learner actors; engines started "
+        "with one cluster name share its brains (gateways)",
     )
     learners: int = Field(
-        1, ge=1, le=256, description="with --ray: learner actors; brains are placed on them by name"
+        1,
+        ge=1,
+        le=256,
+        description="with --ray: learner actors; brains are placed on them by name (the same "
+        "on every engine of a cluster name)",
     )
     learner_cpus: float = Field(
         1.0, gt=0, description="with --ray: CPUs the cluster reserves for each learner actor"

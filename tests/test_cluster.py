@@ -179,6 +179,29 @@ async def test_two_gateways_of_one_cluster_name_share_a_brain_and_one_outlives_t
     [learner] = (await on_b.status())["Trainers"]
     assert learner["Brains"] == 1
 
+    # Their learner is killed: both gateways' clients are told, and it learns again for both
+    # from the checkpoint (one gateway's restore builds it, the other's joins it).
+    for rec in (on_a, on_b):
+        rec.pending("ReceivePrediction")  # the Predicts' answers
+    await on_a.call("SaveBrain", {"Agent": agent})
+    ray.kill(ray.get_actor("learner-0", namespace=cluster_name(a)), no_restart=False)
+    for rec in (on_a, on_b):
+        async with asyncio.timeout(LEARNER_S):
+            while not any("restarted" in log["Message"] for log in rec.pending("ReceiveLog")):
+                await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
+                await asyncio.sleep(0.05)
+    for rec in (on_a, on_b):
+        rec.pending("ReceiveLoss")
+        async with asyncio.timeout(LEARNER_S):
+            while not rec.pending("ReceiveLoss"):
+                await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
+                await asyncio.sleep(0.05)
+    from_b = await on_b.call("Predict", probe)
+    on_b.pending("ReceivePrediction")
+    async with asyncio.timeout(LEARNER_S):  # both show the brain's steps, whoever sent them
+        while (steps := (await on_a.brain(agent))["Step"]) != (await on_b.brain(agent))["Step"]:
+            await asyncio.sleep(0.05)
+
     # Gateway A dies; B goes on: its transitions train the brain, from where both left it.
     await on_a.disconnect()
     a.process.kill()
@@ -188,7 +211,7 @@ async def test_two_gateways_of_one_cluster_name_share_a_brain_and_one_outlives_t
     await on_b.learn(transition(agent, PreviousObservations=None, **SMALL))
     loss = await on_b.next("ReceiveLoss", timeout=LEARNER_S)
     assert loss["Agent"] == agent and loss["ModelVersion"] > from_b["ModelVersion"]
-    assert (await on_b.brain(agent))["Step"] == 33
+    assert (await on_b.brain(agent))["Step"] == steps + 1
     await on_b.disconnect()
 
 
