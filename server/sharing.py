@@ -97,7 +97,8 @@ class SharedBrains:
         self.brains: dict[str, _Shared] = {}
         self._generations = itertools.count(1)
         self._requests = itertools.count(1)
-        self._saves: dict[int, tuple[str, int, int]] = {}  # ours -> (engine, its request, gen)
+        # ours -> (engine, its request, its generation, agent)
+        self._saves: dict[int, tuple[str, int, int, str]] = {}
         self.heard: dict[str, float] = {}  # engine -> when it was last heard
 
     # -- from the engines -----------------------------------------------------------------
@@ -140,7 +141,7 @@ class SharedBrains:
                 shared.asked.append(engine)
             case Save(request=request, generation=generation):
                 ours = next(self._requests)
-                self._saves[ours] = (engine, request, generation)
+                self._saves[ours] = (engine, request, generation, message.agent)
                 message = message._replace(request=ours)
             case Configure(hyperparameters=hp):
                 shared.build = shared.build._replace(hyperparameters=hp)
@@ -175,7 +176,17 @@ class SharedBrains:
         generation = next(self._generations)
         self.brains[agent] = _Shared(generation, build, build.counters, {engine: build.generation})
         self.trainer.accept(build._replace(generation=generation))
-        return told
+        return told + self._unsaved(agent)
+
+    def _unsaved(self, agent: str) -> list[Routed]:
+        """The checkpoints asked of a learner that is gone now: failed, to those who asked."""
+        gone = [ours for ours, (*_, of) in self._saves.items() if of == agent]
+        routed: list[Routed] = []
+        for ours in gone:
+            engine, request, generation, _ = self._saves.pop(ours)
+            failed = SaveFailed(agent, generation, request, "its learner was replaced")
+            routed.append((engine, failed))
+        return routed
 
     def _joins(self, shared: _Shared, engine: str, build: Create | Load) -> bool:
         """Whether ``build`` asks for the network the brain's learner has: so the engine
@@ -213,11 +224,12 @@ class SharedBrains:
             return []
         self.trainer.accept(Drop(agent))
         why = "it was deleted or loaded from its checkpoint through another gateway"
-        return [
+        told = [
             (other, BrainFailed(agent, generation, why))
             for other, generation in shared.engines.items()
             if other != engine
         ]
+        return told + self._unsaved(agent)
 
     def leave(self, engine: str) -> None:
         """``engine`` stops, or has gone: it lets go of every brain it held."""
@@ -251,7 +263,7 @@ class SharedBrains:
                 continue  # a learner replaced since
             match answer:
                 case Saved() | SaveFailed():
-                    engine, request, generation = self._saves.pop(answer.request)
+                    engine, request, generation, _ = self._saves.pop(answer.request)
                     routed.append((engine, answer._replace(request=request, generation=generation)))
                     continue
                 case Created():

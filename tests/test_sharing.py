@@ -235,3 +235,12 @@ async def test_a_learner_actor_tells_an_engine_it_had_let_go_of_once_it_collects
     again = await host.collect("A", 5.0)
     assert again[0] == incarnation and again[4] is True  # told, once
     assert (await host.collect("A", 0.0))[4] is False
+
+
+def test_checkpoints_asked_of_a_learner_that_goes_fail_for_whoever_asked(brains, tmp_path) -> None:
+    joined(brains)
+    brains.accept("B", Save("Guard", 9, 4, str(tmp_path), {}, True))  # queued, not yet written
+    routed = brains.accept("A", Drop("Guard"))
+    [failed] = to(routed, "B", SaveFailed)
+    assert (failed.request, failed.generation) == (4, 9)
+    assert to(routed, "B", BrainFailed)
