@@ -141,7 +141,7 @@ class LoopChannel:
         self._on_lost = on_lost
         self._early: list[bytes] = []
         self._early_bytes = 0
-        self._pending: list[Any] = []  # sent in this turn of the loop
+        self._pending: list[Any] = []  # sent within the last FLUSH_S, not yet written
         self._flushing = False
         self._decoder = FrameDecoder()
         self._reader: asyncio.ReadTransport | None = None
