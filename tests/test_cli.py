@@ -106,12 +106,19 @@ def test_a_value_of_the_wrong_type_is_an_argparse_error(capsys) -> None:
     assert "--port" in capsys.readouterr().err
 
 
-def test_help_text_comes_from_the_field_descriptions(capsys) -> None:
+def test_help_text_comes_from_the_field_descriptions(capsys, monkeypatch) -> None:
+    monkeypatch.setenv("COLUMNS", "100000")  # argparse wraps at the terminal's width: none here
     with pytest.raises(SystemExit) as caught:
         build_parser().parse_args(["--help"])
     assert caught.value.code == 0
-    out = capsys.readouterr().out
-    for name, field in {**EngineSettings.model_fields, **Limits.model_fields}.items():
-        if name != "limits":
-            assert field.description.split()[0] in out, name
+    # One space between words, so a help text argparse moved to the flag's next line still
+    # reads as "--flag METAVAR description".
+    out = " ".join(capsys.readouterr().out.split())
+    fields = {**EngineSettings.model_fields, **Limits.model_fields}
+    del fields["limits"]  # a group of flags, not a flag
+    for name, field in fields.items():
+        flag = "--" + name.replace("_", "-")
+        shown = flag if field.annotation is bool else f"{flag} {name.upper()}"
+        description = " ".join(field.description.split())
+        assert f"{shown} {description}" in out, name
     assert "(default: 1048576)" in out and "(default: 3000)" in out

@@ -70,16 +70,13 @@ def test_update_rejects_action_out_of_range() -> None:
             agent.update(("0001", 0), bad, 0.0, ("0001", bad))
 
 
-def test_run_tabular_returns_sane_counts() -> None:
-    result = run_tabular(seed=0)
-    assert isinstance(result, TabularResult)
-    assert result.explore_steps == 304
-    assert result.exploit_steps == 30
-    # A reward needs a cone touch first, so at most every second step is rewarded.
-    assert 0 <= result.explore_rewards <= 304 // 2
-    assert 0 <= result.exploit_rewards <= 15
-    assert 0.0 <= result.fraction_of_optimal <= 1.0
-    assert result.fraction_of_optimal == result.exploit_rewards / 15
+def test_run_tabular_seed_0_gives_its_pinned_result() -> None:
+    # Pinned, so a change to the world, the agent's update or the seeding shows up here (the
+    # old bounds held for any result). Seed 0 earns 6 of the 15 rewards its 30 steps allow.
+    assert run_tabular(seed=0) == TabularResult(
+        explore_rewards=11, exploit_rewards=6, exploit_steps=30, explore_steps=304
+    )
+    assert run_tabular(seed=0).fraction_of_optimal == pytest.approx(6 / 15)
 
 
 def test_run_tabular_is_deterministic_under_a_seed() -> None:
