@@ -9,6 +9,7 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
+import aiohttp
 import pytest
 import socketio
 from harness import (
@@ -39,8 +40,7 @@ def guarded():
     finally:
         del os.environ["NEUROSTUDIO_TOKEN"]
     yield engine
-    code = engine.stop()
-    assert code == 0, "".join(engine.output[-20:])
+    stop_cleanly(engine)  # exit 0, and no failure in its log
 
 
 async def refused_with(url: str, **connect) -> str:
@@ -103,8 +103,7 @@ def test_a_token_too_short_to_be_a_secret_is_refused_at_start() -> None:
 def test_listening_beyond_this_machine_without_a_token_warns() -> None:
     engine = EmbeddedEngine(["--host", "0.0.0.0", "--cors-origin", "*"])
     engine.start()
-    code = engine.stop()
-    assert code == 0
+    stop_cleanly(engine)
     said = "".join(engine.output)
     assert "listening on 0.0.0.0 without a token" in said and "--token" in said
     assert "--cors-origin '*'" in said
@@ -145,6 +144,163 @@ async def test_web_pages_connect_from_the_engine_itself_localhost_and_named_orig
     assert handshake(url, "https://game.example.com.evil.example.net") == 400
     refusal = await logged(with_origin, "https://evil.example.net tried to connect and was refused")
     assert "--cors-origin https://evil.example.net" in refusal
+
+
+# -- the names the engine answers for (DNS rebinding) ---------------------------------------
+
+POLLING = "/socket.io/?EIO=4&transport=polling"
+WEBSOCKET = "/socket.io/?EIO=4&transport=websocket"
+
+
+async def answer(url: str, path: str, **headers: str) -> tuple[int, str]:
+    """The status and body of a GET of ``path`` with these headers (Host among them)."""
+    get = {"headers": headers, "allow_redirects": False}
+    async with aiohttp.ClientSession() as session, session.get(url + path, **get) as response:
+        return response.status, await response.text()
+
+
+async def websocket_status(url: str, **headers: str) -> int:
+    """The HTTP status of a websocket handshake with these headers (101: it opened)."""
+    async with aiohttp.ClientSession() as session:
+        try:
+            async with session.ws_connect(url + WEBSOCKET, headers=headers):
+                return 101
+        except aiohttp.WSServerHandshakeError as error:
+            return error.status
+
+
+@pytest.fixture(scope="module")
+def named():
+    """An engine that a name other than its address reaches too (--allowed-host)."""
+    engine = EmbeddedEngine(["--allowed-host", "Engine.Example.com"])
+    engine.start()
+    yield engine
+    stop_cleanly(engine)
+
+
+def port_of(engine: EmbeddedEngine) -> int:
+    return int(engine.url.rsplit(":", 1)[1])
+
+
+async def test_a_rebinding_page_is_refused_on_the_socketio_handshake_and_the_pages(named) -> None:
+    """A page on rebind.example whose name re-resolves to 127.0.0.1: for the browser the
+    engine is that page's own origin, so Host and Origin match; the Host is not the engine's."""
+    rebound = f"rebind.example:{port_of(named)}"
+    page = {"Host": rebound, "Origin": f"http://{rebound}"}
+    status, body = await answer(named.url, POLLING, **page)
+    assert status == 421, body
+    assert f"does not answer for the host '{rebound}'" in body
+    assert "start it with --allowed-host rebind.example" in body
+    assert await websocket_status(named.url, **page) == 421
+    # A same-origin GET carries no Origin at all: the Host alone refuses it.
+    assert (await answer(named.url, POLLING, Host=rebound))[0] == 421
+    for path in ("/", "/play/match-to-sample", "/static/dashboard/index.html"):
+        status, body = await answer(named.url, path, Host=rebound)
+        assert status == 421 and "--allowed-host rebind.example" in body, (path, status)
+    # Without --trust-proxy, a header the page may set itself changes nothing.
+    spoofed = {**page, "X-Forwarded-Host": f"localhost:{port_of(named)}"}
+    assert (await answer(named.url, POLLING, **spoofed))[0] == 421
+    line = await logged(named, f"for the host '{rebound}'")
+    assert "start the engine with --allowed-host rebind.example" in line
+    # Said once for the name, whatever the port: the next refusal is another name's.
+    assert (await answer(named.url, "/", Host="rebind.example:1"))[0] == 421
+    assert (await answer(named.url, "/", Host="other.example"))[0] == 421
+    await logged(named, "for the host 'other.example'")
+    assert sum("for the host 'rebind.example" in line for line in named.output) == 1
+
+
+async def test_a_flood_of_made_up_hosts_is_refused_with_a_bounded_log(named) -> None:
+    from server.access import SAID_AT_MOST
+
+    for n in range(SAID_AT_MOST + 20):
+        status, body = await answer(named.url, "/", Host=f"flood-{n}.example")
+        assert status == 421 and f"flood-{n}.example" in body
+    # Output is in order: once this origin's refusal is in, every host refusal before it is.
+    assert (await answer(named.url, POLLING, Origin="https://marker.example"))[0] == 400
+    await logged(named, "https://marker.example tried to connect")
+    refused = [line for line in named.output if "refused a request from" in line]
+    assert len(refused) == SAID_AT_MOST, len(refused)
+
+
+@pytest.mark.parametrize("transport", ["polling", "websocket"])
+async def test_loopback_names_and_allowed_hosts_connect(named, transport) -> None:
+    port = port_of(named)
+    for host in (f"localhost:{port}", f"127.0.0.2:{port}", f"[::1]:{port}", "localhost"):
+        assert (await answer(named.url, POLLING, Host=host))[0] == 200, host
+    # A page the engine serves under its other name: Host and Origin are that name.
+    other = f"engine.example.com:{port}"
+    page = {"Host": other, "Origin": f"http://{other}"}
+    assert (await answer(named.url, "/", **page))[0] == 200
+    rec = await Recorder(named.url).connect(headers=page, transports=[transport])
+    await rec.status()  # answered: the connection is in
+    await rec.disconnect()
+    # The same page on another port is another origin, though its Host is accepted.
+    elsewhere = {"Host": other, "Origin": "http://engine.example.com:5173"}
+    assert (await answer(named.url, POLLING, **elsewhere))[0] == 400
+
+
+def test_an_allowed_host_with_a_scheme_or_a_port_is_refused_at_start() -> None:
+    done = run_cli("--allowed-host", "http://engine.example.com:3000")
+    assert done.returncode == 2
+    assert "--allowed-host 'http://engine.example.com:3000'" in done.stderr
+    assert "without scheme, port or path" in done.stderr
+
+
+async def test_listening_on_every_address_any_ip_is_a_host_and_a_name_must_be_listed() -> None:
+    engine = EmbeddedEngine(["--host", "0.0.0.0", "--token", TOKEN])
+    engine.start()
+    try:
+        url = f"http://127.0.0.1:{port_of(engine)}"
+        # An address in a page's URL cannot be rebound: this machine's, whichever it is.
+        assert (await answer(url, POLLING, Host=f"192.0.2.7:{port_of(engine)}"))[0] == 200
+        assert (await answer(url, POLLING, Host="[2001:db8::7]"))[0] == 200
+        assert (await answer(url, POLLING, Host="rebind.example"))[0] == 421
+    finally:
+        stop_cleanly(engine)
+
+
+# -- behind a reverse proxy -----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def proxied():
+    """An engine behind a proxy that serves it as https://engine.example.com."""
+    engine = EmbeddedEngine(["--trust-proxy", "--allowed-host", "engine.example.com"])
+    engine.start()
+    yield engine
+    stop_cleanly(engine)
+
+
+# What nginx sends on (docs/SECURITY.md): its upstream's address as Host, and what the browser
+# asked for in X-Forwarded-Host and -Proto.
+FORWARDED = {"X-Forwarded-Host": "engine.example.com", "X-Forwarded-Proto": "https"}
+
+
+async def test_behind_a_trusted_proxy_the_pages_origin_is_the_proxys(proxied) -> None:
+    port = port_of(proxied)
+    page = {"Host": f"127.0.0.1:{port}", **FORWARDED, "Origin": "https://engine.example.com"}
+    assert (await answer(proxied.url, POLLING, **page))[0] == 200
+    rec = await Recorder(proxied.url).connect(headers=page, transports=["websocket"])
+    await rec.learn(transition(unique_agent("proxied")))
+    await rec.disconnect()
+    stranger = {**page, "Origin": "https://elsewhere.example.com"}
+    assert (await answer(proxied.url, POLLING, **stranger))[0] == 400
+    # The name the proxy was asked for is checked, not the proxy's own Host.
+    rebound = {**page, "X-Forwarded-Host": "rebind.example", "Origin": "https://rebind.example"}
+    status, body = await answer(proxied.url, POLLING, **rebound)
+    assert status == 421 and "--allowed-host rebind.example" in body
+    # A proxy that appends keeps the client's own value in front: the last one is the proxy's.
+    smuggled = {**rebound, "X-Forwarded-Host": "engine.example.com, rebind.example"}
+    assert (await answer(proxied.url, POLLING, **smuggled))[0] == 421
+
+
+async def test_without_trust_proxy_forwarded_headers_are_ignored(named) -> None:
+    """The same request as a trusted proxy's, to an engine that trusts none: its own origin is
+    the Host it was sent, so the page of the proxy's name is another site's."""
+    port = port_of(named)
+    page = {"Host": f"127.0.0.1:{port}", **FORWARDED, "Origin": "https://engine.example.com"}
+    assert (await answer(named.url, POLLING, **page))[0] == 400
+    await logged(named, "https://engine.example.com tried to connect and was refused")
 
 
 # -- TLS ------------------------------------------------------------------------------------
@@ -213,19 +369,6 @@ async def test_the_engines_pages_take_the_token_from_their_address_or_ask_for_it
             assert len(asked) == 1 and "needs a token" in asked[0], asked
         finally:
             await browser.close()
-
-
-def test_behind_a_reverse_proxy_the_pages_origin_is_the_proxys() -> None:
-    from server.access import origin_policy
-
-    allows = origin_policy(())
-    proxied = {
-        "wsgi.url_scheme": "http",
-        "HTTP_HOST": "engine.example.com",
-        "HTTP_X_FORWARDED_PROTO": "https",
-    }
-    assert allows("https://engine.example.com", proxied)
-    assert not allows("https://elsewhere.example.com", proxied)
 
 
 # -- legacy and reconnecting clients --------------------------------------------------------
