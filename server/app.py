@@ -185,14 +185,15 @@ class Engine:
         self.device = _resolve_device(settings.device)
         self.started = time.monotonic()
         access.EngineIoClientFaults.install()
+        self.hosts = access.HostCheck(settings.host, settings.allowed_host, settings.trust_proxy)
         self.sio = EngineServer(
             max_queued_packets=self.limits.max_queued_packets,
             async_mode="aiohttp",
-            cors_allowed_origins=access.origin_policy(settings.cors_origin),
+            cors_allowed_origins=access.origin_policy(settings.cors_origin, self.hosts),
             serializer=EnginePacket if settings.serializer == "json" else "msgpack",
             max_http_buffer_size=self.limits.transport_buffer_bytes(),
         )
-        self.app = web.Application()
+        self.app = web.Application(middlewares=[self.hosts.middleware])  # before every route
         self.sio.attach(self.app)
         dashboard.add_routes(self.app)
         self.trainers = self._learner_service(settings)
@@ -610,7 +611,9 @@ async def serve(settings: EngineSettings, stop: asyncio.Event) -> None:
     site = web.TCPSite(runner, settings.host, settings.port, ssl_context=tls)
     await site.start()
     port = runner.addresses[0][1] if runner.addresses else settings.port
-    for warning in access.exposure_warnings(settings.host, settings.token, settings.cors_origin):
+    for warning in access.exposure_warnings(
+        settings.host, settings.token, settings.cors_origin, settings.trust_proxy
+    ):
         log.warning("%s", warning)
     log.info(
         "%s %s listening on %s://%s:%d (device %s%s)",

@@ -7,6 +7,7 @@ import platformdirs
 from pydantic import BaseModel, ByteSize, ConfigDict, Field, field_validator, model_validator
 
 from protocol.limits import Limits
+from server.access import host_name
 
 
 class EngineSettings(BaseModel):
@@ -94,6 +95,18 @@ class EngineSettings(BaseModel):
         description="another web origin whose pages may connect, as scheme://host:port "
         "(repeatable; '*' for any). The engine's own address and localhost always may",
     )
+    allowed_host: tuple[str, ...] = Field(
+        (),
+        description="another name clients reach this engine by, as a page's address shows it "
+        "(repeatable; a DNS name or IP, no port). Requests for other names are refused, so a "
+        "web page whose name re-resolves to this machine (DNS rebinding) cannot drive it; "
+        "localhost, loopback addresses and --host (any IP with 0.0.0.0 or ::) always may",
+    )
+    trust_proxy: bool = Field(
+        False,
+        description="believe X-Forwarded-Host and X-Forwarded-Proto: only behind a reverse "
+        "proxy that sets them and that every client goes through",
+    )
     certfile: Path | None = Field(
         None, description="serve https and wss with this PEM certificate (with --keyfile)"
     )
@@ -134,6 +147,11 @@ class EngineSettings(BaseModel):
         # Checkpoints are written where this names, by a training process or a learner actor
         # on another machine (--ray), whose working folder is not the engine's.
         return folder.expanduser().resolve()
+
+    @field_validator("allowed_host")
+    @classmethod
+    def _host_names(cls, names: tuple[str, ...]) -> tuple[str, ...]:
+        return tuple(host_name(name) for name in names)  # the Host check's own parsing
 
     @model_validator(mode="after")
     def _certificate_and_key(self) -> "EngineSettings":
