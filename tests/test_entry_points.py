@@ -24,10 +24,13 @@ def run(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
 
 
 def test_my_game_example_learns_to_open_the_gate(engine_url) -> None:
-    out = run("examples/my_game.py", engine_url).stdout
+    out = run("examples/my_game.py", engine_url, "0").stdout  # seed 0: the same game each time
     assert "[engine info] new brain 'Guard'" in out
     earned = int(out.split("the guard earned ")[1].split()[0])
-    assert 0 <= earned <= 100  # learning quality is the benchmarks' job; this runs the loop
+    # Seeds 0 (three runs), 1 and 2 all earned 100 of 100. A guard that has not learned picks
+    # at random and earns about 50 (without the example's wait for training: 46, 56 and 45
+    # for seeds 0, 1, 2); 90 or more at random has odds below 1e-16.
+    assert earned >= 90, out
 
 
 def test_match_to_sample_command_against_a_running_engine(engine_url) -> None:
