@@ -19,12 +19,16 @@ messages framed as on the local pipes), and one collect that finds nothing.
 import argparse
 import asyncio
 import contextlib
+import os
+import secrets
 import statistics
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import NamedTuple
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -43,19 +47,65 @@ BATCHES = (1, 64, 1024)  # transitions per delivery, for the hop's cost
 HOPS = 50
 
 
+class RayHead(NamedTuple):
+    """A Ray cluster engines may join: its head's address and the file of its auth token."""
+
+    address: str
+    token_file: str
+
+    @property
+    def flags(self) -> list[str]:
+        """An engine's flags to join it."""
+        return ["--ray", self.address, "--ray-token-file", self.token_file]
+
+
 @contextlib.contextmanager
-def ray_head() -> Iterator[str]:
-    """A Ray cluster of this machine, started in this process, while the block runs; yields
-    its address (HOST:PORT) for engines to join. Only this cluster is stopped at the end, not
-    others of the machine (as ``ray stop`` would)."""
+def auth_token() -> Iterator[str]:
+    """A new Ray auth token in a file of its own, for one cluster, and Ray told to use it
+    (RAY_AUTH_TOKEN_PATH, which Ray reads before ~/.ray/auth_token) while the block runs: a
+    cluster this process starts takes it, and so do the processes it starts. Ray 2.61 refuses
+    to start or join a cluster without one (token authentication is on by default)."""
+    with tempfile.TemporaryDirectory(prefix="neurostudio-ray-") as folder:
+        token_file = write_token(Path(folder))
+        previous = {name: os.environ.pop(name, None) for name in TOKEN_VARIABLES}
+        os.environ["RAY_AUTH_TOKEN_PATH"] = token_file
+        try:
+            yield token_file
+        finally:
+            for name, value in previous.items():
+                os.environ.pop(name, None)
+                if value is not None:
+                    os.environ[name] = value
+
+
+TOKEN_VARIABLES = ("RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH")
+
+
+def write_token(folder: Path) -> str:
+    """A new token for one Ray cluster, as ``ray get-auth-token --generate`` makes it, in a
+    file only its owner reads: the file's path."""
+    token_file = folder / "auth_token"
+    token_file.touch(mode=0o600)
+    token_file.write_text(secrets.token_hex(32))
+    return str(token_file)
+
+
+@contextlib.contextmanager
+def ray_head() -> Iterator[RayHead]:
+    """A Ray cluster of this machine, started in this process with a token of its own, while
+    the block runs. Only this cluster is stopped at the end, not others of the machine (as
+    ``ray stop`` would)."""
     import ray
 
-    # A new cluster, even where one runs (or a dead one is remembered) on this machine.
-    ray.init(address="local", include_dashboard=False, log_to_driver=False, configure_logging=False)
-    try:
-        yield ray.get_runtime_context().gcs_address
-    finally:
-        ray.shutdown()
+    with auth_token() as token_file:
+        # A new cluster, even where one runs (or a dead one is remembered) on this machine.
+        ray.init(
+            address="local", include_dashboard=False, log_to_driver=False, configure_logging=False
+        )
+        try:
+            yield RayHead(ray.get_runtime_context().gcs_address, token_file)
+        finally:
+            ray.shutdown()
 
 
 async def _learners_ready(url: str, timeout: float = 180.0) -> None:
@@ -99,11 +149,11 @@ async def _steps(url: str, prefix: str) -> dict[str, int]:
     return {b.agent: b.step for b in status.brains if b.agent.startswith(prefix + "-")}
 
 
-def _shared_row(address: str, seconds: float) -> dict:
+def _shared_row(head: RayHead, seconds: float) -> dict:
     """Two gateways of one cluster name, half the games on each, driving the same agents:
     the calls/s of both together, and whether each brain's Step, as both show it once the
     games have stopped, is the sum of what both stored."""
-    flags = ["--ray", address, "--cluster-name", "scale-shared", "--learners", "1"]
+    flags = [*head.flags, "--cluster-name", "scale-shared", "--learners", "1"]
     prefix = "shared"
     with EmbeddedEngine(flags, timeout=180) as a, EmbeddedEngine(flags, timeout=180) as b:
         for engine in (a, b):
@@ -166,23 +216,23 @@ def main() -> int:
     parser.add_argument("--calls", type=int, default=1000, help="one game's round trips")
     parser.add_argument("--seconds", type=float, default=5.0, help="the 16 games' run")
     args = parser.parse_args()
-    with ray_head() as address:
+    with ray_head() as head:
         rows = [
             _engine_row("local training process", [], args.calls, args.seconds),
             _engine_row(
                 "Ray, 1 learner actor",
-                ["--ray", address, "--cluster-name", "scale-1", "--learners", "1"],
+                [*head.flags, "--cluster-name", "scale-1", "--learners", "1"],
                 args.calls,
                 args.seconds,
             ),
             _engine_row(
                 "Ray, 2 learner actors",
-                ["--ray", address, "--cluster-name", "scale-2", "--learners", "2"],
+                [*head.flags, "--cluster-name", "scale-2", "--learners", "2"],
                 args.calls,
                 args.seconds,
             ),
         ]
-        shared = _shared_row(address, args.seconds)
+        shared = _shared_row(head, args.seconds)
         hops = _hops()
     print(f"one game ({args.calls} calls) and {GAMES} free-running games ({args.seconds:g} s)")
     print(

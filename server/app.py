@@ -266,6 +266,7 @@ class Engine:
             on_answer,
             on_lost,
             saves_pending=lambda: bool(self.registry.store.pending),
+            token_file=settings.ray_token_file,
         )
 
     async def _start(self, _app: web.Application) -> None:

@@ -38,6 +38,7 @@ import time
 import uuid
 import zlib
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from protocol.outbound import TrainerStatus
@@ -199,6 +200,12 @@ class _Layout:
         return self._count
 
 
+TOKEN_HINT = (
+    ". The cluster asks for its auth token: give the engine --ray-token-file FILE, a file "
+    "holding what ray get-auth-token prints on the head (docs/CLUSTER.md)"
+)
+
+
 class RayLearners:
     """What the registry and the engine need of a learner service (as ``Trainers``), on Ray.
 
@@ -219,8 +226,10 @@ class RayLearners:
         on_answer: Callable[[list[ToEngine]], None],
         on_lost: Callable[[int, str], None],
         saves_pending: Callable[[], bool],
+        token_file: Path | None = None,
     ):
         self.address, self.namespace = address, namespace
+        self._token_file = token_file
         self._count, self._cpus, self._gpus, self._threads = count, cpus, gpus, threads
         self._on_answer, self._on_lost, self._saves_pending = on_answer, on_lost, saves_pending
         # Unique per engine process: the learners route each brain's answers by it.
@@ -380,6 +389,12 @@ class RayLearners:
         # Ray's driver ends its process a minute after it lost the cluster's head; the engine
         # goes on answering instead, and joins again when the head is back (_watch_head).
         os.environ.setdefault("RAY_gcs_rpc_server_reconnect_timeout_s", str(HEAD_PATIENCE_S))
+        if self._token_file is not None:
+            # Ray's token authentication (on by default from 2.61) reads RAY_AUTH_TOKEN, then
+            # the file RAY_AUTH_TOKEN_PATH names, then ~/.ray/auth_token: the flag's file
+            # wins. With --ray local, the cluster the engine starts takes this token too.
+            os.environ["RAY_AUTH_TOKEN_PATH"] = str(self._token_file)
+            os.environ.pop("RAY_AUTH_TOKEN", None)
         # Ray sets handlers of its own, which would end the engine at once; the engine's stop
         # saves its brains first.
         main = threading.current_thread() is threading.main_thread()
@@ -396,6 +411,7 @@ class RayLearners:
             raise ValueError(
                 f"--ray {self.address}: cannot join the Ray cluster there ({error}). Start one "
                 "(ray start --head), give its address (host:6379), or use --ray local"
+                + (TOKEN_HINT if "token" in str(error).lower() else "")
             ) from None
         finally:
             for sig, handler in handlers.items():

@@ -117,6 +117,12 @@ class EngineSettings(BaseModel):
         "training processes: auto, HOST:PORT of its head, or local (a cluster of this "
         'machine). Needs pip install ".[ray]"; answers stay here',
     )
+    ray_token_file: Path | None = Field(
+        None,
+        description="with --ray: the file of the Ray cluster's auth token (Ray 2.61's token "
+        "authentication; on the head, ray get-auth-token prints it). Unset, Ray looks in "
+        "RAY_AUTH_TOKEN, then RAY_AUTH_TOKEN_PATH, then ~/.ray/auth_token",
+    )
     cluster_name: str = Field(
         "neurostudio",
         pattern=r"^[A-Za-z0-9_.\-]{1,64}$",
@@ -140,6 +146,22 @@ class EngineSettings(BaseModel):
         "0, its brains train on cuda",
     )
     limits: Limits = Field(default_factory=Limits)
+
+    @field_validator("ray_token_file")
+    @classmethod
+    def _token_file_readable(cls, file: Path | None) -> Path | None:
+        if file is None:
+            return None
+        file = file.expanduser().resolve()
+        try:
+            token = file.read_text().strip()
+        except OSError as error:
+            raise ValueError(f"cannot read it ({error.strerror}): {file}") from None
+        if not token:
+            raise ValueError(
+                f"{file} is empty: save the token that ray get-auth-token prints on the head"
+            )
+        return file
 
     @field_validator("state_dir")
     @classmethod
@@ -175,7 +197,7 @@ class EngineSettings(BaseModel):
         return self.limits.model_copy(update={"memory_budget": ByteSize(machine_memory() // 4)})
 
 
-RAY_ONLY = ("cluster_name", "learners", "learner_cpus", "learner_gpus")
+RAY_ONLY = ("ray_token_file", "cluster_name", "learners", "learner_cpus", "learner_gpus")
 
 
 def machine_memory() -> int:

@@ -33,10 +33,10 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def ray_head():
-    """A Ray cluster of this machine for the module's tests, this process its driver: its
-    address, HOST:PORT, for engines to join."""
-    with scale_out.ray_head() as address:
-        yield address
+    """A Ray cluster of this machine for the module's tests, this process its driver, with an
+    auth token of its own (Ray 2.61's token authentication): ``ray_head.flags`` join it."""
+    with scale_out.ray_head() as head:
+        yield head
 
 
 @pytest.fixture
@@ -50,7 +50,7 @@ def engines(ray_head, tmp_path):
 
     def start(*flags: str) -> EmbeddedEngine:
         chosen = () if "--cluster-name" in flags else ("--cluster-name", name)
-        args = ["--ray", ray_head, *chosen, "--state-dir", str(tmp_path), *flags]
+        args = [*ray_head.flags, *chosen, "--state-dir", str(tmp_path), *flags]
         engine = EmbeddedEngine(args, timeout=LEARNER_S)
         engine.start()
         made.append(engine)
@@ -222,7 +222,7 @@ async def test_an_engine_that_places_brains_on_another_count_of_learners_is_refu
     name = cluster_name(first)
     second = await asyncio.to_thread(
         run_cli,
-        *("--ray", ray_head, "--cluster-name", name, "--learners", "2", "--port", "0"),
+        *(*ray_head.flags, "--cluster-name", name, "--learners", "2", "--port", "0"),
         timeout=LEARNER_S,
     )
     assert second.returncode == 2
@@ -237,12 +237,57 @@ def test_an_address_where_no_cluster_listens_is_refused_at_once() -> None:
     assert "--ray 127.0.0.1:" in said and "cannot join the Ray cluster there" in said, said
 
 
+def without_ray_tokens(**extra: str) -> dict[str, str]:
+    """This process's environment without the Ray tokens it was given (the module's cluster
+    sets RAY_AUTH_TOKEN_PATH here), and with ``extra``."""
+    hidden = scale_out.TOKEN_VARIABLES
+    return {**{k: v for k, v in os.environ.items() if k not in hidden}, **extra}
+
+
+def engine_cli(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "server", "--port", "0", *args],
+        capture_output=True,
+        text=True,
+        timeout=LEARNER_S,
+        env=env,
+    )
+
+
+async def test_an_engine_without_the_clusters_token_is_refused_and_told_how_to_give_it(
+    ray_head, tmp_path
+) -> None:
+    # HOME elsewhere: Ray would find a token a cluster of this machine left in ~/.ray.
+    env = without_ray_tokens(HOME=str(tmp_path))
+    state = ("--state-dir", str(tmp_path / "state"))
+    done = await asyncio.to_thread(engine_cli, "--ray", ray_head.address, *state, env=env)
+    said = done.stdout + done.stderr
+    assert done.returncode == 2, said
+    assert f"--ray {ray_head.address}: cannot join" in said and "--ray-token-file" in said, said
+
+    wrong = tmp_path / "wrong"
+    wrong.write_text("0" * 64)
+    flags = ("--ray", ray_head.address, "--ray-token-file", str(wrong), *state)
+    done = await asyncio.to_thread(engine_cli, *flags, env=env)
+    said = done.stdout + done.stderr
+    assert done.returncode == 2 and "--ray-token-file" in said, said
+
+
+def test_a_token_file_that_cannot_be_read_is_refused_naming_the_flag(tmp_path) -> None:
+    empty = tmp_path / "empty"
+    empty.write_text("\n")
+    for file, why in ((tmp_path / "absent", "No such file"), (empty, "is empty")):
+        done = run_cli("--ray", "local", "--ray-token-file", str(file), "--port", "0")
+        said = done.stdout + done.stderr
+        assert done.returncode == 2 and "ray_token_file" in said and why in said, said
+
+
 class Head:
     """A Ray head of its own (``ray start --head --block``, in a session of its own), that a
     test can kill and start again on the same port: a cluster's head lost and back."""
 
-    def __init__(self, port: int):
-        self.port = port
+    def __init__(self, port: int, token_file: str):
+        self.port, self.token_file = port, token_file
         self.process: subprocess.Popen | None = None
 
     def start(self) -> None:
@@ -254,6 +299,7 @@ class Head:
                 *("--include-dashboard=false", "--block"),
             ],
             start_new_session=True,
+            env=without_ray_tokens(RAY_AUTH_TOKEN_PATH=self.token_file),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
@@ -272,9 +318,10 @@ class Head:
 async def test_an_engine_outlives_a_lost_head_and_joins_the_cluster_again_when_it_is_back(
     tmp_path,
 ) -> None:
-    head = Head(_free_port())
+    head = Head(_free_port(), scale_out.write_token(tmp_path))
     head.start()
-    args = ["--ray", f"127.0.0.1:{head.port}", "--cluster-name", "lost-head"]
+    address = f"127.0.0.1:{head.port}"
+    args = ["--ray", address, "--ray-token-file", head.token_file, "--cluster-name", "lost-head"]
     engine = EmbeddedEngine([*args, "--state-dir", str(tmp_path)], timeout=LEARNER_S)
     try:
         engine.start()
