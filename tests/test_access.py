@@ -192,6 +192,12 @@ async def test_a_rebinding_page_is_refused_on_the_socketio_handshake_and_the_pag
     assert f"does not answer for the host '{rebound}'" in body
     assert "start it with --allowed-host rebind.example" in body
     assert await websocket_status(named.url, **page) == 421
+    for transport in ("polling", "websocket"):  # and python-socketio's own client
+        async with aiohttp.ClientSession() as session:  # its own is left open by a refusal
+            client = socketio.AsyncClient(reconnection=False, http_session=session)
+            with pytest.raises(socketio.exceptions.ConnectionError):
+                await client.connect(named.url, headers=page, transports=[transport])
+            assert not client.connected
     # A same-origin GET carries no Origin at all: the Host alone refuses it.
     assert (await answer(named.url, POLLING, Host=rebound))[0] == 421
     for path in ("/", "/play/match-to-sample", "/static/dashboard/index.html"):
