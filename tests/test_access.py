@@ -21,6 +21,7 @@ from harness import (
     transition,
     unique_agent,
 )
+from needs import needs_chromium
 from test_observability import CHROMIUM, CHROMIUM_ARGS
 
 from clients.client import EngineClient
@@ -342,7 +343,7 @@ def test_a_certificate_without_its_key_is_refused_at_start() -> None:
 # -- the engine's own pages -----------------------------------------------------------------
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (apt-get install chromium)")
+@needs_chromium()
 async def test_the_engines_pages_take_the_token_from_their_address_or_ask_for_it(guarded) -> None:
     from playwright.async_api import async_playwright
 

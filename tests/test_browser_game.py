@@ -17,6 +17,7 @@ from pathlib import Path, PurePosixPath
 
 import pytest
 from harness import Recorder, free_port, stop_cleanly
+from needs import needs_chromium
 from test_observability import CHROMIUM, CHROMIUM_ARGS
 
 from clients.embedded import EmbeddedEngine
@@ -42,9 +43,7 @@ GAME_FILES = ("match-to-sample.html", "match-to-sample.js", "match-to-sample-wor
 # a net that never trained (the page without its lockstep) 0-1 on most seeds.
 SEED = 2
 LEARNED = 12  # of 15; below the measured 15 for other hardware's numerics
-needs_chromium = pytest.mark.skipif(
-    CHROMIUM is None, reason="needs Debian's chromium (apt-get install chromium)"
-)
+chromium = needs_chromium()
 
 
 @pytest.fixture(scope="module")
@@ -116,7 +115,7 @@ def test_the_page_checks_agent_names_as_the_protocol_does() -> None:
     assert f"/{pattern}/" in script.read_text(), "the page's AGENT_NAME is not the protocol's"
 
 
-@needs_chromium
+@chromium
 async def test_the_page_follows_the_python_worlds_rules(engine) -> None:
     actions = ACTION_SPACE.keys()
     every_lights = itertools.product((False, True), repeat=3)
@@ -168,7 +167,7 @@ async def test_the_page_follows_the_python_worlds_rules(engine) -> None:
     assert js["constants"] == [ACTION_SPACE.size, OBS_REDUCER, OPTIMAL_REWARD_RATE, NO_ACTION]
 
 
-@needs_chromium
+@chromium
 async def test_a_bad_parameter_is_named_and_nothing_is_sent(engine) -> None:
     rec = await Recorder(engine.url).connect()
     before = (await rec.status())["Transitions"]
@@ -194,7 +193,7 @@ async def test_a_bad_parameter_is_named_and_nothing_is_sent(engine) -> None:
     await rec.disconnect()
 
 
-@needs_chromium
+@chromium
 async def test_the_npc_learns_in_the_browser(engine) -> None:
     agent = f"browser-match-to-sample-{SEED}"
     async with browser_page() as page:
@@ -229,7 +228,7 @@ async def test_the_npc_learns_in_the_browser(engine) -> None:
     assert brain["Hyperparameters"]["ObsReducer"] == OBS_REDUCER
 
 
-@needs_chromium
+@chromium
 async def test_an_engine_refusal_is_shown() -> None:
     # The page sends the engine's default BufferSize, 10000: above this engine's limit.
     engine = EmbeddedEngine(["--max-buffer-size", "5000"])
@@ -247,7 +246,7 @@ async def test_an_engine_refusal_is_shown() -> None:
         stop_cleanly(engine)
 
 
-@needs_chromium
+@chromium
 async def test_the_game_waits_out_a_lost_engine_and_goes_on(tmp_path) -> None:
     port = free_port()
     args = ["--port", str(port), "--state-dir", str(tmp_path)]

@@ -1,20 +1,15 @@
 """The official JavaScript client (socket.io-client@4, Node) against the real engine."""
 
 import json
-import shutil
 import subprocess
 from pathlib import Path
 
-import pytest
+from needs import needs_js_client
 
 GAME = Path(__file__).parent / "js" / "game.mjs"
 FRAMES = Path(__file__).parent / "js" / "frames.mjs"
-CLIENT_INSTALLED = (Path(__file__).parent / "js" / "node_modules" / "socket.io-client").exists()
 
-pytestmark = pytest.mark.skipif(
-    shutil.which("node") is None or not CLIENT_INSTALLED,
-    reason="needs Node and `npm install` in tests/js (scripts/setup.sh does both)",
-)
+pytestmark = needs_js_client()
 
 
 def test_js_client_trains_predicts_and_gets_clear_errors(engine_url):

@@ -3,17 +3,16 @@ in headless Chromium (Debian's package, driven by Playwright: no browser is down
 
 import asyncio
 import importlib.resources
-import shutil
 from pathlib import Path
 
 import pytest
 from harness import Recorder, stop_cleanly, transition, unique_agent
+from needs import CHROMIUM, needs_chromium
 
 from clients.embedded import EmbeddedEngine
 from server import checkpoints
 from server.metrics import Tally, TensorBoard, scalars
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 # As the machine's own probe runs it: no sandbox (root), no GPU, and none of the background
 # traffic this closed network would refuse.
 CHROMIUM_ARGS = [
@@ -99,7 +98,7 @@ async def test_logdir_gets_one_run_per_brain_that_tensorboard_reads(tmp_path) ->
         assert [e.value for e in events.Scalars("episode/return")][0] == 9.0
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (apt-get install chromium)")
+@needs_chromium()
 async def test_the_dashboard_shows_a_brain_train_and_saves_it(tmp_path) -> None:
     from playwright.async_api import async_playwright
 
