@@ -1,16 +1,20 @@
 """clients/client.py and the match-to-sample loop, against the real engine."""
 
 import asyncio
+from itertools import pairwise
 
 import pydantic
 import pytest
-from harness import free_port, unique_agent
+from harness import free_port, stop_cleanly, unique_agent
 
 from clients.client import EngineClient, EngineError, from_engine, hyperparameter_payload
 from clients.embedded import EmbeddedEngine
 from clients.match_to_sample_demo import blueprint_hyperparameters, run_match_to_sample
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS, Hyperparameters
 from protocol.outbound import EngineInfo
+
+# What seed 3's 80 random moves earn in its world (clients.match_to_sample, seeded).
+EXPLORE_REWARDS_OF_SEED_3 = 2
 
 
 def test_hyperparameter_payload_takes_any_spelling_and_models() -> None:
@@ -41,20 +45,45 @@ async def test_the_client_reads_a_newer_engine_that_sends_keys_it_does_not_know(
 
 async def test_the_whole_match_to_sample_loop_runs_in_lockstep(client) -> None:
     agent = unique_agent("mts")
-    losses = []
+    losses, answers = [], []  # answers: ("call" or "predict", the Prediction), in order
     client.on_loss(losses.append)
+    for kind, name in (("call", "call_learning_engine"), ("predict", "predict")):
+        method = getattr(client, name)
+
+        async def recorded(*args, _kind=kind, _method=method, **kwargs):
+            answer = await _method(*args, **kwargs)
+            answers.append((_kind, answer))
+            return answer
+
+        setattr(client, name, recorded)
     result = await run_match_to_sample(
         client, seed=3, explore_steps=80, exploit_steps=10, agent=agent
     )
     assert (result.explore.steps, result.exploit.steps) == (80, 10)
-    assert 0 <= result.exploit.rewards <= 5 and 0 <= result.explore.rewards <= 80
+    # Random moves in a seeded world: the same rewards every run, whatever the engine learns.
+    assert result.explore.rewards == EXPLORE_REWARDS_OF_SEED_3
+    # 80 calls, then for each exploit step a Predict (after training caught up) and its call.
+    assert [kind for kind, _ in answers] == ["call"] * 80 + ["predict", "call"] * 10
+    calls = [a for kind, a in answers if kind == "call"]
+    assert [a.step for a in calls] == list(range(1, 91))  # each call answered, in order
+    batch = blueprint_hyperparameters().batch_size
+    for (_, before), (kind, answer) in pairwise(answers):
+        caught_up = before.model_version + before.pending_rounds
+        if kind == "predict":
+            # Lockstep: every round due at the call before it had run, and none more.
+            assert (answer.model_version, answer.pending_rounds) == (caught_up, 0), answer
+            assert answer.step == before.step and not answer.explored
+            # The action is the learned values' best (keys 1..MaxActions).
+            assert answer.action == 1 + answer.q_values.index(max(answer.q_values)), answer
+        elif before.step < 80:  # explore: each call waited for the one before it to train
+            assert answer.model_version == caught_up, (before, answer)
+            assert answer.pending_rounds == (1 if answer.step >= batch else 0), answer
+    await client.wait_for_training(calls[-1], timeout=30)
     status = (await client.status(agent)).brains[0]
-    assert status.step == 90
-    # Lockstep: every due round ran before the next step, none was skipped.
-    rounds_due = 90 - DEFAULT_HYPERPARAMETERS.batch_size + 1
-    assert status.rounds_skipped == 0
-    assert status.model_version >= rounds_due - 1
-    assert losses and all(loss.agent == agent for loss in losses)
+    rounds_due = 90 - batch + 1  # one round per call from the one that fills a batch
+    assert (status.step, status.model_version, status.rounds_skipped) == (90, rounds_due, 0)
+    assert [loss.model_version for loss in losses] == list(range(1, rounds_due + 1))
+    assert all(loss.agent == agent for loss in losses)
 
 
 async def test_wait_for_training_waits_for_the_rounds_pending_at_an_answer(client) -> None:
@@ -138,7 +167,7 @@ async def test_the_client_reconnects_when_the_engine_comes_back() -> None:
     engine = EngineClient(f"http://127.0.0.1:{port}", reconnection=True, timeout=20)
     try:
         await engine.connect()
-        assert await asyncio.to_thread(first.stop) == 0
+        await asyncio.to_thread(stop_cleanly, first)
         for _ in range(200):
             if not engine.connected:
                 break
@@ -162,7 +191,7 @@ async def test_the_client_reconnects_when_the_engine_comes_back() -> None:
             assert prediction.step == 1  # a new engine: brains live in memory only, for now
         finally:
             await engine.disconnect()
-            assert await asyncio.to_thread(second.stop) == 0
+            await asyncio.to_thread(stop_cleanly, second)
     finally:
         first.stop()
 
@@ -189,3 +218,4 @@ async def test_msgpack_works_when_both_sides_choose_it() -> None:
                 )
             assert [p.field for p in caught.value.reply.errors] == ["ActionSelected"]
             assert (await engine.status(agent)).brains[0].step == 1
+        await asyncio.to_thread(stop_cleanly, started)
