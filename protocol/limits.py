@@ -48,6 +48,41 @@ class Limits(WireModel):
         description="packets waiting to be sent to one connection; past it, the client is "
         "not reading what it is sent, and is disconnected so that its backlog cannot grow",
     )
+    max_queued_bytes: ByteSize = Field(
+        ByteSize(64 << 20),
+        ge=1 << 16,
+        description="bytes waiting to be sent to one connection (what MaxQueuedPackets "
+        "counts, by its size: a GetStatus of 1024 brains is about 1 MB); past it, the client "
+        "is not reading, and is disconnected. Accepts units like 16MiB",
+    )
+    # What one event costs the engine, paced apart from MaxEventsPerSecond (server/pacing.py):
+    # with 1024 brains one GetStatus takes 20-30 ms of the event loop, so 40 a second from one
+    # connection took the whole loop while its 5000 events a second allowed far more.
+    max_status_brains_per_second: int = Field(
+        2048,
+        ge=1,
+        description="brains one connection's GetStatus calls may list per second (a "
+        "GetStatus lists every brain in memory, or the one Agent it names; one GetStatus a "
+        "second is always allowed); past it, GetStatus is refused with ReceiveError",
+    )
+    max_saves_per_second: int = Field(
+        8,
+        ge=1,
+        description="SaveBrain events one connection may send per second (each can write "
+        "a checkpoint; a burst of as many)",
+    )
+    max_loads_per_second: int = Field(
+        8,
+        ge=1,
+        description="LoadBrain events one connection may send per second (each reads a "
+        "checkpoint; a burst of as many)",
+    )
+    max_deletes_per_second: int = Field(
+        8,
+        ge=1,
+        description="DeleteBrain events one connection may send per second (each removes "
+        "a brain's checkpoints; a burst of as many)",
+    )
     max_layers: int = Field(8, ge=0, description="most hidden layers a brain may have")
     max_nodes: int = Field(1024, ge=1, description="most units per hidden layer")
     max_buffer_size: int = Field(

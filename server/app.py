@@ -30,7 +30,7 @@ from protocol.inbound import (
     answers_option,
     decode,
 )
-from protocol.keys import shown_key
+from protocol.keys import shown_key, value_of
 from protocol.outbound import BrainSecond, Dashboard, EngineInfo, ErrorReply, Log, Loss, Status
 from protocol.wire import FieldProblem, ProtocolError, WireModel
 from server import ENGINE_NAME, __version__, access, dashboard
@@ -80,13 +80,39 @@ class EnginePacket(socketio.packet.Packet):
 JOIN_WITHIN_S = 3.0
 
 
+class SizedQueue(asyncio.Queue):
+    """Engine.IO's queue of what waits to be sent to one client, which also counts its bytes:
+    a count of packets let a client that does not read hold 10000 GetStatus answers of 1 MB."""
+
+    def __init__(self, *args: Any, **options: Any):
+        super().__init__(*args, **options)
+        self.bytes = 0
+
+    def _put(self, item: Any) -> None:  # asyncio.Queue's own hooks, under put and get
+        self.bytes += _packet_bytes(item)
+        super()._put(item)
+
+    def _get(self) -> Any:
+        item = super()._get()
+        self.bytes -= _packet_bytes(item)
+        return item
+
+
+def _packet_bytes(item: Any) -> int:
+    data = getattr(item, "data", None)  # an Engine.IO packet's encoded Socket.IO packet
+    return len(data) if isinstance(data, str | bytes) else 0
+
+
 class EngineServer(socketio.AsyncServer):
     """python-socketio's server, which also notices connections that never join, and cuts
-    off a client that does not read what it is sent (``Limits.max_queued_packets``)."""
+    off a client that does not read what it is sent (``Limits.max_queued_bytes`` and
+    ``max_queued_packets``)."""
 
-    def __init__(self, *args: Any, max_queued_packets: int, **options: Any):
+    def __init__(self, *args: Any, max_queued_packets: int, max_queued_bytes: int, **options: Any):
         super().__init__(*args, **options)
         self.max_queued_packets = max_queued_packets
+        self.max_queued_bytes = max_queued_bytes
+        self.eio.create_queue = SizedQueue  # each Engine.IO socket's queue (engineio 4)
         self._cut: set[str] = set()  # Engine.IO sids being disconnected for not reading
         self._faked: set[str] = set()  # Engine.IO sids told of an event only Socket.IO raises
 
@@ -99,17 +125,25 @@ class EngineServer(socketio.AsyncServer):
             await super()._send_eio_packet(eio_sid, eio_pkt)
 
     async def _cut_if_not_reading(self, eio_sid: str) -> bool:
-        """True if the client has MaxQueuedPackets waiting: it is then disconnected."""
+        """True if the client has MaxQueuedBytes or MaxQueuedPackets waiting: it is then
+        disconnected."""
         socket = self.eio.sockets.get(eio_sid)
-        if socket is None or socket.queue.qsize() < self.max_queued_packets:
+        if socket is None:
+            return False
+        queued = getattr(socket.queue, "bytes", 0)
+        packets = socket.queue.qsize()
+        if queued < self.max_queued_bytes and packets < self.max_queued_packets:
             return False
         if eio_sid not in self._cut:
             self._cut.add(eio_sid)
+            limit = "MaxQueuedBytes" if queued >= self.max_queued_bytes else "MaxQueuedPackets"
             log.warning(
-                "a client from %s has %d packets waiting that it does not read "
-                "(MaxQueuedPackets): disconnecting it",
+                "a client from %s has %d packets (%d bytes) waiting that it does not read "
+                "(%s): disconnecting it",
                 _peer(self.environ.get(eio_sid) or {}),
-                socket.queue.qsize(),
+                packets,
+                queued,
+                limit,
             )
             await self.eio.disconnect(eio_sid)
         return True
@@ -188,6 +222,7 @@ class Engine:
         self.hosts = access.HostCheck(settings.host, settings.allowed_host, settings.trust_proxy)
         self.sio = EngineServer(
             max_queued_packets=self.limits.max_queued_packets,
+            max_queued_bytes=self.limits.max_queued_bytes,
             async_mode="aiohttp",
             cors_allowed_origins=access.origin_policy(settings.cors_origin, self.hosts),
             serializer=EnginePacket if settings.serializer == "json" else "msgpack",
@@ -207,7 +242,12 @@ class Engine:
             settings.seed,
             settings.trainer_queue_bytes,
             notify=lambda agent, payload: self._notices.put_nowait((agent, payload)),
-            store=BrainStore(settings.state_dir, with_buffer=not settings.no_save_buffer),
+            store=BrainStore(
+                settings.state_dir,
+                with_buffer=not settings.no_save_buffer,
+                max_bytes=settings.max_state_bytes,
+                evict=settings.evict_saved_brains,
+            ),
             driven=lambda agent: any(agent in agents for agents in self._agents_of.values()),
         )
         self._agents_of: dict[str, set[str]] = {}  # connected sid -> agents it drives
@@ -387,7 +427,7 @@ class Engine:
         if answers is Answers.ACK:
             self._acks_only.add(sid)
         self._paces[sid] = ConnectionPace(
-            self.limits.max_events_per_second, self.limits.max_calls_in_flight
+            self.limits.max_events_per_second, self.limits.max_calls_in_flight, limits=self.limits
         )
         log.info("client %s connected from %s (%d connected)", sid, peer, self.connections)
         await self.sio.emit(events.RECEIVE_ENGINE_INFO, self.engine_info().to_wire(), to=sid)
@@ -431,7 +471,7 @@ class Engine:
     def _guarded(self, event: str, handler: Handler):
         async def handle(sid: str, *args: Any) -> dict:
             pace = self._paces.get(sid)
-            refusal = pace.admit() if pace else None
+            refusal = pace.admit(event, self._cost(event, args)) if pace else None
             if refusal is not None:
                 reply = ErrorReply(
                     event=event,
@@ -463,6 +503,16 @@ class Engine:
             return await self._emit_answer(sid, events.RECEIVE_ERROR, reply)
 
         return handle
+
+    def _cost(self, event: str, args: tuple) -> int:
+        """What an event takes of its own allowance (``server/pacing.COSTLY``): a GetStatus,
+        one token per brain it lists: every brain in memory, unless it names one Agent."""
+        if event != events.GET_STATUS:
+            return 1
+        payload = args[0] if args else None
+        if isinstance(payload, dict) and value_of(payload, "Agent") is not None:
+            return 1
+        return max(1, len(self.registry.brains))
 
     async def _call_learning_engine(self, sid: str, payload: Any) -> dict:
         observed = await self.registry.observe(decode(CallLearningEngine, payload, self.limits))
@@ -503,7 +553,7 @@ class Engine:
             await self.sio.emit(event, wire, to=sid)
         return wire
 
-    async def _get_status(self, sid: str, payload: Any) -> WireModel:
+    async def _get_status(self, sid: str, payload: Any) -> dict:
         decoded = decode(GetStatus, payload, self.limits)
         request = decoded.message
         clients: dict[str, int] = {}
@@ -528,8 +578,11 @@ class Engine:
             brains=await self.registry.status(request.agent, clients),
         )
         await self._tell(sid, self.registry.unknown_keys(request.agent, decoded.unknown_keys))
-        await self.sio.emit(events.RECEIVE_STATUS, status.to_wire(), to=sid)
-        return status
+        # Its wire form made once for ack and event: with 1024 brains, encoding it is most of
+        # a GetStatus's cost.
+        wire = status.to_wire()
+        await self.sio.emit(events.RECEIVE_STATUS, wire, to=sid)
+        return wire
 
     async def _reset_brain(self, sid: str, payload: Any) -> WireModel:
         return await self._agent_event(sid, payload, self.registry.reset)

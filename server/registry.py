@@ -60,7 +60,7 @@ from server.messages import (
     Trained,
     Untrained,
 )
-from server.store import BrainStore
+from server.store import BrainStore, StateFull
 
 log = logging.getLogger("neurostudio.registry")
 
@@ -482,7 +482,18 @@ class BrainRegistry:
                 "is all there is to save",
                 agent=agent,
             )
-        answer = await asyncio.wait_for(self._save(brain).done, SAVE_TIMEOUT_S)
+        # A SaveBrain while the brain's checkpoint is being written joins that one: both are
+        # answered when it is written, and a flood of SaveBrains writes once.
+        pending = self.store.in_flight(agent) if brain.saving else None
+        if pending is not None:
+            log.info("SaveBrain of '%s' joins the checkpoint being written", agent)
+        else:
+            try:
+                pending = self._save(brain)
+            except StateFull as error:
+                raise ProtocolError.single("Agent", str(error)) from None
+        # Shielded: a caller that gives up must not cancel the answer the other waits for.
+        answer = await asyncio.wait_for(asyncio.shield(pending.done), SAVE_TIMEOUT_S)
         if not isinstance(answer, Saved):
             problem = answer.problem if isinstance(answer, SaveFailed) else answer
             raise ProtocolError.single("Agent", f"brain '{agent}' could not be saved: {problem}")
@@ -514,14 +525,27 @@ class BrainRegistry:
     def autosave(self) -> int:
         """A checkpoint for every brain that changed since its last: the autosave's round, and
         the last one at shutdown. Returns how many were asked for (not waited for)."""
-        asked = 0
-        for brain in self.brains.values():
+        asked, full = 0, []
+        for brain in list(self.brains.values()):
             if brain.unsaved and not brain.saving and brain.failed is None:
-                self._save(brain)
+                try:
+                    self._save(brain)
+                except StateFull as error:
+                    full.append(str(error))
+                    continue
                 asked += 1
+        if full:  # one line a round, not one per brain
+            log.warning("%d brain(s) not saved: %s", len(full), full[0])
         return asked
 
     def _save(self, brain: Brain):
+        """Ask for a checkpoint of ``brain``; StateFull if --max-state-bytes has no room."""
+        cost = self._costs.get(brain.name)
+        self.store.make_room(
+            brain.name,
+            checkpoint_bound(cost, self.store.with_buffer) if cost else 0,
+            set(self.brains) | set(self._resuming),
+        )
         message, pending = self.store.save(brain.name, brain.generation, brain.loop_state())
         brain.saving, brain.unsaved = True, False
         brain.messages.append(message)
@@ -621,7 +645,13 @@ class BrainRegistry:
         if not idle:
             return
         brain = min(idle, key=lambda b: b.last_used)
-        answer = await asyncio.wait_for(self._save(brain).done, SAVE_TIMEOUT_S)
+        try:
+            pending = self.store.in_flight(brain.name) if brain.saving else None
+            pending = pending or self._save(brain)
+        except StateFull as error:
+            log.warning("brain '%s' stays in memory: %s", brain.name, error)
+            return
+        answer = await asyncio.wait_for(asyncio.shield(pending.done), SAVE_TIMEOUT_S)
         if isinstance(answer, Saved) and self.brains.get(brain.name) is brain:
             self._forget(brain.name, evicted=True)
             log.info("brain '%s' evicted to %s to make room", brain.name, answer.checkpoint)
@@ -690,6 +720,12 @@ class BrainRegistry:
     def _log(self, agent: str, note: Note) -> Log:
         log.log(logging.WARNING if note.level == "warning" else logging.INFO, "%s", note.message)
         return Log(level=note.level, message=note.message, agent=agent)
+
+
+def checkpoint_bound(cost: budget.Cost, with_buffer: bool) -> int:
+    """The most bytes a brain's checkpoint holds: its weights as it answers (1x), its online
+    and target networks and Adam's two moments (4x), float32; and its whole replay buffer."""
+    return 20 * cost.parameters + (cost.replay_bytes if with_buffer else 0)
 
 
 def _continues(brain: Brain | None, hp: Hyperparameters, previous, width: int) -> bool:

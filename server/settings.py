@@ -33,6 +33,19 @@ class EngineSettings(BaseModel):
         description="seconds between checkpoints of every brain that changed (0: none but "
         "SaveBrain's and the one at a clean stop)",
     )
+    max_state_bytes: ByteSize = Field(
+        ByteSize(0),
+        ge=0,
+        description="most bytes of checkpoints the state folder may hold (units like 20GB); a "
+        "save past it is refused (SaveBrain gets the error; autosave logs it), unless "
+        "--evict-saved-brains. 0: no bound (the default: a refused save loses a brain's "
+        "learning, and only the user knows the disk it may fill)",
+    )
+    evict_saved_brains: bool = Field(
+        False,
+        description="with --max-state-bytes: make room for a save by removing the least "
+        "recently written brains that are only on disk (never one in memory), each logged",
+    )
     logdir: Path | None = Field(
         None,
         description="write TensorBoard event files here, one run per brain (tensorboard "
@@ -179,6 +192,14 @@ class EngineSettings(BaseModel):
     def _certificate_and_key(self) -> "EngineSettings":
         if (self.certfile is None) != (self.keyfile is None):
             raise ValueError("--certfile and --keyfile go together: give both, or neither")
+        return self
+
+    @model_validator(mode="after")
+    def _eviction_needs_a_bound(self) -> "EngineSettings":
+        if self.evict_saved_brains and not self.max_state_bytes:
+            raise ValueError(
+                "--evict-saved-brains: only with --max-state-bytes (it makes room within it)"
+            )
         return self
 
     @model_validator(mode="after")

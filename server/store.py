@@ -4,11 +4,18 @@ the small part a resumed brain answers from, and the saves in flight.
 The training processes write and read the tensors (``server/trainer.py``, through
 ``server/checkpoints.py``); the event loop reads only a checkpoint's ``meta.json`` and the
 weights it answers with, off the loop in a worker thread, and renames or removes folders.
+
+The state folder's bytes are bounded by ``--max-state-bytes`` (0: unbounded): each brain's
+folder is measured at start and after each checkpoint, and a save that would take the folder
+past the bound is refused (``StateFull``), or, with ``--evict-saved-brains``, first makes room
+by removing the least recently written brains that are only on disk.
 """
 
 import asyncio
 import itertools
 import logging
+import os
+import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -33,13 +40,22 @@ class PendingSave(NamedTuple):
     done: asyncio.Future  # the trainer's Saved or SaveFailed
 
 
+class StateFull(Exception):
+    """A checkpoint that would take the state folder past ``--max-state-bytes``."""
+
+
 class BrainStore:
-    def __init__(self, state_dir: Path, with_buffer: bool):
+    def __init__(self, state_dir: Path, with_buffer: bool, max_bytes: int = 0, evict: bool = False):
         self.state_dir = state_dir
         self.with_buffer = with_buffer
+        self.max_bytes = max_bytes  # 0: unbounded
+        self.evict = evict  # make room by removing the least recently written saved brains
         self._requests = itertools.count(1)
         self.pending: dict[int, PendingSave] = {}
+        self._saving: dict[str, int] = {}  # agent -> its save's request, while one is asked
         self.known: set[str] = set()  # names with a checkpoint on disk, as far as this engine knows
+        self.sizes: dict[str, int] = {}  # agent -> bytes of its folder, as last measured
+        self.written: dict[str, float] = {}  # agent -> when its newest checkpoint was written
 
     def folder(self, agent: str) -> Path:
         return checkpoints.folder_for(self.state_dir, agent)
@@ -51,7 +67,60 @@ class BrainStore:
     def scan(self) -> None:
         """Learn which brains have a readable checkpoint (once, at start: a listing of the
         state folder and a read of each newest meta.json)."""
-        self.known = set(checkpoints.saved_brains(self.state_dir))
+        saved = checkpoints.saved_brains(self.state_dir)
+        self.known = set(saved)
+        for agent, checkpoint in saved.items():
+            self.sizes[agent] = _folder_bytes(checkpoint.parent)
+            self.written[agent] = checkpoint.stat().st_mtime
+
+    @property
+    def used_bytes(self) -> int:
+        """The state folder's bytes of brains, as this engine knows them."""
+        return sum(self.sizes.values())
+
+    def make_room(self, agent: str, estimate: int, in_use: set[str]) -> None:
+        """Before a checkpoint of ``agent`` of about ``estimate`` bytes: StateFull if it would
+        take the state folder past ``max_bytes``, unless ``evict`` and removing saved brains
+        (least recently written first; never one in ``in_use``, in memory or being saved)
+        makes room. Each brain removed is logged."""
+        if not self.max_bytes:
+            return
+        after = self.used_bytes - self.sizes.get(agent, 0) + estimate
+        if after <= self.max_bytes:
+            return
+        if self.evict:
+            spare = set(self.sizes) - in_use - self._saving.keys() - {agent}
+            for other in sorted(spare, key=lambda name: self.written.get(name, 0.0)):
+                freed = self.sizes.get(other, 0)
+                self.remove(other)
+                after -= freed
+                log.warning(
+                    "removed saved brain '%s' (%d bytes, the least recently written) to make "
+                    "room for a checkpoint of '%s' within --max-state-bytes %d",
+                    other,
+                    freed,
+                    agent,
+                    self.max_bytes,
+                )
+                if after <= self.max_bytes:
+                    return
+        raise StateFull(
+            f"a checkpoint of brain '{agent}' (about {estimate:,} bytes) would take the state "
+            f"folder {self.state_dir} to about {after:,} bytes, past --max-state-bytes "
+            f"{self.max_bytes:,} ({self.used_bytes:,} held now): DeleteBrain brains no longer "
+            "needed, raise --max-state-bytes"
+            + (
+                ""
+                if self.evict
+                else ", or start the engine with --evict-saved-brains to remove the least "
+                "recently written saved brains"
+            )
+        )
+
+    def in_flight(self, agent: str) -> PendingSave | None:
+        """The save of ``agent`` asked for and not yet answered, if any."""
+        request = self._saving.get(agent)
+        return self.pending.get(request) if request is not None else None
 
     async def read(self, checkpoint: Path) -> Stored:
         """A checkpoint's metadata and answering weights, read in a worker thread.
@@ -68,21 +137,28 @@ class BrainStore:
     def remove(self, agent: str) -> None:
         checkpoints.remove(self.folder(agent))
         self.known.discard(agent)
+        self.sizes.pop(agent, None)
+        self.written.pop(agent, None)
 
     def save(self, agent: str, generation: int, meta: dict[str, Any]) -> tuple[Save, PendingSave]:
         """The message that asks a trainer for a checkpoint, and what will hear its answer."""
         request = next(self._requests)
         pending = PendingSave(agent, meta["saved_at"], asyncio.get_running_loop().create_future())
         self.pending[request] = pending
+        self._saving[agent] = request
         message = Save(agent, generation, request, str(self.folder(agent)), meta, self.with_buffer)
         return message, pending
 
     def answered(self, request: int, answer: Any) -> PendingSave | None:
         pending = self.pending.pop(request, None)
+        if pending is not None and self._saving.get(pending.agent) == request:
+            del self._saving[pending.agent]
         if pending is not None and not pending.done.done():
             pending.done.set_result(answer)
         if pending is not None and isinstance(answer, Saved):
             self.known.add(pending.agent)
+            self.sizes[pending.agent] = answer.bytes  # the older checkpoints are gone
+            self.written[pending.agent] = time.time()
         return pending
 
     def abandon(self, agents: set[str], why: str) -> None:
@@ -90,6 +166,18 @@ class BrainStore:
         for request, pending in list(self.pending.items()):
             if pending.agent in agents:
                 self.answered(request, why)
+
+
+def _folder_bytes(folder: Path) -> int:
+    """Bytes of the files under ``folder`` (a brain's checkpoints, moved-aside ones too)."""
+    total = 0
+    for root, _, files in os.walk(folder):
+        for name in files:
+            try:
+                total += os.stat(os.path.join(root, name)).st_size
+            except OSError:
+                continue  # removed meanwhile
+    return total
 
 
 def _read(checkpoint: Path) -> Stored:

@@ -53,6 +53,11 @@ def test_limit_flags_map_into_limits() -> None:
         "max_events_per_second": 100,
         "max_calls_in_flight": 8,
         "max_queued_packets": 64,
+        "max_queued_bytes": "1MiB",
+        "max_status_brains_per_second": 50,
+        "max_saves_per_second": 2,
+        "max_loads_per_second": 3,
+        "max_deletes_per_second": 4,
         "max_layers": 3,
         "max_nodes": 128,
         "max_buffer_size": 5000,
@@ -71,6 +76,7 @@ def test_limit_flags_map_into_limits() -> None:
     argv = [part for name, v in values.items() for part in ("--" + name.replace("_", "-"), str(v))]
     limits = parse_settings(argv).limits
     sizes = {"max_replay_bytes": 512 * 2**20, "memory_budget": 2 * 10**9}  # units are read
+    sizes["max_queued_bytes"] = 2**20
     assert limits.model_dump() == {**values, **sizes}
 
 

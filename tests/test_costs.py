@@ -1,0 +1,313 @@
+"""Limits that count what things cost: each costly event's own pace (GetStatus by the brains
+it lists; SaveBrain, LoadBrain, DeleteBrain), a client that does not read cut off by the bytes
+waiting for it, SaveBrains of one brain merged into one write, the state folder's disk budget,
+and, with --ray, what waits in the gateway counted and every actor call given up in time."""
+
+import asyncio
+import json
+import logging
+import os
+import urllib.error
+from pathlib import Path
+
+import numpy as np
+import pytest
+from harness import Recorder, logged, stop_cleanly, transition, unique_agent
+from test_pacing import Clock, polling
+
+from clients.embedded import EmbeddedEngine
+from protocol import events
+from protocol.limits import Limits
+from server import checkpoints, cluster
+from server.messages import Saved
+from server.pacing import ConnectionPace
+from server.store import BrainStore, StateFull
+
+# -- each costly event's own pace ------------------------------------------------------------
+
+
+def test_a_getstatus_takes_a_token_per_brain_it_lists_and_transitions_go_on() -> None:
+    clock = Clock()
+    limits = Limits(max_status_brains_per_second=2048)
+    pace = ConnectionPace(5000, 100, clock=clock, limits=limits)
+    assert pace.admit(events.GET_STATUS, 1024) is None  # two of 1024 brains a second
+    assert pace.admit(events.GET_STATUS, 1024) is None
+    refusal = pace.admit(events.GET_STATUS, 1024)
+    assert refusal is not None
+    assert "2048 brains listed by GetStatus a second" in refusal, refusal
+    assert "MaxStatusBrainsPerSecond" in refusal and "GetStatus was not handled" in refusal
+    assert pace.admit(events.CALL_LEARNING_ENGINE) is None  # its own bucket is untouched
+    clock.now += 0.5  # half a second: room for one more
+    assert pace.admit(events.GET_STATUS, 1024) is None
+    assert pace.admit(events.GET_STATUS, 1) is not None
+
+
+def test_a_getstatus_costlier_than_the_allowance_is_still_had_once_a_second() -> None:
+    clock = Clock()
+    pace = ConnectionPace(5000, 100, clock=clock, limits=Limits(max_status_brains_per_second=10))
+    assert pace.admit(events.GET_STATUS, 1000) is None
+    assert pace.admit(events.GET_STATUS, 1000) is not None
+    clock.now += 1.0
+    assert pace.admit(events.GET_STATUS, 1000) is None
+
+
+@pytest.mark.parametrize(
+    ("event", "field", "wire"),
+    [
+        (events.SAVE_BRAIN, "max_saves_per_second", "MaxSavesPerSecond"),
+        (events.LOAD_BRAIN, "max_loads_per_second", "MaxLoadsPerSecond"),
+        (events.DELETE_BRAIN, "max_deletes_per_second", "MaxDeletesPerSecond"),
+    ],
+)
+def test_saves_loads_and_deletes_each_have_their_own_pace(event, field, wire) -> None:
+    clock = Clock()
+    pace = ConnectionPace(5000, 100, clock=clock, limits=Limits(**{field: 3}))
+    for _ in range(3):
+        assert pace.admit(event) is None
+        pace.done()
+    refusal = pace.admit(event)
+    assert refusal is not None and wire in refusal and f"3 {event} events a second" in refusal
+    others = {events.SAVE_BRAIN, events.LOAD_BRAIN, events.DELETE_BRAIN} - {event}
+    assert all(pace.admit(other) is None for other in others)  # not this one's allowance
+
+
+@pytest.fixture(scope="module")
+def status_paced():
+    engine = EmbeddedEngine(["--max-status-brains-per-second", "4"])
+    engine.start()
+    yield engine
+    stop_cleanly(engine)
+
+
+async def test_a_getstatus_flood_is_refused_naming_its_pace_and_others_are_answered(
+    status_paced,
+) -> None:
+    flooder = await Recorder(status_paced.url).connect()
+    other = await Recorder(status_paced.url).connect()
+    for _ in range(4):  # 4 brains: one GetStatus of them takes the whole allowance
+        await flooder.learn(transition(unique_agent("listed")))
+    acks = await asyncio.gather(*(flooder.call("GetStatus", {}) for _ in range(20)))
+    refused = [ack for ack in acks if "Errors" in ack]
+    assert refused, acks  # 20 of 4 brains each, against 4 brains listed a second
+    problem = refused[0]["Errors"][0]
+    assert refused[0]["Event"] == "GetStatus" and problem["Field"] == "(connection)"
+    assert "4 brains listed by GetStatus a second" in problem["Problem"], problem
+    assert "MaxStatusBrainsPerSecond" in problem["Problem"], problem
+    error = await flooder.next("ReceiveError")  # told as an event too (once a second)
+    assert error["Event"] == "GetStatus"
+    # Another connection has an allowance of its own, and transitions are not paced by it.
+    status = await other.status()
+    assert len(status["Brains"]) >= 4
+    await flooder.learn(transition(unique_agent("after")))
+    # One brain's status costs one token: had again once the flood's second is over.
+    await flooder.disconnect()
+    await other.disconnect()
+
+
+# -- a client that does not read, cut off by bytes -------------------------------------------
+
+
+async def test_a_client_that_asks_for_status_and_never_reads_is_cut_off_by_its_bytes() -> None:
+    engine = EmbeddedEngine(
+        [
+            "--max-queued-bytes",
+            "64KiB",
+            "--max-queued-packets",
+            "100000",  # far away: only the bytes can cut it
+            "--max-events-per-second",
+            "100000",
+            "--max-status-brains-per-second",
+            "100000",
+        ]
+    )
+    engine.start()
+    try:
+        url = engine.url
+        rec = await Recorder(url).connect()
+        for index in range(20):  # a status of 20 brains: about 10 kB
+            await rec.learn(transition(f"listed-{index}"))
+        handshake = await asyncio.to_thread(polling, url)
+        sid = json.loads(handshake[1:])["sid"]
+        await asyncio.to_thread(polling, url, sid, "40")  # join the namespace
+        event = "42" + json.dumps(["GetStatus", {}])
+        for _ in range(40):  # it asks, and never polls for the answers
+            try:
+                await asyncio.to_thread(polling, url, sid, "\x1e".join([event] * 10))
+            except urllib.error.HTTPError:
+                break  # cut off
+        line = await logged(engine, "does not read")
+        assert "MaxQueuedBytes" in line and "disconnecting it" in line, line
+        status = await rec.status()
+        assert status["Connections"] == 1, status  # the deaf client is gone; this one is served
+        await rec.learn(transition("listed-0"))
+        await rec.disconnect()
+    finally:
+        stop_cleanly(engine)
+
+
+# -- merged saves ----------------------------------------------------------------------------
+
+
+async def test_two_savebrains_at_once_write_one_checkpoint_and_both_are_answered() -> None:
+    with EmbeddedEngine() as engine:
+        rec = await Recorder(engine.url).connect()
+        await rec.trainers_running()  # a save waits for the training process otherwise
+        agent = unique_agent("merged")
+        await rec.learn(transition(agent, BufferSize=100_000))
+        first, second = await asyncio.gather(
+            rec.call("SaveBrain", {"Agent": agent}, timeout=60),
+            rec.call("SaveBrain", {"Agent": agent}, timeout=60),
+        )
+        assert "Errors" not in first and "Errors" not in second, (first, second)
+        assert "saved to" in first["Message"], first
+        assert first["Message"] == second["Message"]  # the same checkpoint, written once
+        await logged(engine, "joins the checkpoint being written")
+        written = [line for line in engine.output if f"brain '{agent}' saved:" in line]
+        assert len(written) == 1, written
+        await rec.disconnect()
+        assert engine.failures() == []
+
+
+# -- the state folder's disk budget ----------------------------------------------------------
+
+
+async def test_a_save_past_the_disk_budget_is_refused_naming_the_flag_and_nothing_is_written(
+    tmp_path: Path,
+) -> None:
+    with EmbeddedEngine(["--max-state-bytes", "1KB", "--state-dir", str(tmp_path)]) as engine:
+        rec = await Recorder(engine.url).connect()
+        agent = unique_agent("full")
+        await rec.learn(transition(agent))
+        refused = await rec.refused("SaveBrain", {"Agent": agent}, "Agent")
+        problem = refused["Errors"][0]["Problem"]
+        assert "--max-state-bytes 1,000" in problem and "--evict-saved-brains" in problem, problem
+        assert checkpoints.newest(checkpoints.folder_for(tmp_path, agent)) is None
+        await rec.learn(transition(agent))  # it goes on serving
+        await rec.disconnect()
+        assert engine.failures() == []
+
+
+def _saved(state_dir: Path, agent: str, when: float) -> Path:
+    """A brain's checkpoint on disk, written ``when`` (seconds since the epoch)."""
+    meta = {"agent": agent, "saved_at": "then"}
+    answer = {"w": np.zeros(1000, np.float32)}  # 4 kB each
+    checkpoint, _ = checkpoints.write(
+        checkpoints.folder_for(state_dir, agent), meta, answer, answer, None
+    )
+    os.utime(checkpoint, (when, when))
+    return checkpoint
+
+
+def test_the_disk_budget_refuses_a_save_it_has_no_room_for(tmp_path: Path) -> None:
+    for index, agent in enumerate(("old", "newer")):
+        _saved(tmp_path, agent, 1000.0 + index)
+    store = BrainStore(tmp_path, with_buffer=True)
+    store.scan()
+    store.max_bytes = store.used_bytes + 2000
+    store.make_room("new", 1000, in_use=set())  # fits
+    with pytest.raises(StateFull) as refused:
+        store.make_room("new", 8000, in_use=set())
+    assert f"--max-state-bytes {store.max_bytes:,}" in str(refused.value)
+    assert "--evict-saved-brains" in str(refused.value)
+    assert store.known == {"old", "newer"}  # nothing removed
+
+
+def test_with_eviction_the_least_recently_written_saved_brains_make_room(
+    tmp_path: Path, caplog
+) -> None:
+    for index, agent in enumerate(("oldest", "in-memory", "older", "newest")):
+        _saved(tmp_path, agent, 1000.0 + index)
+    store = BrainStore(tmp_path, with_buffer=True, evict=True)
+    store.scan()
+    store.max_bytes = store.used_bytes  # what the four hold
+    two = store.sizes["oldest"] + store.sizes["older"]
+    with caplog.at_level(logging.WARNING, logger="neurostudio.store"):
+        # Room for a checkpoint of two brains' size once two of the four go: the least
+        # recently written two that are not in use.
+        store.make_room("new", two, in_use={"in-memory"})
+    assert store.known == {"in-memory", "newest"}
+    for gone in ("oldest", "older"):
+        assert not checkpoints.folder_for(tmp_path, gone).exists()
+    assert checkpoints.newest(checkpoints.folder_for(tmp_path, "in-memory")) is not None
+    removed = [r.getMessage() for r in caplog.records if "removed saved brain" in r.getMessage()]
+    assert len(removed) == 2 and "'oldest'" in removed[0] and "'older'" in removed[1], removed
+    with pytest.raises(StateFull):  # only brains in use are left: no room can be made
+        store.make_room("new", two + 1, in_use={"in-memory", "newest"})
+
+
+async def test_a_saved_checkpoint_counts_its_bytes_against_the_budget(tmp_path: Path) -> None:
+    store = BrainStore(tmp_path, with_buffer=True, max_bytes=10_000)
+    _, pending = store.save("a", 1, {"saved_at": "now"})
+    store.answered(1, Saved("a", 1, 1, str(tmp_path), 9_000, 0.1, 0))
+    assert pending.done.done() and store.used_bytes == 9_000
+    assert store.in_flight("a") is None
+    with pytest.raises(StateFull):
+        store.make_room("b", 2_000, in_use={"a"})
+
+
+# -- with --ray: what waits in the gateway, and actor calls given up in time ------------------
+
+
+class _Stuck:
+    """An actor method call that never answers (a stopped actor)."""
+
+    def remote(self, *args):
+        return asyncio.get_running_loop().create_future()
+
+
+class _StoppedActor:
+    deliver = _Stuck()
+    collect = _Stuck()
+
+
+def _learners() -> cluster.RayLearners:
+    pytest.importorskip("ray")
+    learners = cluster.RayLearners(
+        "local", "test", 1, 1.0, 0.0, 1, lambda _: None, lambda *_: None, lambda: False
+    )
+    learners._actors = [_StoppedActor()]
+    return learners
+
+
+async def _until(condition, timeout: float = 10.0) -> None:
+    deadline = asyncio.get_running_loop().time() + timeout
+    while not condition():
+        assert asyncio.get_running_loop().time() < deadline, "not within the timeout"
+        await asyncio.sleep(0.01)
+
+
+async def test_what_waits_in_the_gateway_for_a_stopped_actor_counts_as_queued() -> None:
+    from server.messages import Drop
+
+    learners = _learners()
+    learners.send("a", [Drop("a", forget=False)])
+    await _until(lambda: learners._in_flight[0] > 0)  # the first delivery, never answered
+    in_flight = learners.queued_bytes("a")
+    for index in range(50):  # names of 1000 bytes, each its own (pickle keeps one of equals)
+        learners.send("a", [Drop(f"{index:04d}" * 250, forget=False)])
+    await _until(lambda: not learners._outbox[0])  # flushed into a frame that waits
+    assert learners.queued_bytes("a") > in_flight + 50 * 1000
+    learners._closed = True
+    for task in list(learners._tasks):
+        task.cancel()
+
+
+async def test_a_delivery_a_stopped_actor_never_answers_is_given_up_as_lost(monkeypatch) -> None:
+    from server.messages import Drop
+
+    monkeypatch.setattr(cluster, "ANSWER_S", 0.05)
+    learners = _learners()
+    learners.send("a", [Drop("a", forget=False)])
+    await _until(lambda: learners._lost_deliveries[0])
+    assert learners._in_flight[0] == 0  # the next messages may go
+    learners._closed = True
+    for task in list(learners._tasks):
+        task.cancel()
+
+
+async def test_a_collect_a_stopped_actor_never_answers_is_given_up(monkeypatch) -> None:
+    monkeypatch.setattr(cluster, "ANSWER_S", 0.05)
+    learners = _learners()
+    learners._incarnations[0] = "answered-before"
+    with pytest.raises(TimeoutError):
+        await learners._collect(0, _StoppedActor(), 0.0)
