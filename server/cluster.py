@@ -58,6 +58,11 @@ WATCH_S = 2.0  # how often the head is looked at while a learner cannot be reach
 HEAD_PATIENCE_S = 7 * 24 * 3600  # how long Ray's driver waits for a lost head (default 60 s)
 RETIRE_S = 5.0  # for the learners' answer to a stopping engine's retire
 TOTALS_S = 0.25  # how often a learner tells engines the counters of the brains they share
+# For an actor's answer, past the wait it was asked for: a stopped actor (SIGSTOP, a node that
+# hangs) must not hold a delivery, and every message queued behind it, for ever. A delivery
+# or collect not answered in time is taken as lost, as when the actor dies: the brains ask
+# for their learners again once it answers.
+ANSWER_S = 30.0
 ACTOR_NAME = "learner-{index}"
 LAYOUT_NAME = "layout"
 
@@ -236,6 +241,10 @@ class RayLearners:
         self.engine_id = f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
         self._actors: list[Any] = []
         self._outbox: list[list[ToLearner]] = [[] for _ in range(count)]
+        # Frames made of the outbox while a delivery is under way, and their bytes: counted
+        # by queued_bytes, so that back-pressure sees what waits here as well as in the actor.
+        self._waiting: list[list[bytes]] = [[] for _ in range(count)]
+        self._waiting_bytes = [0] * count
         self._flushing: asyncio.TimerHandle | None = None
         self._in_flight = [0] * count  # bytes of the delivery under way (one at a time)
         self._lost_deliveries = [False] * count  # since the actor last answered
@@ -266,7 +275,7 @@ class RayLearners:
 
     def queued_bytes(self, agent: str) -> int:
         index = self.place(agent)
-        return self._in_flight[index] + self._backlog[index]
+        return self._in_flight[index] + self._waiting_bytes[index] + self._backlog[index]
 
     def running(self, index: int) -> bool:
         return self._running[index]
@@ -299,7 +308,15 @@ class RayLearners:
         layout = ray.remote(num_cpus=0)(_Layout).options(
             name=LAYOUT_NAME, lifetime="detached", get_if_exists=True
         )
-        count = await layout.remote(self._count).count.remote()
+        try:
+            count = await asyncio.wait_for(
+                layout.remote(self._count).count.remote(), START_WARNING_S
+            )
+        except TimeoutError:
+            raise ValueError(
+                f"--ray {self.address}: the cluster did not make or find its layout actor in "
+                f"{START_WARNING_S:.0f} s (is every node up, and reachable?)"
+            ) from None
         if count != self._count:
             raise ValueError(
                 f"--learners {self._count}: the cluster name '{self.namespace}' has {count} "
@@ -479,17 +496,22 @@ class RayLearners:
     def _flush(self) -> None:
         self._flushing = None
         for index in range(self._count):
+            if self._outbox[index]:
+                frame = encode(self._outbox[index])
+                self._outbox[index] = []
+                self._waiting[index].append(frame)
+                self._waiting_bytes[index] += len(frame)
             self._deliver(index)
 
     def _deliver(self, index: int) -> None:
         """What waits for actor ``index``, in one call; one call at a time, since Ray may
         run an async actor's calls out of order, and a brain's messages must keep theirs.
         What is sent meanwhile goes in the next call, when this one is done."""
-        messages = self._outbox[index]
-        if not messages or self._in_flight[index] or self._closed or self._rejoining:
+        frames = self._waiting[index]
+        if not frames or self._in_flight[index] or self._closed or self._rejoining:
             return
-        self._outbox[index] = []
-        frame = encode(messages)
+        self._waiting[index], self._waiting_bytes[index] = [], 0
+        frame = b"".join(frames)  # frames follow each other as on a pipe (FrameDecoder)
         self._in_flight[index] = len(frame)
         reference = self._actors[index].deliver.remote(self.engine_id, frame)
         self._spawn(self._delivered(index, reference), f"deliver-{index}")
@@ -497,8 +519,8 @@ class RayLearners:
     async def _delivered(self, index: int, reference: Any) -> None:
         ray = _ray()
         try:
-            self._backlog[index] = await reference
-        except ray.exceptions.RayError as error:
+            self._backlog[index] = await asyncio.wait_for(reference, ANSWER_S)
+        except (ray.exceptions.RayError, TimeoutError) as error:
             # The messages are gone (their actor died, or they never reached it): its brains
             # ask for their learners again once it answers (_arrived).
             if not self._delivery_warned[index]:  # once until it answers: calls go on
@@ -523,7 +545,9 @@ class RayLearners:
                 actor = self._actors[index] = self._actor(ray, index)  # made anew
                 await asyncio.sleep(RETRY_S)
                 continue
-            except ray.exceptions.RayError as error:
+            except (ray.exceptions.RayError, TimeoutError) as error:
+                if isinstance(error, TimeoutError):  # what that collect took with it is lost
+                    self._lost_deliveries[index] = True
                 if self._running[index] or not self._warned[index]:
                     self._warned[index] = True
                     log.warning(
@@ -545,9 +569,12 @@ class RayLearners:
                 log.exception("could not take what learner %d answered", index)
 
     async def _collect(self, index: int, actor: Any, wait_s: float) -> tuple:
-        """One collect; before the actor's first answer, a warning if it is slow to come (it
-        is never given up: its answers would be lost with it)."""
+        """One collect, given up (TimeoutError) ANSWER_S after the wait it asked for; before
+        the actor's first answer, a warning if it is slow to come, and no limit: a learner
+        may wait minutes for the cluster's resources, and only this one call waits for it."""
         pending = asyncio.ensure_future(actor.collect.remote(self.engine_id, wait_s))
+        if self._incarnations[index] is not None:
+            return await asyncio.wait_for(pending, wait_s + ANSWER_S)
         if self._incarnations[index] is None and not self._warned[index]:
             done, _ = await asyncio.wait({pending}, timeout=START_WARNING_S)
             if not done:
