@@ -107,43 +107,103 @@ def test_what_a_crash_mid_write_leaves_is_ignored_and_cleaned(tmp_path) -> None:
     assert second.name == "ckpt-000002" and not half.exists()
 
 
+# A process that writes one checkpoint (step 7, answer weights of 2) and is stopped inside
+# the write at STAGE: a hook in the write path writes what it would up to there (half of the
+# file, for a file), says "inside STAGE" on stdout and waits on stdin, which never answers.
+# So the SIGKILL lands where the test says, not wherever a timer happened to fall.
 WRITER = textwrap.dedent(
     """
-    import sys
+    import io, os, shutil, sys
     import numpy as np
     from pathlib import Path
     from server import checkpoints
-    folder, rows = Path(sys.argv[1]), int(sys.argv[2])
-    buffer = {"obs": np.ones((rows, 256), np.float32)}
-    print("writing", flush=True)
-    while True:
-        checkpoints.write(folder, {"agent": "npc"}, {"a": np.ones(3)}, {"b": np.ones(3)}, buffer)
+    folder, stage = Path(sys.argv[1]), sys.argv[2]
+
+    def inside():
+        print("inside", stage, flush=True)
+        sys.stdin.read()  # the parent kills this process here
+        raise SystemExit("the parent did not kill the writer")
+
+    write_synced, rename, rmtree = checkpoints._write_synced, os.rename, shutil.rmtree
+
+    def torn_write(path, fill):
+        if path.name != stage:
+            return write_synced(path, fill)
+        whole = io.BytesIO()
+        fill(whole)
+        with open(path, "wb") as f:  # half of the file reaches the disk
+            f.write(whole.getvalue()[: len(whole.getvalue()) // 2])
+            f.flush()
+            os.fsync(f.fileno())
+        inside()
+
+    def stopped_rename(source, target):
+        if stage == "rename":
+            inside()
+        return rename(source, target)
+
+    def stopped_rmtree(path, *args, **kwargs):
+        if stage == "cleanup" and not Path(path).name.endswith(".tmp"):
+            inside()  # the new checkpoint is in place, the old one not yet removed
+        return rmtree(path, *args, **kwargs)
+
+    checkpoints._write_synced = torn_write
+    checkpoints.os.rename = stopped_rename
+    checkpoints.shutil.rmtree = stopped_rmtree
+    buffer = {"obs": np.ones((1000, 256), np.float32)}
+    answer = {"weights.0.matrix": np.full((2, 3), 2, np.float32)}
+    checkpoints.write(folder, {"agent": "npc", "step": 7}, answer, {"b": np.ones(3)}, buffer)
+    print("written", flush=True)
     """
 )
 
 
-def test_a_process_killed_while_it_writes_leaves_a_whole_checkpoint(tmp_path) -> None:
+@pytest.mark.parametrize(
+    "stage, previous, left",
+    [
+        (checkpoints.BUFFER, True, "previous"),
+        (checkpoints.META, True, "previous"),
+        ("rename", True, "previous"),  # every file written and synced, not yet in place
+        ("cleanup", True, "new"),  # in place: the new one is whole and the newest
+        (checkpoints.BUFFER, False, "none"),  # the brain's first checkpoint
+    ],
+)
+def test_a_process_killed_while_it_writes_leaves_a_whole_checkpoint(
+    tmp_path, stage, previous, left
+) -> None:
     folder = tmp_path / "npc"
-    some_checkpoint(folder)
+    if previous:
+        some_checkpoint(folder)  # ckpt-000001: step 3, answer weights of 1
     writer = subprocess.Popen(
-        [sys.executable, "-c", WRITER, str(folder), "100000"],  # about 100 MB each
+        [sys.executable, "-c", WRITER, str(folder), stage],
         cwd=ROOT,
+        stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,
     )
     try:
-        assert writer.stdout.readline() == "writing\n"
-        writer.wait(timeout=1.5)  # in the middle of some write, whichever
-    except subprocess.TimeoutExpired:
+        said = writer.stdout.readline()  # blocks until the hook is reached (or the end)
         writer.send_signal(signal.SIGKILL)
-        writer.wait()
+        assert writer.wait(timeout=60) == -signal.SIGKILL
+        rest = writer.stdout.read()
     finally:
+        writer.stdin.close()
         writer.stdout.close()
+    # The write had begun (the hook is inside it) and had not finished.
+    assert said == f"inside {stage}\n" and "written" not in rest, (said, rest)
+    number = 2 if previous else 1
+    assert (folder / f"ckpt-{number:06d}.tmp").exists() == (stage != "cleanup")
     newest = checkpoints.newest(folder)
+    if left == "none":
+        assert newest is None
+        return
+    assert newest is not None and newest.name == f"ckpt-{1 if left == 'previous' else 2:06d}"
     meta = checkpoints.read_meta(newest)  # whole: it reads, every size as written
-    checkpoints.read_tensors(newest, meta, checkpoints.ANSWER)
-    if checkpoints.BUFFER in meta["files"]:
-        assert checkpoints.read_buffer(newest, meta)["obs"].shape[1] == 256
+    step, weight, rows = (3, 1, 10) if left == "previous" else (7, 2, 1000)
+    assert meta["step"] == step
+    answer = checkpoints.read_tensors(newest, meta, checkpoints.ANSWER)
+    assert (answer["weights.0.matrix"] == weight).all()
+    assert checkpoints.read_buffer(newest, meta)["obs"].shape[0] == rows
 
 
 def test_file_keys_are_safe_and_distinct() -> None:
