@@ -9,6 +9,7 @@ every event the engine sent to that connection before it is already in the recor
 
 import asyncio
 import json
+import os
 import socket
 import subprocess
 import sys
@@ -83,6 +84,49 @@ def stop_cleanly(engine: EmbeddedEngine) -> None:
     code = stop_engine(engine)
     assert code == 0, "".join(engine.output[-30:])
     assert engine_failures(engine) == []
+
+
+# Put on PYTHONPATH, this runs at the start of every Python process: a training process (a
+# multiprocessing spawn child) says it has started, then waits for the test to let it go on.
+_GATE_SITECUSTOMIZE = """
+import os, sys, time
+from pathlib import Path
+folder = os.environ.get("NEUROSTUDIO_TEST_TRAINER_GATE")
+if folder and "--multiprocessing-fork" in sys.argv:
+    folder = Path(folder)
+    (folder / f"held-{os.getpid()}").touch()
+    while not (folder / "open").exists():
+        time.sleep(0.01)
+"""
+
+
+class TrainerGate:
+    """Holds the training processes of engines started while it is set up at their very
+    start, before they import torch, until ``open()``: a test of what an engine does while
+    its trainer still starts waits for that, not for torch's import time to be long enough.
+
+    ``gate = TrainerGate(tmp_path, monkeypatch)``; start the engine; ``await gate.held()``;
+    ...; ``gate.open()``.
+    """
+
+    def __init__(self, folder: Path, monkeypatch: Any):
+        self.folder = folder / "trainer-gate"
+        self.folder.mkdir()
+        (self.folder / "sitecustomize.py").write_text(_GATE_SITECUSTOMIZE)
+        path = [str(self.folder), *filter(None, [os.environ.get("PYTHONPATH")])]
+        monkeypatch.setenv("PYTHONPATH", os.pathsep.join(path))
+        monkeypatch.setenv("NEUROSTUDIO_TEST_TRAINER_GATE", str(self.folder))
+
+    async def held(self, count: int = 1, timeout: float = 60.0) -> None:
+        """Wait until ``count`` training processes wait at the gate."""
+        deadline = time.monotonic() + timeout
+        while len(list(self.folder.glob("held-*"))) < count:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no {count} training process(es) at the gate in {timeout} s")
+            await asyncio.sleep(0.02)
+
+    def open(self) -> None:
+        (self.folder / "open").touch()
 
 
 def transition(agent: str, **fields: Any) -> dict:

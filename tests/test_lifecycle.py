@@ -9,6 +9,8 @@ from collections.abc import Callable, Iterator
 import pytest
 from harness import (
     Recorder,
+    TrainerGate,
+    logged,
     run_cli,
     stop_cleanly,
     stop_engine,
@@ -20,12 +22,20 @@ from clients.client import EngineClient
 from clients.embedded import EmbeddedEngine
 from protocol.limits import Limits
 
-# A round of about a minute here, which only an engine with raised budgets accepts: an engine
-# that stopped in less than GIVE_UP_S did not wait for it. No tighter bound is asserted (the
-# machines are shared): the engine gives its trainer 1 s, then kills it.
+# A round of about a minute here, which only an engine with raised budgets accepts. The tests
+# that stop an engine during it check what shows the round was given up, not the stop's
+# duration: no ReceiveLoss came, and the engine did not have to kill its trainer. GIVE_UP_S
+# only ends a test whose engine hangs (benchmarks/startup.py times a stop).
 VERY_HEAVY = {"Nodes": 1024, "Layers": 8, "BatchSize": 32, "BufferSize": 32, "Epochs": 2000}
 RAISED = ["--max-epochs", "10000", "--max-parameters", "10000000", "--max-round-cost", str(10**13)]
-GIVE_UP_S = 30.0
+GIVE_UP_S = 60.0
+KILLED = "killed it"  # the engine's warning when a training process did not stop in time
+
+
+def gave_up_the_round(engine: EmbeddedEngine) -> None:
+    """The engine stopped cleanly and its trainer ended the round between epochs itself."""
+    assert not any(KILLED in line for line in engine.output), "".join(engine.output[-20:])
+    assert engine.failures() == [], engine.failures()
 
 
 async def wait_until(condition: Callable[[], bool], timeout: float, what: str) -> None:
@@ -67,18 +77,22 @@ async def test_signal_stops_the_engine_promptly_while_it_trains(recorder_factory
         await asyncio.wait_for(rec.disconnected.wait(), 5)  # the client was let go
     finally:
         stop_engine(engine)
+    assert rec.pending("ReceiveLoss") == []  # the round never finished: it was given up
     assert any("stopped" in line for line in engine.output), engine.output[-5:]
-    assert not any("Traceback" in line for line in engine.output), "".join(engine.output)
+    gave_up_the_round(engine)
 
 
 async def test_the_port_opens_before_the_trainer_and_what_arrives_meanwhile_is_kept(
-    recorder_factory,
+    recorder_factory, tmp_path, monkeypatch
 ) -> None:
     """The engine listens while its training process still imports torch (seconds): a game
-    that connects at once is answered, and its transitions wait for the trainer, not lost."""
+    that connects at once is answered, and its transitions wait for the trainer, not lost.
+    The trainer is held at its start until the game has played (``TrainerGate``)."""
+    gate = TrainerGate(tmp_path, monkeypatch)
     engine = EmbeddedEngine([])
     engine.start()
     try:
+        await gate.held()
         rec: Recorder = await recorder_factory(engine.url)
         [trainer] = (await rec.status())["Trainers"]
         assert not trainer["Running"], trainer  # the port opened first
@@ -87,6 +101,8 @@ async def test_the_port_opens_before_the_trainer_and_what_arrives_meanwhile_is_k
         for i in range(calls):
             ack = await rec.learn(transition(agent, PreviousObservations=None if i else "1011"))
             assert 1 <= ack["Action"] <= 8 and ack["ModelVersion"] == 0
+        assert rec.pending("ReceiveLoss") == []
+        gate.open()
         loss = await rec.next("ReceiveLoss", timeout=60)
         assert loss["Agent"] == agent
         brain = await rec.brain(agent)
@@ -97,25 +113,31 @@ async def test_the_port_opens_before_the_trainer_and_what_arrives_meanwhile_is_k
 
 
 async def test_a_stop_while_the_trainer_still_starts_saves_what_arrived(
-    tmp_path, recorder_factory
+    tmp_path, recorder_factory, monkeypatch
 ) -> None:
-    args = ["--state-dir", str(tmp_path)]
+    args = ["--state-dir", str(tmp_path / "state")]
+    gate = TrainerGate(tmp_path, monkeypatch)  # the trainer waits at its start until let go
     engine = EmbeddedEngine(args)
     engine.start()
     agent = unique_agent("hasty")
     try:
+        await gate.held()
         rec: Recorder = await recorder_factory(engine.url)
         [trainer] = (await rec.status())["Trainers"]
         assert not trainer["Running"], trainer
         for i in range(5):
             await rec.learn(transition(agent, PreviousObservations=None if i else "1011"))
         await rec.disconnect()
-        code = await stop_with(engine)  # at once: the trainer is still importing torch
+        engine.process.send_signal(signal.SIGTERM)
+        await logged(engine, "stopping: 1 brains to save")  # the stop began before the trainer
+        gate.open()
+        code = await asyncio.to_thread(engine.process.wait, GIVE_UP_S)
     finally:
         stop_engine(engine)
     assert code == 0, "".join(engine.output[-20:])
     said = "".join(engine.output)
     assert f"brain '{agent}' saved" in said and "not saved" not in said, said[-2000:]
+    assert engine.failures() == [], engine.failures()
     again = EmbeddedEngine(args)
     again.start()
     try:
@@ -137,6 +159,7 @@ async def test_sigterm_with_an_idle_client_connected_is_prompt() -> None:
     finally:
         stop_engine(engine)
     assert code == 0
+    assert engine.failures() == [], engine.failures()
 
 
 async def test_sigterm_while_a_round_trains_without_clients_exits_0_promptly() -> None:
@@ -161,6 +184,7 @@ async def test_sigterm_while_a_round_trains_without_clients_exits_0_promptly() -
     finally:
         stop_engine(engine)
     assert code == 0, "".join(engine.output[-5:])
+    gave_up_the_round(engine)
 
 
 # -- clients come and go ----------------------------------------------------------------------
