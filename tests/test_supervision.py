@@ -1,6 +1,6 @@
 """The supervised learner service on a real engine: training processes that die, brains whose
 learner fails, several training processes. Each test starts engines of its own; the last, how
-long a stop waits for a training process, drives the supervisor's side alone."""
+long a stop waits for a training process, drive the supervisor's side alone."""
 
 import asyncio
 import os
@@ -16,7 +16,7 @@ from clients.embedded import EmbeddedEngine
 from protocol.hyperparameters import Hyperparameters
 from server import checkpoints
 from server.messages import Add, Create, Created, Save, Saved, Stop, Train, Trained, Transition
-from server.supervisor import TrainerProcess
+from server.supervisor import TrainerProcess, stop_deadline
 
 SMALL = {"BatchSize": 4, "Epochs": 1}
 RESTART_S = 60.0  # a new training process imports torch: seconds on a busy machine
@@ -241,31 +241,70 @@ def stopping_process() -> tuple[TrainerProcess, _Exiting]:
 
 
 @pytest.mark.parametrize(
-    ("answers_at", "exits_at", "ends_by_itself"),
+    ("deadline", "heard_at", "patience", "limit", "ends"),
     [
-        ((0.3, 0.6, 0.9), 1.1, True),  # each checkpoint written moves its deadline on
-        ((), 1.1, False),  # silent past its deadline
-        ((0.3, 0.6, 0.9, 1.2, 1.5), 1.7, False),  # still answering at the limit
+        (10.0, None, 5.0, 20.0, 10.0),  # never heard from: the deadline
+        (10.0, 2.0, 5.0, 20.0, 10.0),  # an answer long before it does not shorten it
+        (10.0, 8.0, 5.0, 20.0, 13.0),  # a late answer moves it to patience after it
+        (10.0, 18.0, 5.0, 20.0, 20.0),  # but never past the limit
     ],
 )
-async def test_a_stopping_trainer_is_waited_for_while_it_answers(
-    answers_at, exits_at, ends_by_itself
+def test_a_stop_waits_until_the_deadline_each_answer_moves_up_to_the_limit(
+    deadline, heard_at, patience, limit, ends
 ) -> None:
+    assert stop_deadline(deadline, heard_at, patience, limit) == ends
+
+
+# The waits below turn on events, not on how long anything takes: each deadline is either
+# already past or an hour away, so the outcome is the same on any machine.
+HOUR = 3600.0
+
+
+async def test_a_trainer_that_answers_is_waited_for_until_it_exits() -> None:
     process, child = stopping_process()
-    loop = asyncio.get_running_loop()
-    for at in answers_at:
-        loop.call_later(at, process._arrived, [])  # a Saved would do the same
-    loop.call_later(exits_at, lambda: child.exited.done() or child.exited.set_result(0))
-    start = time.monotonic()
-    ended = await process.wait_stopped(start + 0.5, patience=0.5, limit=start + 1.4)
-    waited = time.monotonic() - start
-    assert ended is ends_by_itself and child.killed is not ends_by_itself
-    if ends_by_itself:
-        assert waited >= exits_at - 0.05
-    elif answers_at:
-        assert 1.4 - 0.05 <= waited < 1.7  # the limit, not its answers
-    else:
-        assert 0.5 - 0.05 <= waited < 1.1  # its deadline, not its exit
+    now = time.monotonic()
+    process._arrived([])  # it just answered (a Saved would do the same)
+    waiting = asyncio.create_task(process.wait_stopped(now - 1, patience=HOUR, limit=now + HOUR))
+    for _ in range(3):  # past its deadline, it goes on answering: it is still waited for
+        await asyncio.sleep(0.01)
+        process._arrived([])
+        assert not waiting.done() and not child.killed
+    child.exited.set_result(0)
+    assert await waiting is True and not child.killed
+
+
+async def test_a_trainer_silent_past_its_deadline_is_killed() -> None:
+    process, child = stopping_process()
+    now = time.monotonic()
+    ended = await process.wait_stopped(now - 1, patience=HOUR, limit=now + HOUR)
+    assert ended is False and child.killed
+
+
+async def test_a_trainer_whose_last_answer_is_older_than_its_patience_is_killed() -> None:
+    process, child = stopping_process()
+    now = time.monotonic()
+    process._arrived([])
+    process.heard_at = now - 10  # it answered, 10 s ago
+    ended = await process.wait_stopped(now - 1, patience=5, limit=now + HOUR)
+    assert ended is False and child.killed
+
+
+async def test_a_trainer_still_answering_at_the_limit_is_killed() -> None:
+    process, child = stopping_process()
+    now = time.monotonic()
+    process._arrived([])  # answering: patience would wait an hour more, the limit is past
+    ended = await process.wait_stopped(now - 1, patience=HOUR, limit=now - 0.001)
+    assert ended is False and child.killed
+
+
+async def test_a_trainer_that_exits_before_its_deadline_is_not_killed() -> None:
+    process, child = stopping_process()
+    now = time.monotonic()
+    waiting = asyncio.create_task(process.wait_stopped(now + HOUR, patience=1, limit=now + HOUR))
+    await asyncio.sleep(0.01)
+    assert not waiting.done()
+    child.exited.set_result(0)
+    assert await waiting is True and not child.killed
 
 
 async def test_saves_that_a_sigterm_overtakes_are_still_written(tmp_path) -> None:
