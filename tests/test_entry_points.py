@@ -284,6 +284,13 @@ def test_fairness_benchmark_smoke() -> None:
     assert len([line for line in out.splitlines() if line.count("|") >= 5]) >= 12
 
 
+def test_startup_benchmark_smoke() -> None:
+    out = run("benchmarks/startup.py", "--runs", "1").stdout
+    for row in ("start to 'listening'", "start to a first ReceiveLoss", "SIGTERM to exit"):
+        assert f"| {row} |" in out, out
+    assert "exit codes after SIGTERM: [0]" in out, out
+
+
 def test_ipc_benchmark_smoke() -> None:
     out = run("benchmarks/ipc.py", "--messages", "300", "--repeats", "1").stdout
     for end in ("transport", "reader", "connection"):

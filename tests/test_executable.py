@@ -1,14 +1,14 @@
 """The standalone executable (scripts/build-executable.sh): built, started, trained, stopped.
 
 Marked slow: the build takes minutes (PyInstaller collects PyTorch). It runs in CI with the
-rest; ``pytest -m "not slow"`` leaves it out.
+rest; ``pytest -m "not slow"`` leaves it out. How long the bundle takes to start and to stop
+is a figure, not a check: ``python benchmarks/startup.py --program DIST/neurostudio-engine``.
 """
 
 import asyncio
 import os
 import signal
 import subprocess
-import time
 import urllib.request
 from pathlib import Path
 
@@ -19,7 +19,6 @@ from clients.embedded import EmbeddedEngine
 
 ROOT = Path(__file__).resolve().parent.parent
 BUILD_TIMEOUT_S = 1200
-STOP_WITHIN_S = 5.0
 
 
 @pytest.fixture(scope="module")
@@ -75,14 +74,12 @@ async def test_the_built_program_serves_trains_saves_exports_and_stops(program, 
         )
         assert status == 200 and len(script) > 10_000
         await rec.disconnect()
-        stopping = time.monotonic()
         engine.process.send_signal(signal.SIGTERM)
-        code = await asyncio.to_thread(engine.process.wait, 30)
-        took = time.monotonic() - stopping
+        code = await asyncio.to_thread(engine.process.wait, 30)  # a hang fails, not a slow stop
     finally:
         engine.stop()
     assert code == 0, "".join(engine.output[-30:])
-    assert took < STOP_WITHIN_S, f"stopped {took:.1f} s after SIGTERM"
+    assert any(f"brain '{agent}' saved" in line for line in engine.output), engine.output[-30:]
     assert engine_failures(engine) == [], engine_failures(engine)
     # The same program exports the brain it saved (as neurostudio-export does).
     onnx = tmp_path / "brain.onnx"
