@@ -16,10 +16,25 @@ more tasks, open files or connections than after its warm-up, and its memory mus
 Prints the figures and a verdict line.
 
     python benchmarks/soak.py --connections 200 --seconds 60 --restart
+
+What things cost, one case at a time (``--engine-root DIR`` runs another checkout's engine,
+today's code say, for the figures before and after):
+
+    python benchmarks/soak.py --case status-flood --brains 1024 --seconds 10
+    python benchmarks/soak.py --case deaf-status --brains 1024 --seconds 20
+    python benchmarks/soak.py --case disk-churn --brains 200 --max-state-bytes 2MB
+
+  - status-flood: a game's answer latency (the loop lag it sees) p50/p99 with 1024 brains,
+    alone and while one connection asks for the whole status as fast as it is answered;
+  - deaf-status: the engine's memory while a long-polling client asks for status and never
+    reads, and what it had queued when it was cut (the case stops at 1 GiB of growth);
+  - disk-churn: brains that pass through --max-brains 16 one name each, each evicted to disk:
+    the state folder's bytes, under --max-state-bytes with --evict-saved-brains.
 """
 
 import argparse
 import asyncio
+import itertools
 import json
 import random
 import socket
@@ -130,13 +145,17 @@ async def flooder(url_of, until: float) -> int:
     return heard
 
 
-def deaf_client(url: str) -> None:
-    """A long-polling client that sends and never reads, until the engine cuts it off."""
+def deaf_client(url: str, posts: int = 2000, until: float = float("inf")) -> None:
+    """A long-polling client that sends and never reads, until the engine cuts it off (or
+    ``posts`` POSTs, or ``until``)."""
     base = f"{url}/socket.io/?EIO=4&transport=polling"
     with urllib.request.urlopen(base, timeout=10) as response:
         sid = json.loads(response.read().decode()[1:])["sid"]
     event = "42" + json.dumps(["GetStatus", {}])
-    for body in ["40", *["\x1e".join([event] * 10)] * 2000]:
+    bodies = itertools.chain(["40"], itertools.repeat("\x1e".join([event] * 10), posts))
+    for body in bodies:
+        if time.monotonic() > until:
+            return
         request = urllib.request.Request(f"{base}&sid={sid}", data=body.encode())
         try:
             urllib.request.urlopen(request, timeout=10).read()
@@ -237,6 +256,192 @@ async def soak(args) -> dict:
     }
 
 
+# -- what things cost: a status flood, a deaf client asking for status, disk churn ------------
+
+
+def engine_at(root: str | None, args: list[str]) -> EmbeddedEngine:
+    """An engine of this checkout, or of another (``--engine-root``: today's code, say)."""
+    if root is None:
+        return EmbeddedEngine(args)
+    run = (
+        f"import runpy, sys; sys.path.insert(0, {root!r}); "
+        "runpy.run_module('server', run_name='__main__')"
+    )
+    return EmbeddedEngine(args, program=(sys.executable, "-c", run))
+
+
+def resident_bytes(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    return 0
+
+
+def folder_bytes(folder: Path) -> int:
+    return sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
+
+
+async def make_brains(url: str, count: int, prefix: str = "many") -> None:
+    client = socketio.AsyncClient(reconnection=False)
+    await client.connect(url, transports=["websocket"], wait_timeout=10)
+    try:
+        for start in range(0, count, 64):  # 64 at a time: within MaxCallsInFlight
+            acks = await asyncio.gather(
+                *(
+                    client.call("CallLearningEngine", call(f"{prefix}-{i}", 1), timeout=60)
+                    for i in range(start, min(count, start + 64))
+                )
+            )
+            assert all("Errors" not in ack for ack in acks), acks[0]
+    finally:
+        await client.disconnect()
+
+
+async def probe(url: str, until: float, latencies: list[float]) -> None:
+    """A game at 100 Hz: each answer's round trip, which the engine's loop lag delays."""
+    client = socketio.AsyncClient(reconnection=False)
+    await client.connect(url, transports=["websocket"], wait_timeout=10)
+    try:
+        step = 0
+        while time.monotonic() < until:
+            step += 1
+            sent = time.perf_counter()
+            await client.call("CallLearningEngine", call("probe", step), timeout=30)
+            latencies.append(time.perf_counter() - sent)
+            await asyncio.sleep(0.01)
+    finally:
+        await client.disconnect()
+
+
+async def status_flood(url: str, until: float, in_flight: int = 8) -> tuple[int, int]:
+    """One connection asking for the engine's whole status as fast as it is answered."""
+    client = socketio.AsyncClient(reconnection=False)
+    await client.connect(url, transports=["websocket"], wait_timeout=10)
+    answered = refused = 0
+
+    async def ask() -> None:
+        nonlocal answered, refused
+        while time.monotonic() < until:
+            ack = await client.call("GetStatus", {}, timeout=60)
+            if "Errors" in ack:
+                refused += 1
+                await asyncio.sleep(0.001)
+            else:
+                answered += 1
+
+    try:
+        await asyncio.gather(*(ask() for _ in range(in_flight)))
+    finally:
+        await client.disconnect()
+    return answered, refused
+
+
+def percentile(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, int(q * len(ordered)))] * 1000 if ordered else 0.0
+
+
+async def case_status_flood(args) -> None:
+    with tempfile.TemporaryDirectory(prefix="soak-") as state:
+        engine = engine_at(args.engine_root, ["--state-dir", state, "--autosave-seconds", "0"])
+        await asyncio.to_thread(engine.start)
+        try:
+            await make_brains(engine.url, args.brains)
+            # Warm-up, not counted: the probe's own brain, and the training process taking in
+            # the brains just made.
+            await probe(engine.url, time.monotonic() + 5.0, [])
+            for flood in (False, True):
+                latencies: list[float] = []
+                until = time.monotonic() + args.seconds
+                jobs = [probe(engine.url, until, latencies)]
+                if flood:
+                    jobs.append(status_flood(engine.url, until))
+                done = await asyncio.gather(*jobs)
+                answered, refused = done[1] if flood else (0, 0)
+                beside = "one connection flooding GetStatus" if flood else "no flood"
+                print(
+                    f"status flood ({args.brains} brains, {beside}): "
+                    f"a game's answer p50 {percentile(latencies, 0.5):.1f} ms, p99 "
+                    f"{percentile(latencies, 0.99):.1f} ms over {len(latencies)} answers"
+                    + (
+                        f"; GetStatus answered {answered / args.seconds:.1f}/s, refused "
+                        f"{refused / args.seconds:.0f}/s"
+                        if flood
+                        else ""
+                    )
+                )
+        finally:
+            await asyncio.to_thread(engine.stop)
+
+
+async def case_deaf_status(args) -> None:
+    with tempfile.TemporaryDirectory(prefix="soak-") as state:
+        flags = ["--state-dir", state, "--autosave-seconds", "0", *args.engine_args.split()]
+        engine = engine_at(args.engine_root, flags)
+        await asyncio.to_thread(engine.start)
+        try:
+            await make_brains(engine.url, args.brains)
+            pid = engine.process.pid
+            start = resident_bytes(pid)
+            began = time.monotonic()
+            deaf = asyncio.create_task(
+                asyncio.to_thread(deaf_client, engine.url, 10**9, began + args.seconds)
+            )
+            samples = []
+            # Today's code would queue ~10 GB before its cut: the case stops at 1 GiB.
+            while not deaf.done() and time.monotonic() - began < args.seconds:
+                await asyncio.sleep(0.5)
+                samples.append(resident_bytes(pid) - start)
+                if samples[-1] > 1 << 30:
+                    break
+            cut = next((line for line in engine.output if "does not read" in line), None)
+            peak = max(samples, default=0)
+            print(
+                f"deaf client asking for status ({args.brains} brains): engine RSS "
+                f"{start / 2**20:.0f} MiB, grew at most {peak / 2**20:.0f} MiB over "
+                f"{time.monotonic() - began:.1f} s; "
+                + (f"cut: {cut.split(': ', 1)[-1].strip()}" if cut else "not cut within the case")
+            )
+            print("  RSS growth samples (MiB):", " ".join(f"{m / 2**20:.0f}" for m in samples))
+        finally:
+            await asyncio.to_thread(engine.stop)
+
+
+async def case_disk_churn(args) -> None:
+    with tempfile.TemporaryDirectory(prefix="soak-") as state:
+        budget = ["--max-state-bytes", args.max_state_bytes, "--evict-saved-brains"]
+        flags = ["--state-dir", state, "--max-brains", "16", "--autosave-seconds", "0"]
+        engine = engine_at(args.engine_root, flags + (budget if args.max_state_bytes else []))
+        await asyncio.to_thread(engine.start)
+        samples = []
+        try:
+            for index in range(args.brains):  # each name once, from a connection that goes
+                client = socketio.AsyncClient(reconnection=False)
+                await client.connect(engine.url, transports=["websocket"], wait_timeout=10)
+                ack = await client.call("CallLearningEngine", call(f"churn-{index}", 1), timeout=60)
+                await client.disconnect()
+                assert "Errors" not in ack, ack
+                if index % 16 == 0:
+                    samples.append(await asyncio.to_thread(folder_bytes, Path(state)))
+            samples.append(await asyncio.to_thread(folder_bytes, Path(state)))
+            removed = sum("removed saved brain" in line for line in engine.output)
+            print(
+                f"eviction churn ({args.brains} brains through --max-brains 16, "
+                f"--max-state-bytes {args.max_state_bytes or 'none'}): state folder at most "
+                f"{max(samples) / 2**20:.2f} MiB, {samples[-1] / 2**20:.2f} MiB at the end; "
+                f"saved brains removed: {removed}"
+            )
+        finally:
+            await asyncio.to_thread(engine.stop)
+
+
+CASES = {
+    "status-flood": case_status_flood,
+    "deaf-status": case_deaf_status,
+    "disk-churn": case_disk_churn,
+}
+
+
 def memory_note(growth: float | None, memory: list[int]) -> str:
     if growth is None:
         return f"memory not judged: the run is shorter than {RAMP_S:.0f} s of churn"
@@ -257,7 +462,26 @@ def main() -> None:
         default=1000,
         help="the engine's MaxEventsPerSecond: above any one game's rate here, below the flood's",
     )
+    parser.add_argument(
+        "--case",
+        choices=["churn", *CASES],
+        default="churn",
+        help="churn (the above), or one case of what things cost: status-flood (loop lag "
+        "while one connection floods GetStatus), deaf-status (memory while a client that does "
+        "not read asks for status), disk-churn (the state folder under eviction churn)",
+    )
+    parser.add_argument("--brains", type=int, default=1024, help="brains of the cost cases")
+    parser.add_argument(
+        "--max-state-bytes", default="", help="disk-churn: the engine's --max-state-bytes"
+    )
+    parser.add_argument(
+        "--engine-root", default=None, help="the cost cases: run the engine of this checkout"
+    )
+    parser.add_argument("--engine-args", default="", help="deaf-status: more engine flags")
     args = parser.parse_args()
+    if args.case != "churn":
+        asyncio.run(CASES[args.case](args))
+        return
     r = asyncio.run(soak(args))
     before, after, counts = r["before"], r["after"], r["counts"]
     print(
