@@ -63,22 +63,42 @@ def one_at_a_time():
     stop_cleanly(engine)
 
 
+async def served_again(rec: Recorder, timeout: float = 30.0) -> dict:
+    """The first GetStatus the connection's bucket lets in again (a refusal names the pace)."""
+    deadline = asyncio.get_running_loop().time() + timeout
+    while True:
+        ack = await rec.call("GetStatus", {})
+        if "Errors" not in ack:
+            assert await rec.next("ReceiveStatus") == ack
+            return ack
+        assert ack["Errors"][0]["Field"] == "(connection)", ack
+        assert asyncio.get_running_loop().time() < deadline, "the connection was not served again"
+        await asyncio.sleep(0.05)
+
+
 async def test_a_flood_is_refused_naming_the_limit_and_the_connection_stays_usable(paced) -> None:
     rec = await Recorder(paced.url).connect()
     agent = unique_agent("flood")
-    await asyncio.sleep(1.0)  # the bucket is full: a burst of 50
-    for _ in range(300):  # as fast as the socket takes them, without waiting for answers
+    flood = 300  # a connection's bucket starts full: a burst of 50 is let in at once
+    for _ in range(flood):  # as fast as the socket takes them, without waiting for answers
         await rec.sio.emit("CallLearningEngine", transition(agent))
     error = await rec.next("ReceiveError")
     assert error["Event"] == "CallLearningEngine"
     assert error["Errors"][0]["Field"] == "(connection)"
     assert "50 events a second" in error["Errors"][0]["Problem"]
-    await asyncio.sleep(1.2)  # refilled
-    brain = await rec.brain(agent)  # the same connection is served again
-    # What came in is what the bucket let in: its burst and the refill while the flood ran.
-    assert 50 <= brain["Step"] < 300, brain
+    status = await served_again(rec)  # the same connection is served once the bucket refills
+    [brain] = [b for b in status["Brains"] if b["Agent"] == agent]
+    # What came in is exactly what was answered: each event let in got its prediction, the
+    # others nothing (a refused event stores nothing). At least the burst was let in, and
+    # not all: a flood the bucket let through whole would not be paced.
+    answered = rec.pending("ReceivePrediction")
+    assert len(answered) == brain["Step"], (len(answered), brain)
+    assert sorted(a["Step"] for a in answered) == list(range(1, brain["Step"] + 1))
+    assert 50 <= brain["Step"] < flood, brain
+    # Refusals (of the flood and of served_again's tries) are told at most once a second
+    # (ConnectionPace's tests, with a clock), not once per refused event.
     told = 1 + len(rec.pending("ReceiveError"))
-    assert told <= 4, told  # at most once a second, not once per refused event
+    assert told < flood - brain["Step"], (told, brain)
     await rec.disconnect()
 
 
