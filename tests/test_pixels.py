@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 import numpy as np
+import onnxruntime
 import pytest
 from harness import problem_of, stop_cleanly, unique_agent
 from PIL import Image
@@ -241,6 +242,8 @@ def test_an_image_brain_is_saved_resumed_and_exported(tmp_path) -> None:
     agent = unique_agent("keep")
     state = tmp_path / "state"
 
+    live = []  # (the frames the network saw, oldest first; LastAction; Predict's answer)
+
     async def drive(url: str, steps: int) -> list[float]:
         async with EngineClient(url) as client:
             for step in range(steps):
@@ -252,7 +255,18 @@ def test_an_image_brain_is_saved_resumed_and_exported(tmp_path) -> None:
                 await client.wait_for_training(prediction)
             if steps:
                 await client.save(agent)
-            return (await client.predict(spot(1), agent=agent)).q_values
+            before = (await client.predict(spot(1), agent=agent)).q_values
+            if steps:  # the saved brain's answers, for the export to give again
+                noise = np.random.default_rng(0).integers(0, 256, (2, *SHAPE), np.uint8)
+                frames = [spot(0), spot(1), *noise]
+                for first in frames:
+                    for second, last in ((frames[1], 1), (frames[2], 2), (frames[3], 2)):
+                        # LastAction 0 starts the connection's stack with the frame repeated.
+                        answer = await client.predict(first, agent=agent, last_action=0)
+                        live.append(([first, first], 0, answer))
+                        answer = await client.predict(second, agent=agent, last_action=last)
+                        live.append(([first, second], last, answer))
+            return before
 
     engine = EmbeddedEngine(["--state-dir", str(state)])
     with engine:
@@ -279,3 +293,14 @@ def test_an_image_brain_is_saved_resumed_and_exported(tmp_path) -> None:
     )
     assert done.returncode == 0, done.stderr
     assert "input 'frames': float32 [batch, 2, 6, 6]" in done.stdout, done.stdout
+    # The file answers as the live engine did (docs/EXPORT.md's inputs: the stack channel-
+    # first, oldest frame first; then the last action one-hot, 0 = none).
+    session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    assert [i.name for i in session.get_inputs()] == ["frames", "observations"]
+    assert len(live) == 24
+    for stack, last, answer in live:
+        frames = np.concatenate([f.transpose(2, 0, 1) for f in stack])[None].astype(np.float32)
+        observations = np.eye(3, dtype=np.float32)[[last]]  # MaxActions 2: 3 inputs
+        q, action = session.run(None, {"frames": frames, "observations": observations})
+        np.testing.assert_allclose(q[0], answer.q_values, rtol=1e-4, atol=1e-5)
+        assert int(action[0]) == answer.action
