@@ -23,7 +23,14 @@ from pydantic.alias_generators import to_pascal
 
 from protocol import codec
 from protocol.hyperparameters import HYPERPARAMETER_KEYS, Hyperparameters, ObsEncoding
-from protocol.keys import MAX_KEY_LENGTH, key_index, normalise_key, shown_key, value_of
+from protocol.keys import (
+    MAX_KEY_LENGTH,
+    auth_problem,
+    key_index,
+    normalise_key,
+    shown_key,
+    value_of,
+)
 from protocol.limits import Limits
 from protocol.wire import FieldProblem, ProtocolError, WireModel, protocol_error_from
 
@@ -300,6 +307,8 @@ def answers_option(auth: Any, query_string: str) -> Answers:
     """The connection's ``Answers``: from Socket.IO's auth ``{"Answers": "ack"}`` (any
     spelling of the key) or the URL's query ``answers=ack``. ProtocolError if not one of them."""
     given = None
+    if (problem := auth_problem(auth)) is not None:
+        raise ProtocolError.single("(auth)", problem)
     if isinstance(auth, dict):
         given = value_of(auth, ANSWERS_KEY)
     if given is None:

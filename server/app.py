@@ -34,11 +34,13 @@ from protocol.keys import shown_key, value_of
 from protocol.outbound import BrainSecond, Dashboard, EngineInfo, ErrorReply, Log, Loss, Status
 from protocol.wire import FieldProblem, ProtocolError, WireModel
 from server import ENGINE_NAME, __version__, access, dashboard
+from server.logthrottle import LogThrottle
 from server.metrics import TensorBoard, scalars
 from server.monitor import LoopLag, engine_process
 from server.pacing import ConnectionPace
 from server.registry import BrainRegistry, Observed
 from server.settings import EngineSettings
+from server.statedir import check_state_dir
 from server.store import BrainStore
 from server.supervisor import Trainers
 
@@ -232,10 +234,7 @@ class Engine:
         self.sio.attach(self.app)
         dashboard.add_routes(self.app)
         self.trainers = self._learner_service(settings)
-        try:
-            settings.state_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as error:
-            raise ValueError(f"--state-dir {settings.state_dir}: {error}") from None
+        check_state_dir(settings.state_dir)
         self.registry = BrainRegistry(
             self.limits,
             self.trainers,
@@ -253,6 +252,10 @@ class Engine:
         self._agents_of: dict[str, set[str]] = {}  # connected sid -> agents it drives
         self._paces: dict[str, ConnectionPace] = {}  # connected sid -> its events' budget
         self._acks_only: set[str] = set()  # connected with Answers "ack"
+        # Lines about clients' faults, bounded per connection and per address (refused
+        # connects): a flood of refusals is answered every time but not logged every time.
+        self._client_log = LogThrottle("this client")
+        self._address_log = LogThrottle("this address")
         self._notices: asyncio.Queue[tuple[str, WireModel]] = asyncio.Queue()
         self._publisher: asyncio.Task | None = None
         self.loop_lag = LoopLag()
@@ -420,7 +423,7 @@ class Engine:
         except ProtocolError as error:
             refusal = refusal or f"{error.problems[0].field} {error.problems[0].problem}"
         if refusal is not None:
-            log.warning("refused a client from %s: %s", peer, refusal)
+            self._address_log.warning(log, peer, "refused a client from %s: %s", peer, refusal)
             # The client's connect error: its message, and data {"Message": ...} (PROTOCOL.md).
             raise socketio.exceptions.ConnectionRefusedError(refusal, {"Message": refusal})
         self._agents_of[sid] = set()
@@ -436,6 +439,7 @@ class Engine:
         agents = self._agents_of.pop(sid, set())
         self._paces.pop(sid, None)
         self._acks_only.discard(sid)
+        self._client_log.forget(sid, log)
         log.info(
             "client %s disconnected (%s); its brains stay: %s",
             sid,
@@ -479,7 +483,9 @@ class Engine:
                     errors=[FieldProblem(field="(connection)", problem=refusal)],
                 )
                 if pace.tell_now():
-                    log.warning("%s from %s refused: %s", event, sid, refusal)
+                    self._client_log.warning(
+                        log, sid, "%s from %s refused: %s", event, sid, refusal
+                    )
                     return await self._emit_answer(sid, events.RECEIVE_ERROR, reply)
                 return reply.to_wire()
             try:
@@ -489,7 +495,9 @@ class Engine:
                 return answer if isinstance(answer, dict) else answer.to_wire()
             except ProtocolError as error:
                 reply = ErrorReply(event=event, message=error.message, errors=error.problems)
-                log.warning("%s from %s refused: %s", event, sid, error.message)
+                self._client_log.warning(
+                    log, sid, "%s from %s refused: %s", event, sid, error.message
+                )
             except Exception:
                 log.exception("%s from %s failed inside the engine", event, sid)
                 reply = ErrorReply(
@@ -592,6 +600,8 @@ class Engine:
         agent = decoded.message.agent
         unknown = self.registry.unknown_keys(agent, decoded.unknown_keys)
         entry = await self.registry.delete(agent)
+        if self.tensorboard is not None:
+            self.tensorboard.forget(agent)
         for agents in self._agents_of.values():
             agents.discard(agent)
         await self.sio.close_room(_room(agent))

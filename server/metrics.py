@@ -10,8 +10,12 @@ writes a file.
 import logging
 import queue
 import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from protocol.outbound import BrainSecond
 from server.checkpoints import file_key
@@ -94,6 +98,15 @@ class Tally:
         return window
 
 
+# A brain that has reported nothing this long has its event file closed (a file and a thread
+# each, in torch's SummaryWriter): an engine that has seen thousands of agents keeps only the
+# recent ones open. Its next second opens a new event file in the same run, which TensorBoard
+# reads with the others. At most MAX_OPEN_WRITERS are open at once, the least recently
+# written closed first.
+IDLE_WRITER_S = 60.0
+MAX_OPEN_WRITERS = 64
+
+
 class TensorBoard:
     """Event files under ``logdir``, one run per brain, written by a thread of its own.
 
@@ -104,17 +117,39 @@ class TensorBoard:
     never a folder outside ``logdir``.
     """
 
-    def __init__(self, logdir: Path):
-        from torch.utils.tensorboard import SummaryWriter  # needs the tensorboard package
+    def __init__(
+        self,
+        logdir: Path,
+        *,
+        idle_s: float = IDLE_WRITER_S,
+        max_open: int = MAX_OPEN_WRITERS,
+        writer_type: Callable[..., Any] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        if writer_type is None:
+            from torch.utils.tensorboard import SummaryWriter  # needs the tensorboard package
 
-        self._writer_type = SummaryWriter
+            writer_type = SummaryWriter
+        self._writer_type = writer_type
         self.logdir = logdir
+        self.idle_s, self.max_open = idle_s, max_open
+        self._clock = clock
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._write, name="tensorboard", daemon=True)
         self._thread.start()
 
     def add(self, agent: str, scalars: list[tuple[str, float, int]]) -> None:
-        self._queue.put((agent, scalars))
+        self._queue.put(("add", agent, scalars))
+
+    def forget(self, agent: str) -> None:
+        """Close ``agent``'s event file now (its brain was deleted or evicted)."""
+        self._queue.put(("forget", agent, None))
+
+    def sync(self, timeout: float = 10.0) -> bool:
+        """Wait until everything queued so far is written (and idle writers closed)."""
+        done = threading.Event()
+        self._queue.put(("sync", done, None))
+        return done.wait(timeout)
 
     @staticmethod
     def run_of(agent: str, taken: dict[str, str]) -> str:
@@ -129,18 +164,44 @@ class TensorBoard:
         self._thread.join(timeout)
 
     def _write(self) -> None:
-        writers, taken = {}, {}
-        while (item := self._queue.get()) is not None:
-            agent, scalars = item
+        # agent -> (writer, when it last wrote), the least recently written first
+        writers: OrderedDict[str, tuple[Any, float]] = OrderedDict()
+        taken: dict[str, str] = {}
+        while True:
             try:
-                writer = writers.get(agent)
-                if writer is None:
-                    run = self.logdir / self.run_of(agent, taken)
-                    writer = self._writer_type(str(run), flush_secs=5)
-                    writers[agent] = writer
-                for tag, value, step in scalars:
-                    writer.add_scalar(tag, value, step)
+                item = self._queue.get(timeout=self.idle_s / 2)  # wakes to close idle ones
+            except queue.Empty:
+                item = ("idle", None, None)
+            if item is None:
+                break
+            kind, agent, scalars = item
+            try:
+                if kind == "add":
+                    writer = self._writer(writers, taken, agent)
+                    for tag, value, step in scalars:
+                        writer.add_scalar(tag, value, step)
+                elif kind == "forget" and agent in writers:
+                    writers.pop(agent)[0].close()
+                self._close_idle(writers)
             except Exception:  # a full disk: the engine goes on without its event files
                 log.exception("could not write TensorBoard events for %s", agent)
-        for writer in writers.values():
+            if kind == "sync":
+                agent.set()
+        for writer, _ in writers.values():
             writer.close()
+
+    def _writer(self, writers: OrderedDict, taken: dict[str, str], agent: str) -> Any:
+        now = self._clock()
+        if agent in writers:
+            writer = writers.pop(agent)[0]
+        else:
+            while len(writers) >= self.max_open:
+                writers.popitem(last=False)[1][0].close()
+            writer = self._writer_type(str(self.logdir / self.run_of(agent, taken)), flush_secs=5)
+        writers[agent] = (writer, now)
+        return writer
+
+    def _close_idle(self, writers: OrderedDict) -> None:
+        now = self._clock()
+        while writers and now - next(iter(writers.values()))[1] >= self.idle_s:
+            writers.popitem(last=False)[1][0].close()
