@@ -11,12 +11,21 @@ CallLearningEngine must leave that brain's Step as it was. Prints events sent, a
 refused, crashes.
 
     python benchmarks/fuzz.py --examples 2000
+
+``--memory`` instead floods an engine with what costs it memory and prints its growth (RSS of
+the engine's process, from /proc, before and after, in MiB): 300 calls each with one
+60,000-character unknown key, from one connection and from 300 connections at once, and 50
+connects each with a 1 MB auth key and a wrong token.
+
+    python benchmarks/fuzz.py --memory
 """
 
 import argparse
 import asyncio
 import json
 import math
+import random
+import string
 import sys
 import time
 from pathlib import Path
@@ -228,10 +237,88 @@ def fuzz(fuzzed: EmbeddedEngine, twin: EmbeddedEngine, examples: int, control: s
     return tally
 
 
+# -- memory floods ------------------------------------------------------------------------------
+
+FLOOD_CALLS, FLOOD_KEY_CHARACTERS = 300, 60_000
+AUTH_CONNECTS, AUTH_KEY_CHARACTERS = 50, 1_000_000
+SETTLE_S = 3.0  # after a flood, for the engine to finish with what it was sent
+
+
+def rss_mib(pid: int) -> float:
+    with open(f"/proc/{pid}/status") as status:
+        kib = next(int(line.split()[1]) for line in status if line.startswith("VmRSS:"))
+    return kib / 1024
+
+
+def random_key(characters: int) -> str:
+    return "".join(random.choices(string.ascii_letters, k=characters))
+
+
+async def _connected(url: str, **connect) -> socketio.AsyncClient:
+    client = socketio.AsyncClient(reconnection=False)
+    await client.connect(url, transports=["websocket"], wait_timeout=ACK_TIMEOUT_S, **connect)
+    return client
+
+
+async def unknown_keys(url: str, connections: int) -> None:
+    """FLOOD_CALLS valid calls, each with one long unknown key, over ``connections``."""
+
+    async def calls(count: int) -> None:
+        client = await _connected(url)
+        for _ in range(count):
+            payload = {"Agent": FUZZED, **VALID, random_key(FLOOD_KEY_CHARACTERS): 1}
+            ack = await client.call(events.CALL_LEARNING_ENGINE, payload, timeout=60)
+            assert "Errors" not in ack, ack
+        await client.disconnect()
+
+    each = FLOOD_CALLS // connections
+    await asyncio.gather(*(calls(each) for _ in range(connections)))
+
+
+async def auth_keys(url: str) -> None:
+    """AUTH_CONNECTS connects, each with a 1 MB auth key beside a wrong token: all refused."""
+    for _ in range(AUTH_CONNECTS):
+        auth = {"Token": "wrong", random_key(AUTH_KEY_CHARACTERS): 1}
+        try:
+            client = await _connected(url, auth=auth)
+        except socketio.exceptions.ConnectionError:
+            continue
+        await client.disconnect()
+        raise AssertionError("a connect with a wrong token was let in")
+
+
+def memory() -> None:
+    cases = [
+        ("unknown keys, 1 connection", [], lambda url: unknown_keys(url, 1)),
+        ("unknown keys, 300 connections at once", [], lambda url: unknown_keys(url, 300)),
+        ("auth keys, wrong token", ["--token", "right-token"], auth_keys),
+    ]
+    for name, flags, flood in cases:
+        with EmbeddedEngine(flags) as engine:
+            if not flags:  # warm: one brain made, its trainer's answers flowing
+                asyncio.run(train(engine.url, FUZZED, range(1)))
+            before = rss_mib(engine.process.pid)
+            asyncio.run(flood(engine.url))
+            time.sleep(SETTLE_S)
+            after = rss_mib(engine.process.pid)
+            failures = engine.failures()
+        print(
+            f"memory: {name}: engine RSS {before:.1f} -> {after:.1f} MiB "
+            f"({after - before:+.1f} MiB); internal errors: {len(failures)}",
+            flush=True,
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--examples", type=int, default=2000, help="Hypothesis examples (batches)")
+    parser.add_argument(
+        "--memory", action="store_true", help="the memory floods instead of Hypothesis"
+    )
     args = parser.parse_args()
+    if args.memory:
+        memory()
+        return
     started = time.monotonic()
     with EmbeddedEngine() as fuzzed, EmbeddedEngine() as twin:
         tally = fuzz(fuzzed, twin, args.examples, CONTROL)
