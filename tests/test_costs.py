@@ -162,6 +162,11 @@ async def test_two_savebrains_at_once_write_one_checkpoint_and_both_are_answered
         assert "saved to" in first["Message"], first
         assert first["Message"] == second["Message"]  # the same checkpoint, written once
         await logged(engine, "joins the checkpoint being written")
+        await logged(engine, f"brain '{agent}' saved:")  # the log may come after the answers
+        # A line the engine logs later (a refused event): once it is read, so is any line
+        # a second write had logged before the answers went.
+        await rec.call("NoSuchEvent", {})
+        await logged(engine, "NoSuchEvent")
         written = [line for line in engine.output if f"brain '{agent}' saved:" in line]
         assert len(written) == 1, written
         await rec.disconnect()
