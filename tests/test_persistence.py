@@ -89,6 +89,52 @@ async def test_after_kill_9_a_restart_resumes_from_the_last_autosave(engines) ->
     assert (await rec.next("ReceiveLoss"))["ModelVersion"] == before["ModelVersion"] + 1
 
 
+async def test_kill_9_after_calls_since_the_last_save_resumes_exactly_at_that_save(
+    engines,
+) -> None:
+    """The crash promise (docs/BRAINS.md): what came after the last checkpoint is lost, and
+    nothing else. Autosave is off, so the last checkpoint is the SaveBrain's, at Step 12."""
+    engine, rec = await engines("--autosave-seconds", "0")
+    agent = unique_agent("crashed")
+    saved = await trained(rec, agent)
+    reply = await rec.call("SaveBrain", {"Agent": agent})
+    assert "Errors" not in reply, reply
+    answer = await rec.call("Predict", {"Agent": agent, **PROBE})
+    assert rec.pending("ReceivePrediction") == [answer]
+    after = await trained(rec, agent, calls=5)  # learnt after the save, lost by the kill
+    assert (saved["Step"], after["Step"]) == (12, 17) and after["Unsaved"], after
+    assert after["ModelVersion"] > saved["ModelVersion"]
+    kill(engine)
+
+    engine, rec = await engines()
+    again = await rec.call("Predict", {"Agent": agent, **PROBE})  # its first use resumes it
+    assert (again["Step"], again["ModelVersion"]) == (saved["Step"], saved["ModelVersion"])
+    assert again["QValues"] == answer["QValues"] and again["Action"] == answer["Action"]
+    status = await rec.brain(agent)
+    assert (status["BufferFill"], status["Unsaved"]) == (saved["BufferFill"], False), status
+    rec.pending("ReceivePrediction")  # Predict's
+    ack = await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
+    assert ack["Step"] == saved["Step"] + 1  # the observation remembered at the save
+
+
+async def test_kill_9_between_autosaves_resumes_at_the_newest_checkpoint(engines, tmp_path) -> None:
+    engine, rec = await engines("--autosave-seconds", "1")
+    agent = unique_agent("between")
+    await trained(rec, agent)
+    await all_saved(rec, agent)
+    for _ in range(3):  # calls with an autosave due while they run, or not
+        await trained(rec, agent, calls=3)
+    sent = (await rec.brain(agent))["Step"]
+    kill(engine)
+    newest = checkpoints.newest(checkpoints.folder_for(tmp_path, agent))
+    on_disk = checkpoints.read_meta(newest)["step"]
+    assert 12 <= on_disk <= sent == 21
+
+    engine, rec = await engines()
+    again = await rec.call("Predict", {"Agent": agent, **PROBE})
+    assert again["Step"] == on_disk  # exactly the newest checkpoint: no more, no less
+
+
 async def test_a_clean_stop_saves_every_brain_that_changed(engines) -> None:
     engine, rec = await engines("--autosave-seconds", "0")
     agents = [unique_agent("stopping") for _ in range(3)]
