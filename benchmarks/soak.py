@@ -343,7 +343,8 @@ def percentile(values: list[float], q: float) -> float:
 
 async def case_status_flood(args) -> None:
     with tempfile.TemporaryDirectory(prefix="soak-") as state:
-        engine = engine_at(args.engine_root, ["--state-dir", state, "--autosave-seconds", "0"])
+        flags = ["--state-dir", state, "--autosave-seconds", "0", *args.engine_args.split()]
+        engine = engine_at(args.engine_root, flags)
         await asyncio.to_thread(engine.start)
         try:
             await make_brains(engine.url, args.brains)
@@ -477,7 +478,9 @@ def main() -> None:
     parser.add_argument(
         "--engine-root", default=None, help="the cost cases: run the engine of this checkout"
     )
-    parser.add_argument("--engine-args", default="", help="deaf-status: more engine flags")
+    parser.add_argument(
+        "--engine-args", default="", help="status-flood, deaf-status: more engine flags"
+    )
     args = parser.parse_args()
     if args.case != "churn":
         asyncio.run(CASES[args.case](args))
