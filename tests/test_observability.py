@@ -42,9 +42,9 @@ def test_a_tally_takes_a_window_of_means_and_episodes() -> None:
     assert tally.take("a", 3, 1, 40, 0.1) is None  # a fresh window
 
 
-async def play(rec: Recorder, agent: str, calls: int, episode: int = 10) -> None:
+async def play(rec: Recorder, agent: str, calls: int, episode: int = 10, epochs: int = 1) -> None:
     for i in range(calls):
-        payload = transition(agent, BatchSize=8, Epochs=1, Reward=float(i % 3))
+        payload = transition(agent, BatchSize=8, Epochs=epochs, Reward=float(i % 3))
         payload["Done"] = i % episode == episode - 1
         if i:  # the first says where it starts; after each Done a call starts the next
             del payload["PreviousObservations"]
@@ -98,6 +98,53 @@ async def test_logdir_gets_one_run_per_brain_that_tensorboard_reads(tmp_path) ->
         assert [e.value for e in events.Scalars("episode/return")][0] == 9.0
 
 
+def shown(brain: dict) -> dict[str, str]:
+    """A brain's counters as the dashboard should show them, from its GetStatus entry."""
+    saved = brain["SavedAt"]
+    return {
+        "Step": str(brain["Step"]),
+        "ModelVersion": str(brain["ModelVersion"]),
+        "TrainStep": str(brain["TrainStep"]),
+        "LastLoss": "–" if brain["LastLoss"] is None else "(a number)",  # compared below
+        "BufferFill": str(brain["BufferFill"]),
+        "PendingRounds": str(brain["PendingRounds"]),
+        "Clients": str(brain["Clients"]),
+        "Saved": f"{saved}{' (changed since)' if brain['Unsaved'] else ''}" if saved else "not yet",
+        "Memory": f"{brain['MemoryBytes'] / 2**20:.1f} MiB",
+    }
+
+
+async def counters_on(card) -> dict[str, str]:
+    """The counters the brain's card shows, as text: what a user reads."""
+    rows = {}
+    for pair in await card.locator("dl.counters > div").all():
+        rows[await pair.locator("dt").inner_text()] = await pair.locator("dd").inner_text()
+    return rows
+
+
+async def settled(rec: Recorder, agent: str) -> dict:
+    """The brain's status once its rounds are done, so that its numbers stay as they are."""
+    async with asyncio.timeout(30):
+        while (brain := await rec.brain(agent))["PendingRounds"]:
+            await asyncio.sleep(0.05)
+    return brain
+
+
+async def shows(card, brain: dict, timeout: float = 20) -> dict[str, str]:
+    """Wait until the card shows ``brain``'s counters (it asks GetStatus every 2 s)."""
+    expected, rows = shown(brain), {}
+    try:
+        async with asyncio.timeout(timeout):
+            while rows != expected:
+                await asyncio.sleep(0.1)
+                rows = await counters_on(card)
+                if rows and float(rows["LastLoss"]) == pytest.approx(brain["LastLoss"], rel=1e-3):
+                    rows["LastLoss"] = "(a number)"  # toPrecision(4): four significant digits
+    except TimeoutError:
+        raise AssertionError(f"the page shows {rows}, GetStatus says {expected}") from None
+    return rows
+
+
 @needs_chromium()
 async def test_the_dashboard_shows_a_brain_train_and_saves_it(tmp_path) -> None:
     from playwright.async_api import async_playwright
@@ -113,24 +160,43 @@ async def test_the_dashboard_shows_a_brain_train_and_saves_it(tmp_path) -> None:
             page = await browser.new_page(viewport={"width": 1100, "height": 700})
             await page.goto(engine.url + "/")
             await page.wait_for_selector("#connection.ok", timeout=20_000)
+            assert await page.locator("#connection").inner_text() == "connected"
             assert await page.locator("#empty").is_visible()
             rec = await Recorder(engine.url).connect()
-            await play(rec, agent, 40)
-            # The brain appears ...
+            await rec.trainers_running()
+            await play(rec, agent, 40, epochs=2)  # so TrainStep and ModelVersion differ
+            # The brain appears, with the numbers GetStatus gives ...
             card = page.locator(f"section[data-agent='{agent}']")
             await card.wait_for(timeout=20_000)
             assert not await page.locator("#empty").is_visible()
+            brain = await settled(rec, agent)
+            assert brain["ModelVersion"] > 0 and brain["LastLoss"] is not None, brain
+            await shows(card, brain)
+            assert await card.locator(".state").inner_text() == "training"
+            hp = brain["Hyperparameters"]
+            assert await card.locator(".hp").inner_text() == (
+                f"{hp['Layers']} x {hp['Nodes']} {hp['Activation']}, {hp['MaxActions']} "
+                f"actions, buffer {hp['BufferSize']}, batch {hp['BatchSize']}, "
+                f"{hp['Epochs']} epochs, lr {hp['LearningRate']}, gamma {hp['Gamma']}"
+            )
             # ... and its loss chart gains points, a second at a time, while it trains.
             points = f"(window.dashboard.series[{agent!r}] || {{loss: []}}).loss.length"
             await page.wait_for_function(f"{points} >= 1", timeout=20_000)
             first = await page.evaluate(points)
-            await play(rec, agent, 40)
+            await play(rec, agent, 40, epochs=2)
             await page.wait_for_function(f"{points} > {first}", timeout=20_000)
-            # The Save button writes a checkpoint.
+            trained = await settled(rec, agent)
+            assert trained["Step"] > brain["Step"]  # (a call after each Done stores nothing)
+            await shows(card, trained)
+            # The Save button writes a checkpoint, and the page says so and shows when.
             await card.locator("button[data-event=SaveBrain]").click()
-            await page.wait_for_function("window.dashboard.said.includes('saved to')")
+            said = page.locator("#said")
+            await said.filter(has_text="saved to").wait_for(timeout=20_000)
+            saved = await rec.brain(agent)
+            assert saved["SavedAt"] and not saved["Unsaved"], saved
+            rows = await shows(card, saved)
+            assert rows["Saved"] == saved["SavedAt"]
             assert checkpoints.newest(checkpoints.folder_for(tmp_path, agent)) is not None
-            await card.locator("dd").first.wait_for()
             await browser.close()
             await rec.disconnect()
     finally:
