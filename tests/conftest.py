@@ -42,6 +42,17 @@ def pytest_runtest_makereport(item, call):
     return report
 
 
+@pytest.fixture(autouse=True)
+def _the_shared_engine_logs_no_failure():
+    """A test after which the shared engine has logged a failure fails itself, so the report
+    names it (the session's end checks the whole run again, in ``stop_cleanly``)."""
+    before = len(_running[0].failures()) if _running else None
+    yield
+    if _running and before is not None:
+        new = _running[0].failures()[before:]
+        assert new == [], "the shared engine logged failures:\n" + "".join(new)
+
+
 @pytest.fixture(scope="session")
 def engine_url(shared_engine: EmbeddedEngine) -> str:
     assert shared_engine.url is not None
