@@ -250,7 +250,14 @@ class EngineIoClientFaults(logging.Filter):
     engine's: logged as warnings, without the traceback."""
 
     OWN_WARNING = "is not an accepted origin"
-    CLIENT_FAULTS = ("Session is disconnected", "Invalid session", "post request handler error")
+    # "Unknown receive error": a websocket message that is not an Engine.IO packet (an unknown
+    # packet type), after which python-engineio closes that connection.
+    CLIENT_FAULTS = (
+        "Session is disconnected",
+        "Invalid session",
+        "post request handler error",
+        "Unknown receive error",
+    )
 
     def filter(self, record: logging.LogRecord) -> bool:
         message = record.getMessage()

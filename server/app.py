@@ -75,6 +75,28 @@ class EnginePacket(socketio.packet.Packet):
     json = codec
     uses_binary_events = False
 
+    def decode(self, encoded_packet: Any) -> int:
+        try:
+            return super().decode(encoded_packet)
+        except ValueError as error:  # bad JSON (JSONDecodeError), a bad id or attachment count
+            raise MalformedPacket(str(error)) from None
+
+    def add_attachment(self, attachment: Any) -> bool:
+        try:
+            return super().add_attachment(attachment)
+        except ValueError as error:
+            raise MalformedPacket(str(error)) from None
+
+
+class MalformedPacket(ValueError):
+    """What a client sent is not a Socket.IO packet: the client's fault, not the engine's."""
+
+
+# What python-socketio raises, after a packet decoded, for a packet no client should send.
+SOCKETIO_CLIENT_FAULTS = frozenset(
+    {"Unexpected binary packet", "Unexpected CONNECT_ERROR packet.", "Unknown packet type."}
+)
+
 
 # A Socket.IO 2 client (the Unreal SocketIO Client plugin 1.5.5 and older) opens an Engine.IO 4
 # connection but never sends the CONNECT packet that joins a namespace, so nothing it emits is
@@ -105,6 +127,25 @@ def _packet_bytes(item: Any) -> int:
     return len(data) if isinstance(data, str | bytes) else 0
 
 
+class _WholeBody:
+    """A request body whose ``read(n)`` returns all ``n`` bytes (aiohttp's ``read(n)`` returns
+    at most ``n``). A client that ends the request early raises ``IncompleteReadError``,
+    which python-engineio logs as the client's fault."""
+
+    def __init__(self, content: Any):
+        self._content = content
+
+    async def read(self, length: int = -1) -> bytes:
+        if length < 0:
+            return await self._content.read()
+        return await self._content.readexactly(length)
+
+
+def _whole_body(environ: dict) -> dict:
+    environ["wsgi.input"] = _WholeBody(environ["wsgi.input"])
+    return environ
+
+
 class EngineServer(socketio.AsyncServer):
     """python-socketio's server, which also notices connections that never join, and cuts
     off a client that does not read what it is sent (``Limits.max_queued_bytes`` and
@@ -115,8 +156,38 @@ class EngineServer(socketio.AsyncServer):
         self.max_queued_packets = max_queued_packets
         self.max_queued_bytes = max_queued_bytes
         self.eio.create_queue = SizedQueue  # each Engine.IO socket's queue (engineio 4)
+        # python-engineio's aiohttp driver reads a polling POST with StreamReader.read(n),
+        # which gives what has arrived so far, not n bytes: a payload of a few hundred kB came
+        # cut, and failed in the handler (tests/test_transports.py). This server's own copy of
+        # the driver's table reads the whole body; the module's table is left as it is.
+        translate = self.eio._async["translate_request"]
+        self.eio._async = {
+            **self.eio._async,
+            "translate_request": lambda request: _whole_body(translate(request)),
+        }
         self._cut: set[str] = set()  # Engine.IO sids being disconnected for not reading
+        self._malformed_log = LogThrottle("this address")
         self._faked: set[str] = set()  # Engine.IO sids told of an event only Socket.IO raises
+
+    async def _handle_eio_message(self, eio_sid, data):
+        """A packet that is not Socket.IO (JSON cut short, an unknown type) ends its client's
+        connection with a warning, as Socket.IO's reference server closes on a parse error:
+        python-socketio would log each as an engine error, with a traceback, and go on."""
+        try:
+            await super()._handle_eio_message(eio_sid, data)
+        except ValueError as error:
+            if not isinstance(error, MalformedPacket) and str(error) not in SOCKETIO_CLIENT_FAULTS:
+                raise
+            peer = _peer(self.environ.get(eio_sid) or {})
+            self._malformed_log.warning(
+                log,
+                peer,
+                "a client from %s sent what is not a Socket.IO packet (%s): disconnecting it",
+                peer,
+                shown_key(str(error)),
+            )
+            self._binary_packet.pop(eio_sid, None)
+            await self.eio.disconnect(eio_sid)
 
     async def _send_packet(self, eio_sid, pkt):  # python-socketio's hooks: acks ...
         if not await self._cut_if_not_reading(eio_sid):
