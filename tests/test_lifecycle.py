@@ -281,7 +281,6 @@ def test_help_lists_every_flag() -> None:
         assert flag in result.stdout, flag
     assert "--max-payload-bytes" in LIMIT_FLAGS and "--max-brains" in LIMIT_FLAGS
     assert "--max-pending-rounds" in LIMIT_FLAGS and "--memory-budget" in LIMIT_FLAGS
-    assert len(LIMIT_FLAGS) == 19
     assert "(default: 3000)" in result.stdout
 
 

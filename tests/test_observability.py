@@ -130,6 +130,13 @@ async def settled(rec: Recorder, agent: str) -> dict:
     return brain
 
 
+def loss_shown(rows: dict[str, str]) -> float | None:
+    try:
+        return float(rows["LastLoss"])
+    except (KeyError, ValueError):  # no card yet, or "–": no loss yet
+        return None
+
+
 async def shows(card, brain: dict, timeout: float = 20) -> dict[str, str]:
     """Wait until the card shows ``brain``'s counters (it asks GetStatus every 2 s)."""
     expected, rows = shown(brain), {}
@@ -138,7 +145,7 @@ async def shows(card, brain: dict, timeout: float = 20) -> dict[str, str]:
             while rows != expected:
                 await asyncio.sleep(0.1)
                 rows = await counters_on(card)
-                if rows and float(rows["LastLoss"]) == pytest.approx(brain["LastLoss"], rel=1e-3):
+                if loss_shown(rows) == pytest.approx(brain["LastLoss"], rel=1e-3):
                     rows["LastLoss"] = "(a number)"  # toPrecision(4): four significant digits
     except TimeoutError:
         raise AssertionError(f"the page shows {rows}, GetStatus says {expected}") from None
