@@ -6,7 +6,7 @@ import urllib.error
 import urllib.request
 
 import pytest
-from harness import Recorder, logged, stop_cleanly, transition, unique_agent
+from harness import Recorder, TrainerGate, logged, stop_cleanly, transition, unique_agent
 
 from clients.embedded import EmbeddedEngine
 from server.pacing import TELL_EVERY_S, ConnectionPace
@@ -55,14 +55,6 @@ def paced():
     stop_cleanly(engine)
 
 
-@pytest.fixture(scope="module")
-def one_at_a_time():
-    engine = EmbeddedEngine(["--max-calls-in-flight", "1"])
-    engine.start()
-    yield engine
-    stop_cleanly(engine)
-
-
 async def served_again(rec: Recorder, timeout: float = 30.0) -> dict:
     """The first GetStatus the connection's bucket lets in again (a refusal names the pace)."""
     deadline = asyncio.get_running_loop().time() + timeout
@@ -102,19 +94,29 @@ async def test_a_flood_is_refused_naming_the_limit_and_the_connection_stays_usab
     await rec.disconnect()
 
 
-async def test_a_second_event_while_one_is_in_flight_is_refused(one_at_a_time) -> None:
-    rec = await Recorder(one_at_a_time.url).connect()
-    agent = unique_agent("busy")
-    await rec.learn(transition(agent))
-    # SaveBrain waits for the training process to write: the next event arrives meanwhile.
-    saving = asyncio.create_task(rec.call("SaveBrain", {"Agent": agent}))
-    await asyncio.sleep(0)  # sent first
-    refused = await rec.call("GetStatus", {})
-    assert refused["Errors"][0]["Field"] == "(connection)", refused
-    assert "MaxCallsInFlight" in refused["Errors"][0]["Problem"]
-    saved = await saving
-    assert "Errors" not in saved, saved
-    await rec.disconnect()
+async def test_a_second_event_while_one_is_in_flight_is_refused(tmp_path, monkeypatch) -> None:
+    gate = TrainerGate(tmp_path, monkeypatch)  # the trainer waits at its start until let go
+    engine = EmbeddedEngine(["--max-calls-in-flight", "1"])
+    engine.start()
+    try:
+        await gate.held()
+        rec = await Recorder(engine.url).connect()
+        agent = unique_agent("busy")
+        await rec.learn(transition(agent))
+        # SaveBrain waits for the training process to write it, and that one is held: the
+        # next event arrives while it is in flight, however fast the machine.
+        saving = asyncio.create_task(rec.call("SaveBrain", {"Agent": agent}))
+        await asyncio.sleep(0)  # sent first
+        refused = await rec.call("GetStatus", {})
+        assert refused["Errors"][0]["Field"] == "(connection)", refused
+        assert "MaxCallsInFlight" in refused["Errors"][0]["Problem"]
+        assert not saving.done()
+        gate.open()
+        saved = await saving
+        assert "Errors" not in saved, saved
+        await rec.disconnect()
+    finally:
+        stop_cleanly(engine)
 
 
 # -- a client that does not read ------------------------------------------------------------
