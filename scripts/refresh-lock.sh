@@ -21,7 +21,7 @@ uv_args=("$@")
 [ ${#uv_args[@]} -gt 0 ] || uv_args=(--upgrade)
 .venv-lock/bin/uv pip compile pyproject.toml requirements/torch-deps.in \
   --extra dev --excludes requirements/excludes.txt --universal --python-version 3.11 \
-  --generate-hashes --custom-compile-command "bash scripts/refresh-lock.sh" \
+  --generate-hashes --custom-compile-command "bash scripts/refresh-lock.sh" --quiet \
   --output-file requirements/lock.txt "${uv_args[@]}"
 (cd tests/js && npm update --package-lock-only --no-audit --no-fund --silent)
 
