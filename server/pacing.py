@@ -5,19 +5,29 @@ A careless or hostile client must not take the engine from the others. Each conn
 a token bucket of ``MaxEventsPerSecond`` (a burst of as many) and at most
 ``MaxCallsInFlight`` events handled at once. Events that cost far more than a transition have
 a bucket of their own besides (``COSTLY``): a GetStatus costs one token per brain it lists
-(with 1024 brains, 20-30 ms of the event loop, about 5000 times a transition's cost), a
-SaveBrain, LoadBrain or DeleteBrain one token of a small allowance (each is disk work). What is
+and per saved brain's name it lists (with 1024 brains, 20-30 ms of the event loop, about
+5000 times a transition's cost; ``status_cost``), a SaveBrain, LoadBrain or DeleteBrain one
+token of a small allowance (each is disk work). What is
 over is refused with a ReceiveError naming the event and its pace (told at most once a second,
 so a flood does not earn a flood of errors) and the connection stays usable. A client that
 stops reading its socket is cut off once ``MaxQueuedBytes`` (or ``MaxQueuedPackets``) wait for
 it (``server/app.py``, ``EngineServer``).
+
+Every pace is one connection's: a client with N connections has N of each allowance, and the
+number of connections is not bounded here (docs/SECURITY.md says what bounds it). A brain
+resumed from its checkpoint by the first CallLearningEngine, Predict or GetStatus that names it
+reads the disk as a LoadBrain does, but takes no LoadBrain token: finding out would mean
+decoding every transition before its pace is taken; MaxEventsPerSecond bounds those.
 """
 
 import time
 from collections.abc import Callable
 
 from protocol import events
+from protocol.inbound import _as_object
+from protocol.keys import value_of
 from protocol.limits import Limits
+from protocol.wire import ProtocolError
 
 TELL_EVERY_S = 1.0  # at most one ReceiveError a second for events refused for the pace
 
@@ -115,6 +125,23 @@ class ConnectionPace:
             return False
         self._told_at = now
         return True
+
+
+def status_cost(payload: object, in_memory: int, saved_only: int, limits: Limits) -> int:
+    """What a GetStatus takes of MaxStatusBrainsPerSecond: a token per brain it lists (every
+    brain ``in_memory``, or the one its Agent names) and one per name of a brain on disk only
+    (``saved_only``: SavedBrains lists every one, whatever it asks, and they have no budget).
+
+    The payload is read as ``decode`` reads it, a JSON string included (game engines send
+    strings): a string naming one Agent costs as little as an object naming it. Only costly
+    events come here, so a transition is never parsed twice. A payload that ``decode`` will
+    refuse costs one token: it lists nothing."""
+    try:
+        request = _as_object(payload, limits)
+    except ProtocolError:
+        return 1
+    listed = 1 if value_of(request, "Agent") is not None else in_memory
+    return max(1, listed + saved_only)
 
 
 def _wire_name(field: str) -> str:
