@@ -30,14 +30,14 @@ from protocol.inbound import (
     answers_option,
     decode,
 )
-from protocol.keys import shown_key, value_of
+from protocol.keys import shown_key
 from protocol.outbound import BrainSecond, Dashboard, EngineInfo, ErrorReply, Log, Loss, Status
 from protocol.wire import FieldProblem, ProtocolError, WireModel
 from server import ENGINE_NAME, __version__, access, dashboard
 from server.logthrottle import LogThrottle
 from server.metrics import TensorBoard, scalars
 from server.monitor import LoopLag, engine_process
-from server.pacing import ConnectionPace
+from server.pacing import ConnectionPace, status_cost
 from server.registry import BrainRegistry, Observed
 from server.settings import EngineSettings
 from server.statedir import check_state_dir
@@ -585,13 +585,16 @@ class Engine:
 
     def _cost(self, event: str, args: tuple) -> int:
         """What an event takes of its own allowance (``server/pacing.COSTLY``): a GetStatus,
-        one token per brain it lists: every brain in memory, unless it names one Agent."""
+        one token per brain and per saved brain's name it lists (``status_cost``)."""
         if event != events.GET_STATUS:
             return 1
-        payload = args[0] if args else None
-        if isinstance(payload, dict) and value_of(payload, "Agent") is not None:
-            return 1
-        return max(1, len(self.registry.brains))
+        brains = self.registry.brains
+        return status_cost(
+            args[0] if args else None,
+            len(brains),
+            len(self.registry.store.known - brains.keys()),  # its SavedBrains
+            self.limits,
+        )
 
     async def _call_learning_engine(self, sid: str, payload: Any) -> dict:
         observed = await self.registry.observe(decode(CallLearningEngine, payload, self.limits))
