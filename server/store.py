@@ -8,10 +8,14 @@ weights it answers with, off the loop in a worker thread, and renames or removes
 The state folder's bytes are bounded by ``--max-state-bytes`` (0: unbounded): each brain's
 folder is measured at start and after each checkpoint, and a save that would take the folder
 past the bound is refused (``StateFull``), or, with ``--evict-saved-brains``, first makes room
-by removing the least recently written brains that are only on disk.
+by removing the least recently written brains that are only on disk. A save's estimate is
+reserved from the moment it is let through until it is answered (or abandoned, or its brain
+deleted): saves asked for in one go (an autosave round, SaveBrains from many connections) each
+see the others' and cannot take the folder past the bound together.
 """
 
 import asyncio
+import contextlib
 import itertools
 import logging
 import os
@@ -56,6 +60,11 @@ class BrainStore:
         self.known: set[str] = set()  # names with a checkpoint on disk, as far as this engine knows
         self.sizes: dict[str, int] = {}  # agent -> bytes of its folder, as last measured
         self.written: dict[str, float] = {}  # agent -> when its newest checkpoint was written
+        # agent -> the bytes its next checkpoint may take, from make_room until it is answered
+        self._reserved: dict[str, int] = {}
+        # Saves of brains deleted while they were written: their answers are no one's, and
+        # what they wrote goes. (One int per such delete; a Drop can leave one never answered.)
+        self._dropped: set[int] = set()
 
     def folder(self, agent: str) -> Path:
         return checkpoints.folder_for(self.state_dir, agent)
@@ -75,21 +84,27 @@ class BrainStore:
 
     @property
     def used_bytes(self) -> int:
-        """The state folder's bytes of brains, as this engine knows them."""
-        return sum(self.sizes.values())
+        """The state folder's bytes of brains, as this engine knows them: a brain being saved
+        counts the larger of its folder and its new checkpoint's estimate (the older
+        checkpoints go once the new one is whole)."""
+        return sum(self._held(agent) for agent in self.sizes.keys() | self._reserved.keys())
+
+    def _held(self, agent: str) -> int:
+        return max(self.sizes.get(agent, 0), self._reserved.get(agent, 0))
 
     def make_room(self, agent: str, estimate: int, in_use: set[str]) -> None:
         """Before a checkpoint of ``agent`` of about ``estimate`` bytes: StateFull if it would
         take the state folder past ``max_bytes``, unless ``evict`` and removing saved brains
         (least recently written first; never one in ``in_use``, in memory or being saved)
-        makes room. Each brain removed is logged."""
-        if not self.max_bytes:
-            return
-        after = self.used_bytes - self.sizes.get(agent, 0) + estimate
-        if after <= self.max_bytes:
+        makes room. Each brain removed is logged. Let through, the estimate is reserved for
+        the save that follows (``save``) until it is answered."""
+        after = self.used_bytes - self._held(agent) + estimate
+        if not self.max_bytes or after <= self.max_bytes:
+            self._reserved[agent] = estimate
             return
         if self.evict:
-            spare = set(self.sizes) - in_use - self._saving.keys() - {agent}
+            spare = set(self.sizes) - in_use - self._saving.keys() - self._reserved.keys()
+            spare.discard(agent)
             for other in sorted(spare, key=lambda name: self.written.get(name, 0.0)):
                 freed = self.sizes.get(other, 0)
                 self.remove(other)
@@ -103,6 +118,7 @@ class BrainStore:
                     self.max_bytes,
                 )
                 if after <= self.max_bytes:
+                    self._reserved[agent] = estimate
                     return
         raise StateFull(
             f"a checkpoint of brain '{agent}' (about {estimate:,} bytes) would take the state "
@@ -135,6 +151,19 @@ class BrainStore:
         return aside
 
     def remove(self, agent: str) -> None:
+        """The brain's folder goes, and any save of it in flight is dropped: whoever waits on
+        it hears that the brain was deleted, and its late answer is ignored, so what the
+        trainer writes then goes too (``answered``) and the brain never comes back."""
+        for request, pending in list(self.pending.items()):
+            if pending.agent == agent:
+                del self.pending[request]
+                self._dropped.add(request)
+                if not pending.done.done():
+                    pending.done.set_result(
+                        f"brain '{agent}' was deleted while its checkpoint was being written"
+                    )
+        self._saving.pop(agent, None)
+        self._reserved.pop(agent, None)
         checkpoints.remove(self.folder(agent))
         self.known.discard(agent)
         self.sizes.pop(agent, None)
@@ -150,9 +179,17 @@ class BrainStore:
         return message, pending
 
     def answered(self, request: int, answer: Any) -> PendingSave | None:
+        """A trainer's answer to a save (or why none will come). None if the save is no one's
+        (its brain was deleted meanwhile): then what it wrote is removed."""
+        if request in self._dropped:
+            self._dropped.discard(request)
+            if isinstance(answer, Saved):
+                self._discard(answer)
+            return None
         pending = self.pending.pop(request, None)
         if pending is not None and self._saving.get(pending.agent) == request:
             del self._saving[pending.agent]
+            self._reserved.pop(pending.agent, None)
         if pending is not None and not pending.done.done():
             pending.done.set_result(answer)
         if pending is not None and isinstance(answer, Saved):
@@ -166,6 +203,16 @@ class BrainStore:
         for request, pending in list(self.pending.items()):
             if pending.agent in agents:
                 self.answered(request, why)
+
+    def _discard(self, late: Saved) -> None:
+        """A checkpoint written for a brain deleted meanwhile. Only that checkpoint goes: a
+        new brain of the same name may be writing its own in the folder."""
+        checkpoints.remove(Path(late.checkpoint))
+        with contextlib.suppress(OSError):  # it stays if anything else is in it
+            self.folder(late.agent).rmdir()
+        log.info(
+            "removed %s, written for brain '%s' after it was deleted", late.checkpoint, late.agent
+        )
 
 
 def _folder_bytes(folder: Path) -> int:

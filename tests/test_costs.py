@@ -316,3 +316,118 @@ async def test_a_collect_a_stopped_actor_never_answers_is_given_up(monkeypatch) 
     learners._incarnations[0] = "answered-before"
     with pytest.raises(TimeoutError):
         await learners._collect(0, _StoppedActor(), 0.0)
+
+
+# -- saves in flight: their bytes reserved, dropped by a delete, and a SaveBrain that joins ---
+
+
+def _registry(tmp_path: Path, max_bytes: int = 0):
+    from test_registry import LIMITS, Recorded
+
+    from server.registry import BrainRegistry
+
+    learners = Recorded()
+    store = BrainStore(tmp_path, with_buffer=True, max_bytes=max_bytes)
+    return BrainRegistry(LIMITS, learners, 0, 1 << 20, lambda *_: None, store), learners
+
+
+async def _learn(registry, agent: str, observations: str = "1011") -> None:
+    from protocol.inbound import CallLearningEngine, decode
+
+    call = {"Agent": agent, "LastAction": 1, "ActionSelected": 2, "Reward": 0.0}
+    payload = {**call, "Observations": observations}
+    await registry.observe(decode(CallLearningEngine, payload, registry.limits))
+
+
+def _saves(learners) -> list:
+    from server.messages import Save
+
+    return [message for message in learners.sent if isinstance(message, Save)]
+
+
+async def _asked(learners, count: int) -> list:
+    """The Saves sent, once there are ``count`` (a SaveBrain asks from its own task, and
+    nothing else runs here: a few turns of the loop are enough, or none will come)."""
+    for _ in range(100):
+        if len(_saves(learners)) >= count:
+            break
+        await asyncio.sleep(0)
+    assert len(_saves(learners)) == count, _saves(learners)
+    return _saves(learners)
+
+
+def _written(save, state_dir: Path) -> Saved:
+    """What a trainer does with a Save: the checkpoint written, and its answer."""
+    weights = {"w": np.zeros(1000, np.float32)}
+    path, size = checkpoints.write(Path(save.folder), save.meta, weights, weights, None)
+    return Saved(save.agent, save.generation, save.request, str(path), size, 0.1, 0)
+
+
+async def test_an_autosave_round_reserves_each_save_so_together_they_stay_in_the_budget(
+    tmp_path: Path,
+) -> None:
+    from server.registry import checkpoint_bound
+
+    registry, learners = _registry(tmp_path)
+    for index in range(10):
+        await _learn(registry, f"brain-{index}")
+    one = checkpoint_bound(registry._costs["brain-0"], with_buffer=True)
+    registry.store.max_bytes = 3 * one + one // 2  # room for three checkpoints, not ten
+    learners.sent.clear()
+    assert registry.autosave() == 3  # one synchronous loop: no save is answered meanwhile
+    assert len(_saves(learners)) == 3
+    assert registry.store.used_bytes == 3 * one <= registry.store.max_bytes
+    assert len(registry.unsaved()) == 10  # three being written, seven refused for now
+    for save in _saves(learners):  # answered: each folder counts as measured, and the
+        registry.trainer_answered([_written(save, tmp_path)])  # reservations are gone
+    assert registry.store.used_bytes == sum(registry.store.sizes.values())
+    assert registry.store._reserved == {}
+
+
+@pytest.mark.parametrize("recreated", [False, True])
+async def test_a_brain_deleted_while_it_is_saved_never_comes_back(
+    tmp_path: Path, recreated: bool
+) -> None:
+    from protocol.wire import ProtocolError
+
+    registry, learners = _registry(tmp_path, max_bytes=1 << 30)
+    await _learn(registry, "doomed")
+    saving = asyncio.create_task(registry.save("doomed"))
+    try:
+        [save] = await _asked(learners, 1)
+        await registry.delete("doomed")
+        if recreated:  # a new brain of that name, before the old save is answered
+            await _learn(registry, "doomed")
+        # The trainer was already writing: it finishes after the delete, and answers.
+        registry.trainer_answered([_written(save, tmp_path)])
+        assert checkpoints.newest(registry.store.folder("doomed")) is None
+        assert "doomed" not in registry.store.known and "doomed" not in registry.store.sizes
+        assert registry.store.used_bytes == 0  # nor is its reservation held
+        assert registry.store.in_flight("doomed") is None
+        if recreated:
+            assert registry.brains["doomed"].saved_at is None  # not the old one's checkpoint
+        with pytest.raises(ProtocolError) as refused:
+            await asyncio.wait_for(saving, 10)
+        assert "was deleted while its checkpoint was being written" in refused.value.message
+    finally:
+        saving.cancel()
+
+
+async def test_a_savebrain_after_changes_waits_for_the_next_checkpoint_not_the_one_in_flight(
+    tmp_path: Path,
+) -> None:
+    registry, learners = _registry(tmp_path)
+    await _learn(registry, "busy")
+    first = asyncio.create_task(registry.save("busy"))
+    [save] = await _asked(learners, 1)
+    await _learn(registry, "busy", "1100")  # a transition the checkpoint being written lacks
+    later = [asyncio.create_task(registry.save("busy")) for _ in range(3)]
+    await asyncio.sleep(0)  # they run up to their wait
+    registry.trainer_answered([written := _written(save, tmp_path)])
+    assert written.checkpoint in (await asyncio.wait_for(first, 10)).message
+    saves = await _asked(learners, 2)  # one follow-up for the three, with the transition
+    assert not any(task.done() for task in later)
+    registry.trainer_answered([follow_up := _written(saves[1], tmp_path)])
+    answers = await asyncio.wait_for(asyncio.gather(*later), 10)
+    assert all(follow_up.checkpoint in answer.message for answer in answers), answers
+    assert len(_saves(learners)) == 2
