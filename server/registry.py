@@ -340,6 +340,8 @@ class BrainRegistry:
         for message in messages:
             brain = self.brains.get(message.agent)
             if brain is None:
+                if isinstance(message, Saved | SaveFailed):  # its waiters hear; or, deleted,
+                    self.store.answered(message.request, message)  # what it wrote goes
                 continue  # deleted since
             try:
                 heard = self._apply(brain, message)
@@ -379,6 +381,8 @@ class BrainRegistry:
                 return brain.brain_failed(message)
             case Saved() | SaveFailed():
                 pending = self.store.answered(message.request, message)
+                if pending is None:
+                    return None  # a save of a brain deleted since (this one is a new one)
                 brain.saving = False
                 if isinstance(message, Saved) and pending is not None:
                     brain.saved(message, pending.saved_at)
@@ -483,8 +487,15 @@ class BrainRegistry:
                 agent=agent,
             )
         # A SaveBrain while the brain's checkpoint is being written joins that one: both are
-        # answered when it is written, and a flood of SaveBrains writes once.
+        # answered when it is written, and a flood of SaveBrains writes once. If the brain
+        # changed since that one was asked for, it lacks what this caller sent: this call
+        # waits for it, then asks for the next one, which the other such calls join.
         pending = self.store.in_flight(agent) if brain.saving else None
+        if pending is not None and brain.unsaved:
+            log.info("SaveBrain of '%s' waits for the checkpoint being written", agent)
+            await asyncio.wait_for(asyncio.shield(pending.done), SAVE_TIMEOUT_S)
+            if self.brains.get(agent) is brain and (brain.saving or brain.unsaved):
+                pending = self.store.in_flight(agent) if brain.saving else None
         if pending is not None:
             log.info("SaveBrain of '%s' joins the checkpoint being written", agent)
         else:
