@@ -62,8 +62,9 @@ class Limits(WireModel):
         2048,
         ge=1,
         description="brains one connection's GetStatus calls may list per second (a "
-        "GetStatus lists every brain in memory, or the one Agent it names; one GetStatus a "
-        "second is always allowed); past it, GetStatus is refused with ReceiveError",
+        "GetStatus lists every brain in memory, or the one Agent it names, and the name of "
+        "every brain on disk only, SavedBrains; one GetStatus a second is always allowed); "
+        "past it, GetStatus is refused with ReceiveError",
     )
     max_saves_per_second: int = Field(
         8,
