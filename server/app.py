@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING, Any
 
 import socketio
 from aiohttp import web
+from socketio import packet
+from socketio.msgpack_packet import MsgPackPacket
 
 from protocol import codec, events
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS
@@ -66,7 +68,33 @@ STOP_LIMIT_S = 9.0
 STARTING_TRAINERS_STOP_S = 10.0
 
 
-class EnginePacket(socketio.packet.Packet):
+class _RefusesMalformed:
+    """A packet class whose decode raises MalformedPacket for what no Socket.IO client sends:
+    bad JSON or msgpack, a bad id or attachment count, an event or ack whose data is not a
+    list (python-socketio would index it, and fail with a traceback)."""
+
+    _CARRY_LISTS = (packet.EVENT, packet.ACK, packet.BINARY_EVENT, packet.BINARY_ACK)
+
+    def decode(self, encoded_packet: Any) -> int:
+        try:
+            attachments = super().decode(encoded_packet)
+        except (ValueError, KeyError, TypeError) as error:  # msgpack's: a dict without keys
+            raise MalformedPacket(str(error) or type(error).__name__) from None
+        if self.packet_type in self._CARRY_LISTS and not isinstance(self.data, list | None):
+            raise MalformedPacket(
+                f"an event's data must be a list, [name, payload, ...], not "
+                f"{type(self.data).__name__}"
+            )
+        return attachments
+
+    def add_attachment(self, attachment: Any) -> bool:
+        try:
+            return super().add_attachment(attachment)
+        except ValueError as error:
+            raise MalformedPacket(str(error)) from None
+
+
+class EnginePacket(_RefusesMalformed, socketio.packet.Packet):
     """Socket.IO packets with orjson (``protocol/codec.py``), and never binary: the engine
     sends no bytes, so encoding skips python-socketio's walk of every payload looking for
     them. A client's binary packets still decode as before.
@@ -75,17 +103,9 @@ class EnginePacket(socketio.packet.Packet):
     json = codec
     uses_binary_events = False
 
-    def decode(self, encoded_packet: Any) -> int:
-        try:
-            return super().decode(encoded_packet)
-        except ValueError as error:  # bad JSON (JSONDecodeError), a bad id or attachment count
-            raise MalformedPacket(str(error)) from None
 
-    def add_attachment(self, attachment: Any) -> bool:
-        try:
-            return super().add_attachment(attachment)
-        except ValueError as error:
-            raise MalformedPacket(str(error)) from None
+class EngineMsgPackPacket(_RefusesMalformed, MsgPackPacket):
+    """``--serializer msgpack``'s packets, refusing what is not one as the JSON ones do."""
 
 
 class MalformedPacket(ValueError):
@@ -187,7 +207,7 @@ class EngineServer(socketio.AsyncServer):
                 shown_key(str(error)),
             )
             self._binary_packet.pop(eio_sid, None)
-            await self.eio.disconnect(eio_sid)
+            await self._end(eio_sid)
 
     async def _send_packet(self, eio_sid, pkt):  # python-socketio's hooks: acks ...
         if not await self._cut_if_not_reading(eio_sid):
@@ -218,8 +238,22 @@ class EngineServer(socketio.AsyncServer):
                 queued,
                 limit,
             )
-            await self.eio.disconnect(eio_sid)
+            await self._end(eio_sid)
         return True
+
+    async def _end(self, eio_sid: str) -> None:
+        """End a client's connection at once, dropping what waits to be sent to it.
+        python-engineio's own disconnect waits until its queue has been read, which a client
+        that does not read never does: the emit that cut it (the training notices' publisher,
+        say) would wait for ever, and its queue stay in memory."""
+        socket = self.eio.sockets.get(eio_sid)
+        if socket is None:
+            return
+        while not socket.queue.empty():
+            socket.queue.get_nowait()
+            socket.queue.task_done()
+        await socket.close(wait=False, reason=self.eio.reason.SERVER_DISCONNECT)  # sends CLOSE
+        self.eio.sockets.pop(eio_sid, None)
 
     async def _handle_eio_disconnect(self, eio_sid, reason):  # python-socketio's own hook
         self._cut.discard(eio_sid)
@@ -271,8 +305,9 @@ class EngineServer(socketio.AsyncServer):
 
 def _peer(environ: dict) -> str:
     """The address a client connected from, for the log."""
+    # python-engineio's aiohttp driver writes REMOTE_ADDR as 127.0.0.1 for every client.
     request = environ.get("aiohttp.request")
-    return environ.get("REMOTE_ADDR") or (request.remote if request else None) or "?"
+    return (request.remote if request else None) or environ.get("REMOTE_ADDR") or "?"
 
 
 def _room(agent: str) -> str:
@@ -298,7 +333,7 @@ class Engine:
             max_queued_bytes=self.limits.max_queued_bytes,
             async_mode="aiohttp",
             cors_allowed_origins=access.origin_policy(settings.cors_origin, self.hosts),
-            serializer=EnginePacket if settings.serializer == "json" else "msgpack",
+            serializer=EnginePacket if settings.serializer == "json" else EngineMsgPackPacket,
             max_http_buffer_size=self.limits.transport_buffer_bytes(),
         )
         self.app = web.Application(middlewares=[self.hosts.middleware])  # before every route

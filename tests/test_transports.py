@@ -3,6 +3,7 @@ official JS client start on HTTP long polling, where each emit is the body of a 
 camera frame sent raw or a long observation makes that body hundreds of kilobytes."""
 
 import asyncio
+import json
 import random
 from collections.abc import Iterator
 
@@ -46,8 +47,14 @@ async def test_a_payload_of_hundreds_of_kilobytes_arrives_whole(engine, transpor
 
 @pytest.mark.parametrize(
     "garbage",
-    ['42["CallLearningEngine",{"Agent": ', '49["CallLearningEngine"]', '9["CallLearningEngine"]'],
-    ids=["json-cut-short", "unknown-socketio-type", "unknown-engineio-type"],
+    [
+        '42["CallLearningEngine",{"Agent": ',
+        '42{"Agent": "x"}',
+        "42true",
+        '49["CallLearningEngine"]',
+        '9["CallLearningEngine"]',
+    ],
+    ids=["json-cut-short", "data-a-dict", "data-a-bool", "unknown-socketio-type", "not-engineio"],
 )
 async def test_what_is_not_a_socketio_packet_ends_that_connection_and_no_other(
     engine, garbage
@@ -77,3 +84,44 @@ async def test_what_is_not_a_socketio_packet_ends_that_connection_and_no_other(
     )
     assert ack["Agent"] == agent and ack["Step"] == 1
     await bystander.disconnect()
+
+
+async def test_cutting_a_client_that_does_not_read_holds_up_nobody(tmp_path) -> None:
+    """A long-polling client drives a brain and never reads: the training notices for that
+    brain pile up in its queue until the engine cuts it. The cut must not wait for that queue
+    to empty (it never would): the notices go on to the game that does read."""
+    engine = EmbeddedEngine(["--max-queued-packets", "16", "--state-dir", str(tmp_path)])
+    engine.start()
+    try:
+        agent = unique_agent("shared")
+        small = {"BatchSize": 4, "Epochs": 1}
+        polling = f"{engine.url}/socket.io/?EIO=4&transport=polling"
+        async with aiohttp.ClientSession() as session:
+            async with session.get(polling) as opened:  # Engine.IO's open
+                sid = json.loads((await opened.text())[1:])["sid"]
+            deaf = f"{polling}&sid={sid}"
+            event = "42" + json.dumps(["CallLearningEngine", transition(agent, **small)])
+            for body in ("40", event):  # join, and drive the brain: its notices come here too
+                async with session.post(deaf, data=body) as sent:
+                    assert sent.status == 200
+            reader = socketio.AsyncClient(reconnection=False)
+            losses: list[dict] = []
+            reader.on("ReceiveLoss", losses.append)
+            await reader.connect(engine.url, transports=["websocket"])
+            async with asyncio.timeout(120):  # rounds, each one notice for both clients
+                while not any("does not read" in line for line in engine.output):
+                    await reader.call(
+                        events.CALL_LEARNING_ENGINE, transition(agent, **small), timeout=30
+                    )
+                    await asyncio.sleep(0.02)
+            seen = len(losses)
+            async with asyncio.timeout(60):  # the reader still hears of new rounds
+                while len(losses) < seen + 3:
+                    ack = await reader.call(
+                        events.CALL_LEARNING_ENGINE, transition(agent, **small), timeout=30
+                    )
+                    assert "Errors" not in ack, ack
+                    await asyncio.sleep(0.05)
+            await reader.disconnect()
+    finally:
+        stop_cleanly(engine)
