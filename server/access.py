@@ -251,7 +251,7 @@ class EngineIoClientFaults(logging.Filter):
 
     OWN_WARNING = "is not an accepted origin"
     # "Unknown receive error": a websocket message that is not an Engine.IO packet (an unknown
-    # packet type), after which python-engineio closes that connection.
+    # packet type); python-engineio drops it and reads on.
     CLIENT_FAULTS = (
         "Session is disconnected",
         "Invalid session",

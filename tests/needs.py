@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-IN_CI = os.environ.get("CI", "").lower() in ("true", "1")
+IN_CI = os.environ.get("CI") == "true"  # as CI sets it, and as scripts/setup.sh reads it
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 JS_CLIENT = Path(__file__).parent / "js" / "node_modules" / "socket.io-client"

@@ -105,7 +105,8 @@ async def test_a_second_event_while_one_is_in_flight_is_refused(tmp_path, monkey
         await rec.learn(transition(agent))
         # SaveBrain waits for the training process to write it, and that one is held: the
         # next event arrives while it is in flight, however fast the machine.
-        saving = asyncio.create_task(rec.call("SaveBrain", {"Agent": agent}))
+        # The trainer, once let go, imports torch first: seconds on a busy machine.
+        saving = asyncio.create_task(rec.call("SaveBrain", {"Agent": agent}, timeout=120))
         await asyncio.sleep(0)  # sent first
         refused = await rec.call("GetStatus", {})
         assert refused["Errors"][0]["Field"] == "(connection)", refused
