@@ -130,7 +130,7 @@ class HostCheck:
         if host is None:
             return False
         name = host.name
-        if name == "localhost" or is_loopback(name) or name in self.allowed:
+        if is_loopback(name) or name in self.allowed:
             return True
         if name == self.listen_host:
             return True
