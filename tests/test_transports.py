@@ -125,3 +125,22 @@ async def test_cutting_a_client_that_does_not_read_holds_up_nobody(tmp_path) -> 
             await reader.disconnect()
     finally:
         stop_cleanly(engine)
+
+
+@pytest.mark.parametrize("garbage", [b"\xc1", b"\x93\x01\x02\x03"], ids=["not-msgpack", "a-list"])
+async def test_msgpack_that_is_not_a_packet_ends_that_connection(tmp_path, garbage) -> None:
+    engine = EmbeddedEngine(["--serializer", "msgpack", "--state-dir", str(tmp_path)])
+    engine.start()
+    try:
+        url = engine.url.replace("http", "ws", 1) + "/socket.io/?EIO=4&transport=websocket"
+        async with aiohttp.ClientSession() as session, session.ws_connect(url) as raw:
+            assert (await raw.receive_str()).startswith("0{")  # Engine.IO's open
+            await raw.send_bytes(garbage)  # a binary Engine.IO message: msgpack's packets
+            async with asyncio.timeout(EVENT_TIMEOUT_S):
+                while (message := await raw.receive()).type != aiohttp.WSMsgType.TEXT:
+                    pass
+            assert message.data == "1", message  # Engine.IO's close
+        said = await logged(engine, "sent what is not a Socket.IO packet")
+        assert "disconnecting it" in said
+    finally:
+        stop_cleanly(engine)  # and no failure in its log
