@@ -34,7 +34,6 @@ today's code say, for the figures before and after):
 
 import argparse
 import asyncio
-import contextlib
 import itertools
 import json
 import random
@@ -342,97 +341,99 @@ def percentile(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, int(q * len(ordered)))] * 1000 if ordered else 0.0
 
 
-@contextlib.asynccontextmanager
-async def case_engine(args, *flags: str):
-    """An engine for one cost case (``--engine-root``'s, if given), on a state folder of its
-    own and without autosave: ``async with case_engine(args, ...) as (engine, state)``."""
+async def case_status_flood(args) -> None:
     with tempfile.TemporaryDirectory(prefix="soak-") as state:
-        engine = engine_at(
-            args.engine_root, ["--state-dir", state, "--autosave-seconds", "0", *flags]
-        )
+        flags = ["--state-dir", state, "--autosave-seconds", "0", *args.engine_args.split()]
+        engine = engine_at(args.engine_root, flags)
         await asyncio.to_thread(engine.start)
         try:
-            yield engine, Path(state)
+            await make_brains(engine.url, args.brains)
+            # Warm-up, not counted: the probe's own brain, and the training process taking in
+            # the brains just made.
+            await probe(engine.url, time.monotonic() + 5.0, [])
+            for flood in (False, True):
+                latencies: list[float] = []
+                until = time.monotonic() + args.seconds
+                jobs = [probe(engine.url, until, latencies)]
+                if flood:
+                    jobs.append(status_flood(engine.url, until))
+                done = await asyncio.gather(*jobs)
+                answered, refused = done[1] if flood else (0, 0)
+                beside = "one connection flooding GetStatus" if flood else "no flood"
+                print(
+                    f"status flood ({args.brains} brains, {beside}): "
+                    f"a game's answer p50 {percentile(latencies, 0.5):.1f} ms, p99 "
+                    f"{percentile(latencies, 0.99):.1f} ms over {len(latencies)} answers"
+                    + (
+                        f"; GetStatus answered {answered / args.seconds:.1f}/s, refused "
+                        f"{refused / args.seconds:.0f}/s"
+                        if flood
+                        else ""
+                    )
+                )
         finally:
             await asyncio.to_thread(engine.stop)
 
 
-async def case_status_flood(args) -> None:
-    async with case_engine(args, *args.engine_args.split()) as (engine, _):
-        await make_brains(engine.url, args.brains)
-        # Warm-up, not counted: the probe's own brain, and the training process taking in
-        # the brains just made.
-        await probe(engine.url, time.monotonic() + 5.0, [])
-        for flood in (False, True):
-            latencies: list[float] = []
-            until = time.monotonic() + args.seconds
-            jobs = [probe(engine.url, until, latencies)]
-            if flood:
-                jobs.append(status_flood(engine.url, until))
-            done = await asyncio.gather(*jobs)
-            answered, refused = done[1] if flood else (0, 0)
-            beside = "one connection flooding GetStatus" if flood else "no flood"
-            print(
-                f"status flood ({args.brains} brains, {beside}): "
-                f"a game's answer p50 {percentile(latencies, 0.5):.1f} ms, p99 "
-                f"{percentile(latencies, 0.99):.1f} ms over {len(latencies)} answers"
-                + (
-                    f"; GetStatus answered {answered / args.seconds:.1f}/s, refused "
-                    f"{refused / args.seconds:.0f}/s"
-                    if flood
-                    else ""
-                )
-            )
-
-
 async def case_deaf_status(args) -> None:
-    async with case_engine(args, *args.engine_args.split()) as (engine, _):
-        await make_brains(engine.url, args.brains)
-        pid = engine.process.pid
-        start = resident_bytes(pid)
-        began = time.monotonic()
-        deaf = asyncio.create_task(
-            asyncio.to_thread(deaf_client, engine.url, 10**9, began + args.seconds)
-        )
-        samples = []
-        # Today's code would queue ~10 GB before its cut: the case stops at 1 GiB.
-        while not deaf.done() and time.monotonic() - began < args.seconds:
-            await asyncio.sleep(0.5)
-            samples.append(resident_bytes(pid) - start)
-            if samples[-1] > 1 << 30:
-                break
-        cut = next((line for line in engine.output if "does not read" in line), None)
-        peak = max(samples, default=0)
-        print(
-            f"deaf client asking for status ({args.brains} brains): engine RSS "
-            f"{start / 2**20:.0f} MiB, grew at most {peak / 2**20:.0f} MiB over "
-            f"{time.monotonic() - began:.1f} s; "
-            + (f"cut: {cut.split(': ', 1)[-1].strip()}" if cut else "not cut within the case")
-        )
-        print("  RSS growth samples (MiB):", " ".join(f"{m / 2**20:.0f}" for m in samples))
+    with tempfile.TemporaryDirectory(prefix="soak-") as state:
+        flags = ["--state-dir", state, "--autosave-seconds", "0", *args.engine_args.split()]
+        engine = engine_at(args.engine_root, flags)
+        await asyncio.to_thread(engine.start)
+        try:
+            await make_brains(engine.url, args.brains)
+            pid = engine.process.pid
+            start = resident_bytes(pid)
+            began = time.monotonic()
+            deaf = asyncio.create_task(
+                asyncio.to_thread(deaf_client, engine.url, 10**9, began + args.seconds)
+            )
+            samples = []
+            # Today's code would queue ~10 GB before its cut: the case stops at 1 GiB.
+            while not deaf.done() and time.monotonic() - began < args.seconds:
+                await asyncio.sleep(0.5)
+                samples.append(resident_bytes(pid) - start)
+                if samples[-1] > 1 << 30:
+                    break
+            cut = next((line for line in engine.output if "does not read" in line), None)
+            peak = max(samples, default=0)
+            print(
+                f"deaf client asking for status ({args.brains} brains): engine RSS "
+                f"{start / 2**20:.0f} MiB, grew at most {peak / 2**20:.0f} MiB over "
+                f"{time.monotonic() - began:.1f} s; "
+                + (f"cut: {cut.split(': ', 1)[-1].strip()}" if cut else "not cut within the case")
+            )
+            print("  RSS growth samples (MiB):", " ".join(f"{m / 2**20:.0f}" for m in samples))
+        finally:
+            await asyncio.to_thread(engine.stop)
 
 
 async def case_disk_churn(args) -> None:
-    budget = ["--max-state-bytes", args.max_state_bytes, "--evict-saved-brains"]
-    flags = ["--max-brains", "16", *(budget if args.max_state_bytes else [])]
-    async with case_engine(args, *flags) as (engine, state):
+    with tempfile.TemporaryDirectory(prefix="soak-") as state:
+        budget = ["--max-state-bytes", args.max_state_bytes, "--evict-saved-brains"]
+        flags = ["--state-dir", state, "--max-brains", "16", "--autosave-seconds", "0"]
+        engine = engine_at(args.engine_root, flags + (budget if args.max_state_bytes else []))
+        await asyncio.to_thread(engine.start)
         samples = []
-        for index in range(args.brains):  # each name once, from a connection that goes
-            client = socketio.AsyncClient(reconnection=False)
-            await client.connect(engine.url, transports=["websocket"], wait_timeout=10)
-            ack = await client.call("CallLearningEngine", call(f"churn-{index}", 1), timeout=60)
-            await client.disconnect()
-            assert "Errors" not in ack, ack
-            if index % 16 == 0:
-                samples.append(await asyncio.to_thread(folder_bytes, state))
-        samples.append(await asyncio.to_thread(folder_bytes, state))
-        removed = sum("removed saved brain" in line for line in engine.output)
-        print(
-            f"eviction churn ({args.brains} brains through --max-brains 16, "
-            f"--max-state-bytes {args.max_state_bytes or 'none'}): state folder at most "
-            f"{max(samples) / 2**20:.2f} MiB, {samples[-1] / 2**20:.2f} MiB at the end; "
-            f"saved brains removed: {removed}"
-        )
+        try:
+            for index in range(args.brains):  # each name once, from a connection that goes
+                client = socketio.AsyncClient(reconnection=False)
+                await client.connect(engine.url, transports=["websocket"], wait_timeout=10)
+                ack = await client.call("CallLearningEngine", call(f"churn-{index}", 1), timeout=60)
+                await client.disconnect()
+                assert "Errors" not in ack, ack
+                if index % 16 == 0:
+                    samples.append(await asyncio.to_thread(folder_bytes, Path(state)))
+            samples.append(await asyncio.to_thread(folder_bytes, Path(state)))
+            removed = sum("removed saved brain" in line for line in engine.output)
+            print(
+                f"eviction churn ({args.brains} brains through --max-brains 16, "
+                f"--max-state-bytes {args.max_state_bytes or 'none'}): state folder at most "
+                f"{max(samples) / 2**20:.2f} MiB, {samples[-1] / 2**20:.2f} MiB at the end; "
+                f"saved brains removed: {removed}"
+            )
+        finally:
+            await asyncio.to_thread(engine.stop)
 
 
 CASES = {

@@ -325,15 +325,6 @@ def answers_option(auth: Any, query_string: str) -> Answers:
         ) from None
 
 
-def requested_agent(payload: Any, limits: Limits) -> Any:
-    """The ``Agent`` a GetStatus payload names, as ``decode`` will find it (a JSON string, any
-    spelling of the key), or None: what it costs is known before it is decoded. ProtocolError
-    if it is not an object at all."""
-    payload = _as_object(payload, limits)
-    plan = _plan_of(GetStatus, tuple(payload))
-    return dict(zip(plan.field_names, plan.fields(payload), strict=True)).get("Agent")
-
-
 def decode(model: type[WireModel], payload: Any, limits: Limits) -> Decoded:
     """Validate a raw event payload into ``model``. Raises ProtocolError naming each bad field.
 

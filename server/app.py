@@ -623,10 +623,11 @@ class Engine:
         one token per brain and per saved brain's name it lists (``status_cost``)."""
         if event != events.GET_STATUS:
             return 1
+        brains = self.registry.brains
         return status_cost(
             args[0] if args else None,
-            len(self.registry.brains),
-            len(self.registry.saved_only),
+            len(brains),
+            len(self.registry.store.known - brains.keys()),  # its SavedBrains
             self.limits,
         )
 
@@ -690,7 +691,7 @@ class Engine:
             process=engine_process(),
             trainers=self.trainers.status(self.registry.brains_on),
             state_dir=str(self.settings.state_dir),
-            saved_brains=sorted(self.registry.saved_only),
+            saved_brains=sorted(self.registry.store.known - self.registry.brains.keys()),
             brains=await self.registry.status(request.agent, clients),
         )
         await self._tell(sid, self.registry.unknown_keys(request.agent, decoded.unknown_keys))

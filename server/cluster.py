@@ -575,7 +575,7 @@ class RayLearners:
         pending = asyncio.ensure_future(actor.collect.remote(self.engine_id, wait_s))
         if self._incarnations[index] is not None:
             return await asyncio.wait_for(pending, wait_s + ANSWER_S)
-        if not self._warned[index]:
+        if self._incarnations[index] is None and not self._warned[index]:
             done, _ = await asyncio.wait({pending}, timeout=START_WARNING_S)
             if not done:
                 self._warned[index] = True

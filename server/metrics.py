@@ -142,8 +142,7 @@ class TensorBoard:
         self._queue.put(("add", agent, scalars))
 
     def forget(self, agent: str) -> None:
-        """Close ``agent``'s event file now (its brain was deleted; an evicted one's closes
-        when it has been idle IDLE_WRITER_S)."""
+        """Close ``agent``'s event file now (its brain was deleted or evicted)."""
         self._queue.put(("forget", agent, None))
 
     def sync(self, timeout: float = 10.0) -> bool:

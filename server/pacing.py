@@ -24,7 +24,8 @@ import time
 from collections.abc import Callable
 
 from protocol import events
-from protocol.inbound import requested_agent
+from protocol.inbound import _as_object
+from protocol.keys import value_of
 from protocol.limits import Limits
 from protocol.wire import ProtocolError
 
@@ -136,10 +137,10 @@ def status_cost(payload: object, in_memory: int, saved_only: int, limits: Limits
     events come here, so a transition is never parsed twice. A payload that ``decode`` will
     refuse costs one token: it lists nothing."""
     try:
-        agent = requested_agent(payload, limits)
+        request = _as_object(payload, limits)
     except ProtocolError:
         return 1
-    listed = 1 if agent is not None else in_memory
+    listed = 1 if value_of(request, "Agent") is not None else in_memory
     return max(1, listed + saved_only)
 
 

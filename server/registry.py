@@ -317,11 +317,6 @@ class BrainRegistry:
     def memory_used(self) -> int:
         return sum(cost.memory_bytes for cost in self._costs.values())
 
-    @property
-    def saved_only(self) -> set[str]:
-        """Names of brains that are on disk and not in memory (GetStatus's SavedBrains)."""
-        return self.store.known - self.brains.keys()
-
     def _create(
         self, name: str, hp: Hyperparameters, width: int, frame_shape: tuple | None = None
     ) -> Brain:
@@ -389,7 +384,7 @@ class BrainRegistry:
                 if pending is None:
                     return None  # a save of a brain deleted since (this one is a new one)
                 brain.saving = False
-                if isinstance(message, Saved):
+                if isinstance(message, Saved) and pending is not None:
                     brain.saved(message, pending.saved_at)
                     log.info(
                         "brain '%s' saved: %s (%d bytes)",

@@ -7,6 +7,7 @@ import platformdirs
 from pydantic import BaseModel, ByteSize, ConfigDict, Field, field_validator, model_validator
 
 from protocol.limits import Limits
+from server.access import host_name
 
 
 class EngineSettings(BaseModel):
@@ -185,13 +186,7 @@ class EngineSettings(BaseModel):
     @field_validator("allowed_host")
     @classmethod
     def _host_names(cls, names: tuple[str, ...]) -> tuple[str, ...]:
-        if not names:
-            return names
-        # The Host check's own parsing; imported here, since server.access brings aiohttp
-        # (0.2 s), which --help and a refused flag need not wait for.
-        from server.access import host_name
-
-        return tuple(host_name(name) for name in names)
+        return tuple(host_name(name) for name in names)  # the Host check's own parsing
 
     @model_validator(mode="after")
     def _certificate_and_key(self) -> "EngineSettings":
