@@ -159,6 +159,11 @@ class SharedBrains:
             if self._joins(shared, engine, build):
                 shared.engines[engine] = build.generation
                 shared.orphaned_at = None
+                # The brain's Step is the most any engine acknowledged: after a lost learner
+                # each engine restores with its own count, and whichever rebuilds first is a
+                # race. Totals tell the others.
+                if build.counters.step > shared.counters.step:
+                    shared.counters = shared.counters._replace(step=build.counters.step)
                 if not shared.ready:  # it hears Created with the others
                     return []
                 weights = self.trainer.slots[agent].learner.weights()

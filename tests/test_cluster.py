@@ -17,7 +17,7 @@ from harness import Recorder, run_cli, stop_engine, transition, unique_agent
 
 from benchmarks import scale_out
 from clients.embedded import EmbeddedEngine
-from server.cluster import takes_connections
+from server.cluster import TOTALS_S, takes_connections
 
 ray = pytest.importorskip("ray")
 
@@ -143,6 +143,23 @@ async def steady(rec: Recorder, agent: str) -> dict:
     return brain
 
 
+async def agreed_step(on_a: Recorder, on_b: Recorder, agent: str) -> int:
+    """The brain's Step once both gateways show the same for a second. Each learns the
+    other's transitions from the learner's totals (every sharing.TOTALS_S): the two can
+    agree for a moment on a count that one's transition in flight is about to pass."""
+    async with asyncio.timeout(LEARNER_S):
+        since, agreed = None, None
+        while True:
+            step = (await on_a.brain(agent))["Step"]
+            if step != (await on_b.brain(agent))["Step"]:
+                since = None
+            elif since is None or step != agreed:
+                since, agreed = time.monotonic(), step
+            elif time.monotonic() - since >= 4 * TOTALS_S:
+                return step
+            await asyncio.sleep(0.05)
+
+
 async def test_two_gateways_of_one_cluster_name_share_a_brain_and_one_outlives_the_other(
     engines,
 ) -> None:
@@ -198,9 +215,7 @@ async def test_two_gateways_of_one_cluster_name_share_a_brain_and_one_outlives_t
                 await asyncio.sleep(0.05)
     from_b = await on_b.call("Predict", probe)
     on_b.pending("ReceivePrediction")
-    async with asyncio.timeout(LEARNER_S):  # both show the brain's steps, whoever sent them
-        while (steps := (await on_a.brain(agent))["Step"]) != (await on_b.brain(agent))["Step"]:
-            await asyncio.sleep(0.05)
+    steps = await agreed_step(on_a, on_b, agent)  # both show the brain's, whoever sent them
 
     # Gateway A dies; B goes on: its transitions train the brain, from where both left it.
     await on_a.disconnect()

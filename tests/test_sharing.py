@@ -116,6 +116,23 @@ def test_a_joiner_goes_on_from_the_counters_its_creator_brought(brains) -> None:
     assert joined.counters == Counters(40, 12, 12, 30, 30)
 
 
+def test_a_joiner_that_acknowledged_more_steps_raises_the_brains_step_for_every_engine(
+    brains,
+) -> None:
+    # After a learner is lost, each gateway restores the brain with the Step it acknowledged,
+    # and which one rebuilds it is a race: the one that counted more must not stay ahead of
+    # the others for ever (each engine shows the larger of its own and the learner's count).
+    brains.accept("A", create(1, counters=Counters(32, 5, 5, 24, 24)))
+    drain(brains)
+    [(_, joined)] = brains.accept("B", create(2, counters=Counters(36, 5, 5, 24, 24)))
+    assert joined.counters.step == 36
+    told = {whom: t.counters.step for whom, t in brains.totals() if isinstance(t, Totals)}
+    assert told == {"A": 36}  # B knows it already
+    brains.accept("A", add(1))
+    told = {whom: t.counters.step for whom, t in brains.totals() if isinstance(t, Totals)}
+    assert told == {"A": 37, "B": 37}
+
+
 def test_an_engine_that_asks_for_another_network_rebuilds_it_and_the_others_are_told(
     brains,
 ) -> None:
