@@ -42,7 +42,7 @@ from server.monitor import LoopLag, engine_process
 from server.pacing import ConnectionPace, status_cost
 from server.registry import BrainRegistry, Observed
 from server.settings import EngineSettings
-from server.statedir import check_state_dir
+from server.statedir import check_state_dir, lock_state_dir
 from server.store import BrainStore
 from server.supervisor import Trainers
 
@@ -341,6 +341,10 @@ class Engine:
         dashboard.add_routes(self.app)
         self.trainers = self._learner_service(settings)
         check_state_dir(settings.state_dir)
+        # One writer per folder, held until _stopped: gateways of one Ray cluster name share
+        # it, since their brains' learners write it (--ray local's cluster ends with this engine).
+        cluster = settings.cluster_name if settings.ray not in (None, "local") else None
+        self.state_lock = lock_state_dir(settings.state_dir, cluster)
         self.registry = BrainRegistry(
             self.limits,
             self.trainers,
@@ -480,6 +484,7 @@ class Engine:
                 "is lost, as after a crash)",
                 ", ".join(unsaved),
             )
+        self.state_lock.release()  # nothing writes the folder any more: the next engine may
 
     async def _seconds(self) -> None:
         """Once a second: every brain's second for TensorBoard and the dashboards watching."""
@@ -784,6 +789,7 @@ async def serve(settings: EngineSettings, stop: asyncio.Event) -> None:
     site = web.TCPSite(runner, settings.host, settings.port, ssl_context=tls)
     await site.start()
     port = runner.addresses[0][1] if runner.addresses else settings.port
+    engine.state_lock.listening(port)  # for the refusal of a second engine on its folder
     for warning in access.exposure_warnings(
         settings.host, settings.token, settings.cors_origin, settings.trust_proxy
     ):

@@ -6,9 +6,16 @@ stop. So the engine writes, syncs and removes a probe file before it listens, an
 start (exit code 2, as for any bad flag) if it cannot, or if less than MIN_FREE_BYTES are free.
 """
 
+import errno
+import json
+import logging
 import os
 import shutil
+import socket
+import sys
 from pathlib import Path
+
+log = logging.getLogger("neurostudio.statedir")
 
 # About a few small brains' checkpoints: less means the first saves would fail (or fill the
 # disk for everything else on the machine).
@@ -38,3 +45,243 @@ def check_state_dir(path: Path, min_free: int = MIN_FREE_BYTES) -> None:
             f"{min_free / 2**20:.0f} MiB the engine needs to save brains; free some space or "
             "give a folder on another disk"
         )
+
+
+# -- one writer per state dir --------------------------------------------------------------
+#
+# Two engines on one folder write the same brains' folders, rotate away each other's
+# checkpoints and clear each other's temporary folders (issue 25). So an engine holds a lock
+# on LOCK_FILE for its whole life: exclusive without --ray (its training processes are the
+# folder's only writers), shared between the --ray gateways of one cluster name (the learner
+# actor that holds a brain writes its checkpoints, one actor per brain and cluster name;
+# docs/CLUSTER.md). The lock is the operating system's, on an open file: it ends with the
+# process however that ends (kill -9 included), so a file left behind is never stale, only
+# rewritten. The file is never removed: a process that opened it just before the removal
+# would lock a file the next one no longer sees.
+LOCK_FILE = "engine.lock"
+# Held only while a gateway joins (a few milliseconds): "am I the first, and if not, of which
+# cluster name are the others?" must not interleave with another gateway's answer.
+GATEWAYS_FILE = "gateways.lock"
+# Lock errors that mean "this file system has no locks" (some network and FUSE mounts), not
+# "someone holds it": the engine then starts unguarded and says so, rather than not at all.
+_NO_LOCKS = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL}
+
+# The platform's lock calls. _try_lock returns the region it locked (which _unlock needs
+# again), or None where another process holds the lock.
+Region = tuple[int, int]
+
+if sys.platform == "win32":
+    import msvcrt
+
+    # msvcrt.locking has exclusive byte ranges only. A shared lock is one byte of SLOTS that
+    # each holder takes for itself; the exclusive lock is all of them, so it fails while any
+    # shared holder is there and keeps all of them out. The range lies far past the holder's
+    # details at the start of the file: Windows keeps other processes from reading locked bytes.
+    _BASE = 1 << 30
+    _SLOTS = 4096
+
+    def _try_lock(fd: int, shared: bool) -> Region | None:
+        for region in ((_BASE + s, 1) for s in range(_SLOTS)) if shared else [(_BASE, _SLOTS)]:
+            os.lseek(fd, region[0], os.SEEK_SET)
+            try:
+                msvcrt.locking(fd, msvcrt.LK_NBLCK, region[1])
+            except OSError:
+                continue
+            return region
+        return None
+
+    def _wait_lock(fd: int) -> None:
+        while True:
+            os.lseek(fd, _BASE, os.SEEK_SET)
+            try:  # LK_LOCK tries once a second for 10 s, then fails: long enough to go again
+                msvcrt.locking(fd, msvcrt.LK_LOCK, _SLOTS)
+                return
+            except OSError as error:
+                if error.errno != errno.EDEADLOCK:
+                    raise
+
+    def _unlock(fd: int, region: Region) -> None:
+        # Closing the file would release it too, but "after a time that depends on available
+        # system resources" (LockFile's documentation): the next engine should not wait.
+        os.lseek(fd, region[0], os.SEEK_SET)
+        msvcrt.locking(fd, msvcrt.LK_UNLCK, region[1])
+
+else:
+    import fcntl
+
+    def _try_lock(fd: int, shared: bool) -> Region | None:
+        try:
+            fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return None
+        return (0, 0)  # flock's lock is the whole file's
+
+    def _wait_lock(fd: int) -> None:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+
+    def _unlock(fd: int, region: Region) -> None:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+
+
+class StateDirLock:
+    """This engine's hold on its ``--state-dir`` (``lock_state_dir``), until ``release``."""
+
+    def __init__(self, path: Path, fd: int | None, cluster: str | None):
+        self.path = path
+        self._fd = fd  # None: a file system without locks, or released
+        self._region: Region | None = None  # what this engine locked of the file
+        self._cluster = cluster
+        self._details = {"pid": os.getpid(), "host": socket.gethostname(), "port": 0}
+
+    def listening(self, port: int) -> None:
+        """Name the port in the lock file, for a second engine's refusal (known only now)."""
+        self._details["port"] = port
+        if self._region is None:
+            return
+        if self._cluster is None:
+            self._write()
+            return
+        with _held(self.path / GATEWAYS_FILE):  # the other gateways of the folder write it too
+            self._write()
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        if self._region is not None:
+            _unlock(self._fd, self._region)
+        os.close(self._fd)
+        self._fd = self._region = None
+
+    def _take(self) -> bool:
+        """Alone (no --ray, or --ray local: its cluster ends with this engine)."""
+        self._region = _try_lock(self._fd, shared=False)
+        if self._region is None:
+            return False
+        self._write()
+        return True
+
+    def _join(self) -> bool:
+        """Beside the other gateways of this cluster name, under the gateways' lock: the
+        first one names its cluster in the file, a later one joins only under that name."""
+        alone = _try_lock(self._fd, shared=False)
+        if alone is not None:  # the first: nobody else holds the folder
+            self._write()
+            _unlock(self._fd, alone)  # for a shared lock; an engine that comes in between wins
+            self._region = _try_lock(self._fd, shared=True)
+            return self._region is not None
+        shared = _try_lock(self._fd, shared=True)
+        if shared is None:  # an engine without --ray holds it alone
+            return False
+        if _holder(self.path).get("cluster") != self._cluster:  # gateways of another name
+            _unlock(self._fd, shared)
+            return False
+        self._region = shared
+        self._write()  # the newest gateway, the likeliest to be still there when named
+        return True
+
+    def _write(self) -> None:
+        details = {**self._details, "cluster": self._cluster} if self._cluster else self._details
+        line = json.dumps(details).encode() + b"\n"
+        # Written in place (not renamed: the lock is on this file). A reader of the moment may
+        # see the new line over the old one's tail; it reads the first line only.
+        os.lseek(self._fd, 0, os.SEEK_SET)
+        os.write(self._fd, line)
+        os.ftruncate(self._fd, len(line))
+
+
+def lock_state_dir(path: Path, cluster: str | None = None) -> StateDirLock:
+    """Hold ``path`` for this engine's life: alone, or with ``cluster`` (a --ray gateway's
+    cluster name) beside the other gateways of that name; ValueError naming --state-dir if
+    another engine has it."""
+    file = path / LOCK_FILE
+    try:
+        fd = os.open(file, os.O_RDWR | os.O_CREAT | getattr(os, "O_BINARY", 0), 0o644)
+    except OSError as error:
+        raise ValueError(
+            f"--state-dir {path}: cannot open its lock file {file.name} "
+            f"({error.strerror or error}); give a folder this user can write"
+        ) from None
+    lock = StateDirLock(path, fd, cluster)
+    try:
+        if cluster is None:
+            taken = lock._take()
+        else:
+            with _held(path / GATEWAYS_FILE):
+                taken = lock._join()
+    except OSError as error:
+        lock.release()
+        if error.errno not in _NO_LOCKS:
+            raise ValueError(
+                f"--state-dir {path}: cannot lock it ({error.strerror or error})"
+            ) from None
+        log.warning(
+            "--state-dir %s cannot be locked (%s): nothing keeps a second engine from using "
+            "it, and two engines on one folder overwrite each other's brains",
+            path,
+            error.strerror or error,
+        )
+        return StateDirLock(path, None, cluster)
+    if not taken:
+        lock.release()
+        raise ValueError(_refusal(path, cluster))
+    return lock
+
+
+class _held:
+    """``with _held(file):`` an exclusive lock on ``file``, waited for."""
+
+    def __init__(self, file: Path):
+        self._file = file
+
+    def __enter__(self) -> None:
+        self._fd = os.open(self._file, os.O_RDWR | os.O_CREAT | getattr(os, "O_BINARY", 0), 0o644)
+        try:
+            _wait_lock(self._fd)
+        except OSError:
+            os.close(self._fd)
+            raise
+
+    def __exit__(self, *exc: object) -> None:
+        os.close(self._fd)  # which releases the lock
+
+
+def _holder(path: Path) -> dict:
+    """The details the holder of ``path``'s lock wrote; {} where there are none yet."""
+    try:
+        with open(path / LOCK_FILE, "rb") as file:
+            details = json.loads(file.readline())
+    except (OSError, ValueError):
+        return {}
+    return details if isinstance(details, dict) else {}
+
+
+def _refusal(path: Path, cluster: str | None) -> str:
+    """Why this engine cannot have ``path``, and what to do, for the exit-2 line."""
+    holder = _holder(path)
+    pid, host, port = holder.get("pid"), holder.get("host"), holder.get("port")
+    if pid == os.getpid() and host == socket.gethostname():
+        pid = None  # what it read is its own line: the one that came in between is starting
+    who = (
+        f"PID {pid} on {host}, {f'port {port}' if port else 'not listening yet'}"
+        if pid
+        else "its details are not written yet"
+    )
+    others = holder.get("cluster")
+    if others is None:
+        return (
+            f"--state-dir {path}: another engine uses this folder ({who}), and two engines "
+            "on one folder overwrite each other's brains: stop that engine first, or give "
+            "this one another --state-dir"
+        )
+    if cluster is None:
+        return (
+            f"--state-dir {path}: the --ray gateways of --cluster-name {others} use this "
+            f"folder (the newest: {who}), and their learners write its brains: stop them "
+            "first, or give this engine another --state-dir"
+        )
+    return (
+        f"--state-dir {path}: the --ray gateways of --cluster-name {others} use this folder "
+        f"(the newest: {who}); a brain's checkpoints are written by the one learner its "
+        f"cluster name places it on, so one folder serves one cluster name: give "
+        f"--cluster-name {others}, or another --state-dir"
+    )
