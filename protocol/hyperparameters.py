@@ -8,11 +8,11 @@ limit (``protocol.limits.Limits``).
 """
 
 from enum import StrEnum
-from typing import Any
+from typing import Any, NamedTuple
 
 from pydantic import Field, ValidationError, field_validator
 
-from protocol.limits import Limits
+from protocol.limits import Limits, flag_of
 from protocol.wire import FieldProblem, ProtocolError, WireModel, protocol_error_from
 
 
@@ -340,34 +340,18 @@ def resolve_hyperparameters(
     except ValidationError as error:
         raise protocol_error_from(error, "bad hyperparameters") from None
     problems = []
-    for name, field in _FIELDS.items():
-        limit = limit_of(name)
-        value = getattr(resolved, name)
-        if limit is not None and value > (bound := getattr(limits, limit)):
-            problem = f"{value} is above this engine's limit of {bound}"
-            problems.append(FieldProblem(field=field.alias, problem=problem))
-    if resolved.obs_resize is not None:
-        height, width = resolved.obs_resize
-        if height * width > limits.max_image_pixels:
-            problems.append(
-                FieldProblem(
-                    field="ObsResize",
-                    problem=f"{height} x {width} is above this engine's limit of "
-                    f"{limits.max_image_pixels} pixels (--max-image-pixels)",
-                )
-            )
-    if resolved.buffer_size < resolved.batch_size:
-        problems.append(
-            FieldProblem(
-                field="BufferSize" if "BufferSize" in given else "BatchSize",
-                problem=(
-                    f"BufferSize {resolved.buffer_size} is smaller than BatchSize "
-                    f"{resolved.batch_size}: the buffer must hold at least one batch"
-                ),
-            )
-        )
+    for excess in _above_limits(resolved, limits):
+        problem = f"{excess.value} is above this engine's limit of {excess.bound}"
+        if excess.unit:
+            problem += f" {excess.unit} ({excess.flag})"
+        problems.append(FieldProblem(field=excess.key, problem=problem))
+    if problem := _batch_problem(resolved):
+        field = "BufferSize" if "BufferSize" in given else "BatchSize"
+        problems.append(FieldProblem(field=field, problem=problem))
     # Asked for in this message with no target network: say so. (Where DoubleDqn is the
-    # default and a game turns the target network off, it is plain DQN, as documented.)
+    # default and a game turns the target network off, it is plain DQN, as documented.) A
+    # rule about what a message asks, so a brain's stored values never meet it: a brain made
+    # with Tau 0 is stored with DoubleDqn true (stored_hyperparameters, issue 25).
     if (
         "DoubleDqn" in given
         and resolved.double_dqn
@@ -383,3 +367,110 @@ def resolve_hyperparameters(
     if problems:
         raise ProtocolError("bad hyperparameters", problems)
     return resolved
+
+
+class OverLimits(ProtocolError):
+    """A checkpoint's hyperparameters, valid, above limits this engine was started with: a
+    limit lowered since the brain was trained. The checkpoint is whole and is kept; it loads
+    under the flag values in ``needed`` (flag -> the least value that loads it)."""
+
+    def __init__(self, message: str, problems: list[FieldProblem], needed: dict[str, int]):
+        super().__init__(message, problems)
+        self.needed = needed
+
+
+def stored_hyperparameters(values: Any, limits: Limits) -> Hyperparameters:
+    """The hyperparameters a checkpoint's brain was trained with, from the
+    ``Hyperparameters.to_wire()`` it wrote: equal to the brain's, whatever a client sent.
+
+    Not a client's message (``resolve_hyperparameters``): its rules about what a message asks
+    are not applied again, since the values are what they resolved to. Checked for what any
+    brain's values are: the model's types and ranges and the rules between keys, else
+    ProtocolError (no brain this engine makes: damage); then this engine's limits, else
+    OverLimits (the checkpoint is whole: a limit was lowered since). Keys a checkpoint lacks,
+    written before they existed, take their defaults, as on every resume before.
+    """
+    try:
+        hp = Hyperparameters.model_validate(values)
+    except ValidationError as error:
+        raise _not_valid(protocol_error_from(error, "").problems) from None
+    if problem := _batch_problem(hp):
+        raise _not_valid([FieldProblem(field="BufferSize", problem=problem)])
+    excesses = _above_limits(hp, limits)
+    if not excesses:
+        return hp
+    problems = [
+        FieldProblem(
+            field=e.key,
+            problem=f"the brain was trained with {e.value}{e.said_unit}, above this engine's "
+            f"limit of {e.bound}{e.said_unit} ({e.flag}); the checkpoint is kept, and loads "
+            f"with {e.flag} {e.needed} or more",
+        )
+        for e in excesses
+    ]
+    trained = ", ".join(f"{e.key} {e.value}{e.said_unit} ({e.flag} is {e.bound})" for e in excesses)
+    needed = {e.flag: e.needed for e in excesses}  # one value of hyperparameters per limit
+    flags = " ".join(f"{flag} {value}" for flag, value in needed.items())
+    raise OverLimits(
+        f"its checkpoint was trained above this engine's limits: {trained}. The checkpoint is "
+        f"kept: restart the engine with {flags} (or more) to load it, or DeleteBrain to start "
+        "this brain afresh",
+        problems,
+        needed,
+    )
+
+
+def _not_valid(problems: list[FieldProblem]) -> ProtocolError:
+    said = "; ".join(f"{p.field}: {p.problem}" for p in problems)
+    return ProtocolError(f"its hyperparameters are not valid: {said}", problems)
+
+
+class _Excess(NamedTuple):
+    """A value above one of this engine's limits."""
+
+    key: str  # the wire key
+    value: str  # as said: "50000", "84 x 84"
+    bound: int  # the limit's value now
+    flag: str  # the flag that sets it
+    needed: int  # the least value of that flag that allows this one
+    unit: str = ""  # what the limit counts, where the value is not that count
+
+    @property
+    def said_unit(self) -> str:
+        return f" {self.unit}" if self.unit else ""
+
+
+def _above_limits(hp: Hyperparameters, limits: Limits) -> list[_Excess]:
+    """The one test of hyperparameters against this engine's limits: each value above one."""
+    found = []
+    for name, field in _FIELDS.items():
+        limit = limit_of(name)
+        value = getattr(hp, name)
+        if limit is not None and value > (bound := getattr(limits, limit)):
+            found.append(_Excess(field.alias, str(value), bound, flag_of(limit), value))
+    if hp.obs_resize is not None:
+        height, width = hp.obs_resize
+        if height * width > limits.max_image_pixels:
+            flag = flag_of("max_image_pixels")
+            pixels = height * width
+            found.append(
+                _Excess(
+                    "ObsResize",
+                    f"{height} x {width}",
+                    limits.max_image_pixels,
+                    flag,
+                    pixels,
+                    "pixels",
+                )
+            )
+    return found
+
+
+def _batch_problem(hp: Hyperparameters) -> str | None:
+    """A rule between keys that every brain keeps (a client's call or a checkpoint's)."""
+    if hp.buffer_size >= hp.batch_size:
+        return None
+    return (
+        f"BufferSize {hp.buffer_size} is smaller than BatchSize {hp.batch_size}: the buffer "
+        "must hold at least one batch"
+    )

@@ -11,6 +11,12 @@ from pydantic import ByteSize, Field
 from protocol.wire import WireModel
 
 
+def flag_of(name: str) -> str:
+    """The engine's command-line flag for setting ``name`` (a Limits or EngineSettings field),
+    as server/cli.py makes them: what a message tells an operator to change."""
+    return "--" + name.replace("_", "-")
+
+
 class Limits(WireModel):
     """Safe bounds on every size a game controls, so one client cannot exhaust the engine."""
 
