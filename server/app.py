@@ -7,6 +7,7 @@ serving everyone else.
 """
 
 import asyncio
+import contextlib
 import gc
 import logging
 import signal
@@ -66,6 +67,23 @@ STOP_LIMIT_S = 9.0
 # it must import torch and warm up before it can write what arrived meanwhile (about 5 s on a
 # slow 2-core machine), and waiting costs nothing else, since it trains nothing yet.
 STARTING_TRAINERS_STOP_S = 10.0
+# A stop refuses the events that change a brain (what it would acknowledge no checkpoint
+# would hold), then lets those already being handled finish, for at most this long, before
+# it asks for the last checkpoints. Predict and GetStatus go on being answered.
+CHANGES_A_BRAIN = frozenset(
+    {
+        events.CALL_LEARNING_ENGINE,
+        events.SAVE_BRAIN,
+        events.LOAD_BRAIN,
+        events.RESET_BRAIN,
+        events.DELETE_BRAIN,
+    }
+)
+HANDLERS_DONE_S = 2.0
+STOPPING = (
+    "the engine is stopping: nothing of this call was stored (every brain is being saved "
+    "as it was when the stop began); send it again once the engine is back"
+)
 
 
 class _RefusesMalformed:
@@ -374,6 +392,9 @@ class Engine:
         self._metrics: asyncio.Task | None = None
         self.tensorboard = TensorBoard(settings.logdir) if settings.logdir else None
         self._stopping_since = 0.0
+        self.stopping = False  # set when the stop begins: CHANGES_A_BRAIN are refused
+        self._changing = 0  # handlers of CHANGES_A_BRAIN events under way
+        self._changes_done = asyncio.Event()  # set each time the last of them ends
         self._trainers_stop_s = TRAINERS_STOP_S
         self.app.on_startup.append(self._start)
         self.app.on_shutdown.append(self._stop)
@@ -442,16 +463,35 @@ class Engine:
             f"every {self.settings.autosave_seconds:g} s" if self._autosave else "off",
         )
 
-    async def _stop(self, _app: web.Application) -> None:
-        # The last checkpoints are asked for first, so that the training processes write them
-        # while aiohttp lets the connections go (_stopped waits for them).
+    async def begin_stop(self) -> None:
+        """The stop's first half, while the connections still deliver events (before
+        aiohttp's shutdown stops reading them): what would change a brain is refused from
+        now on (CHANGES_A_BRAIN), the calls under way finish, every brain that changed is
+        saved, and this waits for those checkpoints (as long as the training processes are
+        given to stop). So nothing acknowledged is left out of them, and a game that calls
+        meanwhile is told why nothing is stored."""
+        if self.stopping:
+            return
         self._stopping_since = time.monotonic()
+        self.stopping = True
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(HANDLERS_DONE_S):
+                while self._changing:
+                    self._changes_done.clear()
+                    await self._changes_done.wait()
         starting = not all(t.running for t in self.trainers.status(lambda _: 0))
         waiting = starting and bool(self.registry.unsaved())  # brains it must write first
         self._trainers_stop_s = STARTING_TRAINERS_STOP_S if waiting else TRAINERS_STOP_S
-        saving = self.registry.autosave()
-        self.trainers.ask_to_stop()
+        saving = self.registry.autosave(final=True)
+        self.trainers.ask_to_stop()  # after the Saves: each process writes them, then stops
         log.info("stopping: %d brains to save", saving)
+        written = [pending.done for pending in self.registry.store.pending.values()]
+        if written:
+            remaining = self._stopping_since + self._trainers_stop_s - time.monotonic()
+            await asyncio.wait(written, timeout=max(0.0, remaining))
+
+    async def _stop(self, _app: web.Application) -> None:
+        await self.begin_stop()  # done already where serve() runs the engine
         # Connections are not disconnected one by one: a Socket.IO disconnect tells clients
         # not to reconnect, and games should find the engine again when it restarts. aiohttp
         # drops them when its shutdown timeout ends.
@@ -599,9 +639,14 @@ class Engine:
                     )
                     return await self._emit_answer(sid, events.RECEIVE_ERROR, reply)
                 return reply.to_wire()
+            changes = event in CHANGES_A_BRAIN
+            if changes:
+                self._changing += 1
             try:
                 if len(args) > 1:
                     raise ProtocolError.single("(payload)", f"send one payload, not {len(args)}")
+                if changes and self.stopping:
+                    raise ProtocolError.single("(engine)", STOPPING)
                 answer = await handler(sid, args[0] if args else None)
                 return answer if isinstance(answer, dict) else answer.to_wire()
             except ProtocolError as error:
@@ -619,6 +664,10 @@ class Engine:
             finally:
                 if pace is not None:
                     pace.done()
+                if changes:
+                    self._changing -= 1
+                    if not self._changing:
+                        self._changes_done.set()
             return await self._emit_answer(sid, events.RECEIVE_ERROR, reply)
 
         return handle
@@ -808,6 +857,7 @@ async def serve(settings: EngineSettings, stop: asyncio.Event) -> None:
         await stop.wait()
     finally:
         log.info("stopping")
+        await engine.begin_stop()
         await runner.cleanup()
         log.info("stopped")
 

@@ -109,7 +109,6 @@ class Brain:
         self.saved_at: str | None = None  # when its newest checkpoint was written (UTC)
         self.checkpoint: Path | None = None  # that checkpoint, while it is of this network
         self.unsaved = True  # it changed since its last checkpoint was asked for
-        self.saving = False  # a checkpoint of it is being written
         self._checkpoint_fill = 0  # what its checkpoint holds of its buffer
         self.last_used = time.monotonic()
         self.tally = Tally()  # for TensorBoard and the dashboard (server/metrics.py)
@@ -575,7 +574,8 @@ class Brain:
             for m in self.messages
         ]
 
-    def status(self, clients: int, memory_bytes: int, trainer: int) -> BrainStatus:
+    def status(self, clients: int, memory_bytes: int, trainer: int, saving: bool) -> BrainStatus:
+        """``saving``: a checkpoint of it is being written (the store knows)."""
         return BrainStatus(
             agent=self.name,
             step=self.step,
@@ -594,7 +594,7 @@ class Brain:
             memory_bytes=memory_bytes,
             trainer=trainer,
             saved_at=self.saved_at,
-            unsaved=self.unsaved or self.saving,
+            unsaved=self.unsaved or saving,
             hyperparameters=self.hp,
         )
 

@@ -27,7 +27,9 @@ from protocol.hyperparameters import (
     DEFAULT_HYPERPARAMETERS,
     Core,
     Hyperparameters,
+    OverLimits,
     resolve_hyperparameters,
+    stored_hyperparameters,
 )
 from protocol.inbound import (
     CallLearningEngine,
@@ -67,6 +69,7 @@ log = logging.getLogger("neurostudio.registry")
 MAX_REMEMBERED_UNKNOWN_KEYS = 32  # per agent: past it, unknown keys are no longer reported
 MAX_NAMED_UNKNOWN_KEYS = 10  # per warning
 SAVE_TIMEOUT_S = 120.0  # a checkpoint of the largest buffer on a slow disk
+EVICTION_SAVES = 3  # saves of a brain to evict that each found it changed: then it stays
 
 
 class Learners(Protocol):
@@ -118,6 +121,7 @@ class BrainRegistry:
         self.store = store
         self.driven = driven  # whether a connected client drives the agent (not evicted)
         self._resuming: dict[str, asyncio.Future] = {}
+        self._evicting: set[str] = set()  # brains being saved to leave memory
 
     # -- transitions ----------------------------------------------------------------------
 
@@ -274,12 +278,19 @@ class BrainRegistry:
         )
 
     def _check_new(
-        self, name: str, hp: Hyperparameters, width: int, frame_shape: tuple | None = None
+        self,
+        name: str,
+        hp: Hyperparameters,
+        width: int,
+        frame_shape: tuple | None = None,
+        doing: str = "create",
     ) -> budget.Cost:
+        """What a brain that comes into memory (``doing``: created, or resumed from its
+        checkpoint) would cost; ProtocolError if --max-brains or a budget has no room."""
         if len(self.brains) >= self.limits.max_brains:
             raise ProtocolError.single(
                 "Agent",
-                f"cannot create brain '{name}': this engine holds its limit of "
+                f"cannot {doing} brain '{name}': this engine holds its limit of "
                 f"{self.limits.max_brains} brains (--max-brains) and none of them is idle "
                 "(each is driven by a connected client): DeleteBrain removes one",
             )
@@ -383,7 +394,6 @@ class BrainRegistry:
                 pending = self.store.answered(message.request, message)
                 if pending is None:
                     return None  # a save of a brain deleted since (this one is a new one)
-                brain.saving = False
                 if isinstance(message, Saved) and pending is not None:
                     brain.saved(message, pending.saved_at)
                     log.info(
@@ -406,7 +416,6 @@ class BrainRegistry:
         self.store.abandon(lost, f"its training process was lost ({reason})")
         for name in lost:
             brain = self.brains[name]
-            brain.saving = False
             self.notify(brain.name, self._log(brain.name, brain.restore(reason)))
             self._flush(brain)
 
@@ -490,12 +499,12 @@ class BrainRegistry:
         # answered when it is written, and a flood of SaveBrains writes once. If the brain
         # changed since that one was asked for, it lacks what this caller sent: this call
         # waits for it, then asks for the next one, which the other such calls join.
-        pending = self.store.in_flight(agent) if brain.saving else None
+        pending = self.store.in_flight(agent)
         if pending is not None and brain.unsaved:
             log.info("SaveBrain of '%s' waits for the checkpoint being written", agent)
             await asyncio.wait_for(asyncio.shield(pending.done), SAVE_TIMEOUT_S)
-            if self.brains.get(agent) is brain and (brain.saving or brain.unsaved):
-                pending = self.store.in_flight(agent) if brain.saving else None
+            brain = self.get(agent)  # deleted meanwhile: the error for an unknown agent
+            pending = self.store.in_flight(agent)
         if pending is not None:
             log.info("SaveBrain of '%s' joins the checkpoint being written", agent)
         else:
@@ -531,14 +540,17 @@ class BrainRegistry:
 
     def unsaved(self) -> list[str]:
         """Brains whose last changes no checkpoint holds (nor one being written)."""
-        return sorted(b.name for b in self.brains.values() if b.unsaved or b.saving)
+        return sorted(n for n, b in self.brains.items() if b.unsaved or self.store.in_flight(n))
 
-    def autosave(self) -> int:
-        """A checkpoint for every brain that changed since its last: the autosave's round, and
-        the last one at shutdown. Returns how many were asked for (not waited for)."""
+    def autosave(self, final: bool = False) -> int:
+        """A checkpoint for every brain that changed since its last was asked for: the
+        autosave's round, or (``final``) the last one at a stop, which also asks of a brain
+        whose checkpoint is being written, since that one lacks what came after it (the
+        trainer writes them in order). Returns how many were asked for (not waited for)."""
         asked, full = 0, []
-        for brain in list(self.brains.values()):
-            if brain.unsaved and not brain.saving and brain.failed is None:
+        for name, brain in list(self.brains.items()):
+            busy = self.store.in_flight(name) is not None and not final
+            if brain.unsaved and not busy and brain.failed is None:
                 try:
                     self._save(brain)
                 except StateFull as error:
@@ -558,7 +570,7 @@ class BrainRegistry:
             set(self.brains) | set(self._resuming),
         )
         message, pending = self.store.save(brain.name, brain.generation, brain.loop_state())
-        brain.saving, brain.unsaved = True, False
+        brain.unsaved = False
         brain.messages.append(message)
         self._flush(brain)
         return pending
@@ -600,9 +612,7 @@ class BrainRegistry:
     async def _resume(self, agent: str, checkpoint) -> tuple[Brain | None, list[Log]]:
         try:
             stored = await self.store.read(checkpoint)
-            hp = resolve_hyperparameters(
-                DEFAULT_HYPERPARAMETERS, stored.meta["hyperparameters"], self.limits
-            )
+            hp = stored_hyperparameters(stored.meta["hyperparameters"], self.limits)
             width = int(stored.meta["obs_width"])
             frame_shape = stored.meta.get("frame_shape")  # None: an MLP brain (or older)
             brain = Brain(
@@ -615,6 +625,8 @@ class BrainRegistry:
                 tuple(int(side) for side in frame_shape) if frame_shape else None,
             )
             brain.resume(stored.meta)
+        except OverLimits as error:  # whole, trained above a limit lowered since: keep it
+            raise ProtocolError.single("Agent", f"brain '{agent}': {error.message}") from None
         except CheckpointError as error:
             if not error.damaged:  # whole, but not for this engine: refuse, and keep it
                 raise ProtocolError.single("Agent", str(error)) from None
@@ -626,11 +638,14 @@ class BrainRegistry:
             ]
         if len(self.brains) >= self.limits.max_brains:
             await self._evict_one()
+        # No await from the checks to the brain's place in memory: the budgets hold on every
+        # path into it. A refusal keeps the checkpoint; a later call may find room.
+        cost = self._check_new(
+            agent, brain.hp, brain.obs_width, brain.frame_shape, "resume (its checkpoint is kept)"
+        )
         brain.snapshot = stored.snapshot
         self.brains[agent] = brain
-        self._costs[agent] = budget.cost_of(
-            brain.hp, brain.obs_width, brain.replay_room, brain.frame_shape
-        )
+        self._costs[agent] = cost
         self._flush(brain)
         note = Note(
             "info",
@@ -651,21 +666,41 @@ class BrainRegistry:
     async def _evict_one(self) -> None:
         """Make room for a brain past --max-brains: save the least recently used brain that no
         connected client drives, then let it leave memory (its next call brings it back).
-        Nothing, if every brain is driven (the caller's checks then refuse the new one)."""
-        idle = [b for b in self.brains.values() if not self.driven(b.name) and b.failed is None]
+        Nothing, if every brain is driven (the caller's checks then refuse the new one).
+
+        It leaves only once a checkpoint holds all it acknowledged (a call that came during
+        its save is saved again) and only if it is still idle then; a brain being evicted is
+        not another eviction's pick, so two new names make room with two brains."""
+        idle = [
+            b
+            for name, b in self.brains.items()
+            if not self.driven(name) and b.failed is None and name not in self._evicting
+        ]
         if not idle:
             return
         brain = min(idle, key=lambda b: b.last_used)
+        self._evicting.add(brain.name)
         try:
-            pending = self.store.in_flight(brain.name) if brain.saving else None
-            pending = pending or self._save(brain)
-        except StateFull as error:
-            log.warning("brain '%s' stays in memory: %s", brain.name, error)
-            return
-        answer = await asyncio.wait_for(asyncio.shield(pending.done), SAVE_TIMEOUT_S)
-        if isinstance(answer, Saved) and self.brains.get(brain.name) is brain:
-            self._forget(brain.name, evicted=True)
-            log.info("brain '%s' evicted to %s to make room", brain.name, answer.checkpoint)
+            for _ in range(EVICTION_SAVES):
+                try:
+                    pending = self.store.in_flight(brain.name) or self._save(brain)
+                except StateFull as error:
+                    log.warning("brain '%s' stays in memory: %s", brain.name, error)
+                    return
+                answer = await asyncio.wait_for(asyncio.shield(pending.done), SAVE_TIMEOUT_S)
+                if (
+                    not isinstance(answer, Saved)
+                    or self.brains.get(brain.name) is not brain
+                    or self.driven(brain.name)
+                ):
+                    return  # not saved, gone meanwhile, or driven again: it stays
+                if not brain.unsaved and self.store.in_flight(brain.name) is None:
+                    self._forget(brain.name, evicted=True)
+                    log.info("brain '%s' evicted to %s to make room", brain.name, answer.checkpoint)
+                    return
+            log.info("brain '%s' stays in memory: it changed during each of its saves", brain.name)
+        finally:
+            self._evicting.discard(brain.name)
 
     def _next_generation(self) -> int:
         return next(self._generations)
@@ -677,6 +712,7 @@ class BrainRegistry:
                 clients.get(b.name, 0),
                 self._costs[b.name].memory_bytes,
                 self.learners.place(b.name),
+                self.store.in_flight(b.name) is not None,
             )
             for b in brains
         ]

@@ -362,6 +362,31 @@ async def test_past_max_brains_an_idle_brain_is_evicted_to_disk_and_comes_back(
     await game.call("DeleteBrain", {"Agent": newcomer})
 
 
+async def test_a_saved_brain_is_not_resumed_past_max_brains_and_keeps_its_checkpoint(
+    small_engine, recorder_factory
+) -> None:
+    game, driver = (
+        await recorder_factory(small_engine.url),
+        await recorder_factory(small_engine.url),
+    )
+    newcomer = unique_agent("newcomer")
+    await game.learn(transition(newcomer))  # an idle keeper goes to disk to make room
+    status = await game.status()
+    [on_disk] = status["SavedBrains"]
+    resident = [b["Agent"] for b in status["Brains"]]
+    for agent in resident:  # now each brain in memory is driven by a connected client
+        await driver.learn(transition(agent, PreviousObservations=None))
+    error = await game.refused("CallLearningEngine", transition(on_disk), "Agent")
+    problem = error["Errors"][0]["Problem"]
+    assert f"cannot resume (its checkpoint is kept) brain '{on_disk}'" in problem, problem
+    assert "--max-brains" in problem
+    status = await game.status()
+    assert sorted(b["Agent"] for b in status["Brains"]) == sorted(resident)
+    assert status["SavedBrains"] == [on_disk]
+    await driver.disconnect()
+    await game.call("DeleteBrain", {"Agent": newcomer})
+
+
 # -- the remembered observation is checked under the call's hyperparameters -----------------
 
 

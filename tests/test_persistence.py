@@ -8,7 +8,14 @@ import signal
 from pathlib import Path
 
 import pytest
-from harness import Recorder, engine_failures, stop_engine, transition, unique_agent
+from harness import (
+    Recorder,
+    TrainerGate,
+    engine_failures,
+    stop_engine,
+    transition,
+    unique_agent,
+)
 
 from clients.embedded import EmbeddedEngine
 from server import checkpoints
@@ -152,6 +159,37 @@ async def test_a_clean_stop_saves_every_brain_that_changed(engines) -> None:
     for agent in agents:
         ack = await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
         assert ack["Step"] == steps[agent] + 1  # the remembered observation came back too
+
+
+async def test_a_clean_stop_refuses_new_calls_and_loses_none_it_acknowledged(
+    engines, tmp_path, monkeypatch
+) -> None:
+    # A game streams on while the engine stops, with a SaveBrain in flight and its training
+    # process still starting (held at the gate, so the stop's saves take as long as the test
+    # needs): the stop's checkpoint must hold every call acknowledged, and the calls that
+    # come during the stop are refused, saying so, not acknowledged and lost.
+    gate = TrainerGate(tmp_path, monkeypatch)
+    engine, rec = await engines("--autosave-seconds", "0")
+    await gate.held()
+    agent = unique_agent("streaming")
+    for i in range(6):
+        acked = (await rec.learn(transition(agent, PreviousObservations="1011" if i else None)))[
+            "Step"
+        ]
+    saving = asyncio.create_task(rec.call("SaveBrain", {"Agent": agent}))
+    engine.process.send_signal(signal.SIGTERM)
+    async with asyncio.timeout(30):
+        while "Errors" not in (ack := await rec.call("CallLearningEngine", transition(agent))):
+            acked = ack["Step"]
+    assert [e["Field"] for e in ack["Errors"]] == ["(engine)"], ack
+    assert "the engine is stopping: nothing of this call was stored" in ack["Message"]
+    gate.open()
+    await asyncio.gather(saving, return_exceptions=True)
+    assert engine.process.wait(30) == 0, "".join(engine.output[-20:])
+
+    engine, rec = await engines()
+    ack = await rec.learn(transition(agent, PreviousObservations=None))
+    assert ack["Step"] == acked + 1, "".join(engine.output[-20:])
 
 
 async def test_a_damaged_checkpoint_is_moved_aside_and_the_brain_starts_afresh(

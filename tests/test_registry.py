@@ -1,12 +1,14 @@
 """server/registry.py in-process: what a CallLearningEngine stores, seen in the messages the
 registry hands the learner service (a recorder here: this is about what is sent, not how)."""
 
+import asyncio
+
 import numpy as np
 import pytest
 
 from protocol.inbound import CallLearningEngine, decode
 from protocol.limits import Limits
-from server.messages import Add
+from server.messages import Add, Save, Saved
 from server.registry import BrainRegistry
 from server.store import BrainStore
 
@@ -66,3 +68,59 @@ async def test_the_old_observation_is_the_remembered_one_or_the_one_sent_under_t
     assert old == pytest.approx([1.1]) and new == pytest.approx([1.11])
     old, _ = await stored(registry, learners, Observations="0001", **reduced)
     assert old == pytest.approx([np.float32(1.11)])
+
+
+def evicting_registry(tmp_path, max_brains: int) -> tuple[BrainRegistry, Recorded]:
+    learners = Recorded()
+    store = BrainStore(tmp_path, with_buffer=True)
+    limits = Limits(memory_budget=1 << 30, max_brains=max_brains)
+    return BrainRegistry(limits, learners, 0, 1 << 20, lambda *_: None, store), learners
+
+
+def call(agent: str, previous: str | None = "0000"):
+    payload = {"Agent": agent, "LastAction": 1, "ActionSelected": 2, "Reward": 0.0}
+    payload |= {"Observations": "1011", "PreviousObservations": previous}
+    return decode(CallLearningEngine, payload, LIMITS)
+
+
+async def next_save(learners: Recorded, agent: str, after: int = 0) -> Save:
+    """The next Save of ``agent`` the registry sends, past the first ``after`` of them."""
+    async with asyncio.timeout(10):
+        while True:
+            saves = [m for m in learners.sent if isinstance(m, Save) and m.agent == agent]
+            if len(saves) > after:
+                return saves[after]
+            await asyncio.sleep(0.01)
+
+
+def written(save: Save) -> Saved:
+    return Saved(save.agent, save.generation, save.request, f"{save.folder}/ckpt", 1, 0.0, 0)
+
+
+async def test_an_evicted_brain_leaves_only_once_a_checkpoint_holds_every_call_it_acknowledged(
+    tmp_path,
+) -> None:
+    registry, learners = evicting_registry(tmp_path, max_brains=1)
+    await registry.observe(call("Idle"))
+    newcomer = asyncio.create_task(registry.observe(call("New")))  # evicts Idle: saves it first
+    first = await next_save(learners, "Idle")
+    assert first.meta["step"] == 1
+    await registry.observe(call("Idle", previous=None))  # acknowledged while that is written
+    registry.trainer_answered([written(first)])
+    second = await next_save(learners, "Idle", after=1)  # that one lacks it: saved again
+    assert second.meta["step"] == 2
+    assert "Idle" in registry.brains
+    registry.trainer_answered([written(second)])
+    await asyncio.wait_for(newcomer, 10)
+    assert set(registry.brains) == {"New"}
+
+
+async def test_two_new_names_make_room_with_two_brains_not_one(tmp_path) -> None:
+    registry, learners = evicting_registry(tmp_path, max_brains=2)
+    for agent in ("Oldest", "Older"):
+        await registry.observe(call(agent))
+    newcomers = [asyncio.create_task(registry.observe(call(a))) for a in ("First", "Second")]
+    for agent in ("Oldest", "Older"):  # each eviction picks a brain of its own
+        registry.trainer_answered([written(await next_save(learners, agent))])
+    await asyncio.wait_for(asyncio.gather(*newcomers), 10)
+    assert set(registry.brains) == {"First", "Second"}
