@@ -13,8 +13,14 @@ the least of this process's time, so that a brain with heavy rounds cannot take 
 from a light one. A unit of work is a brain's queued messages up to and including one Create
 or the start of one round, and then the round's epochs for up to TIME_SLICE_S; a round with
 epochs left goes on in the brain's next unit, its queue waiting behind it. Its time is
-charged to the brain. A newer Create empties a brain's queue first: a brain rebuilt again and
-again costs one build, not one per call.
+charged to the brain. A newer Create empties a brain's queue first (of all but its Saves,
+below): a brain rebuilt again and again costs one build, not one per call.
+
+Every Save it accepts is answered once, Saved or SaveFailed, since the engine marks the brain
+as saving until it hears (``registry.py``): a Save asked before a newer Create (the
+dashboard's Save, then Reset) is written by the learner it was asked of, before the new one is
+built (``retired``); one asked before a Drop or a Load, or of a learner that failed, fails
+and says why.
 
 Whatever goes wrong with one brain's message fails that brain or that round, and is
 answered (BrainFailed, RoundFailed); the process goes on for the others.
@@ -95,6 +101,10 @@ class Trainer:
         self._parse_hp = parse_hp
         self._clock = clock
         self.slots: dict[str, Slot] = {}
+        # Learners a newer Create replaced while checkpoints were still asked of them, oldest
+        # first: their work up to their last Save, done before anything of the brain's newer
+        # learner, so each checkpoint is of the learner it was asked of, in the order asked.
+        self.retired: dict[str, collections.deque[Slot]] = {}
         self.queue = FairQueue()
         self.closing = False
 
@@ -103,18 +113,22 @@ class Trainer:
         return bool(self.queue)
 
     def accept(self, message: ToLearner) -> list[ToEngine]:
-        """File a message in its brain's queue (a Drop acts at once). Answers a Save that no
-        learner can take at once."""
+        """File a message in its brain's queue (a Drop acts at once). Answers the Saves that
+        no learner will write: one for a learner that is gone, and those a Drop or a Load
+        overtakes."""
+        answers: list[ToEngine] = []
         match message:
-            case (
-                Create(agent=agent, generation=generation)
-                | Load(agent=agent, generation=generation)
-            ):
-                slot = self.slots[agent] = Slot(generation)  # the old learner goes now
+            case Create(agent=agent, generation=generation):
+                self._retire(agent)
+                slot = self.slots[agent] = Slot(generation)
+            case Load(agent=agent, generation=generation):
+                # Not written first, as for a Create: a newer checkpoint would rotate away the
+                # one this Load is to read.
+                answers = self._forget(agent, REPLACED_BY_LOAD)
+                slot = self.slots[agent] = Slot(generation)
             case Drop(agent=agent):
-                self.slots.pop(agent, None)
                 self.queue.forget(agent)
-                return []
+                return self._forget(agent, DROPPED)
             case (
                 Add(agent=agent, generation=generation)
                 | Frame(agent=agent, generation=generation)
@@ -126,7 +140,7 @@ class Trainer:
                 if slot is None or slot.generation != generation or slot.failed:
                     # For a learner that is gone or failed, which the engine knows (or will).
                     if isinstance(message, Save):
-                        return [SaveFailed(agent, generation, message.request, "no learner")]
+                        return [SaveFailed(agent, generation, message.request, GONE)]
                     return []
                 if self.closing and isinstance(message, Train):
                     return []
@@ -134,7 +148,26 @@ class Trainer:
                 raise TypeError(f"not a message for a learner: {message!r}")
         slot.queue.append(message)
         self.queue.ready(agent)
-        return []
+        return answers
+
+    def _retire(self, agent: str) -> None:
+        """A newer Create replaces the brain's learner: its Saves are still to be written,
+        the rest of its work (rounds, transitions after its last Save) is not."""
+        old = self.slots.pop(agent, None)
+        if old is None or old.failed:
+            return
+        _keep_until_last_save(old)
+        if old.queue:
+            self.retired.setdefault(agent, collections.deque()).append(old)
+
+    def _forget(self, agent: str, why: str) -> list[ToEngine]:
+        """The brain's learners go now, the retired ones too: their Saves fail, saying ``why``."""
+        gone = [*self.retired.pop(agent, ()), *filter(None, [self.slots.pop(agent, None)])]
+        return [failed for slot in gone for failed in _unwritten(agent, slot, why)]
+
+    def _has_work(self, agent: str) -> bool:
+        slots = [*self.retired.get(agent, ()), self.slots.get(agent)]
+        return any(s is not None and (s.queue or s.round is not None) for s in slots)
 
     def close(self) -> None:
         """The process is to end: rounds are given up (in progress and queued), and what is
@@ -145,23 +178,25 @@ class Trainer:
 
     def give_up(self, agent: str) -> None:
         """The brain's rounds are given up (in progress and queued) and what is left is its
-        work up to its last Save: no engine waits for the rest."""
-        slot = self.slots[agent]
-        slot.round = None
-        kept = [m for m in slot.queue if not isinstance(m, Train)]
-        last_save = max((i for i, m in enumerate(kept) if isinstance(m, Save)), default=-1)
-        slot.queue = collections.deque(kept[: last_save + 1])
-        if not slot.queue:
+        work up to its last Save: no engine waits for the rest. (Its retired learners hold
+        no more than that already.)"""
+        _keep_until_last_save(self.slots[agent])
+        if not self._has_work(agent):
             self.queue.forget(agent)
 
     def work(self, stopping: Callable[[], bool] = lambda: False) -> list[ToEngine]:
         """One unit of the next brain's work; what the engine should hear of it."""
         agent = self.queue.pop()
-        slot = self.slots[agent]
+        retired = self.retired.get(agent)
+        slot = retired[0] if retired else self.slots[agent]
         started = self._clock()
         answers = self._run(agent, slot, stopping)
         self.queue.charge(agent, self._clock() - started)
-        if slot.queue or slot.round is not None:
+        if retired and not slot.queue:  # its checkpoints are written: the old learner goes
+            retired.popleft()
+            if not retired:
+                del self.retired[agent]
+        if self._has_work(agent):
             self.queue.ready(agent)
         return answers
 
@@ -190,10 +225,12 @@ class Trainer:
                             return [Untrained(agent, slot.generation, owed)]
                         return self._continue(agent, slot, stopping)
         except Exception as error:  # one brain's failure must not end the process
-            log.warning("brain '%s' failed in the trainer: %s", agent, describe(error))
+            problem = describe(error)
+            log.warning("brain '%s' failed in the trainer: %s", agent, problem)
+            unwritten = _unwritten(agent, slot, f"its learner failed: {problem}")
             slot.failed, slot.learner, slot.round = True, None, None
             slot.queue.clear()
-            return [BrainFailed(agent, slot.generation, describe(error))]
+            return [BrainFailed(agent, slot.generation, problem), *unwritten]
         return []
 
     def _continue(self, agent: str, slot: Slot, stopping: Callable[[], bool]) -> list[ToEngine]:
@@ -244,6 +281,32 @@ class Trainer:
         seconds = self._clock() - started
         fill = facts["buffer_fill"]
         return Saved(agent, slot.generation, save.request, str(path), size, seconds, fill)
+
+
+# Why a Save was not written (its SaveFailed's problem).
+GONE = "its learner was replaced, deleted or failed before this save was asked of it"
+DROPPED = (
+    "the brain was deleted, left memory or was replaced by its checkpoint before this "
+    "checkpoint was written"
+)
+REPLACED_BY_LOAD = (
+    "its learner was replaced by one read from a checkpoint before this checkpoint was written"
+)
+
+
+def _keep_until_last_save(slot: Slot) -> None:
+    """The slot's rounds are given up, in progress and queued, and its work after its last
+    Save is dropped."""
+    slot.round = None
+    kept = [m for m in slot.queue if not isinstance(m, Train)]
+    last_save = max((i for i, m in enumerate(kept) if isinstance(m, Save)), default=-1)
+    slot.queue = collections.deque(kept[: last_save + 1])
+
+
+def _unwritten(agent: str, slot: Slot, why: str) -> list[SaveFailed]:
+    """A SaveFailed for each Save in the slot's queue: they will not be written."""
+    saves = [m for m in slot.queue if isinstance(m, Save)]
+    return [SaveFailed(agent, slot.generation, save.request, why) for save in saves]
 
 
 def describe(error: BaseException) -> str:

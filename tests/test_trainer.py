@@ -1,11 +1,23 @@
 """server/trainer.py and server/scheduler.py: a training process's work, and whose is next.
 
 The Trainer is driven in-process with scripted learners and a clock the script moves, so
-fairness is checked by the time each brain's rounds take, without timing anything.
+fairness is checked by the time each brain's rounds take, without timing anything. Its
+checkpoints are checked with real learners (``new_trainer``), and once through an engine.
 """
 
-import pytest
+import asyncio
+import itertools
+import random
+from pathlib import Path
 
+import numpy as np
+import pytest
+import torch
+from harness import EVENT_TIMEOUT_S, Recorder, TrainerGate, stop_cleanly, transition, unique_agent
+
+from clients.embedded import EmbeddedEngine
+from protocol.hyperparameters import Hyperparameters
+from server import checkpoints
 from server.learner import Round, RoundOutcome
 from server.messages import (
     Add,
@@ -14,13 +26,18 @@ from server.messages import (
     Create,
     Created,
     Drop,
+    Load,
     RoundFailed,
+    Save,
+    Saved,
+    SaveFailed,
     Train,
     Trained,
+    Transition,
     Untrained,
 )
 from server.scheduler import FairQueue
-from server.trainer import Trainer
+from server.trainer import DROPPED, REPLACED_BY_LOAD, Trainer, new_trainer
 from server.weights import Snapshot
 
 
@@ -255,3 +272,170 @@ def test_fair_queue_orders_by_time_used() -> None:
     queue.charge("b", 1.0)  # charged while waiting: still there, under its new time
     assert "b" in queue and queue.pop() == "b"
     assert queue.would_go_next("x", 0.0)
+
+
+# -- every Save is answered once ----------------------------------------------------------------
+# The engine marks a brain as saving from its Save until it hears Saved or SaveFailed
+# (server/registry.py): a Save never answered kept autosave, the stop's save and every later
+# SaveBrain from the brain for good.
+
+HP = Hyperparameters(batch_size=2, buffer_size=8, epochs=1).to_wire()
+
+
+def add(agent: str, generation: int) -> Add:
+    f = np.ones(4, np.float32)
+    return Add(agent, generation, Transition(f, 0, 1, 0.5, f, False).packed())
+
+
+class Saves:
+    """Save messages for brains in ``folder``, each with a request of its own."""
+
+    def __init__(self, folder: Path):
+        self.folder, self.requests = folder, itertools.count(1)
+
+    def __call__(self, agent: str, generation: int, step: int = 0) -> Save:
+        meta = {"step": step, "saved_at": "now"}
+        return Save(agent, generation, next(self.requests), str(self.folder / agent), meta, True)
+
+
+@pytest.mark.parametrize("built", [True, False], ids=["its-learner-built", "still-to-build"])
+def test_a_save_asked_before_a_reset_is_written_by_the_learner_it_was_asked_of(
+    tmp_path, built
+) -> None:
+    """The dashboard's Save, then its Reset: the checkpoint is of the brain as it was."""
+    trainer, saves = new_trainer(torch.device("cpu")), Saves(tmp_path)
+    trainer.accept(Create("a", 1, HP, 4, 0))
+    if built:
+        assert [type(m) for m in run_all(trainer)] == [Created]
+    for _ in range(3):
+        trainer.accept(add("a", 1))
+    trainer.accept(Train("a", 1))  # given up: nobody waits for the old learner's rounds
+    save = saves("a", 1, step=3)
+    assert trainer.accept(save) == []
+    assert trainer.accept(Create("a", 2, HP, 4, 0)) == []  # the reset
+    answers = run_all(trainer)
+    [saved] = [m for m in answers if getattr(m, "request", None) == save.request]
+    assert isinstance(saved, Saved) and saved.generation == 1, saved
+    assert saved.buffer_fill == 3  # the old learner's transitions
+    assert checkpoints.read_meta(Path(saved.checkpoint))["step"] == 3
+    # Then the new learner, and nothing more of the old one.
+    assert answers[-1] == Created("a", 2, answers[-1].snapshot)
+    assert [type(m) for m in answers] == [Created] * (not built) + [Saved, Created]
+    assert not trainer.retired and trainer.slots["a"].generation == 2
+
+
+@pytest.mark.parametrize("forget", [True, False], ids=["deleted", "evicted"])
+def test_a_save_overtaken_by_a_drop_fails_and_says_why(tmp_path, forget) -> None:
+    trainer, saves = new_trainer(torch.device("cpu")), Saves(tmp_path)
+    trainer.accept(Create("a", 1, HP, 4, 0))
+    run_all(trainer)
+    first, second = saves("a", 1), saves("a", 2)
+    trainer.accept(first)
+    trainer.accept(Create("a", 2, HP, 4, 0))  # the first waits with the old learner
+    trainer.accept(second)
+    answers = trainer.accept(Drop("a", forget=forget))
+    assert answers == [
+        SaveFailed("a", 1, first.request, DROPPED),
+        SaveFailed("a", 2, second.request, DROPPED),
+    ]
+    assert not trainer.has_work and run_all(trainer) == []
+    assert not (tmp_path / "a").exists()  # nothing written for a brain that is gone
+
+
+def test_a_save_overtaken_by_a_load_fails_and_the_load_reads_its_checkpoint(tmp_path) -> None:
+    trainer, saves = new_trainer(torch.device("cpu")), Saves(tmp_path)
+    trainer.accept(Create("a", 1, HP, 4, 0))
+    trainer.accept(saves("a", 1))
+    [_, saved] = run_all(trainer)
+    trainer.accept(add("a", 1))
+    late = saves("a", 1)
+    trainer.accept(late)
+    # Written first, the late checkpoint would rotate away the one the Load is to read.
+    load = Load("a", 2, HP, 4, 0, saved.checkpoint)
+    assert trainer.accept(load) == [SaveFailed("a", 1, late.request, REPLACED_BY_LOAD)]
+    assert [type(m) for m in run_all(trainer)] == [Created]
+    assert checkpoints.newest(tmp_path / "a") == Path(saved.checkpoint)
+
+
+def test_a_learner_that_fails_to_build_fails_the_saves_behind_it(tmp_path) -> None:
+    trainer, saves = new_trainer(torch.device("cpu")), Saves(tmp_path)
+    trainer.accept(Load("a", 1, HP, 4, 0, str(tmp_path / "a" / "ckpt-000001")))  # not there
+    save = saves("a", 1)
+    trainer.accept(save)
+    failed, unsaved = run_all(trainer)
+    assert isinstance(failed, BrainFailed) and failed.generation == 1
+    assert unsaved == SaveFailed("a", 1, save.request, f"its learner failed: {failed.problem}")
+
+
+def test_every_save_is_answered_once_whatever_overtakes_it(tmp_path) -> None:
+    """Random work on two brains (builds, resets, loads of good and missing checkpoints,
+    drops, rounds), worked in random bits, then the stop: each Save has one answer."""
+    rng = random.Random(25)
+    trainer, saves = new_trainer(torch.device("cpu")), Saves(tmp_path)
+    generations = itertools.count(1)
+    current = {"a": 0, "b": 0}  # 0: no learner asked for yet
+    asked, answers = [], []
+    kinds = ["create", "load", "add", "train", "save", "drop", "evict", "work"]
+    for _ in range(400):
+        agent = rng.choice("ab")
+        kind = rng.choices(kinds, weights=[3, 2, 10, 4, 5, 1, 1, 12])[0]
+        if kind == "create":
+            current[agent] = next(generations)
+            message = Create(agent, current[agent], HP, 4, 0)
+        elif kind == "load":
+            current[agent] = next(generations)
+            newest = checkpoints.newest(tmp_path / agent)
+            path = newest or tmp_path / agent / "ckpt-000999"  # missing: its build fails
+            message = Load(agent, current[agent], HP, 4, 0, str(path))
+        elif kind in ("drop", "evict"):
+            message = Drop(agent, forget=kind == "drop")
+        elif kind == "work":
+            answers += trainer.work() if trainer.has_work else []
+            continue
+        else:
+            message = {"add": add, "train": Train, "save": saves}[kind](agent, current[agent])
+            if kind == "save":
+                asked.append(message.request)
+        answers += trainer.accept(message)
+    trainer.close()
+    answers += run_all(trainer)
+    answered = sorted(m.request for m in answers if isinstance(m, Saved | SaveFailed))
+    assert answered == sorted(asked)
+    written = [m for m in answers if isinstance(m, Saved)]
+    assert len(written) > len(asked) / 3, (len(written), len(asked))  # most are written
+
+
+async def test_a_save_then_a_reset_from_the_dashboard_leave_the_brain_saveable(
+    tmp_path, recorder_factory, monkeypatch
+) -> None:
+    """SaveBrain and ResetBrain back to back, both in the trainer's queue before it works
+    (it is held at its start until both were sent): each later SaveBrain is answered, and
+    the brain is not shown unsaved for good."""
+    gate = TrainerGate(tmp_path, monkeypatch)
+    state = tmp_path / "state"
+    engine = EmbeddedEngine(["--state-dir", str(state), "--autosave-seconds", "0"])
+    engine.start()
+    try:
+        await gate.held()
+        rec: Recorder = await recorder_factory(engine.url)
+        agent = unique_agent("save-reset")
+        for i in range(5):
+            await rec.learn(transition(agent, PreviousObservations=None if i else "1011"))
+        # Sent (not answered) before the Reset is: one connection's events are handled in
+        # the order they arrive, so the Save is asked of the learner before the reset's.
+        save = asyncio.get_running_loop().create_future()
+        await rec.sio.emit("SaveBrain", {"Agent": agent}, callback=save.set_result)
+        reset = await rec.call("ResetBrain", {"Agent": agent})
+        assert "Errors" not in reset, reset
+        gate.open()
+        await rec.trainers_running()
+        first = await asyncio.wait_for(save, EVENT_TIMEOUT_S)
+        assert "Errors" not in first and "saved to" in first["Message"], first
+        written = Path(first["Message"].split("saved to ")[1].split(" (")[0])
+        assert checkpoints.read_meta(written)["step"] == 5  # the brain before its reset
+        again = await rec.call("SaveBrain", {"Agent": agent})
+        assert "Errors" not in again and "saved to" in again["Message"], again
+        brain = await rec.brain(agent)
+        assert (brain["Step"], brain["Unsaved"]) == (0, False), brain
+    finally:
+        stop_cleanly(engine)
