@@ -378,15 +378,17 @@ class Brain:
             self.checkpoint = Path(message.checkpoint)
             self._checkpoint_fill = message.buffer_fill
 
-    def load_failed(self, problem: str, aside: Path) -> Note:
+    def load_failed(self, problem: str, aside: Path | None) -> Note:
         """Its checkpoint's learner did not read: ask for a learner from the weights it
-        answers with instead (its buffer and optimizer state are lost)."""
+        answers with instead (its buffer and optimizer state are lost). ``aside``: where the
+        damaged checkpoint was moved; None if it was not damaged, and stays."""
         self._learner(self.obs_width, self.snapshot.greedy if self.snapshot else None)
+        kept = f"it was moved aside to {aside}" if aside else "the checkpoint stays as it is"
         return Note(
             "warning",
-            f"brain '{self.name}': its checkpoint's learner did not read ({problem}); it was "
-            f"moved aside to {aside}. The brain goes on from the weights it answers with, "
-            "with an empty replay buffer and a fresh optimizer",
+            f"brain '{self.name}': its checkpoint's learner did not read ({problem}); {kept}. "
+            "The brain goes on from the weights it answers with, with an empty replay buffer "
+            "and a fresh optimizer",
         )
 
     def totals(self, message: Totals) -> None:

@@ -206,6 +206,10 @@ class BrainFailed(NamedTuple):
     agent: str
     generation: int
     problem: str
+    # The checkpoint it was read from is proven damaged (server/checkpoints.CheckpointError's
+    # ``damaged``): only then does the engine move it aside. A read the machine could not
+    # serve, or a checkpoint replaced meanwhile, keeps it.
+    damaged: bool = False
 
 
 class Saved(NamedTuple):

@@ -45,7 +45,7 @@ from protocol.outbound import BrainStatus, Log, Prediction
 from protocol.wire import FieldProblem, ProtocolError, WireModel
 from server import budget, convspec, images
 from server.brain import Brain, Note
-from server.checkpoints import CheckpointError
+from server.checkpoints import CheckpointError, CheckpointGone
 from server.encoding import observation_features, observation_width, uses_convolutions
 from server.frames import frame_text
 from server.images import Frame, Preprocessing
@@ -382,9 +382,12 @@ class BrainRegistry:
             case RoundFailed():
                 return brain.round_failed(message)
             case BrainFailed() if brain.loading and message.generation == brain.generation:
-                # The checkpoint's learner did not read: keep it for a person, go on from the
-                # weights the brain answers with.
-                aside = self.store.move_aside(brain.name, brain.checkpoint)
+                # The checkpoint's learner did not read: go on from the weights the brain
+                # answers with. A damaged checkpoint is kept aside for a person; any other
+                # (a read the machine could not serve, one replaced meanwhile) stays.
+                aside = None
+                if message.damaged:
+                    aside = self.store.move_aside(brain.name, brain.checkpoint)
                 note = brain.load_failed(message.problem, aside)
                 self._flush(brain)
                 return note
@@ -611,7 +614,11 @@ class BrainRegistry:
 
     async def _resume(self, agent: str, checkpoint) -> tuple[Brain | None, list[Log]]:
         try:
-            stored = await self.store.read(checkpoint)
+            try:
+                stored = await self.store.read(checkpoint)
+            except CheckpointGone:  # a newer one replaced it while it was read: that one
+                checkpoint = self.store.newest(agent) or checkpoint
+                stored = await self.store.read(checkpoint)
             hp = stored_hyperparameters(stored.meta["hyperparameters"], self.limits)
             width = int(stored.meta["obs_width"])
             frame_shape = stored.meta.get("frame_shape")  # None: an MLP brain (or older)

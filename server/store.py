@@ -76,6 +76,7 @@ class BrainStore:
     def scan(self) -> None:
         """Learn which brains have a readable checkpoint (once, at start: a listing of the
         state folder and a read of each newest meta.json)."""
+        checkpoints.clear_leftovers(self.state_dir / "brains")  # a DeleteBrain cut short
         saved = checkpoints.saved_brains(self.state_dir)
         self.known = set(saved)
         for agent, checkpoint in saved.items():
@@ -85,8 +86,8 @@ class BrainStore:
     @property
     def used_bytes(self) -> int:
         """The state folder's bytes of brains, as this engine knows them: a brain being saved
-        counts the larger of its folder and its new checkpoint's estimate (the older
-        checkpoints go once the new one is whole)."""
+        counts the larger of its folder and its new checkpoint's estimate (its older
+        checkpoints of the same build go once the new one is whole)."""
         return sum(self._held(agent) for agent in self.sizes.keys() | self._reserved.keys())
 
     def _held(self, agent: str) -> int:
@@ -194,7 +195,8 @@ class BrainStore:
             pending.done.set_result(answer)
         if pending is not None and isinstance(answer, Saved):
             self.known.add(pending.agent)
-            self.sizes[pending.agent] = answer.bytes  # the older checkpoints are gone
+            # Rotation keeps the previous build's newest checkpoint too: measured, not assumed.
+            self.sizes[pending.agent] = _folder_bytes(Path(answer.checkpoint).parent)
             self.written[pending.agent] = time.time()
         return pending
 

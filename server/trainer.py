@@ -230,7 +230,8 @@ class Trainer:
             unwritten = _unwritten(agent, slot, f"its learner failed: {problem}")
             slot.failed, slot.learner, slot.round = True, None, None
             slot.queue.clear()
-            return [BrainFailed(agent, slot.generation, problem), *unwritten]
+            damaged = isinstance(error, checkpoints.CheckpointError) and error.damaged
+            return [BrainFailed(agent, slot.generation, problem, damaged), *unwritten]
         return []
 
     def _continue(self, agent: str, slot: Slot, stopping: Callable[[], bool]) -> list[ToEngine]:

@@ -13,6 +13,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from collections import defaultdict
@@ -33,14 +34,18 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def run_cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
-    """``python -m server ARGS`` to its end: for flags that must stop it at start."""
-    return subprocess.run(
-        [sys.executable, "-m", "server", *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+    """``python -m server ARGS`` to its end: for flags that must stop it at start. On a state
+    folder of its own unless ARGS give one (as EmbeddedEngine): never the user's, which an
+    engine running on this machine may hold (server/statedir.lock_state_dir)."""
+    with tempfile.TemporaryDirectory(prefix="neurostudio-state-") as state:
+        chosen = () if "--state-dir" in args else ("--state-dir", state)
+        return subprocess.run(
+            [sys.executable, "-m", "server", *args, *chosen],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+        )
 
 
 async def logged(engine: EmbeddedEngine, words: str, timeout: float = 10.0) -> str:

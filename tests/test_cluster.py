@@ -231,13 +231,14 @@ async def test_two_gateways_of_one_cluster_name_share_a_brain_and_one_outlives_t
 
 
 async def test_an_engine_that_places_brains_on_another_count_of_learners_is_refused(
-    engines, ray_head
+    engines, ray_head, tmp_path
 ):
     first = engines()
     name = cluster_name(first)
     second = await asyncio.to_thread(
         run_cli,
-        *(*ray_head.flags, "--cluster-name", name, "--learners", "2", "--port", "0"),
+        *ray_head.flags,
+        *("--cluster-name", name, "--learners", "2", "--port", "0", "--state-dir", str(tmp_path)),
         timeout=LEARNER_S,
     )
     assert second.returncode == 2
@@ -245,8 +246,9 @@ async def test_an_engine_that_places_brains_on_another_count_of_learners_is_refu
     assert f"--learners 2: the cluster name '{name}' has 1 learner actor(s)" in said, said
 
 
-def test_an_address_where_no_cluster_listens_is_refused_at_once() -> None:
-    done = run_cli("--ray", f"127.0.0.1:{_free_port()}", "--port", "0", timeout=60)
+def test_an_address_where_no_cluster_listens_is_refused_at_once(tmp_path) -> None:
+    address = f"127.0.0.1:{_free_port()}"
+    done = run_cli("--ray", address, "--port", "0", "--state-dir", str(tmp_path), timeout=60)
     assert done.returncode == 2
     said = done.stdout + done.stderr
     assert "--ray 127.0.0.1:" in said and "cannot join the Ray cluster there" in said, said

@@ -280,6 +280,32 @@ async def test_a_restarted_trainer_gets_its_brains_back_from_their_checkpoints(e
     assert brain["Training"] and brain["BufferFill"] == before["BufferFill"]  # not lost
 
 
+async def test_a_restore_whose_checkpoint_went_meanwhile_goes_on_from_the_weights(
+    engines, tmp_path
+) -> None:
+    # As a --ray gateway finds when another rotated the checkpoint away: the read fails, but
+    # nothing proves the brain's checkpoints damaged. It must learn again, not stay loading.
+    engine, rec = await engines("--autosave-seconds", "0")
+    agent = unique_agent("gone")
+    await trained(rec, agent, calls=10)
+    await rec.call("SaveBrain", {"Agent": agent})
+    checkpoint = checkpoints.newest(checkpoints.folder_for(tmp_path, agent))
+    for file in checkpoint.iterdir():
+        file.unlink()
+    checkpoint.rmdir()
+    [pid] = [t["Pid"] for t in (await rec.status())["Trainers"]]
+    rec.pending("ReceiveLog")
+    os.kill(pid, signal.SIGKILL)
+    async with asyncio.timeout(RESTART_S):
+        while not any("did not read" in log["Message"] for log in rec.pending("ReceiveLog")):
+            await asyncio.sleep(0.05)
+    rec.pending("ReceiveLoss")
+    for _ in range(4):
+        await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
+    assert (await rec.next("ReceiveLoss", timeout=RESTART_S))["Agent"] == agent
+    assert not list(checkpoint.parent.glob("*.aside-*"))
+
+
 async def test_reset_keeps_the_checkpoint_until_the_next_save(engines, tmp_path) -> None:
     engine, rec = await engines()
     agent = unique_agent("reset")
