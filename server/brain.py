@@ -110,6 +110,7 @@ class Brain:
         self.checkpoint: Path | None = None  # that checkpoint, while it is of this network
         self.unsaved = True  # it changed since its last checkpoint was asked for
         self._checkpoint_fill = 0  # what its checkpoint holds of its buffer
+        self._checkpoint_versions = (0, 0)  # its checkpoint's (ModelVersion, TrainStep)
         self.last_used = time.monotonic()
         self.tally = Tally()  # for TensorBoard and the dashboard (server/metrics.py)
         if checkpoint is None:
@@ -371,12 +372,18 @@ class Brain:
             "weights; ResetBrain, or a change that rebuilds it, tries again",
         )
 
-    def saved(self, message: Saved, saved_at: str) -> None:
-        """A checkpoint of it was written (the state it was asked with, at ``saved_at``)."""
-        self.saved_at = saved_at
+    def saved(self, message: Saved, meta: dict[str, Any]) -> None:
+        """A checkpoint of it was written, of the state ``meta`` (its ``loop_state``) holds."""
+        self.saved_at = meta["saved_at"]
         if message.generation == self.generation:  # of this network: a restore can load it
-            self.checkpoint = Path(message.checkpoint)
-            self._checkpoint_fill = message.buffer_fill
+            self.took_checkpoint(Path(message.checkpoint), message.buffer_fill, meta)
+
+    def took_checkpoint(self, checkpoint: Path, buffer_fill: int, meta: dict[str, Any]) -> None:
+        """``checkpoint`` (holding ``buffer_fill`` transitions, and the counters of ``meta``)
+        is the one a restore of this network loads."""
+        self.checkpoint = checkpoint
+        self._checkpoint_fill = min(buffer_fill, self.hp.buffer_size)
+        self._checkpoint_versions = (int(meta["model_version"]), int(meta["train_step"]))
 
     def load_failed(self, problem: str, aside: Path | None) -> Note:
         """Its checkpoint's learner did not read: ask for a learner from the weights it
@@ -493,6 +500,9 @@ class Brain:
         (its buffer and optimizer state then are gone)."""
         dropped, checkpoint, saved_at = self.buffer_fill, self.checkpoint, self.saved_at
         if checkpoint is not None:
+            # The counters of the weights it will answer from once that is loaded (its Step,
+            # what it was sent, stays: the transitions since are what the note says is lost).
+            self.model_version, self.train_step = self._checkpoint_versions
             self._learner(self.obs_width, None, checkpoint)
             self.buffer_fill = self._checkpoint_fill
             since = (
@@ -567,6 +577,7 @@ class Brain:
             self.saved_at = str(meta["saved_at"])
             self.buffer_fill = min(int(meta["learner"]["buffer_fill"]), self.hp.buffer_size)
             self._checkpoint_fill = self.buffer_fill
+            self._checkpoint_versions = (self.model_version, self.train_step)
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"its counters do not read ({error!r})") from None
         self.unsaved = False

@@ -43,7 +43,7 @@ from protocol.inbound import (
 from protocol.limits import Limits
 from protocol.outbound import BrainStatus, Log, Prediction
 from protocol.wire import FieldProblem, ProtocolError, WireModel
-from server import budget, convspec, images
+from server import budget, checkpoints, convspec, images
 from server.brain import Brain, Note
 from server.checkpoints import CheckpointError, CheckpointGone
 from server.encoding import observation_features, observation_width, uses_convolutions
@@ -398,7 +398,7 @@ class BrainRegistry:
                 if pending is None:
                     return None  # a save of a brain deleted since (this one is a new one)
                 if isinstance(message, Saved) and pending is not None:
-                    brain.saved(message, pending.saved_at)
+                    brain.saved(message, pending.meta)
                     log.info(
                         "brain '%s' saved: %s (%d bytes)",
                         brain.name,
@@ -419,8 +419,24 @@ class BrainRegistry:
         self.store.abandon(lost, f"its training process was lost ({reason})")
         for name in lost:
             brain = self.brains[name]
+            if brain.checkpoint is None:
+                self._find_checkpoint(brain)
             self.notify(brain.name, self._log(brain.name, brain.restore(reason)))
             self._flush(brain)
+
+    def _find_checkpoint(self, brain: Brain) -> None:
+        """A brain that knows no checkpoint of its network (a --ray gateway that never saved
+        it: another gateway did, through their shared learner) takes the newest on disk, if
+        that is of its build and width: its restore then loads the replay buffer too."""
+        newest = self.store.newest(brain.name)
+        if newest is None:
+            return
+        try:
+            meta = checkpoints.read_meta(newest)  # a small JSON file, on a rare path
+            if meta["builds"] == brain.builds and meta["obs_width"] == brain.obs_width:
+                brain.took_checkpoint(newest, int(meta["learner"]["buffer_fill"]), meta)
+        except (checkpoints.CheckpointError, KeyError, TypeError, ValueError):
+            return  # not one to load: it restores from its weights, as before
 
     # -- the other events -----------------------------------------------------------------
 

@@ -40,7 +40,7 @@ class Stored(NamedTuple):
 
 class PendingSave(NamedTuple):
     agent: str
-    saved_at: str
+    meta: dict[str, Any]  # the event loop's half of the brain it was asked with
     done: asyncio.Future  # the trainer's Saved or SaveFailed
 
 
@@ -173,7 +173,7 @@ class BrainStore:
     def save(self, agent: str, generation: int, meta: dict[str, Any]) -> tuple[Save, PendingSave]:
         """The message that asks a trainer for a checkpoint, and what will hear its answer."""
         request = next(self._requests)
-        pending = PendingSave(agent, meta["saved_at"], asyncio.get_running_loop().create_future())
+        pending = PendingSave(agent, meta, asyncio.get_running_loop().create_future())
         self.pending[request] = pending
         self._saving[agent] = request
         message = Save(agent, generation, request, str(self.folder(agent)), meta, self.with_buffer)

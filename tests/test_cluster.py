@@ -57,10 +57,13 @@ def engines(ray_head, tmp_path):
         return engine
 
     yield start
+    # Every engine is stopped before any is judged: one that failed must not leave the
+    # others running (on a cluster this module then takes down).
+    codes = {id(engine): stop_engine(engine) for engine in made}
     for engine in made:
         if engine.process.returncode == -signal.SIGKILL:
             continue
-        assert stop_engine(engine) == 0, "".join(engine.output[-30:])
+        assert codes[id(engine)] == 0, "".join(engine.output[-30:])
         assert engine.failures() == [], "".join(engine.output[-30:])
     for namespace in {cluster_name(engine) for engine in made}:
         scale_out.end_actors(namespace)  # the test cluster's CPUs are few
@@ -143,6 +146,10 @@ async def steady(rec: Recorder, agent: str) -> dict:
     return brain
 
 
+def logged(rec: Recorder) -> list[str]:
+    return [log["Message"] for log in rec.pending("ReceiveLog")]
+
+
 async def agreed_step(on_a: Recorder, on_b: Recorder, agent: str) -> int:
     """The brain's Step once both gateways show the same for a second. Each learns the
     other's transitions from the learner's totals (every sharing.TOTALS_S): the two can
@@ -202,11 +209,12 @@ async def test_two_gateways_of_one_cluster_name_share_a_brain_and_one_outlives_t
         rec.pending("ReceivePrediction")  # the Predicts' answers
     await on_a.call("SaveBrain", {"Agent": agent})
     ray.kill(ray.get_actor("learner-0", namespace=cluster_name(a)), no_restart=False)
-    for rec in (on_a, on_b):
+    for rec in (on_a, on_b):  # B never saved: it restores from the checkpoint A asked for
         async with asyncio.timeout(LEARNER_S):
-            while not any("restarted" in log["Message"] for log in rec.pending("ReceiveLog")):
+            while not (told := [m for m in logged(rec) if "restarted" in m]):
                 await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
                 await asyncio.sleep(0.05)
+        assert "its learner goes on from its checkpoint" in told[0], told
     for rec in (on_a, on_b):
         rec.pending("ReceiveLoss")
         async with asyncio.timeout(LEARNER_S):

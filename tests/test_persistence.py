@@ -306,6 +306,34 @@ async def test_a_restore_whose_checkpoint_went_meanwhile_goes_on_from_the_weight
     assert not list(checkpoint.parent.glob("*.aside-*"))
 
 
+async def test_after_a_training_process_restart_its_counters_are_those_of_its_weights(
+    engines,
+) -> None:
+    engine, rec = await engines("--autosave-seconds", "0")
+    agent = unique_agent("versions")
+    await trained(rec, agent, calls=10)
+    await rec.call("SaveBrain", {"Agent": agent})
+    saved = await rec.brain(agent)
+    answer = await rec.call("Predict", {"Agent": agent, **PROBE})
+    rec.pending("ReceivePrediction")
+    await trained(rec, agent, calls=6)  # rounds the checkpoint does not hold
+    assert (await rec.brain(agent))["ModelVersion"] > saved["ModelVersion"]
+    [pid] = [t["Pid"] for t in (await rec.status())["Trainers"]]
+    rec.pending("ReceiveLog")
+    os.kill(pid, signal.SIGKILL)
+    async with asyncio.timeout(RESTART_S):
+        while not any("trains again" in log["Message"] for log in rec.pending("ReceiveLog")):
+            await asyncio.sleep(0.05)
+    brain = await rec.brain(agent)
+    assert (brain["ModelVersion"], brain["TrainStep"]) == (
+        saved["ModelVersion"],
+        saved["TrainStep"],
+    )
+    again = await rec.call("Predict", {"Agent": agent, **PROBE})
+    assert again["QValues"] == pytest.approx(answer["QValues"], abs=1e-5)
+    assert brain["Step"] == 16  # what it was sent stays counted
+
+
 async def test_reset_keeps_the_checkpoint_until_the_next_save(engines, tmp_path) -> None:
     engine, rec = await engines()
     agent = unique_agent("reset")
