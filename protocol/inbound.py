@@ -264,6 +264,21 @@ class AgentRequest(WireModel):
     agent: AgentName = DEFAULT_AGENT
 
 
+class Checkpoint(StrEnum):
+    """Which of a brain's checkpoints LoadBrain reads (an extension of protocol 1)."""
+
+    NEWEST = "newest"
+    # The newest of the network the brain had before its last rebuild or ResetBrain: a stray
+    # call of another width rebuilds a brain, and its next save must not lose the trained one.
+    PREVIOUS_BUILD = "previous-build"
+
+
+class LoadRequest(AgentRequest):
+    """LoadBrain: which brain, and which of its checkpoints (the newest unless told)."""
+
+    checkpoint: Checkpoint = Checkpoint.NEWEST
+
+
 class WatchRequest(WireModel):
     """WatchDashboard: no keys."""
 

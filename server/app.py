@@ -28,6 +28,7 @@ from protocol.inbound import (
     Answers,
     CallLearningEngine,
     GetStatus,
+    LoadRequest,
     Predict,
     WatchRequest,
     answers_option,
@@ -775,12 +776,18 @@ class Engine:
         return await self._agent_event(sid, payload, self.registry.save)
 
     async def _load_brain(self, sid: str, payload: Any) -> WireModel:
-        return await self._agent_event(sid, payload, self.registry.load)
+        return await self._agent_event(
+            sid, payload, lambda m: self.registry.load(m.agent, m.checkpoint), LoadRequest
+        )
 
-    async def _agent_event(self, sid: str, payload: Any, act) -> WireModel:
-        """An event on one brain that answers with a ReceiveLog."""
-        decoded = decode(AgentRequest, payload, self.limits)
-        entry = await act(decoded.message.agent)
+    async def _agent_event(
+        self, sid: str, payload: Any, act, model: type[AgentRequest] = AgentRequest
+    ) -> WireModel:
+        """An event on one brain that answers with a ReceiveLog; ``act`` takes the agent's
+        name (or, given a ``model`` of its own, the decoded request)."""
+        decoded = decode(model, payload, self.limits)
+        request = decoded.message
+        entry = await (act(request) if model is not AgentRequest else act(request.agent))
         await self._tell(
             sid, [entry, *self.registry.unknown_keys(entry.agent, decoded.unknown_keys)]
         )

@@ -19,6 +19,7 @@ import time
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -33,6 +34,7 @@ from protocol.hyperparameters import (
 )
 from protocol.inbound import (
     CallLearningEngine,
+    Checkpoint,
     Decoded,
     Predict,
     action_problems,
@@ -543,16 +545,19 @@ class BrainRegistry:
             agent=agent,
         )
 
-    async def load(self, agent: str) -> Log:
-        """LoadBrain: the brain in memory replaced by its newest checkpoint."""
-        if self.store.newest(agent) is None:
+    async def load(self, agent: str, which: Checkpoint = Checkpoint.NEWEST) -> Log:
+        """LoadBrain: the brain in memory replaced by its newest checkpoint, or by the newest
+        of the network it had before its last rebuild (``which``)."""
+        newest = self.store.newest(agent)
+        if newest is None:
             raise ProtocolError.single(
                 "Agent",
                 f"no checkpoint of brain '{agent}' in {self.store.state_dir} (SaveBrain writes "
                 "one; the engine also saves every --autosave-seconds and when it stops)",
             )
+        chosen = None if which is Checkpoint.NEWEST else self._previous_build(agent, newest)
         self._forget(agent)
-        brain, logs = await self._in_memory(agent)
+        brain, logs = await self._in_memory(agent, chosen)
         if brain is None:  # the checkpoint did not read: it was moved aside, as logs say
             raise ProtocolError.single("Agent", logs[-1].message if logs else "did not load")
         return Log(level="info", message=logs[-1].message, agent=agent)
@@ -606,11 +611,29 @@ class BrainRegistry:
         brain, logs = await self._in_memory(agent)
         return brain or self.get(agent), logs
 
-    async def _in_memory(self, agent: str) -> tuple[Brain | None, list[Log]]:
+    def _previous_build(self, agent: str, newest: Path) -> Path:
+        """The checkpoint LoadBrain's ``previous-build`` reads; ProtocolError if none."""
+        brain = self.brains.get(agent)
+        try:
+            builds = brain.builds if brain else checkpoints.read_meta(newest).get("builds")
+            found = checkpoints.previous_build(newest.parent, builds)
+        except checkpoints.CheckpointError as error:
+            raise ProtocolError.single("Checkpoint", str(error)) from None
+        if found is None:
+            raise ProtocolError.single(
+                "Checkpoint",
+                f"brain '{agent}' has no checkpoint of an earlier network (it was not rebuilt "
+                "or reset since one was saved): 'newest' loads its newest checkpoint",
+            )
+        return found
+
+    async def _in_memory(
+        self, agent: str, checkpoint: Path | None = None
+    ) -> tuple[Brain | None, list[Log]]:
         """The brain in memory; or, the first time its name is used since it was last in
-        memory, resumed from its newest checkpoint (never a fresh one while a checkpoint
-        exists). None if it has none. A checkpoint that does not read is moved aside, and the
-        logs say so."""
+        memory, resumed from its newest checkpoint (``checkpoint``, if given: LoadBrain's
+        choice), never a fresh one while a checkpoint exists. None if it has none. A
+        checkpoint that does not read is moved aside, and the logs say so."""
         brain = self.brains.get(agent)
         if brain is not None:
             return brain, []
@@ -618,7 +641,7 @@ class BrainRegistry:
         if waiting is not None:  # another call is resuming it
             await waiting
             return self.brains.get(agent), []
-        checkpoint = self.store.newest(agent)
+        checkpoint = checkpoint or self.store.newest(agent)
         if checkpoint is None:
             return None, []
         done = self._resuming[agent] = asyncio.get_running_loop().create_future()

@@ -334,6 +334,31 @@ async def test_after_a_training_process_restart_its_counters_are_those_of_its_we
     assert brain["Step"] == 16  # what it was sent stays counted
 
 
+async def test_a_stray_rebuild_keeps_the_trained_network_for_loadbrain(engines) -> None:
+    # One call of another width rebuilds a brain; the next save must not delete the trained
+    # network: LoadBrain with Checkpoint "previous-build" brings it back.
+    engine, rec = await engines("--autosave-seconds", "0")
+    agent = unique_agent("stray")
+    error = await rec.refused("LoadBrain", {"Agent": agent, "Checkpoint": "oldest"}, "Checkpoint")
+    assert "newest" in error["Errors"][0]["Problem"], error
+    trained_one = await trained(rec, agent, calls=10)
+    await rec.call("SaveBrain", {"Agent": agent})
+    answer = await rec.call("Predict", {"Agent": agent, **PROBE})
+    rec.pending("ReceivePrediction")
+    refused = await rec.refused(
+        "LoadBrain", {"Agent": agent, "Checkpoint": "previous-build"}, "Checkpoint"
+    )
+    assert "no checkpoint of an earlier network" in refused["Message"], refused
+    await rec.learn(transition(agent, Observations="10110", PreviousObservations="01101"))
+    await rec.call("SaveBrain", {"Agent": agent})  # of the rebuilt, width-5 network
+    loaded = await rec.call("LoadBrain", {"Agent": agent, "Checkpoint": "previous-build"})
+    assert "resumed from its checkpoint" in loaded["Message"], loaded
+    brain = await rec.brain(agent)
+    assert brain["ObservationWidth"] == 4 and brain["Step"] == trained_one["Step"]
+    again = await rec.call("Predict", {"Agent": agent, **PROBE})
+    assert again["QValues"] == pytest.approx(answer["QValues"], abs=1e-6)
+
+
 async def test_reset_keeps_the_checkpoint_until_the_next_save(engines, tmp_path) -> None:
     engine, rec = await engines()
     agent = unique_agent("reset")
