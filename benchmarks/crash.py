@@ -332,17 +332,18 @@ def failures(running: EmbeddedEngine) -> int:
 
 
 def first_failure(running: EmbeddedEngine, fault: "Fault") -> None:
-    """The engine's first logged failure, and the last line of its first traceback."""
+    """The engine's first logged failure, with the last line of the traceback under it."""
     lines = running.output
-    for i, line in enumerate(lines):
-        if LOST.search(line) or line not in running.failures():
-            continue
-        if line.startswith("Traceback"):
-            last = next((x for x in lines[i + 1 :] if x and not x.startswith(" ")), line)
-            fault.notes.append(f"engine traceback: {last.strip()[:160]}")
-        else:
-            fault.notes.append(f"engine: {line.strip()[:160]}")
+    failed = [i for i, line in enumerate(lines) if line in running.failures()]
+    failed = [i for i in failed if not LOST.search(lines[i])]
+    if not failed:
         return
+    said = lines[failed[0]].strip()
+    after = range(failed[0], min(failed[0] + 2, len(lines)))
+    trace = next((i for i in after if lines[i].startswith("Traceback")), None)
+    if trace is not None:
+        said = next((x for x in lines[trace + 1 :] if x.strip() and not x[0].isspace()), said)
+    fault.notes.append(f"engine: {said.strip()[:200]}")
 
 
 def asides(state: Path) -> set[str]:
@@ -862,7 +863,9 @@ async def two_engines(args, scratch: Path) -> Fault:
         fault.answered = True
         if not args.quick:
             await asyncio.gather(up(first.url), up(second.url))
-        await asyncio.gather(*(feed(url, bs, 30, rng) for url, bs in brains.items()))
+        # Different counts, so that the Step the folder resumes says whose checkpoint won.
+        feeds = zip(brains.items(), (30, 45), strict=True)
+        await asyncio.gather(*(feed(url, bs, calls, rng) for (url, bs), calls in feeds))
         if not args.quick:
             for url, bs in brains.items():
                 await save_all(url, bs, fault)
