@@ -256,7 +256,9 @@ class RayLearners:
         self.restarts = [0] * count
         self._tasks: set[asyncio.Task] = set()
         self._polls: list[asyncio.Task] = []
-        self._rejoining = False
+        # Not joined to the cluster: its head was lost (_leave), or is joined again. No actor
+        # call meanwhile: one would start a Ray of its own.
+        self._away = False
         self._head = address  # the head's GCS address (HOST:PORT), once joined
         self._delivery_warned = [False] * count  # that deliveries are lost, since it answered
         self._heard_at: float | None = None
@@ -346,9 +348,10 @@ class RayLearners:
 
     async def _watch_head(self) -> None:
         """Ray's driver cannot go on with a cluster whose head was lost: when the head's port
-        stops taking connections, say so, and once it takes them again (the head restarted),
-        join the cluster anew and find the learners again; their brains then ask for their
-        learners, from their checkpoints, as after a restart. Answers go on meanwhile."""
+        stops taking connections, say so, and leave the cluster once no learner answers; once
+        the port takes connections again (the head restarted), join the cluster anew and find
+        the learners again; their brains then ask for their learners, from their checkpoints,
+        as after a restart. Answers go on meanwhile."""
         lost_at = None
         while not self._closed:
             await asyncio.sleep(WATCH_S)
@@ -362,6 +365,8 @@ class RayLearners:
                     "weights, and learn again once it is back",
                     self._head,
                 )
+            if not up and not self._away and not any(self._running):
+                await self._leave()
             elif up and lost_at is not None and not self._closed:
                 try:
                     await self._rejoin()
@@ -370,27 +375,53 @@ class RayLearners:
                     continue
                 lost_at = None
 
+    async def _leave(self) -> None:
+        """Leave a cluster whose head is lost. Joined to it, Ray's driver burns two cores for
+        as long as the head is away: its threads that forward the workers' logs and errors
+        (``ray_print_logs``, ``ray_listen_error_messages``) poll the head again at once when
+        it cannot be reached, and it fails at once (measured with Ray 2.61: 85% of a core on
+        two threads for a gateway with no client, no Ray setting paces them). What is sent
+        meanwhile is lost, as deliveries to the lost learners would be; their brains ask for
+        learners again when the engine joins the cluster anew (_rejoin)."""
+        ray = _ray()
+        self._away = True
+        for poll in self._polls:
+            poll.cancel()
+        deliveries = [t for t in self._tasks if t.get_name().startswith("deliver-")]
+        for task in deliveries:
+            task.cancel()
+        await asyncio.gather(*self._polls, *deliveries, return_exceptions=True)
+        self._running = [False] * self._count
+        handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            await asyncio.to_thread(ray.shutdown)  # seconds without a head: off the loop
+        finally:
+            for sig, handler in handlers.items():  # Ray's, set in that thread, would end us
+                signal.signal(sig, handler)
+        log.info("left the Ray cluster at %s until its head is back", self._head)
+
     async def _rejoin(self) -> None:
         ray = _ray()
         for poll in self._polls:
             poll.cancel()
         await asyncio.gather(*self._polls, return_exceptions=True)
-        # No actor call meanwhile: one made between the two would start a Ray of its own.
-        self._rejoining = True
+        self._away = True
         handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
-            await asyncio.to_thread(ray.shutdown)
+            await asyncio.to_thread(ray.shutdown)  # at once where _leave left it already
             await asyncio.to_thread(self._join, ray)  # seconds: off the loop, which answers
             await self._find_actors(ray)
         finally:
-            self._rejoining = False
             for sig, handler in handlers.items():  # Ray's, set in that thread, would end us
                 signal.signal(sig, handler)
         log.warning("joined the Ray cluster at %s again: its learners start anew", self._head)
+        self._away = False
         self._incarnations = [None] * self._count
         self._lost_deliveries = [False] * self._count
         self._in_flight = [0] * self._count  # to the old actors: never answered
         for index in range(self._count):
+            # What waits was meant for the lost learners: their brains' restore supersedes it.
+            self._outbox[index], self._waiting[index], self._waiting_bytes[index] = [], [], 0
             self.restarts[index] += 1
             self._on_lost(index, "the Ray cluster's head was lost, and is back")
         self._start_polls()
@@ -459,8 +490,9 @@ class RayLearners:
         """Wait for the checkpoints asked for to be answered: until ``deadline``, which each
         answer moves to ``patience`` s after it, up to ``limit`` (as ``TrainerProcess``).
         Then end the learners no other engine uses, and leave the cluster. True if every
-        checkpoint asked for was answered."""
-        while self._saves_pending():
+        checkpoint asked for was answered: not while the cluster's head is lost (_leave),
+        when no learner is there to write them."""
+        while self._saves_pending() and not self._away:
             if time.monotonic() >= stop_deadline(deadline, self._heard_at, patience, limit):
                 break
             await asyncio.sleep(0.02)
@@ -469,7 +501,8 @@ class RayLearners:
         for task in list(self._tasks):
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
-        if self.address != "local":  # a cluster of its own ends with it anyway
+        # A cluster of its own ends with it anyway; one it left has no learners to retire.
+        if self.address != "local" and not self._away:
             await self._retire()
         _ray().shutdown()
         return answered
@@ -508,7 +541,10 @@ class RayLearners:
         run an async actor's calls out of order, and a brain's messages must keep theirs.
         What is sent meanwhile goes in the next call, when this one is done."""
         frames = self._waiting[index]
-        if not frames or self._in_flight[index] or self._closed or self._rejoining:
+        if self._away:  # for the lost cluster's learners: lost, as a delivery to them
+            self._waiting[index], self._waiting_bytes[index] = [], 0
+            return
+        if not frames or self._in_flight[index] or self._closed:
             return
         self._waiting[index], self._waiting_bytes[index] = [], 0
         frame = b"".join(frames)  # frames follow each other as on a pipe (FrameDecoder)

@@ -384,3 +384,53 @@ async def test_an_engine_outlives_a_lost_head_and_joins_the_cluster_again_when_i
     finally:
         engine.stop()
         head.kill()
+
+
+def cpu_seconds(pid: int) -> float:
+    """The CPU time, user and system, that process ``pid`` has used so far (Linux's /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+SPIN_WINDOW_S = 10.0
+SPIN_SHARE = 0.2  # of one core
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the CPU time in /proc")
+async def test_an_engine_whose_head_is_lost_leaves_the_cluster_and_does_not_spin(
+    tmp_path,
+) -> None:
+    # Joined to a cluster whose head is gone, Ray 2.61's driver spins: its threads that
+    # forward the workers' logs and errors poll the head again at once when a poll fails,
+    # which it does at once (85% of a core on two threads, for as long as the head is away).
+    head = Head(_free_port(), scale_out.write_token(tmp_path))
+    head.start()
+    address = f"127.0.0.1:{head.port}"
+    args = ["--ray", address, "--ray-token-file", head.token_file, "--cluster-name", "spin"]
+    engine = EmbeddedEngine([*args, "--state-dir", str(tmp_path)], timeout=LEARNER_S)
+    try:
+        engine.start()
+        rec = await Recorder(engine.url).connect()
+        agent = unique_agent("spin")
+        await trained(rec, agent, calls=8)
+
+        head.kill()
+        async with asyncio.timeout(LEARNER_S):  # it says so, and then leaves the cluster
+            while not any("left the Ray cluster at" in line for line in engine.output):
+                await asyncio.sleep(0.2)
+        assert any("cannot be reached: brains answer" in line for line in engine.output)
+        # A spin detector, not a speed test: the CPU time the engine uses over a window
+        # while the head is away, not how long anything takes. Idle it uses 0.5% of a core
+        # (measured), spinning 85%: the bound is 40 times the one and a quarter of the other.
+        before = cpu_seconds(engine.process.pid)
+        await asyncio.sleep(SPIN_WINDOW_S)
+        used = cpu_seconds(engine.process.pid) - before
+        assert used < SPIN_SHARE * SPIN_WINDOW_S, f"{used:.1f} s of CPU in {SPIN_WINDOW_S} s"
+
+        await rec.learn(transition(agent, PreviousObservations=None, **SMALL))  # it answers
+        await rec.disconnect()
+        assert stop_engine(engine) == 0, "".join(engine.output[-30:])
+        assert engine.failures() == [], "".join(engine.output[-30:])
+    finally:
+        engine.stop()
+        head.kill()
