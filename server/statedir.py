@@ -6,6 +6,7 @@ stop. So the engine writes, syncs and removes a probe file before it listens, an
 start (exit code 2, as for any bad flag) if it cannot, or if less than MIN_FREE_BYTES are free.
 """
 
+import contextlib
 import errno
 import json
 import logging
@@ -13,6 +14,7 @@ import os
 import shutil
 import socket
 import sys
+import time
 from pathlib import Path
 
 log = logging.getLogger("neurostudio.statedir")
@@ -62,6 +64,14 @@ LOCK_FILE = "engine.lock"
 # Held only while a gateway joins (a few milliseconds): "am I the first, and if not, of which
 # cluster name are the others?" must not interleave with another gateway's answer.
 GATEWAYS_FILE = "gateways.lock"
+# Held shared by each training process for its life, waited for alone by a new engine
+# (hold_for_trainer, _wait_for_earlier_trainers: below).
+TRAINERS_FILE = "trainers.lock"
+# A checkpoint write takes seconds for a buffer of hundreds of MB on a slow disk; a process
+# still there after this is not finishing a write: it is stopped or hung.
+TRAINERS_WAIT_S = 30.0
+TRAINERS_TOLD_AFTER_S = 1.0  # a wait the user notices is said, once
+TRAINERS_POLL_S = 0.05
 # Lock errors that mean "this file system has no locks" (some network and FUSE mounts), not
 # "someone holds it": the engine then starts unguarded and says so, rather than not at all.
 _NO_LOCKS = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL}
@@ -69,6 +79,7 @@ _NO_LOCKS = {errno.ENOLCK, errno.EOPNOTSUPP, errno.ENOSYS, errno.EINVAL}
 # The platform's lock calls. _try_lock returns the region it locked (which _unlock needs
 # again), or None where another process holds the lock.
 Region = tuple[int, int]
+_BINARY = getattr(os, "O_BINARY", 0)  # Windows: no newline translation
 
 if sys.platform == "win32":
     import msvcrt
@@ -189,13 +200,16 @@ class StateDirLock:
         os.ftruncate(self._fd, len(line))
 
 
-def lock_state_dir(path: Path, cluster: str | None = None) -> StateDirLock:
+def lock_state_dir(
+    path: Path, cluster: str | None = None, trainers_wait_s: float = TRAINERS_WAIT_S
+) -> StateDirLock:
     """Hold ``path`` for this engine's life: alone, or with ``cluster`` (a --ray gateway's
-    cluster name) beside the other gateways of that name; ValueError naming --state-dir if
-    another engine has it."""
+    cluster name) beside the other gateways of that name, once no training process of an
+    earlier engine writes it any more (waited for up to ``trainers_wait_s``); ValueError
+    naming --state-dir if another engine has it, or such a process does not end."""
     file = path / LOCK_FILE
     try:
-        fd = os.open(file, os.O_RDWR | os.O_CREAT | getattr(os, "O_BINARY", 0), 0o644)
+        fd = os.open(file, os.O_RDWR | os.O_CREAT | _BINARY, 0o644)
     except OSError as error:
         raise ValueError(
             f"--state-dir {path}: cannot open its lock file {file.name} "
@@ -224,6 +238,11 @@ def lock_state_dir(path: Path, cluster: str | None = None) -> StateDirLock:
     if not taken:
         lock.release()
         raise ValueError(_refusal(path, cluster))
+    try:
+        _wait_for_earlier_trainers(path, trainers_wait_s)
+    except BaseException:
+        lock.release()
+        raise
     return lock
 
 
@@ -234,7 +253,7 @@ class _held:
         self._file = file
 
     def __enter__(self) -> None:
-        self._fd = os.open(self._file, os.O_RDWR | os.O_CREAT | getattr(os, "O_BINARY", 0), 0o644)
+        self._fd = os.open(self._file, os.O_RDWR | os.O_CREAT | _BINARY, 0o644)
         try:
             _wait_lock(self._fd)
         except OSError:
@@ -284,4 +303,154 @@ def _refusal(path: Path, cluster: str | None) -> str:
         f"(the newest: {who}); a brain's checkpoints are written by the one learner its "
         f"cluster name places it on, so one folder serves one cluster name: give "
         f"--cluster-name {others}, or another --state-dir"
+    )
+
+
+# -- the training processes' hold ------------------------------------------------------------
+#
+# The engine's lock ends with the engine, not with what it started: after a kill -9 its
+# training processes (spawned children, server/supervisor.py) go on with the checkpoint write
+# they are in, and with what waits in their pipes, until they read the pipe's end (seconds for
+# a big replay buffer). A new engine that wrote the folder meanwhile would race them. So each
+# training process holds a shared lock on TRAINERS_FILE for its life (hold_for_trainer), and an
+# engine, once it holds LOCK_FILE and before it starts its own, waits until it can lock
+# TRAINERS_FILE alone: then no training process of an earlier engine is alive. The file lists
+# the pids of the processes that took it since, one a line, to name them while they are waited
+# for; an engine that got it alone empties it.
+
+
+class TrainerHold:
+    """A training process's shared hold on its engine's ``--state-dir``, until ``release``."""
+
+    def __init__(self, fd: int | None, region: Region | None):
+        self._fd = fd  # None: a file system without locks
+        self._region = region
+
+    def release(self) -> None:
+        if self._fd is None:
+            return
+        if self._region is not None:
+            _unlock(self._fd, self._region)
+        os.close(self._fd)
+        self._fd = self._region = None
+
+
+def hold_for_trainer(path: Path, engine_pid: int) -> TrainerHold | None:
+    """A training process's hold on ``path`` for its life, beside its engine's other ones; None
+    where the engine that started it (``engine_pid``) has gone and another engine has the
+    folder: the process must end without writing anything."""
+    try:
+        fd = os.open(path / TRAINERS_FILE, os.O_RDWR | os.O_CREAT | os.O_APPEND | _BINARY, 0o644)
+    except OSError as error:
+        return _unguarded(path, error)
+    try:
+        region = _try_lock(fd, shared=True)
+    except OSError as error:
+        os.close(fd)
+        return _unguarded(path, error)
+    hold = TrainerHold(fd, region)
+    # Held alone by an engine that is making sure no earlier process is alive: ours has gone.
+    # Got, but the folder's lock names another engine: ours went while this process started
+    # (importing torch takes seconds), and that engine found the file free before we took it.
+    # Either way, what waits in this process's pipe is the earlier engine's, not to be written.
+    holder = _holder(path)
+    ours = holder.get("pid") in (None, engine_pid) and holder.get("host") in (
+        None,
+        socket.gethostname(),
+    )
+    if region is None or not ours:
+        hold.release()
+        return None
+    os.write(fd, f"{os.getpid()}\n".encode())  # at the end (O_APPEND): one whole line
+    return hold
+
+
+def _unguarded(path: Path, error: OSError) -> TrainerHold:
+    log.warning(
+        "--state-dir %s: a training process cannot hold %s (%s): a new engine started after a "
+        "kill -9 of this one would not wait for this process's last checkpoint write",
+        path,
+        TRAINERS_FILE,
+        error.strerror or error,
+    )
+    return TrainerHold(None, None)
+
+
+def _wait_for_earlier_trainers(path: Path, wait_s: float) -> None:
+    """Return once no training process of an earlier engine holds ``path``; ValueError if one
+    still does after ``wait_s``. Called before this engine starts its own: they hold it too.
+    It blocks the event loop, which serves nothing yet."""
+    try:
+        fd = os.open(path / TRAINERS_FILE, os.O_RDWR | os.O_CREAT | _BINARY, 0o644)
+    except OSError as error:
+        raise ValueError(
+            f"--state-dir {path}: cannot open its lock file {TRAINERS_FILE} "
+            f"({error.strerror or error}); give a folder this user can write"
+        ) from None
+    try:
+        started = time.monotonic()
+        told = False
+        while (region := _try_lock(fd, shared=False)) is None:
+            waited = time.monotonic() - started
+            if waited >= wait_s:
+                raise ValueError(_trainers_refusal(path, fd, waited))
+            if not told and waited >= TRAINERS_TOLD_AFTER_S:
+                told = True
+                log.warning(
+                    "--state-dir %s: waiting for the training process of the previous engine "
+                    "(%s) to finish its checkpoint write (up to %.0f s)",
+                    path,
+                    _pids(fd),
+                    wait_s,
+                )
+            time.sleep(TRAINERS_POLL_S)
+        # Alone: the pids listed are of processes that have all ended.
+        with contextlib.suppress(OSError):  # Windows may refuse it; the list only grows then
+            os.ftruncate(fd, 0)
+        _unlock(fd, region)
+        if told:
+            log.info("--state-dir %s: the previous engine's training process has ended", path)
+    except OSError as error:
+        if error.errno in _NO_LOCKS:  # as LOCK_FILE, which this engine could lock: not here
+            return
+        raise ValueError(
+            f"--state-dir {path}: cannot lock {TRAINERS_FILE} ({error.strerror or error})"
+        ) from None
+    finally:
+        os.close(fd)
+
+
+def _pids(fd: int) -> str:
+    """The processes listed in TRAINERS_FILE that are alive (all listed where that cannot be
+    asked), as "pid 123" or "pids 123, 456"; "pid not known" where none is."""
+    os.lseek(fd, 0, os.SEEK_SET)
+    listed = []
+    for word in os.read(fd, 1 << 16).split():
+        with contextlib.suppress(ValueError):
+            listed.append(int(word))
+    alive = [pid for pid in dict.fromkeys(listed) if _alive(pid)]
+    if not alive:
+        return "pid not known"
+    return f"pid{'s' if len(alive) > 1 else ''} {', '.join(map(str, alive))}"
+
+
+def _alive(pid: int) -> bool:
+    if sys.platform == "win32":  # os.kill(pid, 0) would end it there
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's: alive
+        return True
+    return True
+
+
+def _trainers_refusal(path: Path, fd: int, waited: float) -> str:
+    return (
+        f"--state-dir {path}: a training process of the previous engine on this folder "
+        f"({_pids(fd)}) still writes it after {waited:.0f} s of waiting, and two writers of one "
+        "brain folder overwrite each other's checkpoints: let it end (a stopped one: kill -CONT "
+        "it) or end it (kill it; a checkpoint it was writing is not used), then start this "
+        "engine again; or give this one another --state-dir"
     )

@@ -20,6 +20,7 @@ import signal
 import time
 import zlib
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from protocol.outbound import TrainerStatus
@@ -45,7 +46,10 @@ class TrainerProcess:
         options: tuple[str, int, int],
         on_messages: Callable[["TrainerProcess", list[ToEngine]], None],
         on_lost: Callable[["TrainerProcess", str], None],
+        state_dir: Path | None = None,
     ):
+        """``state_dir``: the engine's --state-dir, which the process holds for its life
+        (``server/statedir.hold_for_trainer``); None for one that writes no checkpoints."""
         self.index = index
         self._on_messages = on_messages
         self._on_lost = on_lost
@@ -54,7 +58,13 @@ class TrainerProcess:
         self._outbox, self._child_outbox = context.Pipe(duplex=False)
         self.process = context.Process(
             target=trainer_main,
-            args=(self._child_inbox, self._child_outbox, *options),
+            args=(
+                self._child_inbox,
+                self._child_outbox,
+                *options,
+                None if state_dir is None else str(state_dir),
+                os.getpid(),
+            ),
             name=f"neurostudio-trainer-{index}",
             daemon=True,
         )
@@ -218,8 +228,10 @@ class Trainers:
         niceness: int,
         on_answer: Callable[[list[ToEngine]], None],
         on_lost: Callable[[int, str], None],
+        state_dir: Path | None = None,
     ):
         self._options = (device, threads, niceness)
+        self._state_dir = state_dir  # held by each process (TrainerProcess)
         self._on_answer = on_answer
         self._on_lost = on_lost
         self.processes = [self._new(index) for index in range(count)]
@@ -229,7 +241,7 @@ class Trainers:
         self._stopping = False
 
     def _new(self, index: int) -> TrainerProcess:
-        return TrainerProcess(index, self._options, self._arrived, self._lost)
+        return TrainerProcess(index, self._options, self._arrived, self._lost, self._state_dir)
 
     def place(self, agent: str) -> int:
         """Which process holds ``agent``'s learner: by name, the same across restarts."""

@@ -37,7 +37,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from server import checkpoints
+from server import checkpoints, statedir
 from server.channel import BlockingEnd
 from server.messages import (
     Add,
@@ -368,14 +368,48 @@ def new_trainer(torch_device: Any) -> Trainer:
     return Trainer(make_learner, Hyperparameters.model_validate)
 
 
-def trainer_main(inbox: Any, outbox: Any, device: str, threads: int, niceness: int) -> None:
-    """The child process: take messages, and work one unit at a time."""
+def trainer_main(
+    inbox: Any,
+    outbox: Any,
+    device: str,
+    threads: int,
+    niceness: int,
+    state_dir: str | None = None,
+    engine_pid: int | None = None,
+) -> None:
+    """The child process: take messages, and work one unit at a time. With ``state_dir``, the
+    ``--state-dir`` of its engine (``engine_pid``, by default its parent), it holds that
+    folder for its life, beside its engine."""
     # Ctrl-C in a terminal signals the whole process group: the engine decides when this
     # process stops (it sends Stop, then SIGTERM for a round in progress).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     stopping = _StopFlag()
     signal.signal(signal.SIGTERM, stopping.set)
+    hold = None
+    if state_dir is not None:
+        # First, before torch's import (seconds): a new engine on the folder waits for this
+        # process's last checkpoint write if its engine is killed (server/statedir.py). One
+        # killed before this line is caught by the hold's check of who holds the folder.
+        hold = statedir.hold_for_trainer(Path(state_dir), engine_pid or os.getppid())
+        if hold is None:
+            log.warning(
+                "training process %d: its engine (pid %s) has gone and another engine uses "
+                "--state-dir %s: it ends without writing what that engine had sent it",
+                os.getpid(),
+                engine_pid,
+                state_dir,
+            )
+            return
+    try:
+        _serve(inbox, outbox, device, threads, niceness, stopping)
+    finally:
+        if hold is not None:
+            hold.release()  # its last write is done: a new engine on the folder may go on
 
+
+def _serve(
+    inbox: Any, outbox: Any, device: str, threads: int, niceness: int, stopping: "_StopFlag"
+) -> None:
     with contextlib.suppress(OSError):  # not allowed here: train at the engine's priority
         os.nice(niceness)
     torch_device = warmed_up(device, threads)

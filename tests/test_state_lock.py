@@ -1,25 +1,40 @@
 """One writer per ``--state-dir`` (issue 25): a second engine on a folder another engine uses
 refuses to start, naming the first, which serves on; the folder is free again once the first
-has stopped, cleanly or by kill -9. Through real engine processes, and ``--ray`` gateways'
-shared hold through the lock itself (no Ray cluster needed to hold a folder)."""
+has stopped, cleanly or by kill -9, and once the first one's training processes, which
+outlive a kill -9 by their last checkpoint write, have ended. Through real engine processes,
+and ``--ray`` gateways' shared hold through the lock itself (no Ray cluster needed to hold a
+folder)."""
 
 import asyncio
 import json
+import os
 import signal
 import socket
 from pathlib import Path
 
 import pytest
-from harness import run_cli, stop_cleanly
+from harness import TrainerGate, logged, run_cli, stop_cleanly
 
 from clients.embedded import EmbeddedEngine
-from server.statedir import LOCK_FILE, lock_state_dir
+from server.statedir import LOCK_FILE, hold_for_trainer, lock_state_dir
 
 REFUSED_WITHIN_S = 60  # a second engine exits at start: only a hung one takes this long
+STARTED_WITHIN_S = 60  # an engine's start imports torch: seconds on a busy machine
+WAITING = "waiting for the training process of the previous engine"
 
 
 def port_of(engine: EmbeddedEngine) -> int:
     return int(engine.url.rsplit(":", 1)[1].rstrip("/"))
+
+
+async def said_first(engine: EmbeddedEngine, *words: str) -> str:
+    """The first line of ``engine``'s output with any of ``words``."""
+    found = [asyncio.create_task(logged(engine, w, timeout=STARTED_WITHIN_S)) for w in words]
+    done, waiting = await asyncio.wait(found, return_when=asyncio.FIRST_COMPLETED)
+    for task in waiting:
+        task.cancel()
+    lines = [task.result() for task in done]
+    return min(lines, key=engine.output.index)
 
 
 def holder(state: Path) -> dict:
@@ -112,3 +127,111 @@ def test_gateways_of_one_cluster_name_share_a_state_dir_and_keep_the_others_out(
         lock_state_dir(tmp_path, cluster="guards")
     archers.release()
     lock_state_dir(tmp_path).release()
+
+
+async def killed_engine_with_a_stopped_trainer(
+    state: Path, recorder_factory
+) -> tuple[EmbeddedEngine, int]:
+    """An engine on ``state`` killed by kill -9 while its training process (the pid returned)
+    is stopped (SIGSTOP): as one still inside a long checkpoint write."""
+    first = EmbeddedEngine(["--state-dir", str(state)])
+    first.start()
+    rec = await recorder_factory(first.url)
+    await rec.trainers_running()  # each holds the folder from its start on
+    trainer = (await rec.status())["Trainers"][0]["Pid"]
+    await rec.disconnect()
+    os.kill(trainer, signal.SIGSTOP)
+    first.process.send_signal(signal.SIGKILL)
+    first.process.wait()
+    return first, trainer
+
+
+@pytest.mark.parametrize("release", [signal.SIGCONT, signal.SIGKILL], ids=["cont", "kill"])
+async def test_a_new_engine_waits_for_the_training_process_of_a_killed_one(
+    tmp_path, recorder_factory, release
+) -> None:
+    first, trainer = await killed_engine_with_a_stopped_trainer(tmp_path, recorder_factory)
+    again = EmbeddedEngine(["--state-dir", str(tmp_path)], timeout=STARTED_WITHIN_S)
+    starting = asyncio.create_task(asyncio.to_thread(again.start))
+    try:
+        try:
+            # The old trainer is stopped: the new engine waits before it listens or trains.
+            line = await said_first(again, WAITING, "listening on")
+            assert WAITING in line and f"(pid {trainer})" in line, "".join(again.output)
+            assert not starting.done() and again.url is None, "".join(again.output)
+            assert not any("training process 0 ready" in said for said in again.output)
+        finally:
+            os.kill(trainer, release)  # cont: it reads its pipe's end and ends; kill: it ends
+        url = await starting
+        await logged(again, "the previous engine's training process has ended")
+        rec = await recorder_factory(url)
+        await rec.trainers_running()  # its own training process holds the folder beside it
+        assert holder(tmp_path)["pid"] == again.process.pid
+        stop_cleanly(again)
+    finally:
+        await asyncio.wait([starting])
+        again.stop()
+        first.stop()  # its output's reader: the old training process held its end until now
+
+
+async def test_a_training_process_still_starting_when_its_engine_was_killed_writes_nothing(
+    tmp_path, monkeypatch, recorder_factory
+) -> None:
+    # Its pipe holds what the killed engine sent it (Saves among them); the new engine found
+    # the folder free, since the process did not hold it yet (it was importing torch).
+    gate = TrainerGate(tmp_path, monkeypatch)
+    state = tmp_path / "state"
+    first = EmbeddedEngine(["--state-dir", str(state)], timeout=STARTED_WITHIN_S)
+    first.start()  # it listens before its training process is up
+    await gate.held()
+    first.process.send_signal(signal.SIGKILL)
+    first.process.wait()
+
+    again = EmbeddedEngine(["--state-dir", str(state)], timeout=STARTED_WITHIN_S)
+    try:
+        await asyncio.to_thread(again.start)
+        await gate.held(2)  # its own training process, at the gate too
+        gate.open()
+        # The old process's output still reaches the first engine's reader, through its stdout.
+        line = await logged(first, "has gone and another engine uses", timeout=STARTED_WITHIN_S)
+        assert f"(pid {first.process.pid})" in line, line
+        rec = await recorder_factory(again.url)
+        await rec.trainers_running()
+        stop_cleanly(again)
+    finally:
+        gate.open()
+        again.stop()
+        first.stop()
+
+
+def test_an_engine_refuses_a_state_dir_a_training_process_still_holds(tmp_path) -> None:
+    # As an earlier engine's training process, stopped or hung, that does not end in the
+    # bound a new engine waits (TRAINERS_WAIT_S; none here, the outcome is the same).
+    trainer = hold_for_trainer(tmp_path, os.getpid())
+    assert trainer is not None
+    with pytest.raises(ValueError) as refused:
+        lock_state_dir(tmp_path, trainers_wait_s=0)
+    said = str(refused.value)
+    assert said.startswith(f"--state-dir {tmp_path}: a training process"), said
+    assert f"(pid {os.getpid()})" in said, said
+    assert "kill -CONT it) or end it" in said and "another --state-dir" in said, said
+
+    trainer.release()  # the refusal let go of the engine's lock too
+    lock_state_dir(tmp_path, trainers_wait_s=0).release()
+
+
+def test_training_processes_of_one_engine_share_its_state_dir(tmp_path) -> None:
+    # Several at once (--trainers), and a restarted one beside one still ending.
+    engine = lock_state_dir(tmp_path, trainers_wait_s=0)
+    first = hold_for_trainer(tmp_path, os.getpid())
+    second = hold_for_trainer(tmp_path, os.getpid())
+    assert first is not None and second is not None
+    first.release()
+    second.release()
+    engine.release()
+
+
+def test_a_training_process_of_another_engine_is_refused_its_folder(tmp_path) -> None:
+    engine = lock_state_dir(tmp_path, trainers_wait_s=0)  # this process's, in the lock file
+    assert hold_for_trainer(tmp_path, os.getpid() + 1) is None
+    engine.release()
