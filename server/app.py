@@ -377,6 +377,7 @@ class Engine:
                 evict=settings.evict_saved_brains,
             ),
             driven=lambda agent: any(agent in agents for agents in self._agents_of.values()),
+            journal=settings.ray is None,
         )
         self._agents_of: dict[str, set[str]] = {}  # connected sid -> agents it drives
         self._paces: dict[str, ConnectionPace] = {}  # connected sid -> its events' budget
@@ -428,7 +429,14 @@ class Engine:
 
         if settings.ray is None:
             options = (settings.torch_threads, settings.trainer_niceness)
-            return Trainers(settings.trainers, self.device, *options, on_answer, on_lost)
+            return Trainers(
+                settings.trainers,
+                self.device,
+                *options,
+                on_answer,
+                on_lost,
+                state_dir=settings.state_dir,
+            )
         from server.cluster import RayLearners
 
         return RayLearners(

@@ -76,10 +76,12 @@ class Brain:
         next_generation: Callable[[], int],
         checkpoint: Path | None = None,
         frame_shape: tuple[int, int, int] | None = None,
+        journal: bool = True,
     ):
         """A new brain; or, with ``checkpoint``, the one it holds (``resume`` then gives it its
         counters) with a learner loaded from it. ``frame_shape``: an image brain's frames, (C,
-        H, W) after preprocessing; its ``obs_width`` is then its VectorObservations' count."""
+        H, W) after preprocessing; its ``obs_width`` is then its VectorObservations' count.
+        ``journal``: keep the transitions no checkpoint holds yet, for a lost learner."""
         self.name = name
         self.hp = hp
         self.frame_shape = frame_shape
@@ -110,7 +112,13 @@ class Brain:
         self.checkpoint: Path | None = None  # that checkpoint, while it is of this network
         self.unsaved = True  # it changed since its last checkpoint was asked for
         self._checkpoint_fill = 0  # what its checkpoint holds of its buffer
-        self._checkpoint_versions = (0, 0)  # its checkpoint's (ModelVersion, TrainStep)
+        self._checkpoint_counters = (0, 0, 0)  # its (ModelVersion, TrainStep, stored_since_build)
+        # The Adds its checkpoint does not hold yet, each with its number since the build (a
+        # vector brain's, on local training processes): a training process that is lost takes
+        # its buffer with it, and its replacement is sent these again after the checkpoint's.
+        # Bounded by the buffer's size: older ones would have left the buffer anyway.
+        self._journals = journal
+        self._journal: collections.deque[tuple[int, Add]] = collections.deque(maxlen=hp.buffer_size)
         self.last_used = time.monotonic()
         self.tally = Tally()  # for TensorBoard and the dashboard (server/metrics.py)
         if checkpoint is None:
@@ -191,9 +199,12 @@ class Brain:
         if not keep:
             self.transitions_dropped += 1
             return
-        self.messages.append(Add(self.name, self.generation, transition.packed()))
+        add = Add(self.name, self.generation, transition.packed())
+        self.messages.append(add)
         self.buffer_fill = min(self.buffer_fill + 1, self.hp.buffer_size)
         self.stored_since_build += 1
+        if self._journals and self.frame_shape is None:
+            self._journal.append((self.stored_since_build, add))
         self.unsaved = True
 
     def check_observation(self, obs: Observation, field: str = "Observations") -> None:
@@ -383,7 +394,10 @@ class Brain:
         is the one a restore of this network loads."""
         self.checkpoint = checkpoint
         self._checkpoint_fill = min(buffer_fill, self.hp.buffer_size)
-        self._checkpoint_versions = (int(meta["model_version"]), int(meta["train_step"]))
+        held = int(meta["stored_since_build"])
+        self._checkpoint_counters = (int(meta["model_version"]), int(meta["train_step"]), held)
+        while self._journal and self._journal[0][0] <= held:
+            self._journal.popleft()
 
     def load_failed(self, problem: str, aside: Path | None) -> Note:
         """Its checkpoint's learner did not read: ask for a learner from the weights it
@@ -501,23 +515,31 @@ class Brain:
         dropped, checkpoint, saved_at = self.buffer_fill, self.checkpoint, self.saved_at
         if checkpoint is not None:
             # The counters of the weights it will answer from once that is loaded (its Step,
-            # what it was sent, stays: the transitions since are what the note says is lost).
-            self.model_version, self.train_step = self._checkpoint_versions
+            # what it was sent, stays).
+            self.model_version, self.train_step, held = self._checkpoint_counters
             self._learner(self.obs_width, None, checkpoint)
             self.buffer_fill = self._checkpoint_fill
             since = (
                 f"its learner goes on from its checkpoint of {saved_at} (buffer, optimizer and "
-                "weights as they were then; what it learned since is lost), and it answers "
+                "weights as they were then; the rounds trained since are lost), and it answers "
                 "from its last weights until that is loaded"
             )
         else:
+            held = 0
             self._learner(self.obs_width, self.snapshot.greedy if self.snapshot else None)
             since = (
                 f"it goes on answering from its last weights (ModelVersion "
-                f"{self.model_version}); its replay buffer ({dropped} transitions) and "
-                "optimizer state were lost (it had no checkpoint), and training resumes as "
-                "transitions come"
+                f"{self.model_version}) with a fresh optimizer (it had no checkpoint)"
             )
+        again = [add for number, add in self._journal if number > held]
+        for add in again:  # in the order they were sent, under the new learner's number
+            self.messages.append(add._replace(generation=self.generation))
+        self.buffer_fill = min(self.buffer_fill + len(again), self.hp.buffer_size)
+        lost = dropped - self.buffer_fill
+        if self._journals and self.frame_shape is None:
+            since += f"; the {len(again)} transitions stored since were sent to it again"
+        if lost > 0:
+            since += f"; {lost} transitions of its buffer are lost"
         self.problem = "its training process is restarting"
         self._restoring = True
         return Note(
@@ -577,7 +599,11 @@ class Brain:
             self.saved_at = str(meta["saved_at"])
             self.buffer_fill = min(int(meta["learner"]["buffer_fill"]), self.hp.buffer_size)
             self._checkpoint_fill = self.buffer_fill
-            self._checkpoint_versions = (self.model_version, self.train_step)
+            self._checkpoint_counters = (
+                self.model_version,
+                self.train_step,
+                self.stored_since_build,
+            )
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"its counters do not read ({error!r})") from None
         self.unsaved = False
@@ -615,6 +641,7 @@ class Brain:
         """A learner with the initial weights of a seed of its own."""
         self.builds += 1
         self.stored_since_build = 0  # LearningStarts counts for each new network
+        self._journal = collections.deque(maxlen=self.hp.buffer_size)
         self.snapshot = None  # another network's weights cannot answer for this one
         self._learner(obs_width, None)
 

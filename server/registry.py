@@ -104,6 +104,7 @@ class BrainRegistry:
         notify: Callable[[str, WireModel], None],
         store: BrainStore,
         driven: Callable[[str], bool] = lambda agent: False,
+        journal: bool = True,
     ):
         if not limits.memory_budget:
             raise ValueError(
@@ -124,6 +125,10 @@ class BrainRegistry:
         self.driven = driven  # whether a connected client drives the agent (not evicted)
         self._resuming: dict[str, asyncio.Future] = {}
         self._evicting: set[str] = set()  # brains being saved to leave memory
+        # Brains keep what no checkpoint holds yet for a lost training process (Brain's
+        # journal); not with --ray, where a restarted learner actor is shared by gateways
+        # whose counts of a brain's transitions differ.
+        self.journal = journal
 
     # -- transitions ----------------------------------------------------------------------
 
@@ -335,7 +340,15 @@ class BrainRegistry:
     ) -> Brain:
         # A per-name seed: the same engine seed gives each agent the same first weights.
         seed = zlib.crc32(f"{self.seed}:{name}".encode())
-        brain = Brain(name, hp, width, seed, self._next_generation, frame_shape=frame_shape)
+        brain = Brain(
+            name,
+            hp,
+            width,
+            seed,
+            self._next_generation,
+            frame_shape=frame_shape,
+            journal=self.journal,
+        )
         self.brains[name] = brain
         log.info("%s", _describe_new(brain))
         return brain
@@ -669,6 +682,7 @@ class BrainRegistry:
                 self._next_generation,
                 checkpoint,
                 tuple(int(side) for side in frame_shape) if frame_shape else None,
+                journal=self.journal,
             )
             brain.resume(stored.meta)
         except OverLimits as error:  # whole, trained above a limit lowered since: keep it

@@ -196,7 +196,8 @@ class BrainStore:
         if pending is not None and isinstance(answer, Saved):
             self.known.add(pending.agent)
             # Rotation keeps the previous build's newest checkpoint too: measured, not assumed.
-            self.sizes[pending.agent] = _folder_bytes(Path(answer.checkpoint).parent)
+            folder = _folder_bytes(self.folder(pending.agent))
+            self.sizes[pending.agent] = max(answer.bytes, folder)
             self.written[pending.agent] = time.time()
         return pending
 

@@ -359,6 +359,42 @@ async def test_a_stray_rebuild_keeps_the_trained_network_for_loadbrain(engines) 
     assert again["QValues"] == pytest.approx(answer["QValues"], abs=1e-6)
 
 
+@pytest.mark.parametrize("saved_first", [True, False], ids=["after-a-save", "never-saved"])
+async def test_a_killed_training_process_loses_no_acknowledged_transition(
+    engines, tmp_path, saved_first
+) -> None:
+    # Its buffer dies with it: the restored learner (from the checkpoint, or from the weights
+    # the brain answers with) is sent again every transition no checkpoint holds.
+    engine, rec = await engines("--autosave-seconds", "0")
+    agent = unique_agent("journal")
+    await trained(rec, agent, calls=10)
+    if saved_first:
+        await rec.call("SaveBrain", {"Agent": agent})
+    for _ in range(7):  # acknowledged, in no checkpoint
+        await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
+    before = await steady(rec, agent)
+    [pid] = [t["Pid"] for t in (await rec.status())["Trainers"]]
+    rec.pending("ReceiveLog")
+    os.kill(pid, signal.SIGKILL)
+    async with asyncio.timeout(RESTART_S):
+        while not any("trains again" in log["Message"] for log in rec.pending("ReceiveLog")):
+            await asyncio.sleep(0.05)
+    brain = await rec.brain(agent)
+    assert brain["BufferFill"] == before["BufferFill"] == before["Step"] == 17
+    await rec.call("SaveBrain", {"Agent": agent})  # what the new learner holds, on disk
+    checkpoint = checkpoints.newest(checkpoints.folder_for(tmp_path, agent))
+    meta = json.loads((checkpoint / checkpoints.META).read_text())
+    assert meta["learner"]["buffer_fill"] == 17
+
+
+async def steady(rec: Recorder, agent: str) -> dict:
+    """The brain's status once no round it asked for is left to answer."""
+    async with asyncio.timeout(RESTART_S):
+        while (brain := await rec.brain(agent))["PendingRounds"]:
+            await asyncio.sleep(0.05)
+    return brain
+
+
 async def test_reset_keeps_the_checkpoint_until_the_next_save(engines, tmp_path) -> None:
     engine, rec = await engines()
     agent = unique_agent("reset")

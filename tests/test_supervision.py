@@ -89,7 +89,7 @@ async def test_a_killed_trainer_is_restarted_under_load_and_clients_are_told(
             rec, "ReceiveLog", lambda log: "training process was lost" in log["Message"], 10
         )
         assert warning["Level"] == "warning" and warning["Agent"] == agent
-        assert "SIGKILL" in warning["Message"] and "replay buffer" in warning["Message"]
+        assert "SIGKILL" in warning["Message"] and "sent to it again" in warning["Message"]
         during = answered
         back = await next_matching(
             rec, "ReceiveLog", lambda log: "trains again" in log["Message"], RESTART_S
@@ -133,7 +133,8 @@ async def test_a_restarted_trainer_goes_on_from_the_weights_that_answered(
     assert after["ModelVersion"] == before["ModelVersion"]
     assert after["QValues"] == pytest.approx(before["QValues"], abs=1e-5)
     brain = await rec.brain(agent)
-    assert brain["Training"] and brain["BufferFill"] == 0  # the buffer was the price
+    # Its transitions no checkpoint held were sent to the new learner again: none lost.
+    assert brain["Training"] and brain["BufferFill"] == 12
 
 
 async def test_the_engine_stops_cleanly_with_a_trainer_just_killed(engine_factory) -> None:
