@@ -443,14 +443,14 @@ class BrainRegistry:
         """A brain that knows no checkpoint of its network (a --ray gateway that never saved
         it: another gateway did, through their shared learner) takes the newest on disk, if
         that is of its build and width: its restore then loads the replay buffer too."""
-        newest = self.store.newest(brain.name)
-        if newest is None:
-            return
         try:
+            newest = self.store.newest(brain.name)
+            if newest is None:
+                return
             meta = checkpoints.read_meta(newest)  # a small JSON file, on a rare path
             if meta["builds"] == brain.builds and meta["obs_width"] == brain.obs_width:
                 brain.took_checkpoint(newest, int(meta["learner"]["buffer_fill"]), meta)
-        except (checkpoints.CheckpointError, KeyError, TypeError, ValueError):
+        except (checkpoints.CheckpointError, ProtocolError, KeyError, TypeError, ValueError):
             return  # not one to load: it restores from its weights, as before
 
     # -- the other events -----------------------------------------------------------------
@@ -506,8 +506,17 @@ class BrainRegistry:
     async def delete(self, agent: str) -> Log:
         if agent not in self.brains and self.store.newest(agent) is None:
             self.get(agent)  # the error for an unknown agent
-        self._forget(agent)
         self.store.remove(agent)
+        if self.store.newest(agent) is not None:  # a read-only --state-dir, say: it stays
+            if agent in self.brains:
+                self.brains[agent].unsaved = True  # a save in flight was dropped with it
+            raise ProtocolError.single(
+                "Agent",
+                f"brain '{agent}' could not be deleted: its checkpoints in "
+                f"{self.store.folder(agent)} could not be removed (is --state-dir writable?); "
+                "the brain is kept as it was",
+            )
+        self._forget(agent)
         log.info("brain '%s' deleted", agent)
         return Log(
             level="info",

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from protocol.wire import ProtocolError
 from server import checkpoints
 from server.messages import Save, Saved
 from server.weights import Snapshot, from_arrays
@@ -71,7 +72,15 @@ class BrainStore:
 
     def newest(self, agent: str) -> Path | None:
         """The brain's newest checkpoint on disk, if any (one listing of its folder)."""
-        return checkpoints.newest(self.folder(agent))
+        try:
+            return checkpoints.newest(self.folder(agent))
+        except OSError as error:  # EMFILE, EACCES: nothing is known of it now, nor changed
+            raise ProtocolError.single(
+                "Agent",
+                f"the checkpoints of brain '{agent}' cannot be listed now "
+                f"({error.strerror or error}); they are kept: fix that (ulimit -n, the "
+                "folder's permissions) and call again",
+            ) from None
 
     def scan(self) -> None:
         """Learn which brains have a readable checkpoint (once, at start: a listing of the

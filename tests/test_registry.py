@@ -2,12 +2,18 @@
 registry hands the learner service (a recorder here: this is about what is sent, not how)."""
 
 import asyncio
+import errno
+import os
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from protocol.inbound import CallLearningEngine, decode
 from protocol.limits import Limits
+from protocol.wire import ProtocolError
+from server import checkpoints
 from server.messages import Add, Save, Saved
 from server.registry import BrainRegistry
 from server.store import BrainStore
@@ -124,3 +130,43 @@ async def test_two_new_names_make_room_with_two_brains_not_one(tmp_path) -> None
         registry.trainer_answered([written(await next_save(learners, agent))])
     await asyncio.wait_for(asyncio.gather(*newcomers), 10)
     assert set(registry.brains) == {"First", "Second"}
+
+
+async def test_a_delete_the_disk_refuses_is_refused_and_the_brain_stays(
+    tmp_path, monkeypatch
+) -> None:
+    # As on a --state-dir made read-only while the engine runs: DeleteBrain must not answer
+    # "deleted" for a brain whose checkpoints come back at the next start.
+    registry, _ = evicting_registry(tmp_path, max_brains=4)
+    await registry.observe(call("Kept"))
+    (registry.store.folder("Kept") / "ckpt-000001").mkdir(parents=True)
+
+    def read_only(*_args, **_kwargs):
+        raise OSError(errno.EROFS, "Read-only file system")
+
+    monkeypatch.setattr(os, "rename", read_only)
+    monkeypatch.setattr(shutil, "rmtree", lambda *args, **kwargs: None)  # ignore_errors=True
+    with pytest.raises(ProtocolError) as refused:
+        await registry.delete("Kept")
+    assert "could not be deleted" in refused.value.message and "Kept" in registry.brains
+
+
+async def test_checkpoints_that_cannot_be_listed_now_refuse_the_call_and_stay(
+    tmp_path, monkeypatch
+) -> None:
+    registry, _ = evicting_registry(tmp_path, max_brains=4)
+    (registry.store.folder("OnDisk") / "ckpt-000001").mkdir(parents=True)
+    real_iterdir = Path.iterdir
+
+    def no_descriptors(self):
+        if self.name.startswith("ondisk"):
+            raise OSError(errno.EMFILE, "Too many open files")
+        return real_iterdir(self)
+
+    monkeypatch.setattr(Path, "iterdir", no_descriptors)
+    for act in (registry.save, registry.delete, registry.load):
+        with pytest.raises(ProtocolError) as refused:
+            await act("OnDisk")
+        assert "cannot be listed now (Too many open files)" in refused.value.message
+    monkeypatch.undo()
+    assert checkpoints.newest(registry.store.folder("OnDisk")) is not None
