@@ -535,6 +535,8 @@ class Brain:
         for add in again:  # in the order they were sent, under the new learner's number
             self.messages.append(add._replace(generation=self.generation))
         self.buffer_fill = min(self.buffer_fill + len(again), self.hp.buffer_size)
+        if again:  # what its learner holds now, no checkpoint does yet
+            self.unsaved = True
         lost = dropped - self.buffer_fill
         if self._journals and self.frame_shape is None:
             since += f"; the {len(again)} transitions stored since were sent to it again"
