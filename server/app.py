@@ -42,7 +42,7 @@ from server.logthrottle import LogThrottle
 from server.metrics import TensorBoard, scalars
 from server.monitor import LoopLag, engine_process
 from server.pacing import ConnectionPace, status_cost
-from server.registry import BrainRegistry, Observed
+from server.registry import STOPPING, BrainRegistry, Observed
 from server.settings import EngineSettings
 from server.statedir import check_state_dir, lock_state_dir
 from server.store import BrainStore
@@ -81,10 +81,6 @@ CHANGES_A_BRAIN = frozenset(
     }
 )
 HANDLERS_DONE_S = 2.0
-STOPPING = (
-    "the engine is stopping: nothing of this call was stored (every brain is being saved "
-    "as it was when the stop began); send it again once the engine is back"
-)
 
 
 class _RefusesMalformed:
@@ -491,6 +487,7 @@ class Engine:
         starting = not all(t.running for t in self.trainers.status(lambda _: 0))
         waiting = starting and bool(self.registry.unsaved())  # brains it must write first
         self._trainers_stop_s = STARTING_TRAINERS_STOP_S if waiting else TRAINERS_STOP_S
+        self.registry.frozen = True  # a call still under way past the wait stores nothing
         saving = self.registry.autosave(final=True)
         self.trainers.ask_to_stop()  # after the Saves: each process writes them, then stops
         log.info("stopping: %d brains to save", saving)

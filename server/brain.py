@@ -399,17 +399,43 @@ class Brain:
         while self._journal and self._journal[0][0] <= held:
             self._journal.popleft()
 
+    def _send_again(self, held: int) -> list[Add]:
+        """Its new learner is sent again the journal's Adds past the ``held`` first ones (what
+        its checkpoint holds), in the order they were sent; they count in its buffer."""
+        again = [add for number, add in self._journal if number > held]
+        for add in again:
+            self.messages.append(add._replace(generation=self.generation))
+        self.buffer_fill = min(self.buffer_fill + len(again), self.hp.buffer_size)
+        if again:  # what its learner holds now, no checkpoint does yet
+            self.unsaved = True
+        return again
+
+    def consider_checkpoint(self, checkpoint: Path, meta: dict[str, Any]) -> None:
+        """A checkpoint found on disk, for a restore: taken if it is of this network (its
+        build and width) and holds at least what the one this brain knows does (it was
+        written after: a --ray twin's save, or a save whose answer the lost process took)."""
+        try:
+            mine = meta["builds"] == self.builds and meta["obs_width"] == self.obs_width
+            held = int(meta["stored_since_build"])
+            fill = int(meta["learner"]["buffer_fill"])
+        except (KeyError, TypeError, ValueError):
+            return
+        if mine and checkpoint != self.checkpoint and held >= self._checkpoint_counters[2]:
+            self.took_checkpoint(checkpoint, fill, meta)
+
     def load_failed(self, problem: str, aside: Path | None) -> Note:
         """Its checkpoint's learner did not read: ask for a learner from the weights it
-        answers with instead (its buffer and optimizer state are lost). ``aside``: where the
-        damaged checkpoint was moved; None if it was not damaged, and stays."""
+        answers with instead (its buffer and optimizer state are lost, but for what its
+        journal holds). ``aside``: where the damaged checkpoint was moved; None if it was not
+        damaged, and stays."""
         self._learner(self.obs_width, self.snapshot.greedy if self.snapshot else None)
+        again = self._send_again(0)
         kept = f"it was moved aside to {aside}" if aside else "the checkpoint stays as it is"
         return Note(
             "warning",
             f"brain '{self.name}': its checkpoint's learner did not read ({problem}); {kept}. "
-            "The brain goes on from the weights it answers with, with an empty replay buffer "
-            "and a fresh optimizer",
+            "The brain goes on from the weights it answers with and a fresh optimizer; its "
+            f"replay buffer holds only the {len(again)} transitions stored since",
         )
 
     def totals(self, message: Totals) -> None:
@@ -493,6 +519,7 @@ class Brain:
                     self._store(transition, keep=True)
             self.buffer_fill = min(self.buffer_fill, hp.buffer_size)
             self.replay_room = max(self.replay_room, hp.buffer_size)
+            self._journal = collections.deque(self._journal, maxlen=self.replay_room)
             self.messages.append(Configure(self.name, self.generation, hp.to_wire()))
         if found[Change.TUNE]:
             tuned = ", ".join(found[Change.TUNE])
@@ -531,12 +558,7 @@ class Brain:
                 f"it goes on answering from its last weights (ModelVersion "
                 f"{self.model_version}) with a fresh optimizer (it had no checkpoint)"
             )
-        again = [add for number, add in self._journal if number > held]
-        for add in again:  # in the order they were sent, under the new learner's number
-            self.messages.append(add._replace(generation=self.generation))
-        self.buffer_fill = min(self.buffer_fill + len(again), self.hp.buffer_size)
-        if again:  # what its learner holds now, no checkpoint does yet
-            self.unsaved = True
+        again = self._send_again(held)
         lost = dropped - self.buffer_fill
         if self._journals and self.frame_shape is None:
             since += f"; the {len(again)} transitions stored since were sent to it again"

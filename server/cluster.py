@@ -399,6 +399,8 @@ class RayLearners:
             for sig, handler in handlers.items():  # Ray's, set in that thread, would end us
                 signal.signal(sig, handler)
         log.info("left the Ray cluster at %s until its head is back", self._head)
+        for index in range(self._count):  # what they were asked is answered: lost
+            self._on_lost(index, "the Ray cluster's head was lost")
 
     async def _rejoin(self) -> None:
         ray = _ray()

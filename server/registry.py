@@ -72,6 +72,10 @@ MAX_REMEMBERED_UNKNOWN_KEYS = 32  # per agent: past it, unknown keys are no long
 MAX_NAMED_UNKNOWN_KEYS = 10  # per warning
 SAVE_TIMEOUT_S = 120.0  # a checkpoint of the largest buffer on a slow disk
 EVICTION_SAVES = 3  # saves of a brain to evict that each found it changed: then it stays
+STOPPING = (
+    "the engine is stopping: nothing of this call was stored (every brain is being saved "
+    "as it was when the stop began); send it again once the engine is back"
+)
 
 
 class Learners(Protocol):
@@ -125,6 +129,9 @@ class BrainRegistry:
         self.driven = driven  # whether a connected client drives the agent (not evicted)
         self._resuming: dict[str, asyncio.Future] = {}
         self._evicting: set[str] = set()  # brains being saved to leave memory
+        # Set by the stop before its last checkpoints are asked for: a call whose awaits
+        # (a resume, an eviction) outlasted the stop's wait for it changes nothing after.
+        self.frozen = False
         # Brains keep what no checkpoint holds yet for a lost training process (Brain's
         # journal); not with --ray, where a restarted learner actor is shared by gateways
         # whose counts of a brain's transitions differ.
@@ -176,6 +183,8 @@ class BrainRegistry:
             or (hp is not brain.hp and hp != brain.hp)
         ):
             cost = self._check_change(brain, hp, width, frame_shape)
+        if self.frozen:
+            raise ProtocolError.single("(engine)", STOPPING)
         # Everything is checked: from here on, state changes (with no await until the answer).
         if brain is None:
             brain = self._create(call.agent, hp, width, frame_shape)
@@ -434,24 +443,22 @@ class BrainRegistry:
         self.store.abandon(lost, f"its training process was lost ({reason})")
         for name in lost:
             brain = self.brains[name]
-            if brain.checkpoint is None:
-                self._find_checkpoint(brain)
+            self._find_checkpoint(brain)
             self.notify(brain.name, self._log(brain.name, brain.restore(reason)))
             self._flush(brain)
 
     def _find_checkpoint(self, brain: Brain) -> None:
-        """A brain that knows no checkpoint of its network (a --ray gateway that never saved
-        it: another gateway did, through their shared learner) takes the newest on disk, if
-        that is of its build and width: its restore then loads the replay buffer too."""
+        """Before a restore: the newest checkpoint on disk, which the brain takes if it is of
+        its network and newer than the one it knows (a --ray gateway that never saved it,
+        where another did through their shared learner; a save the lost process wrote and
+        did not live to answer, which rotated away the older one)."""
         try:
             newest = self.store.newest(brain.name)
-            if newest is None:
-                return
-            meta = checkpoints.read_meta(newest)  # a small JSON file, on a rare path
-            if meta["builds"] == brain.builds and meta["obs_width"] == brain.obs_width:
-                brain.took_checkpoint(newest, int(meta["learner"]["buffer_fill"]), meta)
-        except (checkpoints.CheckpointError, ProtocolError, KeyError, TypeError, ValueError):
-            return  # not one to load: it restores from its weights, as before
+            if newest is not None:
+                meta = checkpoints.read_meta(newest)  # a small JSON file, on a rare path
+                brain.consider_checkpoint(newest, meta)
+        except (checkpoints.CheckpointError, ProtocolError):
+            return  # none to read now: the one it knows, or its weights
 
     # -- the other events -----------------------------------------------------------------
 
@@ -485,6 +492,8 @@ class BrainRegistry:
 
     async def reset(self, agent: str) -> Log:
         brain, _ = await self._resident(agent)
+        if self.frozen:
+            raise ProtocolError.single("(engine)", STOPPING)
         brain.reset()
         self._costs[agent] = budget.cost_of(
             brain.hp, brain.obs_width, brain.replay_room, brain.frame_shape
@@ -503,11 +512,19 @@ class BrainRegistry:
             agent=agent,
         )
 
+    async def _resumed(self, agent: str) -> None:
+        """Once no call is resuming ``agent``: a resume that ends after a DeleteBrain or a
+        LoadBrain would bring back what they removed or replaced."""
+        while (waiting := self._resuming.get(agent)) is not None:
+            await waiting
+
     async def delete(self, agent: str) -> Log:
+        await self._resumed(agent)
         if agent not in self.brains and self.store.newest(agent) is None:
             self.get(agent)  # the error for an unknown agent
         self.store.remove(agent)
         if self.store.newest(agent) is not None:  # a read-only --state-dir, say: it stays
+            self.store.kept(agent)
             if agent in self.brains:
                 self.brains[agent].unsaved = True  # a save in flight was dropped with it
             raise ProtocolError.single(
@@ -570,6 +587,10 @@ class BrainRegistry:
     async def load(self, agent: str, which: Checkpoint = Checkpoint.NEWEST) -> Log:
         """LoadBrain: the brain in memory replaced by its newest checkpoint, or by the newest
         of the network it had before its last rebuild (``which``)."""
+        await self._resumed(agent)
+        pending = self.store.in_flight(agent)
+        if pending is not None:  # its write may rotate away the checkpoint this would read
+            await asyncio.wait_for(asyncio.shield(pending.done), SAVE_TIMEOUT_S)
         newest = self.store.newest(agent)
         if newest is None:
             raise ProtocolError.single(
@@ -582,7 +603,9 @@ class BrainRegistry:
         brain, logs = await self._in_memory(agent, chosen)
         if brain is None:  # the checkpoint did not read: it was moved aside, as logs say
             raise ProtocolError.single("Agent", logs[-1].message if logs else "did not load")
-        return Log(level="info", message=logs[-1].message, agent=agent)
+        # No logs: another call's resume, which this one waited for, brought it back.
+        said = logs[-1].message if logs else f"brain '{agent}' resumed from its checkpoint"
+        return Log(level="info", message=said, agent=agent)
 
     def unsaved(self) -> list[str]:
         """Brains whose last changes no checkpoint holds (nor one being written)."""

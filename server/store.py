@@ -179,6 +179,11 @@ class BrainStore:
         self.sizes.pop(agent, None)
         self.written.pop(agent, None)
 
+    def kept(self, agent: str) -> None:
+        """A ``remove`` the disk refused: the brain's folder is still there, and counts."""
+        self.known.add(agent)
+        self.sizes[agent] = _folder_bytes(self.folder(agent))
+
     def save(self, agent: str, generation: int, meta: dict[str, Any]) -> tuple[Save, PendingSave]:
         """The message that asks a trainer for a checkpoint, and what will hear its answer."""
         request = next(self._requests)

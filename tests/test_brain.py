@@ -321,8 +321,10 @@ def test_a_restore_starts_a_learner_that_answers_as_the_brain_did(update) -> Non
     before = b.predict("1011", 2).q_values
     note = b.restore("it was killed by SIGKILL")
     assert note.level == "warning" and "SIGKILL" in note.message and "2 transitions" in note.message
-    assert b.problem is not None and b.buffer_fill == 0
+    assert b.problem is not None and b.buffer_fill == 2  # its journal: sent again
     [create] = sent(b, Create)
+    again = [add for add in sent(b, Add) if add.generation == create.generation]
+    assert len(again) == 2 and "2 transitions stored since were sent to it again" in note.message
     restored = learner_for(create)
     assert len(restored.buffer) == 0
     assert b.created(Created("b", create.generation, restored.weights())).level == "info"

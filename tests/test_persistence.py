@@ -240,11 +240,10 @@ async def test_a_learner_that_does_not_read_falls_back_to_the_answering_weights(
             if warnings:
                 break
             await asyncio.sleep(0.05)
-    assert (
-        "did not read" in warnings[0]["Message"] and "empty replay buffer" in warnings[0]["Message"]
-    )
+    said = warnings[0]["Message"]
+    assert "did not read" in said and "holds only the 1 transitions stored since" in said, said
     brain = await rec.brain(agent)
-    assert brain["Step"] == 9 and brain["BufferFill"] == 0  # the one transition since: lost
+    assert brain["Step"] == 9 and brain["BufferFill"] == 1  # the checkpoint's buffer is lost
     assert list(checkpoint.parent.glob("ckpt-*.aside-*"))
 
 
