@@ -155,6 +155,12 @@
     }
   }
 
+  // The engine's refusal while it stops (docs/PROTOCOL.md): not the game's fault.
+  function stopping(reply) {
+    const engine = (reply.Errors || []).some((e) => e.Field === "(engine)");
+    return engine && String(reply.Message).includes("the engine is stopping");
+  }
+
   // Rejected at every disconnect, then replaced: a request races it, so an answer lost with
   // the connection does not leave the game waiting for ever.
   function deferred() {
@@ -239,7 +245,13 @@
         if (!socket.connected) continue; // the client gave up on the ack as it disconnected
         throw new Error(`${event}: no answer from the engine within ${ANSWER_TIMEOUT_MS / 1000} s`);
       }
-      if (answer && answer.Errors && answer.Event) throw new Refused(answer);
+      if (answer && answer.Errors && answer.Event) {
+        if (!stopping(answer)) throw new Refused(answer);
+        // Nothing was stored: the engine saves and goes; ask again once it is back.
+        show("status", "the engine is stopping: waiting for it to come back…", "warn");
+        await lost.catch(() => {});
+        continue;
+      }
       if (answer && typeof answer.ModelVersion === "number" && answer.Agent === state.agent) {
         training.version = Math.max(training.version, answer.ModelVersion);
       }
