@@ -47,7 +47,6 @@ from protocol.outbound import BrainStatus, Log, Prediction
 from protocol.wire import FieldProblem, ProtocolError, WireModel
 from server import budget, checkpoints, convspec, images
 from server.brain import Brain, Note
-from server.checkpoints import CheckpointError, CheckpointGone
 from server.encoding import observation_features, observation_width, uses_convolutions
 from server.frames import frame_text
 from server.images import Frame, Preprocessing
@@ -700,7 +699,7 @@ class BrainRegistry:
         try:
             try:
                 stored = await self.store.read(checkpoint)
-            except CheckpointGone:  # a newer one replaced it while it was read: that one
+            except checkpoints.CheckpointGone:  # replaced by a newer one while read: that one
                 checkpoint = self.store.newest(agent) or checkpoint
                 stored = await self.store.read(checkpoint)
             hp = stored_hyperparameters(stored.meta["hyperparameters"], self.limits)
@@ -719,7 +718,7 @@ class BrainRegistry:
             brain.resume(stored.meta)
         except OverLimits as error:  # whole, trained above a limit lowered since: keep it
             raise ProtocolError.single("Agent", f"brain '{agent}': {error.message}") from None
-        except CheckpointError as error:
+        except checkpoints.CheckpointError as error:
             if not error.damaged:  # whole, but not for this engine: refuse, and keep it
                 raise ProtocolError.single("Agent", str(error)) from None
             return None, [self._aside(agent, checkpoint, str(error))]

@@ -156,11 +156,7 @@ class StateDirLock:
             self._write()
 
     def release(self) -> None:
-        if self._fd is None:
-            return
-        if self._region is not None:
-            _unlock(self._fd, self._region)
-        os.close(self._fd)
+        _let_go(self._fd, self._region)
         self._fd = self._region = None
 
     def _take(self) -> bool:
@@ -327,12 +323,17 @@ class TrainerHold:
         self._region = region
 
     def release(self) -> None:
-        if self._fd is None:
-            return
-        if self._region is not None:
-            _unlock(self._fd, self._region)
-        os.close(self._fd)
+        _let_go(self._fd, self._region)
         self._fd = self._region = None
+
+
+def _let_go(fd: int | None, region: Region | None) -> None:
+    """Unlock ``region`` of the lock file open as ``fd`` (None: none, or already let go)."""
+    if fd is None:
+        return
+    if region is not None:
+        _unlock(fd, region)
+    os.close(fd)
 
 
 def hold_for_trainer(path: Path, engine_pid: int) -> TrainerHold | None:

@@ -66,6 +66,16 @@ async def all_saved(rec: Recorder, agent: str, timeout: float = 30) -> dict:
             await asyncio.sleep(0.05)
 
 
+async def kill_trainer(rec: Recorder, until: str) -> None:
+    """SIGKILL the engine's training process; wait for the brain's log line with ``until``."""
+    [pid] = [t["Pid"] for t in (await rec.status())["Trainers"]]
+    rec.pending("ReceiveLog")
+    os.kill(pid, signal.SIGKILL)
+    async with asyncio.timeout(RESTART_S):
+        while not any(until in log["Message"] for log in rec.pending("ReceiveLog")):
+            await asyncio.sleep(0.05)
+
+
 def kill(engine: EmbeddedEngine) -> None:
     engine.process.send_signal(signal.SIGKILL)
     engine.process.wait()
@@ -269,12 +279,7 @@ async def test_a_restarted_trainer_gets_its_brains_back_from_their_checkpoints(e
     agent = unique_agent("restored")
     before = await trained(rec, agent, calls=10)
     await rec.call("SaveBrain", {"Agent": agent})
-    [pid] = [t["Pid"] for t in (await rec.status())["Trainers"]]
-    rec.pending("ReceiveLog")
-    os.kill(pid, signal.SIGKILL)
-    async with asyncio.timeout(RESTART_S):
-        while not any("trains again" in log["Message"] for log in rec.pending("ReceiveLog")):
-            await asyncio.sleep(0.05)
+    await kill_trainer(rec, until="trains again")
     brain = await rec.brain(agent)
     assert brain["Training"] and brain["BufferFill"] == before["BufferFill"]  # not lost
 
@@ -292,12 +297,7 @@ async def test_a_restore_whose_checkpoint_went_meanwhile_goes_on_from_the_weight
     for file in checkpoint.iterdir():
         file.unlink()
     checkpoint.rmdir()
-    [pid] = [t["Pid"] for t in (await rec.status())["Trainers"]]
-    rec.pending("ReceiveLog")
-    os.kill(pid, signal.SIGKILL)
-    async with asyncio.timeout(RESTART_S):
-        while not any("did not read" in log["Message"] for log in rec.pending("ReceiveLog")):
-            await asyncio.sleep(0.05)
+    await kill_trainer(rec, until="did not read")
     rec.pending("ReceiveLoss")
     for _ in range(4):
         await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
@@ -317,12 +317,7 @@ async def test_after_a_training_process_restart_its_counters_are_those_of_its_we
     rec.pending("ReceivePrediction")
     await trained(rec, agent, calls=6)  # rounds the checkpoint does not hold
     assert (await rec.brain(agent))["ModelVersion"] > saved["ModelVersion"]
-    [pid] = [t["Pid"] for t in (await rec.status())["Trainers"]]
-    rec.pending("ReceiveLog")
-    os.kill(pid, signal.SIGKILL)
-    async with asyncio.timeout(RESTART_S):
-        while not any("trains again" in log["Message"] for log in rec.pending("ReceiveLog")):
-            await asyncio.sleep(0.05)
+    await kill_trainer(rec, until="trains again")
     brain = await rec.brain(agent)
     assert (brain["ModelVersion"], brain["TrainStep"]) == (
         saved["ModelVersion"],
@@ -372,12 +367,7 @@ async def test_a_killed_training_process_loses_no_acknowledged_transition(
     for _ in range(7):  # acknowledged, in no checkpoint
         await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
     before = await steady(rec, agent)
-    [pid] = [t["Pid"] for t in (await rec.status())["Trainers"]]
-    rec.pending("ReceiveLog")
-    os.kill(pid, signal.SIGKILL)
-    async with asyncio.timeout(RESTART_S):
-        while not any("trains again" in log["Message"] for log in rec.pending("ReceiveLog")):
-            await asyncio.sleep(0.05)
+    await kill_trainer(rec, until="trains again")
     brain = await rec.brain(agent)
     assert brain["BufferFill"] == before["BufferFill"] == before["Step"] == 17
     await rec.call("SaveBrain", {"Agent": agent})  # what the new learner holds, on disk
