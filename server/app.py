@@ -38,11 +38,12 @@ from protocol.keys import shown_key
 from protocol.outbound import BrainSecond, Dashboard, EngineInfo, ErrorReply, Log, Loss, Status
 from protocol.wire import FieldProblem, ProtocolError, WireModel
 from server import ENGINE_NAME, __version__, access, dashboard
+from server.lifecycle import STOPPING
 from server.logthrottle import LogThrottle
 from server.metrics import TensorBoard, scalars
 from server.monitor import LoopLag, engine_process
 from server.pacing import ConnectionPace, status_cost
-from server.registry import STOPPING, BrainRegistry, Observed
+from server.registry import BrainRegistry, Observed
 from server.settings import EngineSettings
 from server.statedir import check_state_dir, lock_state_dir
 from server.store import BrainStore
@@ -418,10 +419,10 @@ class Engine:
         """This machine's training processes; or with --ray, a Ray cluster's learners."""
 
         def on_answer(messages):
-            self.registry.trainer_answered(messages)
+            self.registry.lives.trainer_answered(messages)
 
         def on_lost(index, reason):
-            self.registry.trainer_lost(index, reason)
+            self.registry.lives.trainer_lost(index, reason)
 
         if settings.ray is None:
             options = (settings.torch_threads, settings.trainer_niceness)
@@ -485,10 +486,10 @@ class Engine:
                     self._changes_done.clear()
                     await self._changes_done.wait()
         starting = not all(t.running for t in self.trainers.status(lambda _: 0))
-        waiting = starting and bool(self.registry.unsaved())  # brains it must write first
+        waiting = starting and bool(self.registry.lives.unsaved())  # brains it must write first
         self._trainers_stop_s = STARTING_TRAINERS_STOP_S if waiting else TRAINERS_STOP_S
-        self.registry.frozen = True  # a call still under way past the wait stores nothing
-        saving = self.registry.autosave(final=True)
+        self.registry.lives.frozen = True  # a call still under way past the wait stores nothing
+        saving = self.registry.lives.autosave(final=True)
         self.trainers.ask_to_stop()  # after the Saves: each process writes them, then stops
         log.info("stopping: %d brains to save", saving)
         written = [pending.done for pending in self.registry.store.pending.values()]
@@ -523,7 +524,7 @@ class Engine:
                 "previous one stays)",
                 time.monotonic() - self._stopping_since,
             )
-        unsaved = self.registry.unsaved()
+        unsaved = self.registry.lives.unsaved()
         if unsaved:
             log.warning(
                 "not saved at this stop: %s (what they learnt since their last checkpoint "
@@ -562,7 +563,7 @@ class Engine:
         while True:
             await asyncio.sleep(self.settings.autosave_seconds)
             try:
-                self.registry.autosave()
+                self.registry.lives.autosave()
             except Exception:  # one bad round of saves must not end the autosave
                 log.exception("autosave failed")
 
@@ -743,10 +744,10 @@ class Engine:
             uptime_s=round(time.monotonic() - self.started, 3),
             connections=self.connections,
             transitions=self.registry.transitions,
-            train_rounds=self.registry.train_rounds,
+            train_rounds=self.registry.lives.train_rounds,
             loop_lag_ms=self.loop_lag.worst_ms(),
             trainer_restarts=sum(self.trainers.restarts),
-            memory_used=self.registry.memory_used,
+            memory_used=self.registry.lives.memory_used,
             memory_budget=self.limits.memory_budget,
             process=engine_process(),
             trainers=self.trainers.status(self.registry.brains_on),
@@ -762,13 +763,13 @@ class Engine:
         return wire
 
     async def _reset_brain(self, sid: str, payload: Any) -> WireModel:
-        return await self._agent_event(sid, payload, self.registry.reset)
+        return await self._agent_event(sid, payload, self.registry.lives.reset)
 
     async def _delete_brain(self, sid: str, payload: Any) -> WireModel:
         decoded = decode(AgentRequest, payload, self.limits)
         agent = decoded.message.agent
         unknown = self.registry.unknown_keys(agent, decoded.unknown_keys)
-        entry = await self.registry.delete(agent)
+        entry = await self.registry.lives.delete(agent)
         if self.tensorboard is not None:
             self.tensorboard.forget(agent)
         for agents in self._agents_of.values():
@@ -778,11 +779,11 @@ class Engine:
         return entry
 
     async def _save_brain(self, sid: str, payload: Any) -> WireModel:
-        return await self._agent_event(sid, payload, self.registry.save)
+        return await self._agent_event(sid, payload, self.registry.lives.save)
 
     async def _load_brain(self, sid: str, payload: Any) -> WireModel:
         return await self._agent_event(
-            sid, payload, lambda m: self.registry.load(m.agent, m.checkpoint), LoadRequest
+            sid, payload, lambda m: self.registry.lives.load(m.agent, m.checkpoint), LoadRequest
         )
 
     async def _agent_event(

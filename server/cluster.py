@@ -264,7 +264,7 @@ class RayLearners:
         self._heard_at: float | None = None
         self._closed = False
 
-    # -- the Learners protocol (server/registry.py) ---------------------------------------
+    # -- the Learners protocol (server/lifecycle.py) ---------------------------------------
 
     def place(self, agent: str) -> int:
         """Which actor holds ``agent``'s learner: by name, the same for every engine."""

@@ -17,7 +17,7 @@ charged to the brain. A newer Create empties a brain's queue first (of all but i
 below): a brain rebuilt again and again costs one build, not one per call.
 
 Every Save it accepts is answered once, Saved or SaveFailed, since the engine marks the brain
-as saving until it hears (``registry.py``): a Save asked before a newer Create (the
+as saving until it hears (``store.py``): a Save asked before a newer Create (the
 dashboard's Save, then Reset) is written by the learner it was asked of, before the new one is
 built (``retired``); one asked before a Drop or a Load, or of a learner that failed, fails
 and says why.

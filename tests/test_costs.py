@@ -366,20 +366,20 @@ def _written(save, state_dir: Path) -> Saved:
 async def test_an_autosave_round_reserves_each_save_so_together_they_stay_in_the_budget(
     tmp_path: Path,
 ) -> None:
-    from server.registry import checkpoint_bound
+    from server.lifecycle import checkpoint_bound
 
     registry, learners = _registry(tmp_path)
     for index in range(10):
         await _learn(registry, f"brain-{index}")
-    one = checkpoint_bound(registry._costs["brain-0"], with_buffer=True)
+    one = checkpoint_bound(registry.lives.costs["brain-0"], with_buffer=True)
     registry.store.max_bytes = 3 * one + one // 2  # room for three checkpoints, not ten
     learners.sent.clear()
-    assert registry.autosave() == 3  # one synchronous loop: no save is answered meanwhile
+    assert registry.lives.autosave() == 3  # one synchronous loop: no save is answered meanwhile
     assert len(_saves(learners)) == 3
     assert registry.store.used_bytes == 3 * one <= registry.store.max_bytes
-    assert len(registry.unsaved()) == 10  # three being written, seven refused for now
+    assert len(registry.lives.unsaved()) == 10  # three being written, seven refused for now
     for save in _saves(learners):  # answered: each folder counts as measured, and the
-        registry.trainer_answered([_written(save, tmp_path)])  # reservations are gone
+        registry.lives.trainer_answered([_written(save, tmp_path)])  # reservations are gone
     assert registry.store.used_bytes == sum(registry.store.sizes.values())
     assert registry.store._reserved == {}
 
@@ -392,14 +392,14 @@ async def test_a_brain_deleted_while_it_is_saved_never_comes_back(
 
     registry, learners = _registry(tmp_path, max_bytes=1 << 30)
     await _learn(registry, "doomed")
-    saving = asyncio.create_task(registry.save("doomed"))
+    saving = asyncio.create_task(registry.lives.save("doomed"))
     try:
         [save] = await _asked(learners, 1)
-        await registry.delete("doomed")
+        await registry.lives.delete("doomed")
         if recreated:  # a new brain of that name, before the old save is answered
             await _learn(registry, "doomed")
         # The trainer was already writing: it finishes after the delete, and answers.
-        registry.trainer_answered([_written(save, tmp_path)])
+        registry.lives.trainer_answered([_written(save, tmp_path)])
         assert checkpoints.newest(registry.store.folder("doomed")) is None
         assert "doomed" not in registry.store.known and "doomed" not in registry.store.sizes
         assert registry.store.used_bytes == 0  # nor is its reservation held
@@ -418,16 +418,16 @@ async def test_a_savebrain_after_changes_waits_for_the_next_checkpoint_not_the_o
 ) -> None:
     registry, learners = _registry(tmp_path)
     await _learn(registry, "busy")
-    first = asyncio.create_task(registry.save("busy"))
+    first = asyncio.create_task(registry.lives.save("busy"))
     [save] = await _asked(learners, 1)
     await _learn(registry, "busy", "1100")  # a transition the checkpoint being written lacks
-    later = [asyncio.create_task(registry.save("busy")) for _ in range(3)]
+    later = [asyncio.create_task(registry.lives.save("busy")) for _ in range(3)]
     await asyncio.sleep(0)  # they run up to their wait
-    registry.trainer_answered([written := _written(save, tmp_path)])
+    registry.lives.trainer_answered([written := _written(save, tmp_path)])
     assert written.checkpoint in (await asyncio.wait_for(first, 10)).message
     saves = await _asked(learners, 2)  # one follow-up for the three, with the transition
     assert not any(task.done() for task in later)
-    registry.trainer_answered([follow_up := _written(saves[1], tmp_path)])
+    registry.lives.trainer_answered([follow_up := _written(saves[1], tmp_path)])
     answers = await asyncio.wait_for(asyncio.gather(*later), 10)
     assert all(follow_up.checkpoint in answer.message for answer in answers), answers
     assert len(_saves(learners)) == 2

@@ -22,7 +22,7 @@ LIMITS = Limits(memory_budget=1 << 30)
 
 
 class Recorded:
-    """The learner service's seam (registry.Learners), keeping what it is sent."""
+    """The learner service's seam (lifecycle.Learners), keeping what it is sent."""
 
     def __init__(self):
         self.sent: list = []
@@ -112,11 +112,11 @@ async def test_an_evicted_brain_leaves_only_once_a_checkpoint_holds_every_call_i
     first = await next_save(learners, "Idle")
     assert first.meta["step"] == 1
     await registry.observe(call("Idle", previous=None))  # acknowledged while that is written
-    registry.trainer_answered([written(first)])
+    registry.lives.trainer_answered([written(first)])
     second = await next_save(learners, "Idle", after=1)  # that one lacks it: saved again
     assert second.meta["step"] == 2
     assert "Idle" in registry.brains
-    registry.trainer_answered([written(second)])
+    registry.lives.trainer_answered([written(second)])
     await asyncio.wait_for(newcomer, 10)
     assert set(registry.brains) == {"New"}
 
@@ -127,7 +127,7 @@ async def test_two_new_names_make_room_with_two_brains_not_one(tmp_path) -> None
         await registry.observe(call(agent))
     newcomers = [asyncio.create_task(registry.observe(call(a))) for a in ("First", "Second")]
     for agent in ("Oldest", "Older"):  # each eviction picks a brain of its own
-        registry.trainer_answered([written(await next_save(learners, agent))])
+        registry.lives.trainer_answered([written(await next_save(learners, agent))])
     await asyncio.wait_for(asyncio.gather(*newcomers), 10)
     assert set(registry.brains) == {"First", "Second"}
 
@@ -147,7 +147,7 @@ async def test_a_delete_the_disk_refuses_is_refused_and_the_brain_stays(
     monkeypatch.setattr(os, "rename", read_only)
     monkeypatch.setattr(shutil, "rmtree", lambda *args, **kwargs: None)  # ignore_errors=True
     with pytest.raises(ProtocolError) as refused:
-        await registry.delete("Kept")
+        await registry.lives.delete("Kept")
     assert "could not be deleted" in refused.value.message and "Kept" in registry.brains
 
 
@@ -164,7 +164,7 @@ async def test_checkpoints_that_cannot_be_listed_now_refuse_the_call_and_stay(
         return real_iterdir(self)
 
     monkeypatch.setattr(Path, "iterdir", no_descriptors)
-    for act in (registry.save, registry.delete, registry.load):
+    for act in (registry.lives.save, registry.lives.delete, registry.lives.load):
         with pytest.raises(ProtocolError) as refused:
             await act("OnDisk")
         assert "cannot be listed now (Too many open files)" in refused.value.message
