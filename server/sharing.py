@@ -19,12 +19,16 @@ this module adds between the gateways and the actor's Trainer (``server/trainer.
   engine's image brain is refused, since each engine numbers its frames itself.
 - Answers. Created, Trained and the other rounds' answers go to every engine that holds the
   brain, ``asked`` True only for the engine whose Train it was (rounds are answered in the
-  order they were asked); Saved and SaveFailed go to the engine that asked. ``totals`` tells
-  each engine the brain's counters when other engines' transitions changed them.
+  order they were asked); Saved and SaveFailed go to the engine that asked, whichever
+  learner answered them: the trainer answers every Save it was sent (a reset's old learner
+  writes those asked of it first; a Load, a Drop or a failure fails them), so this module
+  only routes them. ``totals`` tells each engine the brain's counters when other engines'
+  transitions changed them.
 - Engines that go. An engine's Stop, or its silence for ENGINE_SILENT_S (a gateway that died),
   lets go of its brains. A brain no engine holds gives up its rounds, writes the checkpoints
-  asked of it, and is kept for ORPHAN_S, so a gateway that restarts finds it as it was; then
-  it is dropped (its checkpoints stay). An engine that was let go of is told so by the
+  asked of it, and is kept for ORPHAN_S, so a gateway that restarts finds it as it was (a
+  learner not yet built is built first: an engine that joins it waits for its Created);
+  then it is dropped (its checkpoints stay). An engine that was let go of is told so by the
   actor once it is heard again: its brains then ask to join again.
 
 Plain Python, no Ray: the actor (``server/cluster.py``) calls it from one thread.
@@ -32,6 +36,7 @@ Plain Python, no Ray: the actor (``server/cluster.py``) calls it from one thread
 
 import collections
 import itertools
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -68,6 +73,8 @@ NOT_SHARED_IMAGES = (
     "made it (give this gateway's agents another name, or another --cluster-name)"
 )
 
+log = logging.getLogger("neurostudio.sharing")
+
 Routed = tuple[str, ToEngine]  # (to which engine, what)
 
 
@@ -97,8 +104,8 @@ class SharedBrains:
         self.brains: dict[str, _Shared] = {}
         self._generations = itertools.count(1)
         self._requests = itertools.count(1)
-        # ours -> (engine, its request, its generation, agent)
-        self._saves: dict[int, tuple[str, int, int, str]] = {}
+        # ours -> (engine, its request, its generation): until the trainer answers it
+        self._saves: dict[int, tuple[str, int, int]] = {}
         self.heard: dict[str, float] = {}  # engine -> when it was last heard
 
     # -- from the engines -----------------------------------------------------------------
@@ -141,7 +148,7 @@ class SharedBrains:
                 shared.asked.append(engine)
             case Save(request=request, generation=generation):
                 ours = next(self._requests)
-                self._saves[ours] = (engine, request, generation, message.agent)
+                self._saves[ours] = (engine, request, generation)
                 message = message._replace(request=ours)
             case Configure(hyperparameters=hp):
                 shared.build = shared.build._replace(hyperparameters=hp)
@@ -180,18 +187,9 @@ class SharedBrains:
             ]
         generation = next(self._generations)
         self.brains[agent] = _Shared(generation, build, build.counters, {engine: build.generation})
-        self.trainer.accept(build._replace(generation=generation))
-        return told + self._unsaved(agent)
-
-    def _unsaved(self, agent: str) -> list[Routed]:
-        """The checkpoints asked of a learner that is gone now: failed, to those who asked."""
-        gone = [ours for ours, (*_, of) in self._saves.items() if of == agent]
-        routed: list[Routed] = []
-        for ours in gone:
-            engine, request, generation, _ = self._saves.pop(ours)
-            failed = SaveFailed(agent, generation, request, "its learner was replaced")
-            routed.append((engine, failed))
-        return routed
+        # The old learner's Saves are the trainer's to answer: a Create lets it write them
+        # first (answered as they are written), a Load fails them now.
+        return told + self.answered(self.trainer.accept(build._replace(generation=generation)))
 
     def _joins(self, shared: _Shared, engine: str, build: Create | Load) -> bool:
         """Whether ``build`` asks for the network the brain's learner has: so the engine
@@ -219,22 +217,29 @@ class SharedBrains:
         shared.told.pop(engine, None)
         if not shared.engines:
             shared.orphaned_at = self._clock()
-            shared.asked.clear()  # nobody waits for its rounds
-            if agent in self.trainer.slots:
-                self.trainer.give_up(agent)
+            # The trainer's give_up keeps only a learner's work up to its last Save, which
+            # would drop a Create not yet worked: an engine that comes back (or joins) would
+            # wait for its Created for ever. Its rounds are given up once it is built.
+            if shared.ready:
+                self._give_up(agent, shared)
+
+    def _give_up(self, agent: str, shared: _Shared) -> None:
+        """No engine holds the brain: its rounds are given up, its checkpoints written."""
+        shared.asked.clear()  # nobody waits for its rounds
+        if agent in self.trainer.slots:
+            self.trainer.give_up(agent)
 
     def _drop(self, engine: str, agent: str) -> list[Routed]:
         shared = self.brains.pop(agent, None)
         if shared is None:
             return []
-        self.trainer.accept(Drop(agent))
         why = "it was deleted or loaded from its checkpoint through another gateway"
         told = [
             (other, BrainFailed(agent, generation, why))
             for other, generation in shared.engines.items()
             if other != engine
         ]
-        return told + self._unsaved(agent)
+        return told + self.answered(self.trainer.accept(Drop(agent)))  # its Saves fail
 
     def leave(self, engine: str) -> None:
         """``engine`` stops, or has gone: it lets go of every brain it held."""
@@ -263,17 +268,18 @@ class SharedBrains:
         """What the trainer answered, to the engines that should hear it."""
         routed: list[Routed] = []
         for answer in answers:
+            if isinstance(answer, Saved | SaveFailed):  # by its request, of any learner
+                routed += self._save_answered(answer)
+                continue
             shared = self.brains.get(answer.agent)
             if shared is None or answer.generation != shared.generation:
                 continue  # a learner replaced since
             match answer:
-                case Saved() | SaveFailed():
-                    engine, request, generation, _ = self._saves.pop(answer.request)
-                    routed.append((engine, answer._replace(request=request, generation=generation)))
-                    continue
                 case Created():
                     shared.ready = True
                     shared.told = dict.fromkeys(shared.engines, shared.counters)
+                    if not shared.engines:  # let go of while it was built (_let_go)
+                        self._give_up(answer.agent, shared)
                 case Trained():
                     shared.counters = _more(
                         shared.counters,
@@ -295,6 +301,16 @@ class SharedBrains:
                     mine = mine._replace(counters=shared.counters)
                 routed.append((engine, mine))
         return routed
+
+    def _save_answered(self, answer: Saved | SaveFailed) -> list[Routed]:
+        """The trainer's answer to a Save, to the engine that asked, in its numbers: a
+        learner replaced since (a reset) still wrote it, and the engine waits to hear."""
+        asked = self._saves.pop(answer.request, None)
+        if asked is None:  # every Save sent to the trainer is in _saves until answered
+            log.warning("brain '%s': an answer to a save nobody asked for", answer.agent)
+            return []
+        engine, request, generation = asked
+        return [(engine, answer._replace(request=request, generation=generation))]
 
     def totals(self) -> list[Routed]:
         """The counters of each brain that changed since its engines last heard them (others'

@@ -2,6 +2,7 @@
 with a real Trainer and real learners, two engine names and a clock the test moves."""
 
 import asyncio
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -261,3 +262,85 @@ def test_checkpoints_asked_of_a_learner_that_goes_fail_for_whoever_asked(brains,
     [failed] = to(routed, "B", SaveFailed)
     assert (failed.request, failed.generation) == (4, 9)
     assert to(routed, "B", BrainFailed)
+
+
+def answers_to_save(routed: list, engine: str, request: int) -> list:
+    return [a for a in to(routed, engine, Saved | SaveFailed) if a.request == request]
+
+
+def test_checkpoints_asked_before_a_reset_are_written_by_the_old_learner_and_said_saved(
+    brains, tmp_path
+) -> None:
+    # The dashboard's Save, then Reset, through either gateway: the trainer writes each Save
+    # with the learner it was asked of before it builds the new one, so each gateway must
+    # hear that it was saved, once, and not a failure while its checkpoint is on disk.
+    joined(brains)
+    brains.accept("A", Save("Guard", 5, 1, str(tmp_path / "a"), {}, True))
+    brains.accept("B", Save("Guard", 9, 2, str(tmp_path / "b"), {}, True))
+    routed = brains.accept("A", create(6))  # A resets it
+    routed += drain(brains)
+    [a_saved] = answers_to_save(routed, "A", 1)
+    [b_saved] = answers_to_save(routed, "B", 2)
+    for saved, generation in ((a_saved, 5), (b_saved, 9)):
+        assert isinstance(saved, Saved) and saved.generation == generation
+        assert Path(saved.checkpoint).exists()
+    assert to(routed, "B", BrainFailed)  # B is told of the reset as well
+    [created] = to(routed, "A", Created)
+    assert created.generation == 6
+
+
+def test_checkpoints_overtaken_by_a_load_or_a_delete_fail_once_for_whoever_asked(
+    brains, tmp_path
+) -> None:
+    joined(brains)
+    brains.accept("A", Save("Guard", 5, 1, str(tmp_path), {}, True))
+    # B loads another network's checkpoint: the trainer fails A's save, since a newer
+    # checkpoint would rotate away the one the Load reads.
+    load = Load("Guard", 10, {**HP, "Layers": 3}, WIDTH, 7, str(tmp_path / "ckpt-1"))
+    routed = brains.accept("B", load)
+    brains.accept("B", Save("Guard", 10, 2, str(tmp_path), {}, True))
+    routed += brains.accept("B", Drop("Guard"))
+    routed += drain(brains)
+    [a_failed] = answers_to_save(routed, "A", 1)
+    assert isinstance(a_failed, SaveFailed) and a_failed.generation == 5
+    assert "checkpoint" in a_failed.problem
+    [b_failed] = answers_to_save(routed, "B", 2)
+    assert isinstance(b_failed, SaveFailed) and "deleted" in b_failed.problem
+    assert brains.trainer.slots == {} and brains._saves == {}
+
+
+def test_a_brain_let_go_of_before_its_learner_was_built_is_built_for_whoever_comes_back(
+    brains, clock
+) -> None:
+    # A gateway that made a brain stops (or is let go of for its silence) before the actor
+    # built its learner: the build goes ahead without its rounds, so a gateway that comes
+    # back (or another one) hears Created, rather than waiting for it for ever.
+    brains.accept("A", create(1))
+    for _ in range(4):
+        brains.accept("A", add(1))
+    brains.accept("A", Train("Guard", 1))
+    brains.accept("A", Stop())
+    routed = drain(brains)
+    assert to(routed, "A", Created) == [] and to(routed, "A", Trained) == []
+    assert brains.brains["Guard"].counters.model_version == 0  # its round was given up
+    [(whom, created)] = brains.accept("B", create(2))
+    assert whom == "B" and isinstance(created, Created) and created.generation == 2
+    assert created.counters.step == 4
+
+
+def test_an_engine_that_joins_a_learner_whose_builder_left_hears_created(brains) -> None:
+    brains.accept("A", create(1))
+    brains.accept("A", Drop("Guard", forget=False))  # evicted before its learner was built
+    assert brains.accept("B", create(2)) == []  # it hears Created once it is built
+    [created] = to(drain(brains), "B", Created)
+    assert created.generation == 2
+
+
+def test_a_checkpoint_asked_of_a_learner_that_fails_to_build_fails_once(brains, tmp_path) -> None:
+    brains.accept("A", Load("Guard", 1, HP, WIDTH, 7, str(tmp_path / "ckpt-9")))  # not there
+    brains.accept("A", Save("Guard", 1, 3, str(tmp_path), {}, True))
+    routed = drain(brains)
+    assert to(routed, "A", BrainFailed)
+    [failed] = answers_to_save(routed, "A", 3)
+    assert isinstance(failed, SaveFailed) and "failed" in failed.problem
+    assert brains._saves == {}
