@@ -379,6 +379,21 @@ class OverLimits(ProtocolError):
         self.needed = needed
 
 
+class NewerCheckpoint(OverLimits):
+    """A checkpoint's hyperparameters with keys this engine does not know: written by a newer
+    engine version, with hyperparameters added since. The checkpoint is whole and is kept; an
+    engine version that knows the keys (an upgrade) loads it. ``unknown``: those keys.
+
+    An OverLimits with nothing ``needed`` (no flag of this engine loads it), because that is
+    the refusal the registry already makes of a whole checkpoint it cannot load as started:
+    refuse the call, keep the checkpoint. A caller that must tell the two apart catches this
+    class first."""
+
+    def __init__(self, message: str, problems: list[FieldProblem], unknown: list[str]):
+        super().__init__(message, problems, needed={})
+        self.unknown = unknown
+
+
 def stored_hyperparameters(values: Any, limits: Limits) -> Hyperparameters:
     """The hyperparameters a checkpoint's brain was trained with, from the
     ``Hyperparameters.to_wire()`` it wrote: equal to the brain's, whatever a client sent.
@@ -388,8 +403,11 @@ def stored_hyperparameters(values: Any, limits: Limits) -> Hyperparameters:
     brain's values are: the model's types and ranges and the rules between keys, else
     ProtocolError (no brain this engine makes: damage); then this engine's limits, else
     OverLimits (the checkpoint is whole: a limit was lowered since). Keys a checkpoint lacks,
-    written before they existed, take their defaults, as on every resume before.
+    written before they existed, take their defaults, as on every resume before; keys it has
+    that this engine lacks, written by a newer version, are NewerCheckpoint (whole: kept).
     """
+    if unknown := _unknown_keys(values):
+        raise _newer(unknown)
     try:
         hp = Hyperparameters.model_validate(values)
     except ValidationError as error:
@@ -417,6 +435,40 @@ def stored_hyperparameters(values: Any, limits: Limits) -> Hyperparameters:
         "this brain afresh",
         problems,
         needed,
+    )
+
+
+# What model_validate takes as a key: the wire's PascalCase, and (populate_by_name) the
+# field's own name.
+_KNOWN_KEYS = frozenset(HYPERPARAMETER_KEYS) | frozenset(_FIELDS)
+
+
+def _unknown_keys(values: Any) -> list[str]:
+    """The keys of ``values`` that name no hyperparameter of this engine. Checked before any
+    value: a newer engine may also have widened a known key's range or added to its choices,
+    so with an unknown key present no other problem proves damage."""
+    if not isinstance(values, dict):
+        return []  # not hyperparameters at all: model_validate names that as damage
+    return [str(key) for key in values if key not in _KNOWN_KEYS]
+
+
+def _newer(unknown: list[str]) -> NewerCheckpoint:
+    keys = ", ".join(unknown)
+    problems = [
+        FieldProblem(
+            field=key,
+            problem="a hyperparameter this engine version does not know, written by a newer "
+            "one; the checkpoint is kept, and an engine version that knows it loads it",
+        )
+        for key in unknown
+    ]
+    return NewerCheckpoint(
+        f"its checkpoint was written by a newer engine version: its hyperparameters hold "
+        f"{keys}, which this engine version does not know. The checkpoint is kept: upgrade the "
+        f"engine to a version that knows {keys} to load it, or DeleteBrain to start this brain "
+        "afresh",
+        problems,
+        unknown,
     )
 
 

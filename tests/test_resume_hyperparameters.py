@@ -1,6 +1,7 @@
 """A brain resumes under the hyperparameters it was trained with (issue 25): what a checkpoint
 holds comes back equal, whatever rules a client's message met on the way in; a limit lowered
-since is a refusal that keeps the checkpoint; only values no brain has are damage."""
+since is a refusal that keeps the checkpoint, and so is a key a newer engine version wrote; only
+values no brain has are damage."""
 
 import json
 
@@ -17,6 +18,7 @@ from protocol.hyperparameters import (
     DEFAULT_HYPERPARAMETERS,
     NEUROSTUDIO_PROFILE,
     Hyperparameters,
+    NewerCheckpoint,
     OverLimits,
     limit_of,
     resolve_hyperparameters,
@@ -183,6 +185,38 @@ def test_every_value_above_its_limit_is_named_at_once() -> None:
     assert caught.value.needed == {"--max-buffer-size": 5000, "--max-layers": 6}
 
 
+# -- a newer engine's checkpoint: refused, the checkpoint kept --------------------------------
+
+
+def test_a_key_a_newer_engine_wrote_is_refused_naming_it_and_keeping_the_checkpoint() -> None:
+    """Fails before this change: the unknown key failed validation, a plain ProtocolError,
+    which the registry takes for damage and moves the checkpoint aside."""
+    values = {**written(made({"Tau": 0.0})), "Wisdom": 3}
+    with pytest.raises(NewerCheckpoint) as caught:
+        stored_hyperparameters(values, LIMITS)
+    error = caught.value
+    assert isinstance(error, OverLimits)  # the registry's "refuse, keep the checkpoint"
+    assert error.unknown == ["Wisdom"] and error.needed == {}
+    assert [p.field for p in error.problems] == ["Wisdom"]
+    said = error.message
+    assert "Wisdom" in said and "newer engine version" in said, said
+    assert "checkpoint is kept" in said and "upgrade the engine" in said, said
+
+
+def test_every_unknown_key_is_named_and_the_other_values_are_not_called_damage() -> None:
+    # A newer engine may have widened a known key's range too: not damage either.
+    values = {**written(made({})), "Wisdom": 3, "Gamma": 1.5, "CuriosityBonus": 0.1}
+    with pytest.raises(NewerCheckpoint) as caught:
+        stored_hyperparameters(values, LIMITS)
+    assert caught.value.unknown == ["Wisdom", "CuriosityBonus"]
+    assert "Wisdom, CuriosityBonus" in caught.value.message
+
+
+def test_a_known_key_by_its_python_name_is_not_unknown() -> None:
+    values = {key: value for key, value in written(made({})).items() if key != "Gamma"}
+    assert stored_hyperparameters({**values, "gamma": 0.5}, LIMITS).gamma == 0.5
+
+
 # -- damage: values no brain of this engine has ------------------------------------------------
 
 
@@ -196,7 +230,6 @@ def test_every_value_above_its_limit_is_named_at_once() -> None:
         ({"ObsResize": [84]}, "ObsResize"),
         ({"Tau": float("nan")}, "Tau"),
         ({"BufferSize": 16, "BatchSize": 32}, "BufferSize"),  # a rule between keys
-        ({"Wisdom": 3}, "Wisdom"),
     ],
     ids=repr,
 )
@@ -298,3 +331,37 @@ async def test_a_limit_lowered_since_refuses_the_brain_and_keeps_its_checkpoint(
     again = await rec.call("Predict", {"Agent": agent, **PROBE})
     assert "Errors" not in again, again
     assert again["Step"] == before["Step"]
+
+
+async def test_a_checkpoint_of_a_newer_engine_is_refused_and_kept(
+    engines,  # noqa: F811
+    tmp_path,
+) -> None:
+    """A checkpoint whose hyperparameters hold a key this engine does not know, as a newer
+    engine version writes it: a call to the brain is refused naming the key and the upgrade,
+    and the checkpoint stays, untouched. Fails before this change: moved aside as damage."""
+    engine, rec = await engines("--autosave-seconds", "0")
+    agent = unique_agent("newer")
+    await trained(rec, agent, 6)
+    reply = await rec.call("SaveBrain", {"Agent": agent})
+    assert "Errors" not in reply, reply
+    assert stop_engine(engine) == 0
+    checkpoint = checkpoints.newest(checkpoints.folder_for(tmp_path, agent))
+    meta_file = checkpoint / checkpoints.META
+    # meta.json carries no checksum of itself (it holds the other files' sizes and CRC-32s):
+    # a newer engine writes just this, its files unchanged.
+    meta = json.loads(meta_file.read_text())
+    meta["hyperparameters"]["Wisdom"] = 3
+    meta_file.write_text(json.dumps(meta))
+    written_by_newer = meta_file.read_bytes()
+
+    engine, rec = await engines()
+    error = await rec.refused("Predict", {"Agent": agent, **PROBE})  # its first use resumes it
+    said = " ".join([error["Message"], *(e["Problem"] for e in error["Errors"])])
+    assert "Wisdom" in said and "newer engine version" in said, said
+    assert "checkpoint is kept" in said and "upgrade the engine" in said, said
+    logs = [log["Message"] for log in rec.pending("ReceiveLog")]
+    assert not any("moved aside" in m for m in logs), logs
+    assert checkpoints.newest(checkpoints.folder_for(tmp_path, agent)) == checkpoint
+    assert meta_file.read_bytes() == written_by_newer
+    assert not list(checkpoint.parent.glob("ckpt-*.aside-*"))
