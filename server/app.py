@@ -359,6 +359,7 @@ class Engine:
         check_state_dir(settings.state_dir)
         # One writer per folder, held until _stopped: gateways of one Ray cluster name share
         # it, since their brains' learners write it (--ray local's cluster ends with this engine).
+        # Taken at once; serve() awaits an earlier engine's training processes before _start.
         cluster = settings.cluster_name if settings.ray not in (None, "local") else None
         self.state_lock = lock_state_dir(settings.state_dir, cluster)
         self.registry = BrainRegistry(
@@ -843,6 +844,11 @@ def _resolve_device(name: str) -> str:
 async def serve(settings: EngineSettings, stop: asyncio.Event) -> None:
     """Run the engine until ``stop`` is set. Prints the address once it is listening."""
     engine = Engine(settings)
+    # Before the engine writes its folder, starts its training processes or listens; awaited
+    # (up to 30 s after a kill -9 of the previous engine), so a SIGINT or SIGTERM stops it.
+    if not await engine.state_lock.earlier_trainers_ended(stop):
+        log.info("stopped while waiting for the previous engine's training process")
+        return
     runner = web.AppRunner(
         engine.app, handle_signals=False, shutdown_timeout=SHUTDOWN_TIMEOUT_S, access_log=None
     )

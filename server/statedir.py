@@ -6,6 +6,7 @@ stop. So the engine writes, syncs and removes a probe file before it listens, an
 start (exit code 2, as for any bad flag) if it cannot, or if less than MIN_FREE_BYTES are free.
 """
 
+import asyncio
 import contextlib
 import errno
 import json
@@ -65,7 +66,7 @@ LOCK_FILE = "engine.lock"
 # cluster name are the others?" must not interleave with another gateway's answer.
 GATEWAYS_FILE = "gateways.lock"
 # Held shared by each training process for its life, waited for alone by a new engine
-# (hold_for_trainer, _wait_for_earlier_trainers: below).
+# (hold_for_trainer, StateDirLock.earlier_trainers_ended: below).
 TRAINERS_FILE = "trainers.lock"
 # A checkpoint write takes seconds for a buffer of hundreds of MB on a slow disk; a process
 # still there after this is not finishing a write: it is stopped or hung.
@@ -159,6 +160,25 @@ class StateDirLock:
         _let_go(self._fd, self._region)
         self._fd = self._region = None
 
+    async def earlier_trainers_ended(
+        self, stop: asyncio.Event, wait_s: float = TRAINERS_WAIT_S
+    ) -> bool:
+        """True once no training process of an earlier engine writes the folder (waited for up
+        to ``wait_s``); False if ``stop`` is set first. Awaited before this engine writes the
+        folder or starts its own training processes (they hold it too). Polled on the event
+        loop, never blocking it, so a SIGINT or SIGTERM meanwhile ends the wait at once. This
+        lock is let go of where it returns False or raises (ValueError: one does not end)."""
+        if self._fd is None:  # a file system without locks: nothing to wait for
+            return True
+        try:
+            ended = await _wait_for_earlier_trainers(self.path, wait_s, stop)
+        except BaseException:
+            self.release()
+            raise
+        if not ended:
+            self.release()
+        return ended
+
     def _take(self) -> bool:
         """Alone (no --ray, or --ray local: its cluster ends with this engine)."""
         self._region = _try_lock(self._fd, shared=False)
@@ -196,13 +216,11 @@ class StateDirLock:
         os.ftruncate(self._fd, len(line))
 
 
-def lock_state_dir(
-    path: Path, cluster: str | None = None, trainers_wait_s: float = TRAINERS_WAIT_S
-) -> StateDirLock:
+def lock_state_dir(path: Path, cluster: str | None = None) -> StateDirLock:
     """Hold ``path`` for this engine's life: alone, or with ``cluster`` (a --ray gateway's
-    cluster name) beside the other gateways of that name, once no training process of an
-    earlier engine writes it any more (waited for up to ``trainers_wait_s``); ValueError
-    naming --state-dir if another engine has it, or such a process does not end."""
+    cluster name) beside the other gateways of that name; ValueError naming --state-dir if
+    another engine has it. At once: the wait for an earlier engine's training processes is
+    the lock's ``earlier_trainers_ended``, awaited before the engine writes the folder."""
     file = path / LOCK_FILE
     try:
         fd = os.open(file, os.O_RDWR | os.O_CREAT | _BINARY, 0o644)
@@ -234,11 +252,6 @@ def lock_state_dir(
     if not taken:
         lock.release()
         raise ValueError(_refusal(path, cluster))
-    try:
-        _wait_for_earlier_trainers(path, trainers_wait_s)
-    except BaseException:
-        lock.release()
-        raise
     return lock
 
 
@@ -377,10 +390,11 @@ def _unguarded(path: Path, error: OSError) -> TrainerHold:
     return TrainerHold(None, None)
 
 
-def _wait_for_earlier_trainers(path: Path, wait_s: float) -> None:
-    """Return once no training process of an earlier engine holds ``path``; ValueError if one
-    still does after ``wait_s``. Called before this engine starts its own: they hold it too.
-    It blocks the event loop, which serves nothing yet."""
+async def _wait_for_earlier_trainers(path: Path, wait_s: float, stop: asyncio.Event) -> bool:
+    """True once no training process of an earlier engine holds ``path``, False if ``stop`` is
+    set first; ValueError if one still holds it after ``wait_s``. Each try is a lock call that
+    does not wait (flock LOCK_NB, LK_NBLCK), and the polls sleep on the event loop: a blocking
+    lock in a thread could not be given up when the engine is told to stop."""
     try:
         fd = os.open(path / TRAINERS_FILE, os.O_RDWR | os.O_CREAT | _BINARY, 0o644)
     except OSError as error:
@@ -392,6 +406,8 @@ def _wait_for_earlier_trainers(path: Path, wait_s: float) -> None:
         started = time.monotonic()
         told = False
         while (region := _try_lock(fd, shared=False)) is None:
+            if stop.is_set():
+                return False
             waited = time.monotonic() - started
             if waited >= wait_s:
                 raise ValueError(_trainers_refusal(path, fd, waited))
@@ -404,16 +420,17 @@ def _wait_for_earlier_trainers(path: Path, wait_s: float) -> None:
                     _pids(fd),
                     wait_s,
                 )
-            time.sleep(TRAINERS_POLL_S)
+            await asyncio.sleep(TRAINERS_POLL_S)
         # Alone: the pids listed are of processes that have all ended.
         with contextlib.suppress(OSError):  # Windows may refuse it; the list only grows then
             os.ftruncate(fd, 0)
         _unlock(fd, region)
         if told:
             log.info("--state-dir %s: the previous engine's training process has ended", path)
+        return True
     except OSError as error:
         if error.errno in _NO_LOCKS:  # as LOCK_FILE, which this engine could lock: not here
-            return
+            return True
         raise ValueError(
             f"--state-dir {path}: cannot lock {TRAINERS_FILE} ({error.strerror or error})"
         ) from None

@@ -6,6 +6,7 @@ and ``--ray`` gateways' shared hold through the lock itself (no Ray cluster need
 folder)."""
 
 import asyncio
+import contextlib
 import json
 import os
 import signal
@@ -16,7 +17,7 @@ import pytest
 from harness import TrainerGate, logged, run_cli, stop_cleanly
 
 from clients.embedded import EmbeddedEngine
-from server.statedir import LOCK_FILE, hold_for_trainer, lock_state_dir
+from server.statedir import LOCK_FILE, StateDirLock, hold_for_trainer, lock_state_dir
 
 REFUSED_WITHIN_S = 60  # a second engine exits at start: only a hung one takes this long
 STARTED_WITHIN_S = 60  # an engine's start imports torch: seconds on a busy machine
@@ -35,6 +36,13 @@ async def said_first(engine: EmbeddedEngine, *words: str) -> str:
         task.cancel()
     lines = [task.result() for task in done]
     return min(lines, key=engine.output.index)
+
+
+async def locked_once_trainers_ended(path: Path, wait_s: float = 0) -> StateDirLock:
+    """The engine's hold on ``path``, as serve() takes it before the engine starts."""
+    lock = lock_state_dir(path)
+    assert await lock.earlier_trainers_ended(asyncio.Event(), wait_s)
+    return lock
 
 
 def holder(state: Path) -> dict:
@@ -204,25 +212,79 @@ async def test_a_training_process_still_starting_when_its_engine_was_killed_writ
         first.stop()
 
 
-def test_an_engine_refuses_a_state_dir_a_training_process_still_holds(tmp_path) -> None:
+async def test_an_engine_refuses_a_state_dir_a_training_process_still_holds(tmp_path) -> None:
     # As an earlier engine's training process, stopped or hung, that does not end in the
     # bound a new engine waits (TRAINERS_WAIT_S; none here, the outcome is the same).
     trainer = hold_for_trainer(tmp_path, os.getpid())
     assert trainer is not None
     with pytest.raises(ValueError) as refused:
-        lock_state_dir(tmp_path, trainers_wait_s=0)
+        await locked_once_trainers_ended(tmp_path)
     said = str(refused.value)
     assert said.startswith(f"--state-dir {tmp_path}: a training process"), said
     assert f"(pid {os.getpid()})" in said, said
     assert "kill -CONT it) or end it" in said and "another --state-dir" in said, said
 
     trainer.release()  # the refusal let go of the engine's lock too
-    lock_state_dir(tmp_path, trainers_wait_s=0).release()
+    (await locked_once_trainers_ended(tmp_path)).release()
 
 
-def test_training_processes_of_one_engine_share_its_state_dir(tmp_path) -> None:
+async def test_the_wait_for_a_training_process_leaves_the_event_loop_free(tmp_path) -> None:
+    # The loop serves everything else meanwhile (here: this test, which lets the process go).
+    trainer = hold_for_trainer(tmp_path, os.getpid())
+    lock = lock_state_dir(tmp_path)
+    waiting = asyncio.create_task(lock.earlier_trainers_ended(asyncio.Event()))
+    await asyncio.sleep(0)  # the wait has begun: it found the trainer's hold
+    assert not waiting.done()
+    trainer.release()
+    assert await waiting
+    with pytest.raises(ValueError, match="another engine uses this folder"):
+        lock_state_dir(tmp_path)  # the engine's hold is kept for its life
+    lock.release()
+
+
+async def test_a_stop_ends_the_wait_and_lets_go_of_the_folder(tmp_path) -> None:
+    trainer = hold_for_trainer(tmp_path, os.getpid())
+    stop = asyncio.Event()
+    lock = lock_state_dir(tmp_path)
+    waiting = asyncio.create_task(lock.earlier_trainers_ended(stop))
+    await asyncio.sleep(0)
+    stop.set()
+    assert await waiting is False
+    lock_state_dir(tmp_path).release()  # let go of: another engine may take the folder
+    trainer.release()
+
+
+async def test_an_engine_waiting_for_a_killed_ones_training_process_stops_at_sigterm(
+    tmp_path, recorder_factory
+) -> None:
+    """Fails before the wait was awaited: it blocked the event loop, so the SIGTERM handler
+    ran only once the wait had run out (TRAINERS_WAIT_S, 30 s, the old process still
+    stopped) and the engine exited 2, refusing the folder, instead of stopping when told."""
+    first, trainer = await killed_engine_with_a_stopped_trainer(tmp_path, recorder_factory)
+    again = EmbeddedEngine(["--state-dir", str(tmp_path)], timeout=STARTED_WITHIN_S)
+    starting = asyncio.create_task(asyncio.to_thread(again.start))
+    try:
+        await logged(again, WAITING, timeout=STARTED_WITHIN_S)
+        again.process.send_signal(signal.SIGTERM)
+        with pytest.raises(RuntimeError, match="did not start"):
+            await starting  # it ends without listening; its output is all read then
+        said = "".join(again.output)
+        assert again.process.returncode == 0, said
+        assert "stopped while waiting for the previous engine's training process" in said, said
+        assert "still writes it after" not in said, said  # the refusal at the wait's end
+        assert "training process 0 ready" not in said, said
+        os.kill(trainer, 0)  # still there, still stopped: the stop did not wait for it
+    finally:
+        os.kill(trainer, signal.SIGKILL)
+        with contextlib.suppress(RuntimeError):
+            await starting
+        again.stop()
+        first.stop()  # its output's reader: the old training process held its end until now
+
+
+async def test_training_processes_of_one_engine_share_its_state_dir(tmp_path) -> None:
     # Several at once (--trainers), and a restarted one beside one still ending.
-    engine = lock_state_dir(tmp_path, trainers_wait_s=0)
+    engine = await locked_once_trainers_ended(tmp_path)
     first = hold_for_trainer(tmp_path, os.getpid())
     second = hold_for_trainer(tmp_path, os.getpid())
     assert first is not None and second is not None
@@ -231,7 +293,7 @@ def test_training_processes_of_one_engine_share_its_state_dir(tmp_path) -> None:
     engine.release()
 
 
-def test_a_training_process_of_another_engine_is_refused_its_folder(tmp_path) -> None:
-    engine = lock_state_dir(tmp_path, trainers_wait_s=0)  # this process's, in the lock file
+async def test_a_training_process_of_another_engine_is_refused_its_folder(tmp_path) -> None:
+    engine = await locked_once_trainers_ended(tmp_path)  # this process's, in the lock file
     assert hold_for_trainer(tmp_path, os.getpid() + 1) is None
     engine.release()
