@@ -246,6 +246,15 @@ class Recorder:
         return ack
 
 
+async def steady(rec: Recorder, agent: str, timeout: float) -> dict:
+    """The brain's status once no round it asked for is left to answer (within ``timeout``
+    seconds: the caller's bound for a round, which a learner's start may hold up)."""
+    async with asyncio.timeout(timeout):
+        while (brain := await rec.brain(agent))["PendingRounds"]:
+            await asyncio.sleep(0.05)
+    return brain
+
+
 def fields_of(error: dict) -> list[str]:
     return [e["Field"] for e in error["Errors"]]
 

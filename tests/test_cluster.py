@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from harness import Recorder, run_cli, stop_engine, transition, unique_agent
+from harness import Recorder, run_cli, steady, stop_engine, transition, unique_agent
 
 from benchmarks import scale_out
 from clients.embedded import EmbeddedEngine
@@ -138,14 +138,6 @@ async def test_a_killed_learner_actor_is_restarted_and_its_brains_learn_again(
     await rec.disconnect()
 
 
-async def steady(rec: Recorder, agent: str) -> dict:
-    """The brain's status once no round it asked for is left to answer."""
-    async with asyncio.timeout(LEARNER_S):
-        while (brain := await rec.brain(agent))["PendingRounds"]:
-            await asyncio.sleep(0.05)
-    return brain
-
-
 def logged(rec: Recorder) -> list[str]:
     return [log["Message"] for log in rec.pending("ReceiveLog")]
 
@@ -187,8 +179,8 @@ async def test_two_gateways_of_one_cluster_name_share_a_brain_and_one_outlives_t
     # Rounds trained from A's transitions reach B: both answer from the same newest weights.
     for _ in range(8):
         await on_a.learn(transition(agent, PreviousObservations=None, **SMALL))
-    on_a_now = await steady(on_a, agent)
-    await steady(on_b, agent)
+    on_a_now = await steady(on_a, agent, LEARNER_S)
+    await steady(on_b, agent, LEARNER_S)
     probe = {"Agent": agent, "Observations": "0110", "LastAction": 1}
     async with asyncio.timeout(LEARNER_S):
         while True:

@@ -12,6 +12,7 @@ from harness import (
     Recorder,
     TrainerGate,
     engine_failures,
+    steady,
     stop_engine,
     transition,
     unique_agent,
@@ -366,7 +367,7 @@ async def test_a_killed_training_process_loses_no_acknowledged_transition(
         await rec.call("SaveBrain", {"Agent": agent})
     for _ in range(7):  # acknowledged, in no checkpoint
         await rec.learn(transition(agent, PreviousObservations=None, **SMALL))
-    before = await steady(rec, agent)
+    before = await steady(rec, agent, RESTART_S)
     await kill_trainer(rec, until="trains again")
     brain = await rec.brain(agent)
     assert brain["BufferFill"] == before["BufferFill"] == before["Step"] == 17
@@ -374,14 +375,6 @@ async def test_a_killed_training_process_loses_no_acknowledged_transition(
     checkpoint = checkpoints.newest(checkpoints.folder_for(tmp_path, agent))
     meta = json.loads((checkpoint / checkpoints.META).read_text())
     assert meta["learner"]["buffer_fill"] == 17
-
-
-async def steady(rec: Recorder, agent: str) -> dict:
-    """The brain's status once no round it asked for is left to answer."""
-    async with asyncio.timeout(RESTART_S):
-        while (brain := await rec.brain(agent))["PendingRounds"]:
-            await asyncio.sleep(0.05)
-    return brain
 
 
 async def test_reset_keeps_the_checkpoint_until_the_next_save(engines, tmp_path) -> None:
