@@ -297,7 +297,7 @@ class Lifecycle:
                 journal=self.journal,
             )
             brain.resume(stored.meta)
-        except OverLimits as error:  # whole, trained above a limit lowered since: keep it
+        except OverLimits as error:  # whole: above a limit lowered since, or a newer engine's
             raise ProtocolError.single("Agent", f"brain '{agent}': {error.message}") from None
         except checkpoints.CheckpointError as error:
             if not error.damaged:  # whole, but not for this engine: refuse, and keep it
