@@ -90,37 +90,40 @@ class Act(enum.Enum):
     RESUME = "resume, then serve"  # from its checkpoint, under the budgets
     DISK = "from disk"  # SaveBrain: its checkpoint is all there is; DeleteBrain: remove it
     WAIT = "wait, then again"  # until the busy transition (or the save) ends, then look again
+    SETTLE = "its save settled"  # a Saved or SaveFailed answers its waiters; the rest is dropped
     UNKNOWN = "refuse: unknown"  # a clear error naming the agent
     SKIP = "nothing"
 
 
 # Events that change a brain: refused, whatever the phase, once the stop has begun.
 CHANGES = frozenset({Event.CALL, Event.SAVE, Event.LOAD, Event.RESET, Event.DELETE})
-# Events applied as they come, from a training process or the engine's own timers: they
-# never wait (nothing of theirs is awaited), so no phase makes them WAIT.
+# Events applied as they come, from a training process or the engine's own timers: none
+# waits for another transition to end (an eviction awaits only its own saves), so no phase
+# makes them WAIT.
 AT_ONCE = frozenset({Event.EVICT, Event.AUTOSAVE, Event.STOP, Event.LOST, Event.ANSWER})
 
 S, W, U, N = Act.SERVE, Act.WAIT, Act.UNKNOWN, Act.SKIP
-R, C, D = Act.RESUME, Act.CREATE, Act.DISK
+R, C, D, T = Act.RESUME, Act.CREATE, Act.DISK, Act.SETTLE
 # fmt: off
 _ROWS = {  # CALL READ SAVE LOAD RESET DELETE EVICT AUTOSAVE STOP LOST ANSWER
-    Phase.ABSENT:   (C, U, U, U, U, U, N, N, N, N, N),
-    Phase.ON_DISK:  (R, R, D, R, R, D, N, N, N, N, N),
-    Phase.RESUMING: (W, W, W, W, W, W, N, N, N, N, N),
+    Phase.ABSENT:   (C, U, U, U, U, U, N, N, N, N, T),
+    Phase.ON_DISK:  (R, R, D, R, R, D, N, N, N, N, T),
+    Phase.RESUMING: (W, W, W, W, W, W, N, N, N, N, T),
     Phase.RESIDENT: (S, S, S, S, S, S, S, S, S, S, S),
     Phase.SAVING:   (S, S, S, W, S, S, S, N, S, S, S),
     Phase.EVICTING: (S, S, S, W, S, S, N, N, S, S, S),
-    Phase.FAILED:   (S, S, S, S, S, S, N, N, N, S, S),
+    Phase.FAILED:   (S, S, S, W, S, S, N, N, N, S, T),
 }
 # fmt: on
 TABLE: dict[Phase, dict[Event, Act]] = {
     phase: dict(zip(Event, acts, strict=True)) for phase, acts in _ROWS.items()
 }
-del S, W, U, N, R, C, D
+del S, W, U, N, R, C, D, T
 # Why each phase's row reads as it does: the notes under the table in docs/BRAINS.md.
 NOTES = {
     Phase.ABSENT: "only a CallLearningEngine makes a brain; any other event names the agent "
-    "as unknown (LoadBrain: it has no checkpoint)",
+    "as unknown (LoadBrain: it has no checkpoint); a training process's answer for it (a "
+    "brain deleted since) settles its save: the waiters hear, and what it wrote goes",
     Phase.ON_DISK: "the first event for the name reads its newest checkpoint (LoadBrain: the "
     "one it asks for) and is then served; SaveBrain answers with that checkpoint; DeleteBrain "
     "removes it",
@@ -135,7 +138,8 @@ NOTES = {
     Phase.EVICTING: "calls go on and keep it in memory (the eviction saves it again, up to "
     f"{EVICTION_SAVES} times, and leaves it if it is driven again); no second eviction picks it",
     Phase.FAILED: "it answers from its last weights and takes no transitions; ResetBrain or a "
-    "change that rebuilds it tries again; it is neither evicted nor autosaved",
+    "change that rebuilds it tries again; it is neither evicted nor autosaved; LoadBrain waits "
+    "for a checkpoint being written, if one is",
 }
 
 
@@ -167,6 +171,7 @@ class _Busy:
     for ``done``."""
 
     phase: Phase
+    brain: Brain | None  # the one an eviction holds; None for a resume
     done: asyncio.Future = field(default_factory=lambda: asyncio.get_running_loop().create_future())
 
 
@@ -209,9 +214,11 @@ class Lifecycle:
 
     def phase(self, agent: str) -> Phase:
         busy = self._busy.get(agent)
-        if busy is not None:
-            return busy.phase
         brain = self.brains.get(agent)
+        # An eviction whose brain was deleted (or replaced) during its save has not woken
+        # to see it yet: the name's phase is the map's, not that eviction's.
+        if busy is not None and (busy.brain is None or busy.brain is brain):
+            return busy.phase
         if brain is None:
             return Phase.ABSENT if self.store.newest(agent) is None else Phase.ON_DISK
         if brain.failed is not None:
@@ -227,10 +234,12 @@ class Lifecycle:
             if act is not Act.WAIT:
                 return act
             busy = self._busy.get(agent)
-            if busy is not None:
+            if busy is not None and self.phase(agent) is busy.phase:
                 await asyncio.shield(busy.done)
             elif (pending := self.store.in_flight(agent)) is not None:
                 await asyncio.wait_for(asyncio.shield(pending.done), SAVE_TIMEOUT_S)
+            else:  # nothing in progress to wait for (a failed brain with no write): go on
+                return Act.SERVE
 
     def now(self, agent: str, event: Event) -> Act:
         """What an ``AT_ONCE`` event does to ``agent``: it never waits."""
@@ -240,8 +249,8 @@ class Lifecycle:
         if self.frozen and event in CHANGES:
             raise ProtocolError.single("(engine)", STOPPING)
 
-    def _hold(self, agent: str, phase: Phase) -> _Busy:
-        busy = self._busy[agent] = _Busy(phase)
+    def _hold(self, agent: str, phase: Phase, brain: Brain | None = None) -> _Busy:
+        busy = self._busy[agent] = _Busy(phase, brain)
         return busy
 
     def _release(self, agent: str, busy: _Busy) -> None:
@@ -310,10 +319,10 @@ class Lifecycle:
             ]
         if len(self.brains) >= self.limits.max_brains:
             await self.evict_one()
-        # Resumed into: the stop may have begun during the awaits (a resume then stores
-        # nothing new, but the call that asked is refused), and no other transition can have
-        # put a brain under this name (every event for it waits while it is RESUMING).
-        self.refuse_if_stopping()
+        # Resumed into: no other transition can have put a brain under this name (every
+        # event for it waits while it is RESUMING). The stop may have begun meanwhile: a
+        # resume stores nothing new, so a Predict is still served; the events that change a
+        # brain look at the stop again once it is back (CallLearningEngine, ResetBrain).
         # No await from the checks to the brain's place in memory: the budgets hold on every
         # path into it. A refusal keeps the checkpoint; a later call may find room.
         cost = self.check_new(
@@ -431,7 +440,7 @@ class Lifecycle:
         if not idle:
             return
         brain = min(idle, key=lambda b: b.last_used)
-        busy = self._hold(brain.name, Phase.EVICTING)
+        busy = self._hold(brain.name, Phase.EVICTING, brain)
         try:
             for _ in range(EVICTION_SAVES):
                 try:
@@ -527,7 +536,7 @@ class Lifecycle:
                 f"{self.store.newest(agent)}, is all there is to save",
                 agent=agent,
             )
-        brain = self.brains[agent]
+        brain = self.get(agent)
         # A SaveBrain while the brain's checkpoint is being written joins that one: both are
         # answered when it is written, and a flood of SaveBrains writes once. If the brain
         # changed since that one was asked for, it lacks what this caller sent: this call
@@ -642,7 +651,7 @@ class Lifecycle:
         """Apply answers of a training process; tell the clients what they should hear."""
         for message in messages:
             brain = self.brains.get(message.agent)
-            if brain is None:  # not in memory (deleted, evicted, being resumed)
+            if brain is None:  # absent, on disk or resuming: SETTLE in each (no listing needed)
                 if isinstance(message, Saved | SaveFailed):  # its waiters hear; or, deleted,
                     self.store.answered(message.request, message)  # what it wrote goes
                 continue

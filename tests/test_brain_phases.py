@@ -9,7 +9,7 @@ from test_registry import call, evicting_registry, next_save, written
 
 from protocol.wire import ProtocolError
 from server.lifecycle import AT_ONCE, CHANGES, STOPPING, TABLE, Act, Event, Phase, table_markdown
-from server.messages import Save
+from server.messages import BrainFailed, Save
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -82,3 +82,40 @@ async def test_once_the_stop_has_begun_every_event_that_changes_a_brain_is_refus
         await registry.lives.enter("Guard", event)
     assert refused.value.problems[0].field == "(engine)"
     assert await registry.lives.enter("Guard", Event.READ) is Act.SERVE
+
+
+async def test_a_brain_deleted_during_its_eviction_is_unknown_to_the_events_after(tmp_path) -> None:
+    """The eviction still awaits its save when DeleteBrain removes the brain: the name is
+    absent from then on (a SaveBrain names it as unknown), not 'evicting' until that eviction
+    wakes, and the eviction, once answered, leaves the new brain its room."""
+    registry, learners = evicting_registry(tmp_path, max_brains=1)
+    lives = registry.lives
+    await registry.observe(call("Idle"))
+    newcomer = asyncio.create_task(registry.observe(call("New")))  # evicts Idle
+    save = await next_save(learners, "Idle")
+    await lives.delete("Idle")
+    assert lives.phase("Idle") is Phase.ABSENT
+    with pytest.raises(ProtocolError) as refused:
+        await lives.save("Idle")
+    assert "no brain named 'Idle'" in refused.value.problems[0].problem
+    lives.trainer_answered([written(save)])
+    await asyncio.wait_for(newcomer, 10)
+    assert list(registry.brains) == ["New"]
+
+
+async def test_loading_a_failed_brain_waits_for_its_checkpoint_being_written(tmp_path) -> None:
+    registry, learners = evicting_registry(tmp_path, max_brains=4)
+    lives = registry.lives
+    await registry.observe(call("Guard"))
+    brain = registry.brains["Guard"]
+    lives.trainer_answered([BrainFailed("Guard", brain.generation, "out of memory")])
+    saving = asyncio.create_task(lives.save("Guard"))
+    save = await next_save(learners, "Guard")
+    assert lives.phase("Guard") is Phase.FAILED
+    loading = asyncio.create_task(lives.load("Guard"))
+    await asyncio.sleep(0.05)
+    assert not loading.done()  # its write could rotate away what the load would read
+    lives.trainer_answered([written(save)])
+    await asyncio.wait_for(saving, 10)
+    with pytest.raises(ProtocolError):  # the recorder's checkpoint is not on disk
+        await asyncio.wait_for(loading, 10)
