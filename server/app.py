@@ -490,6 +490,10 @@ class Engine:
         waiting = starting and bool(self.registry.lives.unsaved())  # brains it must write first
         self._trainers_stop_s = STARTING_TRAINERS_STOP_S if waiting else TRAINERS_STOP_S
         self.registry.lives.frozen = True  # a call still under way past the wait stores nothing
+        try:  # what no training process may live to write (one still starting, say)
+            await self.registry.lives.flush_journals()
+        except Exception:
+            log.exception("journal flush failed")
         saving = self.registry.lives.autosave(final=True)
         self.trainers.ask_to_stop()  # after the Saves: each process writes them, then stops
         log.info("stopping: %d brains to save", saving)
@@ -561,8 +565,15 @@ class Engine:
         return Log(level="info", message="this connection receives ReceiveDashboard every second")
 
     async def _autosaves(self) -> None:
+        self.registry.lives.journal_to_disk = True  # before any brain: started with the engine
         while True:
             await asyncio.sleep(self.settings.autosave_seconds)
+            try:
+                # The journals first, in worker threads (the loop goes on answering): they
+                # need no training process, so what came before it is up is kept too.
+                await self.registry.lives.flush_journals()
+            except Exception:  # one bad round of writes must not end the autosave
+                log.exception("journal flush failed")
             try:
                 self.registry.lives.autosave()
             except Exception:  # one bad round of saves must not end the autosave

@@ -24,7 +24,7 @@ from protocol.inbound import CallLearningEngine, Observation
 from protocol.outbound import BrainSecond, BrainStatus, Loss, Prediction
 from protocol.wire import ProtocolError
 from server.encoding import encode_state, observation_features, observation_width
-from server.frames import FrameHistory, frame_text
+from server.frames import FrameHistory, frame_room, frame_text
 from server.images import Frame
 from server.messages import (
     Add,
@@ -46,10 +46,13 @@ from server.messages import (
 from server.messages import Frame as FrameMessage
 from server.metrics import Tally
 from server.nstep import NStepAccumulator
+from server.wal import Batch, Entry, Journal, Segment
 from server.weights import Snapshot, Weights, q_values
 
 BUILDING = "its learner is being built"
 MAX_PREDICT_STACKS = 64  # an image brain's Predict stacks: one per connection, the newest
+# The journal header's keys that name the brain's network (server/wal.py): a change rewrites it.
+IDENTITY = ("agent", "hyperparameters", "obs_width", "frame_shape", "seed", "builds")
 
 
 def _hwc(frame_shape: tuple[int, int, int]) -> list[int]:
@@ -77,11 +80,16 @@ class Brain:
         checkpoint: Path | None = None,
         frame_shape: tuple[int, int, int] | None = None,
         journal: bool = True,
+        build: int = 1,
+        disk_journal: bool = True,
     ):
         """A new brain; or, with ``checkpoint``, the one it holds (``resume`` then gives it its
         counters) with a learner loaded from it. ``frame_shape``: an image brain's frames, (C,
         H, W) after preprocessing; its ``obs_width`` is then its VectorObservations' count.
-        ``journal``: keep the transitions no checkpoint holds yet, for a lost learner."""
+        ``journal``: keep the transitions no checkpoint holds yet, for a lost learner and for
+        the journal on disk (``server/wal.py``; ``disk_journal`` False: none is written, so no
+        entry waits in memory for it). ``build``: a new brain's build number (a brain made
+        again from its journal alone is of the build its journal says)."""
         self.name = name
         self.hp = hp
         self.frame_shape = frame_shape
@@ -118,10 +126,22 @@ class Brain:
         # its buffer with it, and its replacement is sent these again after the checkpoint's.
         # Bounded by the buffer's size: older ones would have left the buffer anyway.
         self._journals = journal
-        self._journal: collections.deque[tuple[int, Add]] = collections.deque(maxlen=hp.buffer_size)
+        self._disk_journal = journal and disk_journal
+        self._journal: collections.deque[Entry] = collections.deque(maxlen=hp.buffer_size)
+        # What the journal on disk does not hold yet (Adds, and an image brain's Frames), and
+        # the batch being written: an image brain keeps its entries only until they are
+        # written (frames are large), a vector brain keeps them in ``_journal`` too.
+        self._unflushed: collections.deque[Entry] = collections.deque(
+            maxlen=self._journal_room(hp.buffer_size)
+        )
+        self._flushing: Batch | None = None
+        self.journal_build: int | None = None  # the build whose header the journal holds
+        self.journal_seq = 1  # the next flush's number
+        self._journal_header: dict[str, Any] | None = None
         self.last_used = time.monotonic()
         self.tally = Tally()  # for TensorBoard and the dashboard (server/metrics.py)
         if checkpoint is None:
+            self.builds = build - 1
             self._fresh_learner(obs_width)
         else:
             self.builds = 1
@@ -175,7 +195,10 @@ class Brain:
         serial, self._serial = self._serial, self._serial + 1
         if keep and self.failed is None:
             pixels, vector = frame.pixels.tobytes(), frame.vector.astype(np.float32).tobytes()
-            self.messages.append(FrameMessage(self.name, self.generation, serial, pixels, vector))
+            message = FrameMessage(self.name, self.generation, serial, pixels, vector)
+            self.messages.append(message)
+            if self._disk_journal:  # numbered as the next Add: the transitions naming it follow
+                self._unflushed.append(Entry(self.stored_since_build + 1, message))
         return serial
 
     def _record(
@@ -203,8 +226,12 @@ class Brain:
         self.messages.append(add)
         self.buffer_fill = min(self.buffer_fill + 1, self.hp.buffer_size)
         self.stored_since_build += 1
-        if self._journals and self.frame_shape is None:
-            self._journal.append((self.stored_since_build, add))
+        if self._journals:
+            entry = Entry(self.stored_since_build, add)
+            if self._disk_journal:
+                self._unflushed.append(entry)
+            if self.frame_shape is None:
+                self._journal.append(entry)
         self.unsaved = True
 
     def check_observation(self, obs: Observation, field: str = "Observations") -> None:
@@ -396,19 +423,121 @@ class Brain:
         self._checkpoint_fill = min(buffer_fill, self.hp.buffer_size)
         held = int(meta["stored_since_build"])
         self._checkpoint_counters = (int(meta["model_version"]), int(meta["train_step"]), held)
-        while self._journal and self._journal[0][0] <= held:
-            self._journal.popleft()
+        for entries in (self._journal, self._unflushed):
+            while entries and entries[0].number <= held:
+                entries.popleft()
 
-    def _send_again(self, held: int) -> list[Add]:
+    def _send_again(self, held: int, written: list[Segment] = ()) -> list[Add]:
         """Its new learner is sent again the journal's Adds past the ``held`` first ones (what
-        its checkpoint holds), in the order they were sent; they count in its buffer."""
-        again = [add for number, add in self._journal if number > held]
-        for add in again:
-            self.messages.append(add._replace(generation=self.generation))
+        its checkpoint holds), in the order they were sent; they count in its buffer. An image
+        brain's (Frames too) are those its journal on disk holds (``written``, its build's
+        segments, read by the caller), the batch being written, and those not written yet."""
+        image = self.frame_shape is not None
+        entries = self.journal_entries(written) if image else list(self._journal)
+        return self._resend([entry for entry in entries if entry.number > held])
+
+    def journal_entries(self, written: list[Segment]) -> list[Entry]:
+        """An image brain's journal, in order: what is on disk (``written``, its build's
+        segments), then what is on its way there and what is not yet."""
+        entries = [entry for segment in written for entry in segment.entries]
+        flushing = self._flushing
+        # Its segment not on disk yet (or already: then read above, not twice).
+        on_its_way = flushing is not None and flushing.builds == self.builds
+        if on_its_way and all(segment.seq != flushing.seq for segment in written):
+            entries += flushing.entries
+        return entries + list(self._unflushed)
+
+    def _resend(self, entries: list[Entry]) -> list[Add]:
+        again = []
+        for _, message in entries:
+            self.messages.append(message._replace(generation=self.generation))
+            if isinstance(message, Add):
+                again.append(message)
         self.buffer_fill = min(self.buffer_fill + len(again), self.hp.buffer_size)
         if again:  # what its learner holds now, no checkpoint does yet
             self.unsaved = True
         return again
+
+    # -- the journal on disk (server/wal.py) ----------------------------------------------
+
+    def journal_batch(self) -> Batch | None:
+        """What the journal lacks, taken for a flush (``journal_flushed`` or
+        ``journal_failed`` follows); None if it lacks nothing, or this brain keeps none."""
+        if not self._disk_journal or self.failed is not None:
+            return None
+        identity = self._identity()
+        new = identity != self._journal_header or self.journal_build != self.builds
+        if not new and not self._unflushed:
+            return None
+        entries = list(self._unflushed)
+        self._unflushed.clear()
+        counters = {
+            "step": self.step,
+            "transitions_dropped": self.transitions_dropped,
+            "frame_serial": self._serial,
+        }
+        header = {**identity, **counters} if new else None
+        fresh = self.journal_build is None  # what the folder holds is no entry of this brain's
+        batch = Batch(self.name, self.builds, self.journal_seq, header, entries, counters, fresh)
+        self._flushing = batch
+        return batch
+
+    def journal_flushed(self, batch: Batch) -> None:
+        """``batch`` is on disk."""
+        if self._flushing is batch:
+            self._flushing = None
+        if batch.header is not None:
+            self.journal_build = batch.builds
+            self._journal_header = {key: batch.header[key] for key in IDENTITY}
+        if batch.entries:
+            self.journal_seq = max(self.journal_seq, batch.seq + 1)
+
+    def journal_failed(self, batch: Batch) -> None:
+        """``batch`` was not written (no room, a disk error): its entries wait for the next
+        flush, unless the brain was rebuilt meanwhile (they are of a network it no longer has)."""
+        if self._flushing is batch:
+            self._flushing = None
+        if batch.builds == self.builds:  # the oldest go first if they no longer fit
+            self._unflushed = collections.deque(
+                [*batch.entries, *self._unflushed], maxlen=self._unflushed.maxlen
+            )
+
+    def _identity(self) -> dict[str, Any]:
+        """What the journal's header says of the brain: enough to make it again (its
+        hyperparameters are rewritten when they are tuned, its build when it is rebuilt)."""
+        return {
+            "agent": self.name,
+            "hyperparameters": self.hp.to_wire(),
+            "obs_width": self.obs_width,
+            "frame_shape": list(self.frame_shape) if self.frame_shape else None,
+            "seed": self.seed,
+            "builds": self.builds,
+        }
+
+    def replay(self, journal: Journal, past: int) -> int:
+        """Resumed (from a checkpoint holding ``past`` of this build's transitions, or from its
+        journal alone, ``past`` 0): its learner is sent the journal's entries past those, and
+        its counters become those the brain had at the journal's last flush. Returns how many
+        transitions it replayed."""
+        entries = journal.entries(past)
+        again = self._resend(entries)
+        counters = journal.counters()
+        self.step = max(self.step, counters["step"])
+        self.transitions_dropped = max(self.transitions_dropped, counters["transitions_dropped"])
+        serials = [e.message.serial for e in entries if isinstance(e.message, FrameMessage)]
+        self._serial = max(self._serial, counters["frame_serial"], max(serials, default=-1) + 1)
+        numbers = [e.number for e in entries if isinstance(e.message, Add)]
+        self.stored_since_build = max(self.stored_since_build, *numbers, 0)
+        if self.frame_shape is None:
+            self._journal.extend(entries)
+        self.journal_build, self.journal_seq = journal.builds, journal.next_seq
+        if journal.builds == self.builds:
+            self._journal_header = {key: journal.header.get(key) for key in IDENTITY}
+        return len(again)
+
+    def _journal_room(self, room: int) -> int:
+        """Entries kept for the journal: a vector brain's buffer; an image brain's frames too."""
+        return room + (frame_room(room) if self.frame_shape is not None else 0)
 
     def consider_checkpoint(self, checkpoint: Path, meta: dict[str, Any]) -> None:
         """A checkpoint found on disk, for a restore: taken if it is of this network (its
@@ -505,12 +634,18 @@ class Brain:
         notes = []
         if rebuilt:
             dropped = self.buffer_fill
-            self._fresh_learner(obs_width)
+            # Its counters are those of the weights it answers from: none yet (it answers
+            # zeros until the new network's first weights), so they start again, as after a
+            # reset; Step, the transitions it was sent, goes on.
+            self.model_version = self.train_step = 0
+            self.last_loss = None
+            self._fresh_learner(obs_width)  # after the counters: its Create carries them
             notes.append(
                 Note(
                     "warning",
                     f"brain '{self.name}' rebuilt ({', '.join(rebuilt)}): new network with "
-                    f"fresh weights and an empty replay buffer ({dropped} transitions dropped)",
+                    f"fresh weights, an empty replay buffer ({dropped} transitions dropped) "
+                    "and ModelVersion and TrainStep at 0",
                 )
             )
         elif found[Change.TUNE]:
@@ -520,6 +655,9 @@ class Brain:
             self.buffer_fill = min(self.buffer_fill, hp.buffer_size)
             self.replay_room = max(self.replay_room, hp.buffer_size)
             self._journal = collections.deque(self._journal, maxlen=self.replay_room)
+            self._unflushed = collections.deque(
+                self._unflushed, maxlen=self._journal_room(self.replay_room)
+            )
             self.messages.append(Configure(self.name, self.generation, hp.to_wire()))
         if found[Change.TUNE]:
             tuned = ", ".join(found[Change.TUNE])
@@ -535,10 +673,11 @@ class Brain:
         self.last_observations = None
         self._predict_stacks.clear()
 
-    def restore(self, reason: str) -> Note:
+    def restore(self, reason: str, written: list[Segment] = ()) -> Note:
         """Its training process was lost: ask the new one for its learner back, from its
         newest checkpoint if that is of this network, else from the weights it answers from
-        (its buffer and optimizer state then are gone)."""
+        (its buffer and optimizer state then are gone), and send it again what no checkpoint
+        holds (an image brain's from its journal on disk: ``written``, its build's segments)."""
         dropped, checkpoint, saved_at = self.buffer_fill, self.checkpoint, self.saved_at
         if checkpoint is not None:
             # The counters of the weights it will answer from once that is loaded (its Step,
@@ -558,9 +697,9 @@ class Brain:
                 f"it goes on answering from its last weights (ModelVersion "
                 f"{self.model_version}) with a fresh optimizer (it had no checkpoint)"
             )
-        again = self._send_again(held)
+        again = self._send_again(held, written)
         lost = dropped - self.buffer_fill
-        if self._journals and self.frame_shape is None:
+        if self._journals:
             since += f"; the {len(again)} transitions stored since were sent to it again"
         if lost > 0:
             since += f"; {lost} transitions of its buffer are lost"
@@ -666,6 +805,7 @@ class Brain:
         self.builds += 1
         self.stored_since_build = 0  # LearningStarts counts for each new network
         self._journal = collections.deque(maxlen=self.hp.buffer_size)
+        self._unflushed = collections.deque(maxlen=self._journal_room(self.hp.buffer_size))
         self.snapshot = None  # another network's weights cannot answer for this one
         self._learner(obs_width, None)
 

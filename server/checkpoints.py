@@ -333,7 +333,11 @@ def clear_leftovers(folder: Path) -> list[Path]:
             if (_LEFTOVER.match(entry.name) or _OLD_TEMPORARY.match(entry.name)) and not _alive(
                 entry.name
             ):
-                shutil.rmtree(entry, ignore_errors=True)
+                if entry.is_dir() and not entry.is_symlink():
+                    shutil.rmtree(entry, ignore_errors=True)
+                else:  # a file's temporary (``write_file``)
+                    with contextlib.suppress(OSError):
+                        entry.unlink()
                 removed.append(entry)
     if removed:
         with contextlib.suppress(OSError):  # their bytes are back either way
@@ -358,6 +362,24 @@ def _out_of_sight(path: Path) -> Path:
     trash = path.with_name(f"{path.name}.trash-{_writer()}")
     os.rename(path, trash)
     return trash
+
+
+def write_file(path: Path, data: bytes) -> None:
+    """``data`` as file ``path``, whole or not at all, with a checkpoint's care: the missing
+    folders made durable, a temporary of this writer's unique name fsynced, renamed over
+    ``path``, its folder fsynced. For the small files beside a brain's checkpoints (its
+    journal, ``server/wal.py``); a crash leaves the old file or the new one, and at most a
+    temporary that ``clear_leftovers`` removes."""
+    _make_folders(path.parent)
+    temporary = path.with_name(f"{path.name}.tmp-{_writer()}")
+    try:
+        _write_synced(temporary, lambda f: f.write(data))
+        os.replace(temporary, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            temporary.unlink()
+        raise
+    _sync_folder(path.parent)
 
 
 def _write_synced(path: Path, fill) -> None:

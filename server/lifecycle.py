@@ -31,7 +31,7 @@ from protocol.inbound import Checkpoint
 from protocol.limits import Limits
 from protocol.outbound import Log
 from protocol.wire import ProtocolError, WireModel
-from server import budget, checkpoints
+from server import budget, checkpoints, wal
 from server.brain import Brain, Note
 from server.encoding import uses_convolutions
 from server.frames import frame_text
@@ -48,7 +48,7 @@ from server.messages import (
     Trained,
     Untrained,
 )
-from server.store import BrainStore, PendingSave, StateFull
+from server.store import BrainStore, PendingSave, Resumable, StateFull
 
 log = logging.getLogger("neurostudio.lifecycle")
 
@@ -202,6 +202,9 @@ class Lifecycle:
         # journal); not with --ray, where a restarted learner actor is shared by gateways
         # whose counts of a brain's transitions differ.
         self.journal = journal
+        # Whether brains' journals are written to disk (server/wal.py): set by the autosave
+        # (app.py), whose ticks write them. Without it, no entry waits in memory for a write.
+        self.journal_to_disk = False
         self.costs: dict[str, budget.Cost] = {}  # of each brain in memory
         self.train_rounds = 0
         self._busy: dict[str, _Busy] = {}
@@ -220,7 +223,7 @@ class Lifecycle:
         if busy is not None and (busy.brain is None or busy.brain is brain):
             return busy.phase
         if brain is None:
-            return Phase.ABSENT if self.store.newest(agent) is None else Phase.ON_DISK
+            return Phase.ON_DISK if self.store.on_disk(agent) else Phase.ABSENT
         if brain.failed is not None:
             return Phase.FAILED
         return Phase.SAVING if self.store.in_flight(agent) else Phase.RESIDENT
@@ -269,23 +272,89 @@ class Lifecycle:
         other event, ProtocolError naming the agent.
         A checkpoint that is damaged is moved aside, and the logs say so."""
         if await self.enter(agent, event) is Act.RESUME:
-            brain, logs = await self._resume_held(agent, checkpoint or self.store.newest(agent))
+            on_disk = Resumable(checkpoint, False) if checkpoint else self.store.resumable(agent)
+            brain, logs = await self._resume_held(agent, on_disk)
         else:
             brain, logs = self.brains.get(agent), []
         if brain is None and event is not Event.CALL:
             self.get(agent)  # the error for an unknown agent
         return brain, logs
 
-    async def _resume_held(self, agent: str, checkpoint: Path | None):
-        if checkpoint is None:  # removed since the phase was read
+    async def _resume_held(self, agent: str, on_disk: Resumable | None):
+        if on_disk is None:  # removed since the phase was read
             return None, []
         busy = self._hold(agent, Phase.RESUMING)
         try:
-            return await self._resume(agent, checkpoint)
+            journal, logs = await self._journal_of(agent, on_disk)
+            if on_disk.checkpoint is None:  # it never got one: its journal is all of it
+                if journal is None:
+                    return None, logs
+                return await self._resume_from_journal(agent, journal, logs)
+            brain, more = await self._resume(agent, on_disk.checkpoint, journal)
+            return brain, logs + more
         finally:
             self._release(agent, busy)
 
-    async def _resume(self, agent: str, checkpoint: Path) -> tuple[Brain | None, list[Log]]:
+    async def _journal_of(self, agent: str, on_disk: Resumable) -> tuple[wal.Journal | None, list]:
+        """The brain's journal (``server/wal.py``), if it has one and brains keep one; one
+        whose header does not read is moved aside, as a checkpoint is."""
+        if not (on_disk.journal and self.journal):
+            return None, []
+        try:
+            return await self.store.load_journal(agent), []
+        except wal.JournalError as error:
+            folder = self.store.journal_folder(agent)
+            aside = self.store.move_aside(agent, folder)
+            note = Note(
+                "warning",
+                f"brain '{agent}': its journal did not read ({error}); it was moved aside to "
+                f"{aside}" + ("" if on_disk.checkpoint else ", and the brain starts afresh"),
+            )
+            return None, [log_note(agent, note)]
+
+    async def _resume_from_journal(
+        self, agent: str, journal: wal.Journal, logs: list[Log]
+    ) -> tuple[Brain | None, list[Log]]:
+        """A brain that never got a checkpoint (or whose journal is of a newer build than its
+        checkpoint): fresh weights from its seed, as it had them, and its journal replayed."""
+        header = journal.header
+        try:
+            hp = stored_hyperparameters(header["hyperparameters"], self.limits)
+            frame_shape = header.get("frame_shape")
+            brain = Brain(
+                agent,
+                hp,
+                int(header["obs_width"]),
+                int(header["seed"]),
+                self._next_generation,
+                frame_shape=tuple(int(side) for side in frame_shape) if frame_shape else None,
+                journal=self.journal,
+                build=journal.builds,
+                disk_journal=self.journal_to_disk,
+            )
+        except OverLimits as error:  # whole: above a limit lowered since, or a newer engine's
+            raise ProtocolError.single("Agent", f"brain '{agent}': {error.message}") from None
+        except (ProtocolError, KeyError, TypeError, ValueError) as error:
+            problem = error.message if isinstance(error, ProtocolError) else str(error)
+            aside = self.store.move_aside(agent, self.store.journal_folder(agent))
+            note = Note(
+                "warning",
+                f"brain '{agent}': its journal does not describe a brain ({problem}); it was "
+                f"moved aside to {aside}, and the brain starts afresh",
+            )
+            return None, [*logs, log_note(agent, note)]
+        replayed = brain.replay(journal, 0)
+        note = Note(
+            "info",
+            f"brain '{agent}' resumed from its journal (it had no checkpoint of this network "
+            f"yet): Step {brain.step}, {replayed} transitions sent to its learner again, "
+            "fresh weights from its seed",
+        )
+        return await self._admit(agent, brain, None, [*logs, log_note(agent, note)])
+
+    async def _resume(
+        self, agent: str, checkpoint: Path, journal: wal.Journal | None = None
+    ) -> tuple[Brain | None, list[Log]]:
         try:
             try:
                 stored = await self.store.read(checkpoint)
@@ -304,6 +373,7 @@ class Lifecycle:
                 checkpoint,
                 tuple(int(side) for side in frame_shape) if frame_shape else None,
                 journal=self.journal,
+                disk_journal=self.journal_to_disk,
             )
             brain.resume(stored.meta)
         except OverLimits as error:  # whole: above a limit lowered since, or a newer engine's
@@ -317,6 +387,23 @@ class Lifecycle:
             return None, [
                 self._aside(agent, checkpoint, f"it does not describe a brain ({problem})")
             ]
+        if journal is not None and journal.builds > brain.builds:  # rebuilt since its save
+            return await self._resume_from_journal(agent, journal, [])
+        replayed = ""
+        if journal is not None and journal.builds == brain.builds:
+            count = brain.replay(journal, brain.stored_since_build)
+            replayed = f", and {count} transitions from its journal" if count else ""
+        note = Note(
+            "info",
+            f"brain '{agent}' resumed from its checkpoint of {brain.saved_at} (Step "
+            f"{brain.step}, ModelVersion {brain.model_version}): {checkpoint}{replayed}",
+        )
+        return await self._admit(agent, brain, stored.snapshot, [log_note(agent, note)])
+
+    async def _admit(
+        self, agent: str, brain: Brain, snapshot, logs: list[Log]
+    ) -> tuple[Brain | None, list[Log]]:
+        """A resumed brain into memory, under --max-brains and the budgets."""
         if len(self.brains) >= self.limits.max_brains:
             await self.evict_one()
         # Resumed into: no other transition can have put a brain under this name (every
@@ -328,16 +415,11 @@ class Lifecycle:
         cost = self.check_new(
             agent, brain.hp, brain.obs_width, brain.frame_shape, "resume (its checkpoint is kept)"
         )
-        brain.snapshot = stored.snapshot
+        brain.snapshot = snapshot
         self.brains[agent] = brain
         self.costs[agent] = cost
         self.flush(brain)
-        note = Note(
-            "info",
-            f"brain '{agent}' resumed from its checkpoint of {brain.saved_at} (Step "
-            f"{brain.step}, ModelVersion {brain.model_version}): {checkpoint}",
-        )
-        return brain, [log_note(agent, note)]
+        return brain, logs
 
     def _aside(self, agent: str, checkpoint: Path, problem: str) -> Log:
         aside = self.store.move_aside(agent, checkpoint)
@@ -362,6 +444,7 @@ class Lifecycle:
             self._next_generation,
             frame_shape=frame_shape,
             journal=self.journal,
+            disk_journal=self.journal_to_disk,
         )
         self.brains[name] = brain
         self.costs[name] = cost
@@ -505,7 +588,7 @@ class Lifecycle:
             self.get(agent)  # the error for an unknown agent
         # No await from here: no other event sees the brain half deleted.
         self.store.remove(agent)
-        if self.store.newest(agent) is not None:  # a read-only --state-dir, say: it stays
+        if self.store.on_disk(agent):  # a read-only --state-dir, say: it stays
             self.store.kept(agent)
             if agent in self.brains:
                 self.brains[agent].unsaved = True  # a save in flight was dropped with it
@@ -530,10 +613,15 @@ class Lifecycle:
         if act is Act.UNKNOWN:
             self.get(agent)
         if act is Act.DISK:
+            newest = self.store.newest(agent)
+            held = (
+                f"its newest checkpoint, {newest},"
+                if newest
+                else f"its journal, {self.store.journal_folder(agent)},"
+            )
             return Log(
                 level="info",
-                message=f"brain '{agent}' is not in memory: its newest checkpoint, "
-                f"{self.store.newest(agent)}, is all there is to save",
+                message=f"brain '{agent}' is not in memory: {held} is all there is to save",
                 agent=agent,
             )
         brain = self.get(agent)
@@ -584,7 +672,9 @@ class Lifecycle:
             )
         chosen = newest if which is Checkpoint.NEWEST else self._previous_build(agent, newest)
         self.forget(agent)  # no await since enter: nothing overlaps the swap
-        brain, logs = await self._resume_held(agent, chosen)
+        # Newest: with its journal, what came after the checkpoint too.
+        on_disk = Resumable(chosen, chosen is newest and self.store.on_disk(agent))
+        brain, logs = await self._resume_held(agent, on_disk)
         if brain is None:  # the checkpoint did not read: it was moved aside, as logs say
             raise ProtocolError.single("Agent", logs[-1].message if logs else "did not load")
         return Log(level="info", message=logs[-1].message, agent=agent)
@@ -630,6 +720,12 @@ class Lifecycle:
         if full:  # one line a round, not one per brain
             log.warning("%d brain(s) not saved: %s", len(full), full[0])
         return asked
+
+    async def flush_journals(self) -> int:
+        """What each brain in memory acknowledged since the last round, to its journal on
+        disk (``server/wal.py``), in worker threads: at each autosave tick, and before the
+        stop's last save. Returns the brains written."""
+        return await self.store.flush_journals(list(self.brains.values()))
 
     def _save(self, brain: Brain) -> PendingSave:
         """Ask for a checkpoint of ``brain``; StateFull if --max-state-bytes has no room."""
@@ -723,7 +819,10 @@ class Lifecycle:
             if self.now(name, Event.LOST) is not Act.SERVE:
                 continue
             self._find_checkpoint(brain)
-            self.notify(brain.name, log_note(brain.name, brain.restore(reason)))
+            # An image brain's frames are in its journal on disk, not in memory.
+            image = self.journal and brain.frame_shape is not None
+            written = self.store.read_journal(name, brain.builds) if image else []
+            self.notify(brain.name, log_note(brain.name, brain.restore(reason, written)))
             self.flush(brain)
 
     def _find_checkpoint(self, brain: Brain) -> None:

@@ -12,6 +12,12 @@ by removing the least recently written brains that are only on disk. A save's es
 reserved from the moment it is let through until it is answered (or abandoned, or its brain
 deleted): saves asked for in one go (an autosave round, SaveBrains from many connections) each
 see the others' and cannot take the folder past the bound together.
+
+Each brain's journal (``server/wal.py``: what it acknowledged that no checkpoint holds yet) is
+in its folder, counts in its bytes, and makes a brain that never got a checkpoint one that is
+on disk: ``resumable`` names what a brain resumes from (its newest checkpoint, its journal, or
+both). ``flush_journals`` writes them at each autosave tick, in worker threads, one flush of a
+brain at a time; a Saved checkpoint trims what it makes redundant.
 """
 
 import asyncio
@@ -20,15 +26,29 @@ import itertools
 import logging
 import os
 import time
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from protocol.wire import ProtocolError
-from server import checkpoints
+from server import checkpoints, wal
 from server.messages import Save, Saved
 from server.weights import Snapshot, from_arrays
 
+if TYPE_CHECKING:
+    from server.brain import Brain
+
 log = logging.getLogger("neurostudio.store")
+
+
+class Resumable(NamedTuple):
+    """What a brain on disk resumes from: its newest checkpoint, and whether it has a journal
+    (which holds what came after that checkpoint, or, alone, the whole brain since its build).
+    ``BrainStore.newest`` stays the checkpoint alone: SaveBrain, LoadBrain and rotation are
+    about checkpoints, and only a resume reads the journal."""
+
+    checkpoint: Path | None
+    journal: bool
 
 
 class Stored(NamedTuple):
@@ -66,6 +86,9 @@ class BrainStore:
         # Saves of brains deleted while they were written: their answers are no one's, and
         # what they wrote goes. (One int per such delete; a Drop can leave one never answered.)
         self._dropped: set[int] = set()
+        # agent -> the end of its journal flush in a worker thread, while one is
+        self._journaling: dict[str, asyncio.Future] = {}
+        self._removals: dict[str, int] = {}  # agent -> its folder's removals, for those flushes
 
     def folder(self, agent: str) -> Path:
         return checkpoints.folder_for(self.state_dir, agent)
@@ -82,15 +105,33 @@ class BrainStore:
                 "folder's permissions) and call again",
             ) from None
 
+    def journal_folder(self, agent: str) -> Path:
+        return wal.folder_of(self.folder(agent))
+
+    def resumable(self, agent: str) -> Resumable | None:
+        """What the brain resumes from, if it is on disk (its newest checkpoint, its journal,
+        or both; ``newest``'s error if its checkpoints cannot be listed now)."""
+        checkpoint = self.newest(agent)
+        journal = wal.has_header(self.journal_folder(agent))
+        return Resumable(checkpoint, journal) if checkpoint or journal else None
+
+    def on_disk(self, agent: str) -> bool:
+        return self.resumable(agent) is not None
+
     def scan(self) -> None:
-        """Learn which brains have a readable checkpoint (once, at start: a listing of the
-        state folder and a read of each newest meta.json)."""
+        """Learn which brains are on disk: a readable checkpoint, or a journal's header (once,
+        at start: a listing of the state folder and a read of each newest meta.json)."""
         checkpoints.clear_leftovers(self.state_dir / "brains")  # a DeleteBrain cut short
         saved = checkpoints.saved_brains(self.state_dir)
         self.known = set(saved)
         for agent, checkpoint in saved.items():
             self.sizes[agent] = _folder_bytes(checkpoint.parent)
             self.written[agent] = checkpoint.stat().st_mtime
+        for agent, journal in wal.journaled_brains(self.state_dir).items():
+            if agent not in self.known:  # a brain that never got a checkpoint
+                self.known.add(agent)
+                self.sizes[agent] = _folder_bytes(journal.parent)
+                self.written[agent] = (journal / wal.HEADER).stat().st_mtime
 
     @property
     def used_bytes(self) -> int:
@@ -154,11 +195,88 @@ class BrainStore:
         return await asyncio.to_thread(_read, checkpoint)
 
     def move_aside(self, agent: str, checkpoint: Path) -> Path:
+        """A checkpoint, or a journal (its folder), that did not read: kept for a person."""
         aside = checkpoints.move_aside(checkpoint)
-        log.warning("moved the checkpoint of '%s' that did not read to %s", agent, aside)
-        if self.newest(agent) is None:
+        what = "journal" if checkpoint.name == wal.FOLDER else "checkpoint"
+        log.warning("moved the %s of '%s' that did not read to %s", what, agent, aside)
+        if not self.on_disk(agent):
             self.known.discard(agent)
         return aside
+
+    # -- journals (server/wal.py) ---------------------------------------------------------
+
+    async def flush_journals(self, brains: Iterable["Brain"]) -> int:
+        """Write to each brain's journal what it lacks, in worker threads, and wait for them;
+        a brain whose last flush is still being written is left to the next round. A flush
+        that would take the state folder past ``max_bytes`` is skipped (its entries wait),
+        with one warning a round. Returns the brains written."""
+        flushes, full = [], []
+        used = self.used_bytes
+        for brain in brains:
+            if brain.name in self._journaling:
+                continue
+            batch = brain.journal_batch()
+            if batch is None:
+                continue
+            if self.max_bytes and used + batch.estimate > self.max_bytes:
+                brain.journal_failed(batch)
+                full.append(brain.name)
+                continue
+            used += batch.estimate
+            flushes.append(self._flush_journal(brain, batch))
+        if full:
+            log.warning(
+                "%d brain(s)' journal not written: it would take the state folder %s past "
+                "--max-state-bytes %d (first: '%s'); what they acknowledged waits in memory "
+                "for room (DeleteBrain brains no longer needed, or raise --max-state-bytes)",
+                len(full),
+                self.state_dir,
+                self.max_bytes,
+                full[0],
+            )
+        written = await asyncio.gather(*flushes)
+        return sum(written)
+
+    async def _flush_journal(self, brain: "Brain", batch: wal.Batch) -> bool:
+        agent, folder = brain.name, self.journal_folder(brain.name)
+        removals = self._removals.get(agent, 0)
+        done = self._journaling[agent] = asyncio.get_running_loop().create_future()
+        try:
+            added = await asyncio.to_thread(wal.write, folder, batch)
+        except OSError as error:
+            brain.journal_failed(batch)
+            log.warning("could not write the journal of '%s' (%s): it tries again", agent, error)
+            return False
+        finally:
+            del self._journaling[agent]
+            done.set_result(None)
+        if self._removals.get(agent, 0) != removals:  # deleted while it was written
+            await asyncio.to_thread(wal.remove, folder)
+            return False
+        brain.journal_flushed(batch)
+        self.known.add(agent)
+        self.sizes[agent] = max(0, self.sizes.get(agent, 0) + added)
+        self.written.setdefault(agent, time.time())
+        return True
+
+    def read_journal(self, agent: str, builds: int) -> list[wal.Segment]:
+        """The segments of build ``builds`` in the brain's journal, for a restore (on the
+        loop: a rare path, and a checkpoint trims it to about --autosave-seconds of frames).
+        Empty if it has none or its header does not read."""
+        try:
+            journal = wal.read(self.journal_folder(agent), builds)
+        except wal.JournalError as error:
+            log.warning("the journal of '%s' does not read: %s", agent, error)
+            return []
+        return journal.segments if journal else []
+
+    async def load_journal(self, agent: str) -> wal.Journal | None:
+        """The brain's journal, for a resume (in a worker thread). JournalError if its header
+        does not read. A flush of it still being written is waited for: read without it, the
+        brain resumed would number its next entries as that flush's."""
+        if (flushing := self._journaling.get(agent)) is not None:
+            await asyncio.shield(flushing)
+        return await asyncio.to_thread(wal.read, self.journal_folder(agent))
 
     def remove(self, agent: str) -> None:
         """The brain's folder goes, and any save of it in flight is dropped: whoever waits on
@@ -174,6 +292,7 @@ class BrainStore:
                     )
         self._saving.pop(agent, None)
         self._reserved.pop(agent, None)
+        self._removals[agent] = self._removals.get(agent, 0) + 1  # a journal flush's ends
         checkpoints.remove(self.folder(agent))
         self.known.discard(agent)
         self.sizes.pop(agent, None)
@@ -208,6 +327,9 @@ class BrainStore:
         if pending is not None and not pending.done.done():
             pending.done.set_result(answer)
         if pending is not None and isinstance(answer, Saved):
+            meta = pending.meta
+            folder = self.journal_folder(pending.agent)
+            wal.trim(folder, meta.get("builds"), meta.get("stored_since_build"))
             self.known.add(pending.agent)
             # Rotation keeps the previous build's newest checkpoint too: measured, not assumed.
             folder = _folder_bytes(self.folder(pending.agent))
