@@ -416,3 +416,20 @@ def test_a_shared_learners_counters_count_where_they_are_ahead() -> None:
     b.reset()
     [create] = sent(b, Create)
     assert create.counters == Counters()  # a reset's learner starts from zero, for all
+
+
+def test_a_rebuild_counts_the_new_network_s_rounds_from_zero() -> None:
+    """ModelVersion and TrainStep are those of the weights a brain answers from: a rebuilt
+    brain has none yet (it answers zeros), so they start again at 0, as after a reset, and a
+    game does not read a trained ModelVersion beside untrained answers; Step goes on."""
+    b, learner = started()
+    for _ in range(2):
+        observe(b, reward=1.0)
+    deliver(b, learner)
+    b.trained(train(b, learner))
+    assert (b.model_version, b.train_step) == (1, 1)
+    [note] = b.apply(b.hp.model_copy(update={"layers": 1}), 4)
+    assert "ModelVersion and TrainStep at 0" in note.message
+    assert (b.model_version, b.train_step, b.last_loss, b.step) == (0, 0, None, 2)
+    assert sent(b, Create)[-1].counters.model_version == 0  # its learner counts from there
+    assert b.predict("1011", 1).q_values == [0.0] * HP.max_actions
