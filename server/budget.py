@@ -29,6 +29,12 @@ Frame = tuple[int, int, int] | None  # an image brain's frames, (C, H, W); None 
 # event loop the snapshot that answers, and one more on its way through the pipe.
 PARAMETER_COPIES = 8
 FLOAT_BYTES = 4
+# The event loop keeps each transition of a vector brain that no checkpoint holds yet, as many
+# as its buffer, for a training process that is lost (server/brain.py's journal): its two
+# observations (float32) and about this much of Python objects around them (measured with
+# tracemalloc at widths 4, 32 and 256: 350 to 360 bytes). An image brain's frames wait in
+# memory only until the next journal write (server/wal.py), and are not counted.
+JOURNAL_ENTRY_BYTES = 360
 
 
 class Cost(NamedTuple):
@@ -75,6 +81,13 @@ def replay_bytes(hp: Hyperparameters, replay_room: int, obs_width: int, frame: F
     return refs + frame_room(replay_room) * frame_bytes(frame, obs_width)
 
 
+def journal_bytes(replay_room: int, obs_width: int, frame: Frame) -> int:
+    """What the event loop's journal of a brain holds at most (``JOURNAL_ENTRY_BYTES``)."""
+    if frame is not None:
+        return 0
+    return replay_room * (JOURNAL_ENTRY_BYTES + 2 * FLOAT_BYTES * obs_width)
+
+
 def frame_bytes(frame: tuple[int, int, int], obs_width: int) -> int:
     """One stored frame: its uint8 pixels, its float32 VectorObservations and its serial."""
     return math.prod(frame) + FLOAT_BYTES * obs_width + 8
@@ -96,7 +109,12 @@ def cost_of(hp: Hyperparameters, obs_width: int, replay_room: int, frame: Frame 
         round_cost = hp.epochs * hp.batch_size * (multiply_adds + parameters)
         pixels = math.prod(stacked_shape(frame, hp))
         batch += hp.batch_size * 2 * (3 * pixels + 4 * features)  # states, convs' activations
-    memory = replay + PARAMETER_COPIES * FLOAT_BYTES * parameters + FLOAT_BYTES * batch
+    memory = (
+        replay
+        + journal_bytes(replay_room, obs_width, frame)
+        + PARAMETER_COPIES * FLOAT_BYTES * parameters
+        + FLOAT_BYTES * batch
+    )
     return Cost(parameters, round_cost, replay, memory)
 
 

@@ -499,8 +499,10 @@ async def test_the_engine_memory_budget_is_shared_and_delete_brain_frees_it(
     rec = await recorder_factory(budget_engine.url)
     names = [unique_agent("share") for _ in range(20)]
     made = []
-    for name in names:  # each about 0.9 MiB: a 4 MiB budget holds four
-        ack = await rec.call("CallLearningEngine", transition(name, BufferSize=8000))
+    # Each about 1 MiB (its buffer, and the transitions the engine keeps for a lost training
+    # process): a 4 MiB budget holds three.
+    for name in names:
+        ack = await rec.call("CallLearningEngine", transition(name, BufferSize=2000))
         if "Errors" in ack:
             refusal = ack
             break
@@ -515,7 +517,7 @@ async def test_the_engine_memory_budget_is_shared_and_delete_brain_frees_it(
     rec.pending("ReceiveLog"), rec.pending("ReceivePrediction"), rec.pending("ReceiveError")
     deleted = await rec.call("DeleteBrain", {"Agent": made[0]})
     assert "deleted" in deleted["Message"] and await rec.next("ReceiveLog") == deleted
-    await rec.learn(transition(names[len(made)], BufferSize=8000))
+    await rec.learn(transition(names[len(made)], BufferSize=2000))
     for name in [*made[1:], names[len(made)]]:
         await rec.call("DeleteBrain", {"Agent": name})
     assert (await rec.status())["MemoryUsed"] == 0
