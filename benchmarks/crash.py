@@ -29,7 +29,11 @@ engine's own replacement is waited for. Per brain, then:
   - moved aside: new ``*.aside-*`` folders, and the engine's "moved ... aside" lines;
   - wedged: a GetStatus or SaveBrain not answered within 30 s, or a brain whose Problem stays
     set 30 s after its training process is up; zeros: a resumed brain whose Predict answers
-    all-zero QValues (a resumed brain answers from its checkpoint's weights);
+    all-zero QValues (a resumed brain answers from its checkpoint's weights; one made again
+    from its journal alone, having had no checkpoint, from fresh weights its learner builds:
+    it is asked once its training process is up);
+  - from journal alone: brains that had no checkpoint yet and came back from their journal
+    (``server/wal.py``, written at each autosave tick, training process or not);
   - mismatch: a resumed brain whose Step - TransitionsDropped is not its BufferFill (the
     counters are not those of the buffer it resumed);
   - resume: seconds from the restart (or the trainer kill) to the first answered GetStatus of
@@ -312,6 +316,7 @@ class Row:
     lost_brains: int = 0
     saved_lost: int = 0  # transitions a SaveBrain had confirmed, lost
     absent: int = 0  # brains gone that acked transitions older than the window
+    journal_only: int = 0  # brains resumed from their journal alone (no checkpoint yet)
     not_judged: int = 0
     aside: int = 0
     wedged: int = 0
@@ -507,6 +512,12 @@ async def after_engine_kill(args, row: Row, brains, state: Path, kill_at: float,
             continue
         if resumed["Step"] - resumed["TransitionsDropped"] != resumed["BufferFill"]:
             row.mismatch += 1
+        if resumed["SavedAt"] is None:
+            # Made again from its journal alone: fresh weights from its seed, which its
+            # learner builds, so it answers zeros until then, as a new brain does (the
+            # check once the training process is up, train_checks, holds for it too).
+            row.journal_only += 1
+            continue
         answer = await call(client, "Predict", brain.predict(), WEDGED_S)
         if answer is not None and "QValues" in answer and not any(answer["QValues"]):
             row.zeros += 1
@@ -899,10 +910,10 @@ async def two_engines(args, scratch: Path) -> Fault:
 def table(rows: list[Row]) -> str:
     head = (
         "| kind | cycles | acked | lost beyond promise (brains) | lost though saved | absent "
-        "| not judged | moved aside | wedged | zeros | Step/Fill mismatch | resume s med/max "
-        "| trains again s med | kill in write | answered | engine errors |"
+        "| from journal alone | not judged | moved aside | wedged | zeros | Step/Fill mismatch "
+        "| resume s med/max | trains again s med | kill in write | answered | engine errors |"
     )
-    lines = [head, "|" + " --- |" * 16]
+    lines = [head, "|" + " --- |" * 17]
     for kind in dict.fromkeys(r.kind for r in rows):
         rs = [r for r in rows if r.kind == kind]
         resumes = [r.resume_s for r in rs if r.resume_s is not None]
@@ -914,6 +925,7 @@ def table(rows: list[Row]) -> str:
             f"{sum(r.lost for r in rs)} ({sum(r.lost_brains for r in rs)})",
             sum(r.saved_lost for r in rs),
             sum(r.absent for r in rs),
+            sum(r.journal_only for r in rs),
             sum(r.not_judged for r in rs),
             sum(r.aside for r in rs),
             sum(r.wedged for r in rs),
