@@ -99,6 +99,10 @@ class Brain:
         self.seed = seed
         self._next_generation = next_generation
         self.builds = 0  # learners asked for with fresh weights: each has a seed of its own
+        # The highest build its folder has held: a fresh network numbers past it, so that a
+        # brain brought back to an earlier build (LoadBrain previous-build) and then rebuilt
+        # never takes a number, and so a checkpoint or journal, of another network.
+        self.builds_seen = 0
         self.step = 0
         self.train_step = 0
         self.model_version = 0
@@ -732,6 +736,7 @@ class Brain:
             "frame_serial": self._serial,
             "seed": self.seed,
             "builds": self.builds,
+            "builds_seen": max(self.builds, self.builds_seen),
             "step": self.step,
             "train_step": self.train_step,
             "model_version": self.model_version,
@@ -749,6 +754,7 @@ class Brain:
         """Take the counters of a checkpoint's ``loop_state``. ValueError if they are not."""
         try:
             self.builds = int(meta["builds"])
+            self.builds_seen = max(self.builds, int(meta.get("builds_seen", 0)))
             for key in ("step", "train_step", "model_version", "rounds_skipped"):
                 setattr(self, key, int(meta[key]))
             self.transitions_dropped = int(meta["transitions_dropped"])
@@ -802,7 +808,8 @@ class Brain:
 
     def _fresh_learner(self, obs_width: int) -> None:
         """A learner with the initial weights of a seed of its own."""
-        self.builds += 1
+        self.builds = max(self.builds, self.builds_seen) + 1
+        self.builds_seen = self.builds
         self.stored_since_build = 0  # LearningStarts counts for each new network
         self._journal = collections.deque(maxlen=self.hp.buffer_size)
         self._unflushed = collections.deque(maxlen=self._journal_room(self.hp.buffer_size))

@@ -671,12 +671,17 @@ class Lifecycle:
                 "one; the engine also saves every --autosave-seconds and when it stops)",
             )
         chosen = newest if which is Checkpoint.NEWEST else self._previous_build(agent, newest)
+        before = self.brains.get(agent)
+        seen = before.builds_seen if before else 0
         self.forget(agent)  # no await since enter: nothing overlaps the swap
         # Newest: with its journal, what came after the checkpoint too.
         on_disk = Resumable(chosen, chosen is newest and self.store.on_disk(agent))
         brain, logs = await self._resume_held(agent, on_disk)
         if brain is None:  # the checkpoint did not read: it was moved aside, as logs say
             raise ProtocolError.single("Agent", logs[-1].message if logs else "did not load")
+        if chosen != newest:  # an earlier network: the newest on disk is not it until saved
+            brain.unsaved = True  # so a restart (even after a clean stop) brings back this one
+            brain.builds_seen = max(brain.builds_seen, seen, _builds_of(newest))
         return Log(level="info", message=logs[-1].message, agent=agent)
 
     def _previous_build(self, agent: str, newest: Path) -> Path:
@@ -848,6 +853,14 @@ class Lifecycle:
                 f"no brain named '{agent}' (known: {known}); CallLearningEngine creates one",
             )
         return brain
+
+
+def _builds_of(checkpoint: Path) -> int:
+    """The build a checkpoint is of (its meta's ``builds``), 0 if that does not read."""
+    try:
+        return int(checkpoints.read_meta(checkpoint).get("builds", 0))
+    except (checkpoints.CheckpointError, TypeError, ValueError):
+        return 0
 
 
 def log_note(agent: str, note: Note) -> Log:

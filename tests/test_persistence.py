@@ -329,7 +329,7 @@ async def test_after_a_training_process_restart_its_counters_are_those_of_its_we
     assert brain["Step"] == 16  # what it was sent stays counted
 
 
-async def test_a_stray_rebuild_keeps_the_trained_network_for_loadbrain(engines) -> None:
+async def test_a_stray_rebuild_keeps_the_trained_network_for_loadbrain(engines, tmp_path) -> None:
     # One call of another width rebuilds a brain; the next save must not delete the trained
     # network: LoadBrain with Checkpoint "previous-build" brings it back.
     engine, rec = await engines("--autosave-seconds", "0")
@@ -352,6 +352,21 @@ async def test_a_stray_rebuild_keeps_the_trained_network_for_loadbrain(engines) 
     assert brain["ObservationWidth"] == 4 and brain["Step"] == trained_one["Step"]
     again = await rec.call("Predict", {"Agent": agent, **PROBE})
     assert again["QValues"] == pytest.approx(answer["QValues"], abs=1e-6)
+    # It stays the brain across a restart, though no call came since: the stop saves it,
+    # where the newest checkpoint on disk was the rebuilt network's.
+    assert stop_engine(engine) == 0
+    engine, rec = await engines("--autosave-seconds", "0")
+    again = await rec.call("Predict", {"Agent": agent, **PROBE})  # resumes it
+    assert again["QValues"] == pytest.approx(answer["QValues"], abs=1e-6)
+    brain = await rec.brain(agent)
+    assert brain["ObservationWidth"] == 4 and brain["Step"] == trained_one["Step"]
+    # A reset now numbers its network past the rebuilt one's, so nothing of that one (its
+    # checkpoint is still on disk) is taken for the reset brain's.
+    await rec.call("ResetBrain", {"Agent": agent})
+    await rec.call("SaveBrain", {"Agent": agent})
+    metas = [checkpoints.read_meta(c) for c in tmp_path.glob("brains/*/ckpt-*[0-9]")]
+    newest = max(metas, key=lambda meta: meta["saved_at"])
+    assert newest["builds"] == 3, metas  # past 1 (trained) and 2 (rebuilt), though it was 1
 
 
 @pytest.mark.parametrize("saved_first", [True, False], ids=["after-a-save", "never-saved"])
