@@ -489,12 +489,7 @@ class Engine:
         starting = not all(t.running for t in self.trainers.status(lambda _: 0))
         waiting = starting and bool(self.registry.lives.unsaved())  # brains it must write first
         self._trainers_stop_s = STARTING_TRAINERS_STOP_S if waiting else TRAINERS_STOP_S
-        self.registry.lives.frozen = True  # a call still under way past the wait stores nothing
-        try:  # what no training process may live to write (one still starting, say)
-            await self.registry.lives.flush_journals()
-        except Exception:
-            log.exception("journal flush failed")
-        saving = self.registry.lives.autosave(final=True)
+        saving = await self.registry.lives.stop()  # a call still under way stores nothing
         self.trainers.ask_to_stop()  # after the Saves: each process writes them, then stops
         log.info("stopping: %d brains to save", saving)
         written = [pending.done for pending in self.registry.store.pending.values()]

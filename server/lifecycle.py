@@ -726,6 +726,19 @@ class Lifecycle:
             log.warning("%d brain(s) not saved: %s", len(full), full[0])
         return asked
 
+    async def stop(self) -> int:
+        """The stop's transition: from now on every event that changes a brain is refused (a
+        call whose awaits outlast the stop's wait for it stores nothing); each journal gets
+        what its brain acknowledged (no training process may live to write a checkpoint: one
+        still starting, say); then every brain that changed is asked for its last checkpoint.
+        Returns how many were asked for (the caller waits for their writes)."""
+        self.frozen = True
+        try:
+            await self.flush_journals()
+        except Exception:  # the checkpoints are still asked for
+            log.exception("journal flush failed")
+        return self.autosave(final=True)
+
     async def flush_journals(self) -> int:
         """What each brain in memory acknowledged since the last round, to its journal on
         disk (``server/wal.py``), in worker threads: at each autosave tick, and before the

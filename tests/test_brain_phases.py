@@ -61,8 +61,7 @@ async def test_a_save_that_waited_past_the_start_of_the_stop_is_refused_not_writ
     waiting = asyncio.create_task(lives.save("Guard"))
     await asyncio.sleep(0.05)
     assert lives.phase("Guard") is Phase.SAVING and not waiting.done()
-    lives.frozen = True  # the stop begins ...
-    assert lives.autosave(final=True) == 1  # ... and asks for the last checkpoint
+    assert await lives.stop() == 1  # the stop begins, and asks for the last checkpoint
     lives.trainer_answered([written(first)])
     with pytest.raises(ProtocolError) as refused:
         await asyncio.wait_for(waiting, 10)
@@ -77,7 +76,7 @@ async def test_once_the_stop_has_begun_every_event_that_changes_a_brain_is_refus
 ) -> None:
     registry, _ = evicting_registry(tmp_path, max_brains=4)
     await registry.observe(call("Guard"))
-    registry.lives.frozen = True
+    await registry.lives.stop()
     with pytest.raises(ProtocolError) as refused:
         await registry.lives.enter("Guard", event)
     assert refused.value.problems[0].field == "(engine)"
