@@ -280,6 +280,18 @@ class Lifecycle:
             self.get(agent)  # the error for an unknown agent
         return brain, logs
 
+    async def for_call(self, agent: str) -> tuple[Brain | None, list[Log]]:
+        """A CallLearningEngine's brain: in memory, or resumed if it is on disk; if it is
+        absent, room made for it past --max-brains (an idle brain evicted) and its phase read
+        again, since another call may have made or resumed it meanwhile. None: the call
+        creates it (``create``, once its budgets are checked)."""
+        brain, logs = await self.resident(agent, Event.CALL)
+        if brain is None and len(self.brains) >= self.limits.max_brains:
+            await self.evict_one()
+            brain, resumed = await self.resident(agent, Event.CALL)
+            logs += resumed
+        return brain, logs
+
     async def _resume_held(self, agent: str, on_disk: Resumable | None):
         if on_disk is None:  # removed since the phase was read
             return None, []

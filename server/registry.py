@@ -43,7 +43,7 @@ from server.brain import Brain, Note
 from server.encoding import observation_features, observation_width, uses_convolutions
 from server.frames import frame_text
 from server.images import Frame, Preprocessing
-from server.lifecycle import Event, Learners, Lifecycle, describe_new, log_note
+from server.lifecycle import Learners, Lifecycle, describe_new, log_note
 from server.store import BrainStore
 
 log = logging.getLogger("neurostudio.registry")
@@ -99,12 +99,7 @@ class BrainRegistry:
         # Images are decoded first, off the loop where that is costly, and under the
         # preprocessing the brain has now: checked again below, with no await in between.
         decoded_frames = await self._decode_frames(call, given) if call.obs_format else None
-        brain, logs = await self.lives.resident(call.agent, Event.CALL)
-        if brain is None and len(self.brains) >= self.limits.max_brains:
-            await self.lives.evict_one()
-            # Resumed into: another call may have made or resumed the brain meanwhile.
-            brain, resumed = await self.lives.resident(call.agent, Event.CALL)
-            logs += resumed
+        brain, logs = await self.lives.for_call(call.agent)
         resent = brain is not None and given == brain.given
         if resent:
             hp = brain.hp  # blueprints resend the same values on every call
