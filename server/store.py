@@ -207,13 +207,18 @@ class BrainStore:
 
     async def flush_journals(self, brains: Iterable["Brain"]) -> int:
         """Write to each brain's journal what it lacks, in worker threads, and wait for them;
-        a brain whose last flush is still being written is left to the next round. A flush
+        a brain whose last flush is still being written (the stop's, during a tick's) waits
+        for it first, so a brain's flushes are written one at a time, in order. A flush
         that would take the state folder past ``max_bytes`` is skipped (its entries wait),
         with one warning a round. Returns the brains written."""
+        brains = list(brains)
+        for brain in brains:  # one flush of a brain at a time, in order: the stop's waits
+            if (flushing := self._journaling.get(brain.name)) is not None:
+                await asyncio.shield(flushing)
         flushes, full = [], []
         used = self.used_bytes
         for brain in brains:
-            if brain.name in self._journaling:
+            if brain.name in self._journaling:  # another round took it meanwhile
                 continue
             batch = brain.journal_batch()
             if batch is None:
@@ -223,7 +228,11 @@ class BrainStore:
                 full.append(brain.name)
                 continue
             used += batch.estimate
-            flushes.append(self._flush_journal(brain, batch))
+            # Its removals counted now, with its batch taken: a DeleteBrain before its
+            # thread starts is one the flush must see too.
+            removals = self._removals.get(brain.name, 0)
+            done = self._journaling[brain.name] = asyncio.get_running_loop().create_future()
+            flushes.append(self._flush_journal(brain, batch, removals, done))
         if full:
             log.warning(
                 "%d brain(s)' journal not written: it would take the state folder %s past "
@@ -237,12 +246,15 @@ class BrainStore:
         written = await asyncio.gather(*flushes)
         return sum(written)
 
-    async def _flush_journal(self, brain: "Brain", batch: wal.Batch) -> bool:
+    async def _flush_journal(
+        self, brain: "Brain", batch: wal.Batch, removals: int, done: asyncio.Future
+    ) -> bool:
         agent, folder = brain.name, self.journal_folder(brain.name)
-        removals = self._removals.get(agent, 0)
-        done = self._journaling[agent] = asyncio.get_running_loop().create_future()
         try:
             added = await asyncio.to_thread(wal.write, folder, batch)
+            if self._removals.get(agent, 0) != removals:  # deleted while it was written
+                await asyncio.to_thread(wal.remove, folder)
+                return False
         except OSError as error:
             brain.journal_failed(batch)
             log.warning("could not write the journal of '%s' (%s): it tries again", agent, error)
@@ -250,9 +262,6 @@ class BrainStore:
         finally:
             del self._journaling[agent]
             done.set_result(None)
-        if self._removals.get(agent, 0) != removals:  # deleted while it was written
-            await asyncio.to_thread(wal.remove, folder)
-            return False
         brain.journal_flushed(batch)
         self.known.add(agent)
         self.sizes[agent] = max(0, self.sizes.get(agent, 0) + added)

@@ -356,3 +356,16 @@ async def test_an_image_brain_loses_no_acknowledged_frame_with_its_training_proc
         assert brain["BufferFill"] == acked, brain  # none lost with the process's buffer
     finally:
         assert stop_engine(engine) == 0, "".join(engine.output[-20:])
+
+
+def test_a_flush_that_ends_after_its_brain_was_deleted_leaves_nothing(store) -> None:
+    async def flush_during_delete() -> None:
+        brain = vector_brain()
+        feed(brain, 3)
+        flushing = asyncio.create_task(store.flush_journals([brain]))
+        await asyncio.sleep(0)  # the write is in its worker thread
+        store.remove("v")  # DeleteBrain
+        await flushing
+
+    asyncio.run(flush_during_delete())
+    assert not store.folder("v").exists() and not store.on_disk("v")
