@@ -80,7 +80,8 @@ class BrainStatus(WireModel):
     )
     memory_bytes: int = Field(
         description="what the brain counts against the memory budget: replay buffer at full "
-        "capacity, network, optimizer and weight copies"
+        "capacity, network, optimizer and weight copies, and (a vector brain) the transitions "
+        "the engine keeps for a lost training process"
     )
     trainer: int = Field(description="which training process holds it (0..--trainers - 1)")
     saved_at: str | None = Field(

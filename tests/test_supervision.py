@@ -159,7 +159,7 @@ async def test_a_learner_that_cannot_be_built_fails_its_brain_not_the_trainer(
     # transitions (about 500 PB): numpy's MemoryError, inside the real training process.
     huge = str(10**16)
     engine = engine_factory(
-        "--max-buffer-size", huge, "--max-replay-bytes", "1EB", "--memory-budget", "1EB"
+        "--max-buffer-size", huge, "--max-replay-bytes", "1EB", "--memory-budget", "10EB"
     )
     rec = await recorder_factory(engine.url)
     other = await recorder_factory(engine.url)
