@@ -764,6 +764,7 @@ class Lifecycle:
             brain.name,
             checkpoint_bound(cost, self.store.with_buffer) if cost else 0,
             set(self.brains) | set(self._busy),
+            replaces=brain.checkpoint is not None,  # else its newest stays, as the previous build
         )
         message, pending = self.store.save(brain.name, brain.generation, brain.loop_state())
         brain.unsaved = False

@@ -81,8 +81,13 @@ class BrainStore:
         self.known: set[str] = set()  # names with a checkpoint on disk, as far as this engine knows
         self.sizes: dict[str, int] = {}  # agent -> bytes of its folder, as last measured
         self.written: dict[str, float] = {}  # agent -> when its newest checkpoint was written
-        # agent -> the bytes its next checkpoint may take, from make_room until it is answered
+        # agent -> the bytes its folder may hold once its next checkpoint is written, from
+        # make_room until that is answered
         self._reserved: dict[str, int] = {}
+        # agent -> the bytes of its folder that a new checkpoint of its network leaves in place
+        # (the previous build's newest checkpoint, which rotation keeps, its journal, what was
+        # moved aside): measured with the folder, counted with every estimate
+        self._stays: dict[str, int] = {}
         # Saves of brains deleted while they were written: their answers are no one's, and
         # what they wrote goes. (One int per such delete; a Drop can leave one never answered.)
         self._dropped: set[int] = set()
@@ -126,32 +131,37 @@ class BrainStore:
         self.known = set(saved)
         for agent, checkpoint in saved.items():
             self.sizes[agent] = _folder_bytes(checkpoint.parent)
+            self._stays[agent] = max(0, self.sizes[agent] - _folder_bytes(checkpoint))
             self.written[agent] = checkpoint.stat().st_mtime
         for agent, journal in wal.journaled_brains(self.state_dir).items():
             if agent not in self.known:  # a brain that never got a checkpoint
                 self.known.add(agent)
-                self.sizes[agent] = _folder_bytes(journal.parent)
+                self.sizes[agent] = self._stays[agent] = _folder_bytes(journal.parent)
                 self.written[agent] = (journal / wal.HEADER).stat().st_mtime
 
     @property
     def used_bytes(self) -> int:
         """The state folder's bytes of brains, as this engine knows them: a brain being saved
-        counts the larger of its folder and its new checkpoint's estimate (its older
-        checkpoints of the same build go once the new one is whole)."""
+        counts the larger of its folder and what it will hold after (its new checkpoint's
+        estimate, and what that leaves in place: its older checkpoints of the same build go
+        once the new one is whole)."""
         return sum(self._held(agent) for agent in self.sizes.keys() | self._reserved.keys())
 
     def _held(self, agent: str) -> int:
         return max(self.sizes.get(agent, 0), self._reserved.get(agent, 0))
 
-    def make_room(self, agent: str, estimate: int, in_use: set[str]) -> None:
+    def make_room(self, agent: str, estimate: int, in_use: set[str], replaces: bool = True) -> None:
         """Before a checkpoint of ``agent`` of about ``estimate`` bytes: StateFull if it would
         take the state folder past ``max_bytes``, unless ``evict`` and removing saved brains
         (least recently written first; never one in ``in_use``, in memory or being saved)
-        makes room. Each brain removed is logged. Let through, the estimate is reserved for
-        the save that follows (``save``) until it is answered."""
-        after = self.used_bytes - self._held(agent) + estimate
+        makes room. Each brain removed is logged. Let through, the folder's size after it is
+        reserved for the save that follows (``save``) until it is answered. ``replaces``:
+        whether it is of the network of the brain's newest checkpoint, which it then replaces;
+        else (a brain rebuilt or reset since) rotation keeps that one, as the previous build's."""
+        stays = self._stays.get(agent, 0) if replaces else self.sizes.get(agent, 0)
+        after = self.used_bytes - self._held(agent) + estimate + stays
         if not self.max_bytes or after <= self.max_bytes:
-            self._reserved[agent] = estimate
+            self._reserved[agent] = estimate + stays
             return
         if self.evict:
             spare = set(self.sizes) - in_use - self._saving.keys() - self._reserved.keys()
@@ -169,7 +179,7 @@ class BrainStore:
                     self.max_bytes,
                 )
                 if after <= self.max_bytes:
-                    self._reserved[agent] = estimate
+                    self._reserved[agent] = estimate + stays
                     return
         raise StateFull(
             f"a checkpoint of brain '{agent}' (about {estimate:,} bytes) would take the state "
@@ -265,6 +275,7 @@ class BrainStore:
         brain.journal_flushed(batch)
         self.known.add(agent)
         self.sizes[agent] = max(0, self.sizes.get(agent, 0) + added)
+        self._stays[agent] = max(0, self._stays.get(agent, 0) + added)
         self.written.setdefault(agent, time.time())
         return True
 
@@ -305,12 +316,13 @@ class BrainStore:
         checkpoints.remove(self.folder(agent))
         self.known.discard(agent)
         self.sizes.pop(agent, None)
+        self._stays.pop(agent, None)
         self.written.pop(agent, None)
 
     def kept(self, agent: str) -> None:
         """A ``remove`` the disk refused: the brain's folder is still there, and counts."""
         self.known.add(agent)
-        self.sizes[agent] = _folder_bytes(self.folder(agent))
+        self.sizes[agent] = self._stays[agent] = _folder_bytes(self.folder(agent))
 
     def save(self, agent: str, generation: int, meta: dict[str, Any]) -> tuple[Save, PendingSave]:
         """The message that asks a trainer for a checkpoint, and what will hear its answer."""
@@ -343,6 +355,7 @@ class BrainStore:
             # Rotation keeps the previous build's newest checkpoint too: measured, not assumed.
             folder = _folder_bytes(self.folder(pending.agent))
             self.sizes[pending.agent] = max(answer.bytes, folder)
+            self._stays[pending.agent] = max(0, folder - answer.bytes)
             self.written[pending.agent] = time.time()
         return pending
 

@@ -240,6 +240,26 @@ def test_with_eviction_the_least_recently_written_saved_brains_make_room(
         store.make_room("new", two + 1, in_use={"in-memory", "newest"})
 
 
+def test_a_checkpoint_s_estimate_counts_what_rotation_keeps_beside_it(tmp_path: Path) -> None:
+    """A brain rebuilt since its trained network was saved keeps that network's newest
+    checkpoint beside its new ones (LoadBrain previous-build): the next checkpoint takes the
+    folder to its own size plus that one, not to its own size alone."""
+    folder = checkpoints.folder_for(tmp_path, "a")
+    answer = {"w": np.zeros(1000, np.float32)}  # 4 kB each
+    for builds in (1, 2):
+        meta = {"agent": "a", "saved_at": "then", "builds": builds}
+        checkpoints.write(folder, meta, answer, answer, None)
+    assert len(list(folder.glob("ckpt-*"))) == 2  # the previous build's newest stays
+    store = BrainStore(tmp_path, with_buffer=True)
+    store.scan()
+    store.max_bytes = held = store.used_bytes  # the folder as it is: about 8 kB
+    store.make_room("a", 1000, in_use={"a"})  # about 4 kB stay beside it: it fits
+    with pytest.raises(StateFull):  # about 5 kB beside those 4 kB do not
+        store.make_room("a", held // 2 + 1000, in_use={"a"})
+    with pytest.raises(StateFull):  # rebuilt since: its newest checkpoint stays too
+        store.make_room("a", 1000, in_use={"a"}, replaces=False)
+
+
 async def test_a_saved_checkpoint_counts_its_bytes_against_the_budget(tmp_path: Path) -> None:
     store = BrainStore(tmp_path, with_buffer=True, max_bytes=10_000)
     _, pending = store.save("a", 1, {"saved_at": "now"})
