@@ -376,6 +376,8 @@ class Engine:
             ),
             driven=lambda agent: any(agent in agents for agents in self._agents_of.values()),
             journal=settings.ray is None,
+            # Written at each autosave tick: without one, no entry waits in memory for it.
+            journal_to_disk=settings.ray is None and settings.autosave_seconds > 0,
         )
         self._agents_of: dict[str, set[str]] = {}  # connected sid -> agents it drives
         self._paces: dict[str, ConnectionPace] = {}  # connected sid -> its events' budget
@@ -560,7 +562,6 @@ class Engine:
         return Log(level="info", message="this connection receives ReceiveDashboard every second")
 
     async def _autosaves(self) -> None:
-        self.registry.lives.journal_to_disk = True  # before any brain: started with the engine
         while True:
             await asyncio.sleep(self.settings.autosave_seconds)
             try:

@@ -190,6 +190,7 @@ class Lifecycle:
         notify: Callable[[str, WireModel], None],
         driven: Callable[[str], bool],
         journal: bool,
+        journal_to_disk: bool = False,
     ):
         self.brains = brains
         self.limits = limits
@@ -202,9 +203,8 @@ class Lifecycle:
         # journal); not with --ray, where a restarted learner actor is shared by gateways
         # whose counts of a brain's transitions differ.
         self.journal = journal
-        # Whether brains' journals are written to disk (server/wal.py): set by the autosave
-        # (app.py), whose ticks write them. Without it, no entry waits in memory for a write.
-        self.journal_to_disk = False
+        # Whether brains' journals are written to disk (server/wal.py), at each autosave tick.
+        self.journal_to_disk = journal_to_disk
         self.costs: dict[str, budget.Cost] = {}  # of each brain in memory
         self.train_rounds = 0
         self._busy: dict[str, _Busy] = {}

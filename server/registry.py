@@ -75,6 +75,7 @@ class BrainRegistry:
         store: BrainStore,
         driven: Callable[[str], bool] = lambda agent: False,
         journal: bool = True,
+        journal_to_disk: bool = False,
     ):
         if not limits.memory_budget:
             raise ValueError(
@@ -87,7 +88,9 @@ class BrainRegistry:
         self.transitions = 0
         self._reported_unknown: set[str] = set()
         self.store = store
-        self.lives = Lifecycle(self.brains, limits, learners, store, seed, notify, driven, journal)
+        self.lives = Lifecycle(
+            self.brains, limits, learners, store, seed, notify, driven, journal, journal_to_disk
+        )
 
     # -- transitions ----------------------------------------------------------------------
 
