@@ -41,9 +41,9 @@ engine's own replacement is waited for. Per brain, then:
 
 Then one cycle each of: a full disk (the folder on a small tmpfs filled up while the engine
 runs, where ``mount`` works, else RLIMIT_FSIZE), the folder made read-only while the engine
-runs (tmpfs remounted read-only, else chmod for a non-root user), RLIMIT_NOFILE low (the
-engine's descriptors used up by connections while on-disk brains are asked for), and two
-engines started on one folder.
+runs (its brains/ remounted read-only, a bind mount, else chmod for a non-root user),
+RLIMIT_NOFILE low (the engine's descriptors used up by connections while on-disk brains are
+asked for), and two engines started on one folder.
 
     python benchmarks/crash.py --cycles 50 --seed 1
     python benchmarks/crash.py --quick            # a smoke test: 2 short cycles, two engines
@@ -704,6 +704,24 @@ def unmount(folder: Path) -> None:
     subprocess.run(["umount", "-l", str(folder)], capture_output=True)
 
 
+async def brains_read_only(state: Path) -> None:
+    """The state folder's brains/ made read-only under the running engine: a read-only bind
+    mount of itself. Not the whole tmpfs: the engine holds its lock files beside brains/ open
+    for writing for its whole life, and Linux refuses to remount a file system read-only under
+    an open writer ("mount point is busy"). A checkpoint or journal write in progress is one
+    too: tried again until the moment falls between writes."""
+    brains = state / "brains"
+    subprocess.run(["mount", "--bind", str(brains), str(brains)], check=True)
+    for _ in range(200):
+        done = subprocess.run(
+            ["mount", "-o", "remount,bind,ro", str(brains)], capture_output=True, text=True
+        )
+        if done.returncode == 0:
+            return
+        await asyncio.sleep(0.05)
+    raise RuntimeError(f"brains/ could not be made read-only: {done.stderr.strip()}")
+
+
 async def full_disk(args, scratch: Path) -> Fault:
     fault = Fault("full disk")
     rng = random.Random(f"{args.seed}:full")
@@ -771,8 +789,8 @@ async def read_only(args, scratch: Path) -> Fault:
             await up(running.url)
             await feed(running.url, brains, 20, rng)
             if tmpfs:
-                fault.how = "tmpfs remounted read-only while the engine runs"
-                subprocess.run(["mount", "-o", "remount,ro", str(state)], check=True)
+                fault.how = "brains/ remounted read-only (a bind mount) while the engine runs"
+                await brains_read_only(state)
             else:
                 fault.how = "chmod -R a-w while the engine runs"
                 subprocess.run(["chmod", "-R", "a-w", str(state)], check=True)
@@ -780,6 +798,7 @@ async def read_only(args, scratch: Path) -> Fault:
             await save_all(running.url, brains[:2], fault)
             client = await connect(running.url)
             deleted = await op(client, brains[2], "DeleteBrain", WEDGED_S)
+            kept = "could not be deleted" in deleted.text  # refused: the brain must stay
             await client.disconnect()
             fault.notes.append(f"DeleteBrain on a read-only folder: {deleted.text[:100]!r}")
         finally:
@@ -789,7 +808,7 @@ async def read_only(args, scratch: Path) -> Fault:
             if code != 0:
                 fault.notes.append(f"the stop on a read-only folder exited {code}")
             if tmpfs:
-                subprocess.run(["mount", "-o", "remount,rw", str(state)], check=True)
+                unmount(state / "brains")  # the read-only bind mount: writable beneath it
             else:
                 subprocess.run(["chmod", "-R", "u+w", str(state)], check=True)
         gone = brains[2]
@@ -798,8 +817,13 @@ async def read_only(args, scratch: Path) -> Fault:
         await asyncio.to_thread(back.start)
         client = await connect(back.url)
         answer = await status(client, gone.name)
-        if answer is not None and answer.get("Brains"):
-            fault.notes.append("the brain whose DeleteBrain was answered came back after restart")
+        back_again = answer is not None and bool(answer.get("Brains"))
+        if back_again != kept:
+            fault.notes.append(
+                "the brain whose DeleteBrain was answered came back after restart"
+                if back_again
+                else "the brain whose DeleteBrain was refused was gone after restart"
+            )
         await client.disconnect()
         await asyncio.to_thread(back.stop)
     finally:
