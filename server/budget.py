@@ -93,9 +93,12 @@ def frame_bytes(frame: tuple[int, int, int], obs_width: int) -> int:
     return math.prod(frame) + FLOAT_BYTES * obs_width + 8
 
 
-def cost_of(hp: Hyperparameters, obs_width: int, replay_room: int, frame: Frame = None) -> Cost:
+def cost_of(
+    hp: Hyperparameters, obs_width: int, replay_room: int, frame: Frame = None, journal: bool = True
+) -> Cost:
     """``replay_room``: the transitions its buffer's arrays hold (the largest BufferSize asked
-    for since the buffer was made: a smaller one does not give memory back)."""
+    for since the buffer was made: a smaller one does not give memory back). ``journal``:
+    whether the engine keeps its transitions for a lost training process (not with --ray)."""
     parameters = parameter_count(hp, obs_width, frame)
     replay = replay_bytes(hp, replay_room, obs_width, frame)
     inputs = obs_width + action_width(hp)
@@ -111,7 +114,7 @@ def cost_of(hp: Hyperparameters, obs_width: int, replay_room: int, frame: Frame 
         batch += hp.batch_size * 2 * (3 * pixels + 4 * features)  # states, convs' activations
     memory = (
         replay
-        + journal_bytes(replay_room, obs_width, frame)
+        + (journal_bytes(replay_room, obs_width, frame) if journal else 0)
         + PARAMETER_COPIES * FLOAT_BYTES * parameters
         + FLOAT_BYTES * batch
     )

@@ -399,7 +399,10 @@ class Lifecycle:
             return None, [
                 self._aside(agent, checkpoint, f"it does not describe a brain ({problem})")
             ]
-        if journal is not None and journal.builds > brain.builds:  # rebuilt since its save
+        # Rebuilt since its save: its journal is of a network newer than any its checkpoint
+        # knew of. Not a journal of a build the checkpoint had seen and left (a LoadBrain
+        # previous-build, then saved, before a tick rewrote the journal): that one is stale.
+        if journal is not None and journal.builds > max(brain.builds, brain.builds_seen):
             return await self._resume_from_journal(agent, journal, [])
         replayed = ""
         if journal is not None and journal.builds == brain.builds:
@@ -510,7 +513,7 @@ class Lifecycle:
     ) -> budget.Cost:
         """What the brain would cost; ProtocolError if that is over a budget. ``others``:
         what the ``count`` other brains hold."""
-        cost = budget.cost_of(hp, width, room, frame_shape)
+        cost = budget.cost_of(hp, width, room, frame_shape, self.journal)
         budget.check_brain(name, cost, hp, width, self.limits, frame_shape)
         budget.check_engine(name, cost.memory_bytes, others, count, self.limits)
         return cost
@@ -579,7 +582,7 @@ class Lifecycle:
         self.refuse_if_stopping()  # its resume may have outlasted the stop's wait
         brain.reset()
         self.costs[agent] = budget.cost_of(
-            brain.hp, brain.obs_width, brain.replay_room, brain.frame_shape
+            brain.hp, brain.obs_width, brain.replay_room, brain.frame_shape, self.journal
         )
         self.flush(brain)
         log.info("brain '%s' reset", agent)
@@ -596,7 +599,14 @@ class Lifecycle:
         )
 
     async def delete(self, agent: str) -> Log:
-        if await self.enter(agent, Event.DELETE) is Act.UNKNOWN:
+        # Not while its journal is being written in a worker thread: that write would put a
+        # file back in the folder just removed, and the delete would read as refused.
+        while True:
+            act = await self.enter(agent, Event.DELETE)
+            if (flushing := self.store.journal_flush(agent)) is None:
+                break
+            await asyncio.shield(flushing)
+        if act is Act.UNKNOWN:
             self.get(agent)  # the error for an unknown agent
         # No await from here: no other event sees the brain half deleted.
         self.store.remove(agent)
@@ -686,14 +696,16 @@ class Lifecycle:
         before = self.brains.get(agent)
         seen = before.builds_seen if before else 0
         self.forget(agent)  # no await since enter: nothing overlaps the swap
-        # Newest: with its journal, what came after the checkpoint too.
-        on_disk = Resumable(chosen, chosen is newest and self.store.on_disk(agent))
-        brain, logs = await self._resume_held(agent, on_disk)
+        # The checkpoint alone, as asked: what its journal holds past it is what a LoadBrain
+        # replaces too (the brain's next journal write starts the journal anew), and a journal
+        # of a network rebuilt since must not stand in for the checkpoint.
+        brain, logs = await self._resume_held(agent, Resumable(chosen, False))
         if brain is None:  # the checkpoint did not read: it was moved aside, as logs say
             raise ProtocolError.single("Agent", logs[-1].message if logs else "did not load")
+        # A later rebuild numbers past every network the brain had, the one replaced too.
+        brain.builds_seen = max(brain.builds_seen, seen, _builds_of(newest))
         if chosen != newest:  # an earlier network: the newest on disk is not it until saved
             brain.unsaved = True  # so a restart (even after a clean stop) brings back this one
-            brain.builds_seen = max(brain.builds_seen, seen, _builds_of(newest))
         return Log(level="info", message=logs[-1].message, agent=agent)
 
     def _previous_build(self, agent: str, newest: Path) -> Path:

@@ -290,6 +290,10 @@ class BrainStore:
             return []
         return journal.segments if journal else []
 
+    def journal_flush(self, agent: str) -> asyncio.Future | None:
+        """The end of the brain's journal flush in a worker thread, while one runs."""
+        return self._journaling.get(agent)
+
     async def load_journal(self, agent: str) -> wal.Journal | None:
         """The brain's journal, for a resume (in a worker thread). JournalError if its header
         does not read. A flush of it still being written is waited for: read without it, the

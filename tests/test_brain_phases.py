@@ -2,14 +2,21 @@
 and what events do in each phase, in-process with a recorder for the learner service."""
 
 import asyncio
+import threading
 from pathlib import Path
 
 import pytest
-from test_registry import call, evicting_registry, next_save, written
+from brains import learner_for
+from test_registry import Recorded, call, evicting_registry, next_save, written
 
+from protocol.limits import Limits
 from protocol.wire import ProtocolError
+from server import checkpoints, wal
 from server.lifecycle import AT_ONCE, CHANGES, STOPPING, TABLE, Act, Event, Phase, table_markdown
-from server.messages import BrainFailed, Save
+from server.messages import BrainFailed, Create, Save
+from server.registry import BrainRegistry
+from server.store import BrainStore
+from server.weights import to_arrays
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -118,3 +125,96 @@ async def test_loading_a_failed_brain_waits_for_its_checkpoint_being_written(tmp
     await asyncio.wait_for(saving, 10)
     with pytest.raises(ProtocolError):  # the recorder's checkpoint is not on disk
         await asyncio.wait_for(loading, 10)
+
+
+def journaling_registry(tmp_path):
+    learners = Recorded()
+    store = BrainStore(tmp_path, with_buffer=True)
+    limits = Limits(memory_budget=1 << 30)
+    registry = BrainRegistry(
+        limits, learners, 0, 1 << 20, lambda *_: None, store, journal_to_disk=True
+    )
+    return registry, learners
+
+
+def write_checkpoint(registry, learners, agent: str, **meta) -> Path:
+    """A checkpoint of ``agent`` as its training process would write it, its meta changed by
+    ``meta`` (as the brain's state when it was saved)."""
+    brain = registry.brains[agent]
+    [create] = [m for m in learners.sent if isinstance(m, Create) and m.agent == agent][-1:]
+    weights = to_arrays(learner_for(create).weights())
+    state = {**brain.loop_state(), "learner": {"buffer_fill": 0}, **meta}
+    folder = registry.store.folder(agent)
+    path, _ = checkpoints.write(folder, state, weights, weights, None)
+    return path
+
+
+def write_journal_header(registry, agent: str, builds: int) -> None:
+    """The journal as a tick wrote it for build ``builds`` of ``agent`` (no entries)."""
+    brain = registry.brains[agent]
+    header = {**brain._identity(), "builds": builds, "step": brain.step}
+    header |= {"transitions_dropped": 0, "frame_serial": 0}
+    batch = wal.Batch(agent, builds, 1, header, [], {}, True)
+    wal.write(registry.store.journal_folder(agent), batch)
+
+
+async def test_a_journal_the_checkpoint_has_seen_and_left_does_not_stand_in_for_it(
+    tmp_path,
+) -> None:
+    """LoadBrain previous-build brought back build 1 of a folder that held 2, and a SaveBrain
+    wrote it before a journal tick rewrote the journal's header (still build 2): the brain
+    resumes from that checkpoint, not as build 2 from fresh weights."""
+    registry, learners = journaling_registry(tmp_path)
+    await registry.observe(call("A"))
+    checkpoint = write_checkpoint(registry, learners, "A", builds=1, builds_seen=2)
+    write_journal_header(registry, "A", builds=2)
+    registry.lives.forget("A")
+    brain, logs = await registry.lives.resident("A")
+    assert (brain.builds, brain.checkpoint) == (1, checkpoint), logs[-1].message
+    assert "resumed from its checkpoint" in logs[-1].message
+
+
+async def test_loadbrain_newest_loads_the_checkpoint_not_the_journal_of_a_rebuild(
+    tmp_path,
+) -> None:
+    """A call of another width rebuilt the brain (build 2) after its checkpoint (build 1), and
+    a tick wrote build 2's journal: LoadBrain goes back to the checkpoint, as asked, and a later
+    rebuild numbers past the one it replaced."""
+    registry, learners = journaling_registry(tmp_path)
+    await registry.observe(call("A"))
+    checkpoint = write_checkpoint(registry, learners, "A")
+    registry.brains["A"].reset()  # build 2
+    write_journal_header(registry, "A", builds=2)
+    said = await registry.lives.load("A")
+    brain = registry.brains["A"]
+    assert (brain.builds, brain.checkpoint) == (1, checkpoint), said.message
+    assert brain.builds_seen == 2
+    brain.reset()
+    assert brain.builds == 3
+
+
+async def test_deletebrain_waits_for_the_journal_being_written(tmp_path, monkeypatch) -> None:
+    """A journal flush in a worker thread would put the brain's folder back under a DeleteBrain
+    that ran beside it (which then read as refused, or the brain came back at the next start):
+    the delete waits for it, then removes everything."""
+    registry, _ = journaling_registry(tmp_path)
+    await registry.observe(call("A"))
+    writing, release = threading.Event(), threading.Event()
+    write = wal.write
+
+    def held(folder, batch):  # a failpoint: the write waits until the test lets it go
+        writing.set()
+        release.wait(10)
+        return write(folder, batch)
+
+    monkeypatch.setattr(wal, "write", held)
+    flushing = asyncio.create_task(registry.lives.flush_journals())
+    assert await asyncio.to_thread(writing.wait, 10)
+    deleting = asyncio.create_task(registry.lives.delete("A"))
+    await asyncio.sleep(0.05)
+    assert not deleting.done()
+    release.set()
+    said = await asyncio.wait_for(deleting, 10)
+    assert "deleted" in said.message
+    await flushing
+    assert not registry.store.on_disk("A") and "A" not in registry.brains

@@ -17,8 +17,9 @@ from test_pacing import Clock, polling
 
 from clients.embedded import EmbeddedEngine
 from protocol import events
+from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS
 from protocol.limits import Limits
-from server import checkpoints, cluster
+from server import budget, checkpoints, cluster
 from server.messages import Saved
 from server.pacing import ConnectionPace
 from server.store import BrainStore, StateFull
@@ -451,3 +452,14 @@ async def test_a_savebrain_after_changes_waits_for_the_next_checkpoint_not_the_o
     answers = await asyncio.wait_for(asyncio.gather(*later), 10)
     assert all(follow_up.checkpoint in answer.message for answer in answers), answers
     assert len(_saves(learners)) == 2
+
+
+def test_a_vector_brain_counts_its_journal_only_where_the_engine_keeps_one() -> None:
+    """The engine keeps each transition no checkpoint holds yet for a lost training process,
+    up to a buffer's worth: counted in MemoryBytes, but not with --ray, where none is kept."""
+    hp = DEFAULT_HYPERPARAMETERS.model_copy(update={"buffer_size": 10_000})
+    kept = budget.cost_of(hp, 16, 10_000)
+    ray = budget.cost_of(hp, 16, 10_000, journal=False)
+    assert kept.memory_bytes - ray.memory_bytes == budget.journal_bytes(10_000, 16, None)
+    assert budget.journal_bytes(10_000, 16, None) >= 10_000 * (2 * 4 * 16)  # its observations
+    assert budget.journal_bytes(10_000, 0, (1, 84, 84)) == 0  # frames wait only for a tick
