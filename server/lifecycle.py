@@ -264,16 +264,15 @@ class Lifecycle:
     # -- into memory ----------------------------------------------------------------------
 
     async def resident(
-        self, agent: str, event: Event = Event.READ, checkpoint: Path | None = None
+        self, agent: str, event: Event = Event.READ
     ) -> tuple[Brain | None, list[Log]]:
-        """The brain in memory, resumed from its newest checkpoint (``checkpoint``, if given:
-        LoadBrain's choice) if it was only on disk: never a fresh one while a checkpoint
-        exists. None, for a CallLearningEngine, if it is neither (the call creates it); for any
-        other event, ProtocolError naming the agent.
-        A checkpoint that is damaged is moved aside, and the logs say so."""
+        """The brain in memory, resumed from its newest checkpoint and its journal if it was
+        only on disk: never a fresh one while a checkpoint exists. None, for a
+        CallLearningEngine, if it is neither (the call creates it); for any other event,
+        ProtocolError naming the agent. A checkpoint that is damaged is moved aside, and the
+        logs say so."""
         if await self.enter(agent, event) is Act.RESUME:
-            on_disk = Resumable(checkpoint, False) if checkpoint else self.store.resumable(agent)
-            brain, logs = await self._resume_held(agent, on_disk)
+            brain, logs = await self._resume_held(agent, self.store.resumable(agent))
         else:
             brain, logs = self.brains.get(agent), []
         if brain is None and event is not Event.CALL:
