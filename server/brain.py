@@ -726,16 +726,11 @@ class Brain:
         chain in progress (at most NSteps - 1 transitions) is not kept."""
         obs = self.last_observations
         return {
-            "agent": self.name,
-            "hyperparameters": self.hp.to_wire(),
-            "obs_width": self.obs_width,
-            "frame_shape": list(self.frame_shape) if self.frame_shape else None,
+            **self._identity(),  # what makes the brain again, as its journal's header says
             # Serials go on from here after a restore: its learner's ring holds frames by
             # serial, and a serial used twice would overwrite a frame that stored
             # transitions still name.
             "frame_serial": self._serial,
-            "seed": self.seed,
-            "builds": self.builds,
             "builds_seen": max(self.builds, self.builds_seen),
             "step": self.step,
             "train_step": self.train_step,
