@@ -161,6 +161,16 @@ class Hyperparameters(WireModel):
         description="gradient steps per transition, kept to by scheduling a round of Epochs "
         "steps whenever enough have built up; 0 = one round per transition (NeuroStudio's)",
     )
+    lockstep: int = _field(
+        0,
+        ge=0,
+        le=1024,
+        description="the most training rounds this brain may have pending before a "
+        "CallLearningEngine's answer waits for training to catch up (at most LockstepWaitMs; "
+        "the answer's WaitedMs and TrainingBehind say how it went): for simulations faster "
+        "than real time and clients that cannot wait for ReceiveLoss. 0 = answers never wait "
+        "(a real-time game)",
+    )
     # 1 (docs/LEARNING.md): 2 with NStepCut took CartPole under a game's own
     # exploration from a median 25000 steps to 475 down to 17500, but cost match-to-sample
     # seeds, and a transition would no longer be stored when it arrives. Uncut, n-step

@@ -117,8 +117,25 @@ class Limits(WireModel):
         ge=1,
         description=(
             "training rounds a brain may have waiting; when transitions arrive faster than "
-            "training, rounds beyond this are skipped (counted as RoundsSkipped)"
+            "training, rounds beyond this are owed, and folded into the next round asked "
+            "for (MaxFoldedBatches)"
         ),
+    )
+    lockstep_wait_ms: int = Field(
+        2000,
+        ge=1,
+        le=600_000,
+        description="longest a brain's Lockstep holds an answer for its training to catch "
+        "up; then the answer goes, with TrainingBehind true",
+    )
+    max_folded_batches: int = Field(
+        8,
+        ge=1,
+        le=64,
+        description="most BatchSize samples one training round draws when rounds were owed "
+        "(training fell behind the game): the owed rounds' batches join the next round's "
+        "sample, within MaxRoundCost; rounds past it are skipped (RoundsSkipped). 1: owed "
+        "rounds are skipped",
     )
     # Budgets. Defaults measured on a 2-core machine (benchmarks/fairness.py, docs/PERFORMANCE.md).
     max_parameters: int = Field(

@@ -19,6 +19,14 @@ class Prediction(WireModel):
     model_version: int = Field(description="training rounds completed so far")
     step: int = Field(description="transitions seen")
     pending_rounds: int = Field(0, description="training rounds waiting behind this answer")
+    waited_ms: float = Field(
+        0.0, description="how long Lockstep held this answer for training to catch up"
+    )
+    training_behind: bool = Field(
+        False,
+        description="Lockstep held this answer for LockstepWaitMs and training had still not "
+        "caught up: it comes from the weights there were",
+    )
 
 
 class Loss(WireModel):
@@ -60,7 +68,14 @@ class BrainStatus(WireModel):
     last_loss: float | None
     buffer_fill: int
     pending_rounds: int
-    rounds_skipped: int = Field(description="rounds dropped because training fell behind")
+    rounds_skipped: int = Field(
+        description="rounds dropped because training fell behind, past what could be folded"
+    )
+    rounds_folded: int = Field(
+        0,
+        description="rounds that training fell behind by, whose batches were drawn into a "
+        "later round's sample instead of being dropped (MaxFoldedBatches)",
+    )
     clients: int = Field(description="connected clients driving this brain")
     observation_width: int | None = Field(
         description="network inputs from the observation (an image brain: its VectorObservations)"

@@ -44,7 +44,7 @@ from server.metrics import TensorBoard, scalars
 from server.monitor import LoopLag, engine_process
 from server.pacing import ConnectionPace, status_cost
 from server.registry import BrainRegistry, Observed
-from server.settings import EngineSettings
+from server.settings import EngineSettings, usable_cores
 from server.statedir import check_state_dir, lock_state_dir
 from server.store import BrainStore
 from server.supervisor import Trainers
@@ -422,15 +422,23 @@ class Engine:
         """This machine's training processes; or with --ray, a Ray cluster's learners."""
 
         def on_answer(messages):
-            self.registry.lives.trainer_answered(messages)
+            self.registry.trainer_answered(messages)
 
         def on_lost(index, reason):
-            self.registry.lives.trainer_lost(index, reason)
+            self.registry.trainer_lost(index, reason)
 
         if settings.ray is None:
             options = (settings.torch_threads, settings.trainer_niceness)
-            return Trainers(
+            count = settings.trainer_count()
+            log.info(
+                "%d training process%s (--trainers %s; %d CPU cores)",
+                count,
+                "" if count == 1 else "es",
                 settings.trainers,
+                usable_cores(),
+            )
+            return Trainers(
+                count,
                 self.device,
                 *options,
                 on_answer,
@@ -483,6 +491,7 @@ class Engine:
             return
         self._stopping_since = time.monotonic()
         self.stopping = True
+        self.registry.holds.release_all()  # no answer waits for rounds the stop gives up
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(HANDLERS_DONE_S):
                 while self._changing:

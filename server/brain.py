@@ -108,6 +108,8 @@ class Brain:
         self.model_version = 0
         self.last_loss: float | None = None
         self.rounds_skipped = 0
+        self.rounds_folded = 0
+        self._owed_rounds = 0  # rounds due while too many waited: the next one's sample holds them
         self.transitions_dropped = 0
         self.behind = False  # its transitions were last dropped, the trainer being behind
         self.last_observations: Observation | None = None
@@ -346,13 +348,22 @@ class Brain:
         self._step_credit -= rounds * hp.epochs
         return rounds
 
-    def schedule(self, max_pending: int) -> None:
-        """One more round is due, unless ``max_pending`` wait already (then it is skipped)."""
+    def schedule(self, max_pending: int, most_batches: int) -> None:
+        """One more round is due. While ``max_pending`` wait already, it is owed instead: the
+        next round asked for draws the owed rounds' batches into its sample (up to
+        ``most_batches`` batches in all), so a game that outruns the trainer still has its
+        transitions learnt from, in fewer and larger steps. Only rounds past that are skipped
+        (RoundsSkipped)."""
         if self.pending_rounds >= max_pending:
-            self.rounds_skipped += 1
+            if 1 + self._owed_rounds < most_batches:
+                self._owed_rounds += 1
+            else:
+                self.rounds_skipped += 1
             return
+        batches, self._owed_rounds = 1 + self._owed_rounds, 0
+        self.rounds_folded += batches - 1
         self.pending_rounds += 1
-        self.messages.append(Train(self.name, self.generation))
+        self.messages.append(Train(self.name, self.generation, batches))
 
     # -- what its learner says ------------------------------------------------------------
 
@@ -671,7 +682,7 @@ class Brain:
     def reset(self) -> None:
         """Fresh weights, empty buffer, counters at zero; same name and hyperparameters."""
         self.step = self.train_step = self.model_version = self.rounds_skipped = 0
-        self.transitions_dropped = 0
+        self.rounds_folded = self.transitions_dropped = 0
         self._fresh_learner(self.obs_width)  # after the counters: its Create carries them
         self.last_loss = None
         self.last_observations = None
@@ -737,6 +748,7 @@ class Brain:
             "model_version": self.model_version,
             "last_loss": self.last_loss,
             "rounds_skipped": self.rounds_skipped,
+            "rounds_folded": self.rounds_folded,
             "transitions_dropped": self.transitions_dropped,
             "last_observations": list(obs) if isinstance(obs, tuple) else obs,
             "stored_since_build": self.stored_since_build,
@@ -753,6 +765,7 @@ class Brain:
             for key in ("step", "train_step", "model_version", "rounds_skipped"):
                 setattr(self, key, int(meta[key]))
             self.transitions_dropped = int(meta["transitions_dropped"])
+            self.rounds_folded = int(meta.get("rounds_folded", 0))  # 0: saved before folding
             self.last_loss = None if meta["last_loss"] is None else float(meta["last_loss"])
             obs = meta["last_observations"]
             self.last_observations = tuple(float(x) for x in obs) if isinstance(obs, list) else obs
@@ -788,6 +801,7 @@ class Brain:
             buffer_fill=self.buffer_fill,
             pending_rounds=self.pending_rounds,
             rounds_skipped=self.rounds_skipped,
+            rounds_folded=self.rounds_folded,
             clients=clients,
             observation_width=self.obs_width,
             observation_frame=None if self.frame_shape is None else _hwc(self.frame_shape),
@@ -822,7 +836,7 @@ class Brain:
         self.obs_width = obs_width
         self.buffer_fill = 0
         self.replay_room = self.hp.buffer_size
-        self.pending_rounds = 0
+        self.pending_rounds = self._owed_rounds = 0
         self.failed: str | None = None
         self.problem: str | None = BUILDING
         self._restoring = False

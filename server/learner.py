@@ -164,16 +164,17 @@ class Learner:
         while len(self.buffer) and self.buffer.oldest_obs().min() < oldest:
             self.buffer.drop_oldest()
 
-    def start_round(self) -> "Round | None":
-        """A round of Epochs gradient steps on one BatchSize sample, its targets computed now
-        and fixed for all its epochs. None if the buffer holds too few transitions."""
+    def start_round(self, batches: int = 1) -> "Round | None":
+        """A round of Epochs gradient steps on one sample of ``batches`` x BatchSize (more
+        than one: rounds folded into it, ``messages.Train``), its targets computed now and
+        fixed for all its epochs. None if the buffer holds fewer transitions than a batch."""
         hp = self.hp
         if len(self.buffer) < hp.batch_size:
             return None
         started = time.perf_counter()
         for group in self.optimizer.param_groups:
             group["lr"] = hp.learning_rate * hp.learning_rate_decay**self.rounds
-        batch, index = self._sample()
+        batch, index = self._sample(batches * hp.batch_size)
         targets = qnet.td_targets(
             self.net, batch, hp.gamma, self.target_net, hp.double_dqn, self.noise
         )
@@ -327,10 +328,11 @@ class Learner:
         fraction = min(1.0, self.rounds / hp.priority_beta_rounds)
         return hp.priority_beta + (1.0 - hp.priority_beta) * fraction
 
-    def _sample(self) -> tuple[qnet.TensorBatch, np.ndarray]:
+    def _sample(self, size: int | None = None) -> tuple[qnet.TensorBatch, np.ndarray]:
+        """``size`` transitions (BatchSize by default) as tensors, and where they are kept."""
         hp = self.hp
         alpha = hp.priority_alpha if hp.prioritized_replay else None
-        drawn = self.buffer.sample(hp.batch_size, self.rng, alpha, self.priority_beta())
+        drawn = self.buffer.sample(size or hp.batch_size, self.rng, alpha, self.priority_beta())
         b = drawn.batch
         obs, next_obs = b.obs, b.next_obs
         if self.frames is not None:  # frame serials to the stacked pixels and vectors

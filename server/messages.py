@@ -114,10 +114,13 @@ class Configure(NamedTuple):
 
 
 class Train(NamedTuple):
-    """One round is due: Epochs gradient steps on one sample of BatchSize."""
+    """One round is due: Epochs gradient steps on one sample of ``batches`` x BatchSize. More
+    than one batch: the rounds a game outran the trainer by, folded into this one's sample
+    (``Brain.schedule``), so their transitions are still learnt from."""
 
     agent: str
     generation: int
+    batches: int = 1
 
 
 class Save(NamedTuple):

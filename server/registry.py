@@ -44,6 +44,8 @@ from server.encoding import observation_features, observation_width, uses_convol
 from server.frames import frame_text
 from server.images import Frame, Preprocessing
 from server.lifecycle import Learners, Lifecycle, describe_new, log_note
+from server.lockstep import Holds
+from server.messages import ToEngine
 from server.store import BrainStore
 
 log = logging.getLogger("neurostudio.registry")
@@ -91,6 +93,16 @@ class BrainRegistry:
         self.lives = Lifecycle(
             self.brains, limits, learners, store, seed, notify, driven, journal, journal_to_disk
         )
+        self.holds = Holds(self.brains)  # answers that Lockstep holds for training
+
+    def trainer_answered(self, messages: list[ToEngine]) -> None:
+        """A training process's answers: applied, and the answers they caught up released."""
+        self.lives.trainer_answered(messages)
+        self.holds.settle()
+
+    def trainer_lost(self, index: int, reason: str) -> None:
+        self.lives.trainer_lost(index, reason)
+        self.holds.settle()
 
     # -- transitions ----------------------------------------------------------------------
 
@@ -160,12 +172,30 @@ class BrainRegistry:
         if stored:
             self.transitions += 1
             if keep and brain.ready_to_train():
+                most_batches = self._most_batches(brain)
                 for _ in range(brain.rounds_due()):
-                    brain.schedule(self.limits.max_pending_rounds)
+                    brain.schedule(self.limits.max_pending_rounds, most_batches)
         self.lives.flush(brain)
         brain.last_used = time.monotonic()
-        prediction = brain.answer(brain.newest_features, call.action_selected)
+        features, lockstep = brain.newest_features, brain.hp.lockstep
+        waited = 0.0
+        if lockstep:  # another call of the brain may come meanwhile: this one's state is kept
+            bound = self.limits.lockstep_wait_ms / 1000
+            waited = await self.holds.until_caught_up(brain, lockstep, bound)
+        prediction = brain.answer(features, call.action_selected)
+        if waited:
+            behind = self.holds.behind(brain, lockstep)
+            update = {"waited_ms": round(waited * 1000, 3), "training_behind": behind}
+            prediction = prediction.model_copy(update=update)
         return Observed(prediction, logs)
+
+    def _most_batches(self, brain: Brain) -> int:
+        """The most batches one round of ``brain`` may draw when rounds were owed: the limit,
+        and no more than its round cost allows (a folded round must not hold the trainer
+        longer than MaxRoundCost lets any round)."""
+        cost = self.lives.costs.get(brain.name)
+        within = self.limits.max_round_cost // cost.round_cost if cost else 1
+        return max(1, min(self.limits.max_folded_batches, within))
 
     async def _decode_frames(self, call: CallLearningEngine | Predict, given: dict) -> tuple:
         """(preprocessing, new pixels, previous pixels or None) of an image call, decoded

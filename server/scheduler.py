@@ -55,11 +55,6 @@ class FairQueue:
         if key in self._ready:  # its heap entry is stale now: queue it under its new time
             heapq.heappush(self._heap, (self._used[key], next(self._order), key))
 
-    def would_go_next(self, key: str, used: float) -> bool:
-        """Whether ``key``, once ready with ``used``, would be picked before every other."""
-        self._drop_stale()
-        return not self._heap or used < self._heap[0][0]
-
     def forget(self, key: str) -> None:
         self._ready.discard(key)
         self._used.pop(key, None)

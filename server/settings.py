@@ -2,6 +2,7 @@
 
 import os
 from pathlib import Path
+from typing import Literal
 
 import platformdirs
 from pydantic import BaseModel, ByteSize, ConfigDict, Field, field_validator, model_validator
@@ -57,13 +58,13 @@ class EngineSettings(BaseModel):
         "brain fills its buffer afresh",
     )
     seed: int = Field(0, description="seed of every brain's initial weights and sampling")
-    trainers: int = Field(
-        1,
-        ge=1,
-        le=64,
-        description="training processes; brains are placed on them by name. 1 is best on a "
-        "machine of 2 cores (benchmarks/fairness.py); with more cores, about one per core "
-        "that games and answers leave free",
+    trainers: int | Literal["auto"] = Field(
+        "auto",
+        description="training processes (1..64); brains are placed on them by name. auto: "
+        "one per CPU core this process may use, less one for answering and one for the game "
+        "beside it, at least 1 and at most 8 (each holds PyTorch's few hundred MB; one "
+        "process trains many brains of a shape at once). 1 is best on 2 cores "
+        "(benchmarks/fairness.py)",
     )
     torch_threads: int = Field(
         1,
@@ -211,11 +212,41 @@ class EngineSettings(BaseModel):
             raise ValueError(f"{flags}: only with --ray (they set up a Ray cluster's learners)")
         return self
 
+    @field_validator("trainers")
+    @classmethod
+    def _trainer_count(cls, count: int | str) -> int | str:
+        if count != "auto" and not 1 <= count <= MOST_TRAINERS:
+            raise ValueError(f"--trainers: auto, or 1..{MOST_TRAINERS}")
+        return count
+
+    def trainer_count(self) -> int:
+        """--trainers, with auto made a number for this machine (``auto_trainers``)."""
+        return auto_trainers(usable_cores()) if self.trainers == "auto" else self.trainers
+
     def effective_limits(self) -> Limits:
         """``limits`` with the memory budget's 0 made a quarter of this machine's memory."""
         if self.limits.memory_budget:
             return self.limits
         return self.limits.model_copy(update={"memory_budget": ByteSize(machine_memory() // 4)})
+
+
+MOST_TRAINERS = 64
+AUTO_MOST_TRAINERS = 8
+
+
+def auto_trainers(cores: int) -> int:
+    """--trainers auto on ``cores`` cores: a core is left to answering (the event loop) and
+    one to the game, which in development runs on the same machine; past 8 processes, each
+    holding PyTorch's memory, the batched step that trains a process's many brains of one
+    shape at once serves better than more processes."""
+    return max(1, min(AUTO_MOST_TRAINERS, cores - 2))
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity, where the system has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 RAY_ONLY = ("ray_token_file", "cluster_name", "learners", "learner_cpus", "learner_gpus")

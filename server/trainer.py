@@ -67,6 +67,11 @@ log = logging.getLogger("neurostudio.trainer")
 # How long a unit of work may run before the trainer looks at the other brains again, if the
 # brain's round has epochs left: a round of heavy epochs is shared out between them.
 TIME_SLICE_S = 0.02
+# How often at most a brain's weights go to the engine while it has more rounds queued (its
+# last round's always go): each costs the trainer about a tenth of a small round, and the
+# serving process its unpickling. An answer's weights are then at most this much, or the
+# brain's next round, older than its newest round (docs/PERFORMANCE.md).
+WEIGHTS_EVERY_S = 0.005
 # A stop's SIGTERM can overtake the Saves and the Stop the engine wrote just before it (they
 # may still wait in its end of the pipe): after a SIGTERM the process reads on until Stop
 # comes, for this long at most (a SIGTERM sent by someone else brings no Stop).
@@ -76,7 +81,15 @@ STOP_AFTER_SIGTERM_S = 2.0
 class Slot:
     """One brain in the trainer: its newest generation, its learner, its work in order."""
 
-    __slots__ = ("generation", "learner", "queue", "round", "failed", "owes_weights")
+    __slots__ = (
+        "generation",
+        "learner",
+        "queue",
+        "round",
+        "failed",
+        "owes_weights",
+        "weights_sent_at",
+    )
 
     def __init__(self, generation: int):
         self.generation = generation
@@ -85,6 +98,7 @@ class Slot:
         self.round: Any = None  # a round in progress: its queue waits behind it
         self.failed = False  # BrainFailed was answered: this generation's messages are dropped
         self.owes_weights = False  # its last round left its weights for the next to bring
+        self.weights_sent_at = float("-inf")  # on the trainer's clock
 
 
 class Trainer:
@@ -208,6 +222,7 @@ class Trainer:
                 match slot.queue.popleft():
                     case Create() | Load() as build:
                         slot.learner = self._make_learner(build)
+                        slot.weights_sent_at = self._clock()
                         return [Created(agent, slot.generation, slot.learner.weights())]
                     case Save() as save:
                         return [self._save(agent, slot, save)]
@@ -217,11 +232,11 @@ class Trainer:
                         slot.learner.add_frame(frame)
                     case Configure(hyperparameters=hp):
                         slot.learner.configure(self._parse_hp(hp))
-                    case Train():
-                        slot.round = slot.learner.start_round()
+                    case Train(batches=batches):
+                        slot.round = slot.learner.start_round(batches)
                         if slot.round is None:  # fewer transitions than a batch
                             owed = slot.learner.weights() if slot.owes_weights else None
-                            slot.owes_weights = False
+                            slot.owes_weights, slot.weights_sent_at = False, self._clock()
                             return [Untrained(agent, slot.generation, owed)]
                         return self._continue(agent, slot, stopping)
         except Exception as error:  # one brain's failure must not end the process
@@ -249,14 +264,17 @@ class Trainer:
             slot.round = None
             outcome = learner.finish_round(round_)
         except Exception as error:  # a diverged round: the learner's weights are finite
-            slot.round, slot.owes_weights = None, False
+            slot.round, slot.owes_weights, slot.weights_sent_at = None, False, self._clock()
             return [RoundFailed(agent, slot.generation, describe(error), learner.weights())]
-        # When this brain's next round runs right after this one, its weights supersede this
-        # one's: only they need to travel (a 256x256 snapshot costs about a tenth of its
-        # round). Whatever answers this brain next brings them, so they cannot be lost.
+        # While the brain has another round queued and its weights went lately, the next
+        # round's supersede these: only they need to travel. Whatever answers this brain next
+        # brings them, so they cannot be lost.
+        now = self._clock()
         slot.owes_weights = any(isinstance(m, Train) for m in slot.queue) and (
-            self.queue.would_go_next(agent, self.queue.used(agent) + outcome.seconds)
+            now - slot.weights_sent_at < WEIGHTS_EVERY_S
         )
+        if not slot.owes_weights:
+            slot.weights_sent_at = now
         return [
             Trained(
                 agent,

@@ -381,8 +381,34 @@ def test_learning_starts_holds_training_back(learning_starts, first_ready) -> No
 def test_schedule_stops_at_the_backlog_and_counts_the_skipped() -> None:
     b = brain()
     for _ in range(5):
-        b.schedule(max_pending=3)
+        b.schedule(max_pending=3, most_batches=1)
     assert len(sent(b, Train)) == 3 and b.pending_rounds == 3 and b.rounds_skipped == 2
+
+
+def test_rounds_owed_past_the_backlog_are_folded_into_the_next_round_s_sample() -> None:
+    """A game that outruns the trainer: its rounds are not dropped but drawn into the next
+    round asked for, up to most_batches batches, and only the rest is skipped."""
+    b = brain()
+    for _ in range(2 + 5):  # 2 go, then 5 are owed: 3 fold (4 batches at most), 2 are skipped
+        b.schedule(max_pending=2, most_batches=4)
+    assert [t.batches for t in sent(b, Train)] == [1, 1]
+    assert (b.rounds_folded, b.rounds_skipped) == (0, 2)
+    b.pending_rounds -= 1  # one round answered: the next due carries the owed ones
+    b.schedule(max_pending=2, most_batches=4)
+    assert [t.batches for t in sent(b, Train)][-1] == 4
+    assert (b.rounds_folded, b.rounds_skipped, b.pending_rounds) == (3, 2, 2)
+    b.pending_rounds -= 1
+    b.schedule(max_pending=2, most_batches=4)  # nothing owed now: one batch again
+    assert [t.batches for t in sent(b, Train)][-1] == 1
+
+
+def test_a_folded_round_draws_the_owed_rounds_batches_into_its_sample() -> None:
+    b, learner = started()
+    for _ in range(HP.batch_size + 1):
+        observe(b)
+    deliver(b, learner)
+    for batches in (1, 3):
+        assert len(learner.start_round(batches).batch.state) == batches * HP.batch_size
 
 
 def test_a_round_another_gateway_asked_for_brings_weights_but_leaves_its_own_pending() -> None:

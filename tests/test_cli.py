@@ -7,7 +7,7 @@ import pytest
 
 from protocol.limits import Limits
 from server.cli import build_parser, main, parse_settings
-from server.settings import EngineSettings, machine_memory
+from server.settings import EngineSettings, auto_trainers, machine_memory, usable_cores
 
 
 def test_defaults() -> None:
@@ -65,6 +65,8 @@ def test_limit_flags_map_into_limits() -> None:
         "max_observation_length": 32,
         "max_brains": 2,
         "max_pending_rounds": 4,
+        "lockstep_wait_ms": 500,
+        "max_folded_batches": 3,
         "max_batch_size": 256,
         "max_epochs": 20,
         "max_parameters": 100000,
@@ -128,3 +130,13 @@ def test_help_text_comes_from_the_field_descriptions(capsys, monkeypatch) -> Non
         description = " ".join(field.description.split())
         assert f"{shown} {description}" in out, name
     assert "(default: 1048576)" in out and "(default: 3000)" in out
+
+
+def test_trainers_auto_leaves_a_core_to_answers_and_one_to_the_game() -> None:
+    assert [auto_trainers(cores) for cores in (1, 2, 3, 4, 10, 64)] == [1, 1, 1, 2, 8, 8]
+    assert parse_settings([]).trainers == "auto"
+    assert parse_settings([]).trainer_count() == auto_trainers(usable_cores())
+    assert parse_settings(["--trainers", "3"]).trainer_count() == 3
+    for bad in ("0", "65", "many"):
+        with pytest.raises(ValueError, match="trainers"):
+            parse_settings(["--trainers", bad])

@@ -286,6 +286,7 @@ def test_bad_agent_names(agent) -> None:
 
 def test_hyperparameter_keys_and_defaults() -> None:
     assert set(HYPERPARAMETER_KEYS) == {
+        "Lockstep",
         "ObsReducer",
         "Gamma",
         "BufferSize",
@@ -541,6 +542,8 @@ def test_outbound_models_speak_pascal_case_and_refuse_non_finite() -> None:
         "ModelVersion": 0,
         "Step": 1,
         "PendingRounds": 0,
+        "WaitedMs": 0.0,
+        "TrainingBehind": False,
     }
     reply = ErrorReply(event="E", message="m", errors=[FieldProblem(field="F", problem="p")])
     assert reply.to_wire() == {

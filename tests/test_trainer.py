@@ -37,7 +37,7 @@ from server.messages import (
     Untrained,
 )
 from server.scheduler import FairQueue
-from server.trainer import DROPPED, REPLACED_BY_LOAD, Trainer, new_trainer
+from server.trainer import DROPPED, REPLACED_BY_LOAD, WEIGHTS_EVERY_S, Trainer, new_trainer
 from server.weights import Snapshot
 
 
@@ -69,7 +69,7 @@ class ScriptedLearner:
     def configure(self, hp) -> None:
         self.configured.append(hp)
 
-    def start_round(self) -> Round | None:
+    def start_round(self, batches: int = 1) -> Round | None:
         step = self.script.pop(0) if self.script else "ok"
         if step == "none":
             return None
@@ -206,12 +206,29 @@ def test_only_the_last_of_a_brains_back_to_back_rounds_sends_weights() -> None:
     assert [m.snapshot for m in answers] == [None, None, Snapshot("weights after 3 rounds")]
 
 
-def test_brains_taking_turns_each_send_weights() -> None:
-    trainer, _, _ = trainer_with(a=(0.001, []), b=(0.001, []))
+def test_brains_taking_turns_send_weights_once_their_last_are_older_than_the_interval() -> None:
+    slow = WEIGHTS_EVERY_S * 1.5  # each round takes longer than the interval
+    trainer, _, _ = trainer_with(a=(slow, []), b=(slow, []))
     for agent in ("a", "b", "a", "b"):
         trainer.accept(Train(agent, 1))
     answers = [m for m in run_all(trainer) if isinstance(m, Trained)]
     assert all(m.snapshot is not None for m in answers), answers
+
+
+def test_a_brain_that_always_has_rounds_queued_still_sends_weights_every_interval() -> None:
+    """A game faster than training keeps a round queued behind every round: its answers must
+    still get newer weights, every WEIGHTS_EVERY_S, not only when the queue runs dry."""
+    trainer, clock, _ = trainer_with(a=(WEIGHTS_EVERY_S / 4, []))
+    run_all(trainer)  # its Create
+    sent_at = []
+    for _ in range(40):
+        trainer.accept(Train("a", 1))
+        trainer.accept(Train("a", 1))  # one more always waits behind the round being worked
+        for answer in trainer.work():
+            if answer.snapshot is not None:
+                sent_at.append(clock.now)
+    gaps = np.diff([0.0, *sent_at])
+    assert len(sent_at) >= 8 and gaps.max() <= WEIGHTS_EVERY_S * 1.5, sent_at
 
 
 @pytest.mark.parametrize("then", ["fail", "none"])
@@ -271,7 +288,6 @@ def test_fair_queue_orders_by_time_used() -> None:
     queue.ready("b")
     queue.charge("b", 1.0)  # charged while waiting: still there, under its new time
     assert "b" in queue and queue.pop() == "b"
-    assert queue.would_go_next("x", 0.0)
 
 
 # -- every Save is answered once ----------------------------------------------------------------
