@@ -7,6 +7,7 @@ round from chasing its own updates.
 """
 
 import math
+import weakref
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -65,17 +66,38 @@ class NoisyLinear(nn.Module):
         return nn.functional.linear(x, self.weight, self.bias)
 
 
+# A network's noisy layers and its parameters, found once: walking a network's modules costs
+# tens of microseconds each time, and a round asked for them about ten times (a sixth of a
+# small network's round). A network's layers and parameters never change once it is built
+# (weights are copied into them in place); a copy (deepcopy) is a network of its own here.
+_NOISY_LAYERS: "weakref.WeakKeyDictionary[nn.Module, list]" = weakref.WeakKeyDictionary()
+_PARAMETERS: "weakref.WeakKeyDictionary[nn.Module, list]" = weakref.WeakKeyDictionary()
+
+
+def noisy_layers(net: nn.Module) -> list["NoisyLinear"]:
+    layers = _NOISY_LAYERS.get(net)
+    if layers is None:
+        layers = _NOISY_LAYERS[net] = [m for m in net.modules() if isinstance(m, NoisyLinear)]
+    return layers
+
+
+def parameters(net: nn.Module) -> list[nn.Parameter]:
+    found = _PARAMETERS.get(net)
+    if found is None:
+        found = _PARAMETERS[net] = list(net.parameters())
+    return found
+
+
 def reset_noise(net: nn.Module, generator: torch.Generator | None = None) -> None:
     """New noise in every noisy layer of ``net`` (nothing for a plain network), drawn from
     ``generator`` (a learner's own, so that brains sharing a process do not share noise, and
     a checkpoint can keep its state), else PyTorch's global one."""
-    for module in net.modules():
-        if isinstance(module, NoisyLinear):
-            module.reset_noise(generator)
+    for module in noisy_layers(net):
+        module.reset_noise(generator)
 
 
 def is_noisy(net: nn.Module) -> bool:
-    return any(isinstance(m, NoisyLinear) for m in net.modules())
+    return bool(noisy_layers(net))
 
 
 class DuelingHead(nn.Module):
@@ -240,7 +262,7 @@ def gradient_step(
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     if grad_clip > 0:
-        nn.utils.clip_grad_norm_(net.parameters(), grad_clip)
+        nn.utils.clip_grad_norm_(parameters(net), grad_clip)
     optimizer.step()
     return value, errors
 
@@ -296,8 +318,12 @@ def snapshot(net: nn.Module, greedy: bool = False) -> Weights:
     activation = next(
         (name for name, kind in _ACTIVATIONS.items() for m in net if isinstance(m, kind)), "relu"
     )
+    # Only a noisy layer answers differently in training mode: a plain network is left as it
+    # is (switching modes walks every module).
     was_training = net.training
-    net.train(not greedy)
+    toggles = is_noisy(net) and was_training == greedy
+    if toggles:
+        net.train(not greedy)
     try:
         with torch.no_grad():
             layers = [
@@ -311,7 +337,8 @@ def snapshot(net: nn.Module, greedy: bool = False) -> Weights:
                 activation,
             )
     finally:
-        net.train(was_training)
+        if toggles:
+            net.train(was_training)
 
 
 def load_snapshot(net: nn.Sequential, weights: Weights) -> None:
@@ -368,12 +395,11 @@ def is_finite(net: nn.Module) -> bool:
     foreach kernel and one check, about 5x faster than a check per tensor, which mattered in
     a round of one small step (0.74 against 0.15 ms for a MinAtar network)."""
     with torch.no_grad():
-        norms = torch._foreach_norm(list(net.parameters()))
+        norms = torch._foreach_norm(parameters(net))
         return bool(torch.isfinite(torch.stack(norms)).all())
 
 
 def polyak(target: nn.Module, online: nn.Module, tau: float) -> None:
     """target <- tau * online + (1 - tau) * target, parameter by parameter."""
     with torch.no_grad():
-        for t, o in zip(target.parameters(), online.parameters(), strict=True):
-            t.mul_(1.0 - tau).add_(o, alpha=tau)
+        torch._foreach_lerp_(parameters(target), parameters(online), tau)
