@@ -76,6 +76,12 @@ class BrainStatus(WireModel):
         description="rounds that training fell behind by, whose batches were drawn into a "
         "later round's sample instead of being dropped (MaxFoldedBatches)",
     )
+    weights_lag: int = Field(
+        0,
+        description="rounds done whose weights have not reached the answers yet (a brain "
+        "with rounds queued gets new weights at most every 5 ms): answers come from the "
+        "network of ModelVersion minus this",
+    )
     clients: int = Field(description="connected clients driving this brain")
     observation_width: int | None = Field(
         description="network inputs from the observation (an image brain: its VectorObservations)"

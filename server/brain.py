@@ -118,6 +118,7 @@ class Brain:
         self.given: dict | None = None  # the hyperparameter keys that gave ``hp``, as sent
         self.messages: list[ToLearner] = []
         self.snapshot: Snapshot | None = None  # None until its learner's first weights arrive
+        self.weights_lag = 0  # rounds done since the weights it answers from (WeightsLag)
         self._explore_rng = np.random.default_rng(seed)
         self._nstep = NStepAccumulator()
         self._answered: int | None = None  # the policy's action in the last answer, if any
@@ -371,7 +372,7 @@ class Brain:
         """Its learner exists: answer from its weights. A Note if that ends a restore."""
         if message.generation != self.generation:
             return None
-        self.snapshot = message.snapshot
+        self.snapshot, self.weights_lag = message.snapshot, 0
         if message.counters is not None:  # a learner that other engines share: its counters
             self._take(message.counters)
         restored, self._restoring = self._restoring, False
@@ -387,6 +388,8 @@ class Brain:
         if not self._settle(message):
             return None
         self.model_version += 1
+        if message.snapshot is None:  # its weights come with the brain's next answer
+            self.weights_lag += 1
         self.train_step += message.epochs
         self.last_loss = message.loss
         self.unsaved = True
@@ -612,7 +615,7 @@ class Brain:
         if message.asked:  # a round another engine asked for is not one this one waits for
             self.pending_rounds = max(0, self.pending_rounds - 1)
         if message.snapshot is not None:
-            self.snapshot = message.snapshot
+            self.snapshot, self.weights_lag = message.snapshot, 0
         return True
 
     # -- lifecycle ------------------------------------------------------------------------
@@ -802,6 +805,7 @@ class Brain:
             pending_rounds=self.pending_rounds,
             rounds_skipped=self.rounds_skipped,
             rounds_folded=self.rounds_folded,
+            weights_lag=self.weights_lag,
             clients=clients,
             observation_width=self.obs_width,
             observation_frame=None if self.frame_shape is None else _hwc(self.frame_shape),
@@ -822,7 +826,7 @@ class Brain:
         self.stored_since_build = 0  # LearningStarts counts for each new network
         self._journal = collections.deque(maxlen=self.hp.buffer_size)
         self._unflushed = collections.deque(maxlen=self._journal_room(self.hp.buffer_size))
-        self.snapshot = None  # another network's weights cannot answer for this one
+        self.snapshot, self.weights_lag = None, 0  # another network's cannot answer for it
         self._learner(obs_width, None)
 
     def _learner(

@@ -411,6 +411,19 @@ def test_a_folded_round_draws_the_owed_rounds_batches_into_its_sample() -> None:
         assert len(learner.start_round(batches).batch.state) == batches * HP.batch_size
 
 
+def test_weights_lag_counts_the_rounds_whose_weights_have_not_come_yet() -> None:
+    b, learner = started()
+    for _ in range(HP.batch_size + 3):
+        observe(b)
+    deliver(b, learner)
+    rounds = [train(b, learner) for _ in range(3)]
+    b.trained(rounds[0]._replace(snapshot=None))
+    b.trained(rounds[1]._replace(snapshot=None))
+    assert b.weights_lag == 2 and b.status(0, 0, 0, False).weights_lag == 2
+    b.trained(rounds[2])  # the newest weights: answers are of the newest round
+    assert b.weights_lag == 0
+
+
 def test_a_round_another_gateway_asked_for_brings_weights_but_leaves_its_own_pending() -> None:
     """A learner that several engines share (server/sharing.py) answers every round to each."""
     b, learner = started()
