@@ -144,6 +144,8 @@ class GymResult:
     wall_s: float = 0.0
     eval_s: float = 0.0
     episodes: int = 0
+    waited_s: float = 0.0  # what the engine's Lockstep held its answers for, in all
+    answers_behind: int = 0  # answers Lockstep let go before training caught up
 
     @property
     def training_s(self) -> float:
@@ -159,12 +161,16 @@ class GymResult:
 
 
 def make_env(env_id: str) -> Any:
-    """``gym.make``, with MinAtar's or the Arcade Learning Environment's ids registered first
-    (``minatar`` and ``ale-py`` register their Gymnasium ids only when asked)."""
+    """``gym.make``, with MinAtar's, the Arcade Learning Environment's or our Catch's ids
+    registered first (each registers its Gymnasium ids only when asked)."""
     import gymnasium as gym
 
     if env_id not in gym.registry:
-        if env_id.startswith("MinAtar/"):
+        if env_id.startswith("Catch"):
+            from clients.catch import register_envs
+
+            register_envs()
+        elif env_id.startswith("MinAtar/"):
             from minatar.gym import register_envs
 
             register_envs()
@@ -286,6 +292,8 @@ async def train_gym(
             hyperparameters=hp,
         )
         episode_start = False
+        result.waited_s += prediction.waited_ms / 1000
+        result.answers_behind += prediction.training_behind
         if lockstep:
             await engine.wait_for_training(prediction, lag=lag)
         if terminated or truncated:
@@ -381,8 +389,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "env_id",
-        help="e.g. CartPole-v1, LunarLander-v3, or an image task: MinAtar/Breakout-v1 (pip "
-        "install minatar), ALE/Breakout-v5 (pip install ale-py)",
+        help="e.g. CartPole-v1, LunarLander-v3, or an image task: Catch-v0 (12 x 12 frames), "
+        "Catch48-v0 (48 x 48, for --obs-format png), MinAtar/Breakout-v1 (pip install "
+        "minatar), ALE/Breakout-v5 (pip install ale-py)",
     )
     parser.add_argument("--steps", type=int, default=50_000)
     parser.add_argument("--seed", type=int, default=0)
