@@ -198,6 +198,20 @@ def test_sum_tree_sums_and_finds_by_cumulative_mass() -> None:
     assert tree.total == 6.5
 
 
+def test_a_leaf_set_alone_keeps_every_sum_as_a_batch_set_does() -> None:
+    from server.sumtree import SumTree
+
+    rng = np.random.default_rng(0)
+    one_by_one, batched = SumTree(1000), SumTree(1000)
+    index, value = rng.integers(0, 1000, 300), rng.random(300)
+    for i, v in zip(index, value, strict=True):
+        one_by_one.set(np.array([i]), np.array([v]))
+    batched.set(index, value)
+    np.testing.assert_allclose(one_by_one._tree, batched._tree)
+    mass = rng.random(64) * batched.total
+    assert one_by_one.find(mass, 1000).tolist() == batched.find(mass, 1000).tolist()
+
+
 def test_prioritized_sampling_follows_priority_to_the_alpha() -> None:
     buffer = ReplayBuffer(4, 1)
     for i in range(4):
