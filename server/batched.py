@@ -343,21 +343,24 @@ def _solo(learner: Learner, round_: Round) -> RoundOutcome | Exception:
         return failure
 
 
-def _start(learner: Learner) -> Round | None:
-    """``Learner.start_round`` up to its targets, which the group computes at once."""
+def _start(learner: Learner, batches: int) -> Round | None:
+    """``Learner.start_round(batches)`` up to its targets, which the group computes at once."""
     hp = learner.hp
     if len(learner.buffer) < hp.batch_size:
         return None
     for group in learner.optimizer.param_groups:
         group["lr"] = hp.learning_rate * hp.learning_rate_decay**learner.rounds
-    batch, index = learner._sample()
+    batch, index = learner._sample(batches * hp.batch_size)
     if batch.steps is None:
         batch = batch._replace(steps=torch.ones_like(batch.reward))
     return Round(batch, index, torch.empty(0), hp.epochs, 0.0)
 
 
-def train_together(learners: Sequence[Learner]) -> list[RoundOutcome | Exception | None]:
-    """Every learner's ``train_round()`` as one batched computation: per learner its
+def train_together(
+    learners: Sequence[Learner], batches: int = 1
+) -> list[RoundOutcome | Exception | None]:
+    """Every learner's ``train_round()`` as one batched computation (with ``batches``: its
+    round of ``start_round(batches)``, a sample of batches x BatchSize): per learner its
     RoundOutcome (``seconds``: the group's time split evenly), None where its buffer holds
     fewer than a batch, or the TrainingDiverged / WeightsDiverged its solo round would have
     raised (it is left as the solo round leaves it; the others go on). ValueError if the
@@ -370,7 +373,9 @@ def train_together(learners: Sequence[Learner]) -> list[RoundOutcome | Exception
         )
     started = time.perf_counter()
     results: list[RoundOutcome | Exception | None] = [None] * len(learners)
-    rounds = {i: r for i, learner in enumerate(learners) if (r := _start(learner)) is not None}
+    rounds = {
+        i: r for i, learner in enumerate(learners) if (r := _start(learner, batches)) is not None
+    }
     if rounds:
         _train(learners, rounds, results)
     share = (time.perf_counter() - started) / max(1, len(learners))

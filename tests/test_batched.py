@@ -165,6 +165,20 @@ def test_after_a_group_each_brain_goes_on_alone_and_through_a_checkpoint() -> No
         assert_same(grouped, solo)
 
 
+def test_a_group_of_folded_rounds_trains_as_start_round_of_that_many_batches() -> None:
+    learners = [learner(seed, epochs=2) for seed in range(3)]
+    alone = copy.deepcopy(learners)
+    for _ in range(3):
+        outcomes = batched.train_together(learners, batches=3)
+        for grouped, solo in zip(outcomes, alone, strict=True):
+            round_ = solo.start_round(batches=3)
+            while not round_.finished:
+                solo.step_round(round_)
+            assert_same_outcome(grouped, solo.finish_round(round_))
+    for grouped, solo in zip(learners, alone, strict=True):
+        assert_same(grouped, solo)
+
+
 def test_a_brain_with_too_few_transitions_sits_the_round_out_untouched() -> None:
     learners = [learner(0), learner(1, transitions=SMALL["batch_size"] - 1), learner(2)]
     before = copy.deepcopy(learners[1])
