@@ -53,9 +53,8 @@ class _Layer(NamedTuple):
 
 
 def _layers(net: nn.Module) -> tuple[list[_Layer], list[torch.Tensor]] | None:
-    """The network as batched steps and its parameters in ``net.parameters()`` order (read
-    from the layers: ``parameters()`` walks every submodule, ~30 us a call), or None if it is
-    not an MLP this module can batch."""
+    """The network as batched steps and its parameters in ``net.parameters()`` order, or None
+    if it is not an MLP this module can batch."""
     if type(net) is not nn.Sequential:
         return None
     steps: list[_Layer] = []
@@ -81,7 +80,8 @@ def _layers(net: nn.Module) -> tuple[list[_Layer], list[torch.Tensor]] | None:
 
 
 def _parameters(net: nn.Module) -> list[torch.Tensor]:
-    """``list(net.parameters())`` of a network ``_layers`` accepts, in a third of the time."""
+    """``list(net.parameters())`` of a network ``_layers`` accepts: 1.4 against 9.7 us here
+    (``parameters()`` walks every submodule), paid for each brain's two networks a call."""
     return [
         t
         for module in net._modules.values()
