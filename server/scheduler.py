@@ -49,6 +49,14 @@ class FairQueue:
         self._now = used
         return key
 
+    def waiting(self) -> list[str]:
+        """The waiting keys, the one that has used the least time first."""
+        return sorted(self._ready, key=lambda key: self._used[key])
+
+    def take(self, key: str) -> None:
+        """``key`` is worked beside the one popped (a batched round): no longer waiting."""
+        self._ready.discard(key)
+
     def charge(self, key: str, seconds: float) -> None:
         """``key`` used ``seconds`` of the trainer."""
         self._used[key] = self.used(key) + seconds

@@ -16,6 +16,12 @@ epochs left goes on in the brain's next unit, its queue waiting behind it. Its t
 charged to the brain. A newer Create empties a brain's queue first (of all but its Saves,
 below): a brain rebuilt again and again costs one build, not one per call.
 
+A round due joins the rounds due of other waiting brains of its shape (the same network,
+Epochs and BatchSize: ``server/batched.py``), picked in the fair queue's order, and they run
+as one batched step, each brain's result as if it had trained alone; each is charged its share
+of the step's time, so fairness keeps its meaning. Small networks' rounds cost PyTorch's
+per-operation overhead more than arithmetic, which a batched step pays once for all.
+
 Every Save it accepts is answered once, Saved or SaveFailed, since the engine marks the brain
 as saving until it hears (``store.py``): a Save asked before a newer Create (the
 dashboard's Save, then Reset) is written by the learner it was asked of, before the new one is
@@ -33,9 +39,9 @@ import logging
 import os
 import signal
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from server import checkpoints, statedir
 from server.channel import BlockingEnd
@@ -72,6 +78,13 @@ TIME_SLICE_S = 0.02
 # serving process its unpickling. An answer's weights are then at most this much, or the
 # brain's next round, older than its newest round (docs/PERFORMANCE.md).
 WEIGHTS_EVERY_S = 0.005
+# Brains of one shape whose rounds are due train as one batched step (server/batched.py): at
+# most this many, and as many as their last batched round says fit in this long, so that a
+# batched round holds the trainer from other brains no longer than a heavy round's slice.
+# A shape not measured yet starts with FIRST_GROUPED (its rounds may be heavy).
+MOST_GROUPED = 64
+FIRST_GROUPED = 8
+GROUP_SLICE_S = 0.05
 # A stop's SIGTERM can overtake the Saves and the Stop the engine wrote just before it (they
 # may still wait in its end of the pipe): after a SIGTERM the process reads on until Stop
 # comes, for this long at most (a SIGTERM sent by someone else brings no Stop).
@@ -101,6 +114,13 @@ class Slot:
         self.weights_sent_at = float("-inf")  # on the trainer's clock
 
 
+class Together(NamedTuple):
+    """How a trainer batches brains' rounds (``server/batched.py``)."""
+
+    key: Callable[[Any], Hashable | None]  # learners whose rounds can be one step share it
+    train: Callable[[list, int], list]  # (learners, batches): each one's outcome, in order
+
+
 class Trainer:
     """The process's brains and their fair queue. Kept apart from the process, so tests can
     drive it with a learner of their choice. ``make_learner(create)`` builds a learner."""
@@ -110,10 +130,14 @@ class Trainer:
         make_learner: Callable[[Create], Any],
         parse_hp: Callable[[dict], Any],
         clock: Callable[[], float] = time.perf_counter,
+        together: "Together | None" = None,
     ):
         self._make_learner = make_learner
         self._parse_hp = parse_hp
         self._clock = clock
+        self._together = together
+        # Per group key: the seconds a member's round took in its last batched round.
+        self._member_seconds: dict[Hashable, float] = {}
         self.slots: dict[str, Slot] = {}
         # Learners a newer Create replaced while checkpoints were still asked of them, oldest
         # first: their work up to their last Save, done before anything of the brain's newer
@@ -204,14 +228,18 @@ class Trainer:
         retired = self.retired.get(agent)
         slot = retired[0] if retired else self.slots[agent]
         started = self._clock()
+        self._grouped: list[str] = []  # brains whose rounds ran beside this one's, batched
         answers = self._run(agent, slot, stopping)
-        self.queue.charge(agent, self._clock() - started)
+        worked = [agent, *self._grouped]
+        for brain in worked:  # a batched round's time is shared by its members
+            self.queue.charge(brain, (self._clock() - started) / len(worked))
         if retired and not slot.queue:  # its checkpoints are written: the old learner goes
             retired.popleft()
             if not retired:
                 del self.retired[agent]
-        if self._has_work(agent):
-            self.queue.ready(agent)
+        for brain in worked:
+            if self._has_work(brain):
+                self.queue.ready(brain)
         return answers
 
     def _run(self, agent: str, slot: Slot, stopping: Callable[[], bool]) -> list[ToEngine]:
@@ -233,21 +261,115 @@ class Trainer:
                     case Configure(hyperparameters=hp):
                         slot.learner.configure(self._parse_hp(hp))
                     case Train(batches=batches):
+                        if self._together is not None and slot is self.slots.get(agent):
+                            grouped = self._train_together(agent, slot, batches)
+                            if grouped is not None:
+                                return grouped
                         slot.round = slot.learner.start_round(batches)
                         if slot.round is None:  # fewer transitions than a batch
-                            owed = slot.learner.weights() if slot.owes_weights else None
-                            slot.owes_weights, slot.weights_sent_at = False, self._clock()
-                            return [Untrained(agent, slot.generation, owed)]
+                            return self._round_answer(agent, slot, None)
                         return self._continue(agent, slot, stopping)
         except Exception as error:  # one brain's failure must not end the process
-            problem = describe(error)
-            log.warning("brain '%s' failed in the trainer: %s", agent, problem)
-            unwritten = _unwritten(agent, slot, f"its learner failed: {problem}")
-            slot.failed, slot.learner, slot.round = True, None, None
-            slot.queue.clear()
-            damaged = isinstance(error, checkpoints.CheckpointError) and error.damaged
-            return [BrainFailed(agent, slot.generation, problem, damaged), *unwritten]
+            return self._failed(agent, slot, error)
         return []
+
+    def _failed(self, agent: str, slot: Slot, error: Exception) -> list[ToEngine]:
+        """The brain's learner failed: it is gone, and the engine hears why."""
+        problem = describe(error)
+        log.warning("brain '%s' failed in the trainer: %s", agent, problem)
+        unwritten = _unwritten(agent, slot, f"its learner failed: {problem}")
+        slot.failed, slot.learner, slot.round = True, None, None
+        slot.queue.clear()
+        damaged = isinstance(error, checkpoints.CheckpointError) and error.damaged
+        return [BrainFailed(agent, slot.generation, problem, damaged), *unwritten]
+
+    # -- rounds of several brains as one batched step ---------------------------------------
+
+    def _train_together(self, agent: str, slot: Slot, batches: int) -> list[ToEngine] | None:
+        """The brain's round, and the rounds due of other waiting brains of its shape, as one
+        batched step (``server/batched.py``); None if no other brain can join it (the round
+        then runs alone). The members are the brains that have used the least of the
+        trainer's time, as the fair queue would have picked them next, and as many as fit in
+        GROUP_SLICE_S by their last batched round's time."""
+        together = self._together
+        key = together.key(slot.learner)
+        if key is None:
+            return None
+        most = FIRST_GROUPED
+        if key in self._member_seconds:
+            most = int(GROUP_SLICE_S / max(self._member_seconds[key], 1e-6))
+        most = max(2, min(MOST_GROUPED, most))
+        members, answers = [(agent, slot)], []
+        for other in self.queue.waiting():
+            if len(members) >= most:
+                break
+            joined = self._joins(other, key, batches, answers)
+            if joined is not None:
+                members.append((other, joined))
+        if len(members) == 1:
+            return answers or None  # a brain that failed as it was looked at is answered
+        started = self._clock()
+        try:
+            outcomes = together.train([s.learner for _, s in members], batches)
+        except Exception as error:  # not one brain's: every member's round fails, they go on
+            log.exception("a batched round of %d brains failed", len(members))
+            outcomes = [error] * len(members)
+        self._member_seconds[key] = (self._clock() - started) / len(members)
+        for other, member in members:
+            if other != agent:
+                self._grouped.append(other)
+            answers += self._round_answer(other, member, outcomes.pop(0))
+        return answers
+
+    def _joins(self, agent: str, key: Hashable, batches: int, answers: list) -> Slot | None:
+        """The slot of waiting brain ``agent`` if its next work is a round that can join a
+        batched round of ``key`` and ``batches``; its transitions and tuning queued before
+        the round are taken first, as its own unit of work would. A brain that fails meanwhile
+        adds its answers to ``answers``."""
+        slot = self.slots.get(agent)
+        if agent in self.retired or slot is None or slot.failed or slot.round is not None:
+            return None
+        if slot.learner is None:
+            return None
+        try:
+            while slot.queue and isinstance(slot.queue[0], Add | Frame | Configure):
+                self._take(slot, slot.queue.popleft())
+            if not slot.queue:
+                return None
+            head = slot.queue[0]
+            if not isinstance(head, Train) or head.batches != batches:
+                return None
+            if self._together.key(slot.learner) != key:
+                return None
+        except Exception as error:
+            answers += self._failed(agent, slot, error)
+            self.queue.take(agent)
+            self._grouped.append(agent)
+            return None
+        slot.queue.popleft()
+        self.queue.take(agent)
+        return slot
+
+    def _take(self, slot: Slot, message: Add | Frame | Configure) -> None:
+        match message:
+            case Add(transition=transition):
+                slot.learner.add(transition)
+            case Frame() as frame:
+                slot.learner.add_frame(frame)
+            case Configure(hyperparameters=hp):
+                slot.learner.configure(self._parse_hp(hp))
+
+    def _round_answer(self, agent: str, slot: Slot, outcome: Any) -> list[ToEngine]:
+        """What the engine hears of a round of the brain that ran in a batched step."""
+        learner = slot.learner
+        if isinstance(outcome, Exception):  # a diverged round: the learner's weights are finite
+            slot.owes_weights, slot.weights_sent_at = False, self._clock()
+            return [RoundFailed(agent, slot.generation, describe(outcome), learner.weights())]
+        if outcome is None:  # fewer transitions than a batch
+            owed = learner.weights() if slot.owes_weights else None
+            slot.owes_weights, slot.weights_sent_at = False, self._clock()
+            return [Untrained(agent, slot.generation, owed)]
+        return [self._trained(agent, slot, outcome)]
 
     def _continue(self, agent: str, slot: Slot, stopping: Callable[[], bool]) -> list[ToEngine]:
         """Epochs of the brain's round for up to TIME_SLICE_S (one at least): a round of
@@ -264,8 +386,11 @@ class Trainer:
             slot.round = None
             outcome = learner.finish_round(round_)
         except Exception as error:  # a diverged round: the learner's weights are finite
-            slot.round, slot.owes_weights, slot.weights_sent_at = None, False, self._clock()
-            return [RoundFailed(agent, slot.generation, describe(error), learner.weights())]
+            slot.round = None
+            return self._round_answer(agent, slot, error)
+        return [self._trained(agent, slot, outcome)]
+
+    def _trained(self, agent: str, slot: Slot, outcome: Any) -> Trained:
         # While the brain has another round queued and its weights went lately, the next
         # round's supersede these: only they need to travel. Whatever answers this brain next
         # brings them, so they cannot be lost.
@@ -275,17 +400,15 @@ class Trainer:
         )
         if not slot.owes_weights:
             slot.weights_sent_at = now
-        return [
-            Trained(
-                agent,
-                slot.generation,
-                outcome.loss,
-                outcome.epochs,
-                outcome.buffer_fill,
-                outcome.seconds,
-                None if slot.owes_weights else learner.weights(),
-            )
-        ]
+        return Trained(
+            agent,
+            slot.generation,
+            outcome.loss,
+            outcome.epochs,
+            outcome.buffer_fill,
+            outcome.seconds,
+            None if slot.owes_weights else slot.learner.weights(),
+        )
 
     def _save(self, agent: str, slot: Slot, save: Save) -> ToEngine:
         """A checkpoint of the brain; a failure to write one fails the save, not the brain."""
@@ -362,6 +485,7 @@ def warmed_up(device: str, threads: int) -> Any:
 def new_trainer(torch_device: Any) -> Trainer:
     """A Trainer whose learners train on ``torch_device`` (a warmed-up one)."""
     from protocol.hyperparameters import Hyperparameters
+    from server import batched
     from server.learner import Learner
 
     def make_learner(build: Create | Load) -> Learner:
@@ -383,7 +507,8 @@ def new_trainer(torch_device: Any) -> Trainer:
             build.frame_shape,
         )
 
-    return Trainer(make_learner, Hyperparameters.model_validate)
+    together = Together(batched.group_key, batched.train_together)
+    return Trainer(make_learner, Hyperparameters.model_validate, together=together)
 
 
 def trainer_main(

@@ -37,7 +37,16 @@ from server.messages import (
     Untrained,
 )
 from server.scheduler import FairQueue
-from server.trainer import DROPPED, REPLACED_BY_LOAD, WEIGHTS_EVERY_S, Trainer, new_trainer
+from server.trainer import (
+    DROPPED,
+    FIRST_GROUPED,
+    GROUP_SLICE_S,
+    REPLACED_BY_LOAD,
+    WEIGHTS_EVERY_S,
+    Together,
+    Trainer,
+    new_trainer,
+)
 from server.weights import Snapshot
 
 
@@ -288,6 +297,141 @@ def test_fair_queue_orders_by_time_used() -> None:
     queue.ready("b")
     queue.charge("b", 1.0)  # charged while waiting: still there, under its new time
     assert "b" in queue and queue.pop() == "b"
+
+
+# -- brains of one shape train as one batched step ---------------------------------------------
+
+
+class ScriptedTogether:
+    """Stands in for server/batched.py: learners share a key by their ``shape``; a batched
+    round of n costs ``seconds`` + n x ``per_member`` on the clock, and records its members
+    (each learner's added transitions as they were when it ran)."""
+
+    def __init__(self, clock: Clock, shapes: dict, seconds=0.001, per_member=0.0001):
+        self.clock, self.shapes, self.seconds, self.per_member = clock, shapes, seconds, per_member
+        self.groups: list[list[tuple[str, list]]] = []
+        self.names: dict[int, str] = {}
+
+    def key(self, learner) -> str | None:
+        return self.shapes.get(self.names[id(learner)])
+
+    def train(self, learners: list, batches: int) -> list:
+        self.groups.append([(self.names[id(lr)], list(lr.added), batches) for lr in learners])
+        self.clock.now += self.seconds + self.per_member * len(learners)
+        for learner in learners:
+            learner.rounds += 1
+        share = (self.seconds + self.per_member * len(learners)) / len(learners)
+        return [RoundOutcome(0.5, 1, 4, share) for _ in learners]
+
+
+def grouped_trainer(shapes: dict, **kw) -> tuple[Trainer, Clock, dict, ScriptedTogether]:
+    trainer, clock, learners = trainer_with(**{name: (0.001, []) for name in shapes})
+    together = ScriptedTogether(clock, shapes, **kw)
+    trainer._together = Together(together.key, together.train)
+    run_all(trainer)  # the Creates
+    together.names = {id(learner): name for name, learner in learners.items()}
+    return trainer, clock, learners, together
+
+
+def members(together: ScriptedTogether) -> list[list[str]]:
+    return [sorted(name for name, _, _ in group) for group in together.groups]
+
+
+def test_due_rounds_of_brains_of_one_shape_run_as_one_batched_step() -> None:
+    shapes = {"a": "x", "b": "x", "c": "x", "other": "y", "alone": None}
+    trainer, _, learners, together = grouped_trainer(shapes)
+    for agent in shapes:
+        trainer.accept(Add(agent, 1, f"{agent}-t"))
+        trainer.accept(Train(agent, 1))
+    answers = run_all(trainer)
+    assert members(together) == [["a", "b", "c"]]  # "other" and "alone" have no partner
+    trained = [m for m in answers if isinstance(m, Trained)]
+    assert sorted(m.agent for m in trained) == sorted(shapes)  # every round answered once
+    assert all(m.snapshot is not None for m in trained)  # no round of theirs is left queued
+    # Each member's transitions queued before its round were taken before it ran.
+    assert all(added == [f"{name}-t"] for name, added, _ in together.groups[0])
+    assert all(learners[name].rounds == 1 for name in shapes)
+
+
+def test_a_batched_rounds_time_is_shared_by_its_members_and_a_light_brain_is_not_starved():
+    """64 brains of one shape with rounds always due, beside a brain of a shape of its own:
+    each member is charged its share of a batched step, so every brain gets an equal share of
+    the trainer's time, as without batching. The lone brain's 1 ms round goes about once for
+    every 6.4 rounds of each member (a 10 ms step of 64 is 0.16 ms a member)."""
+    shapes = {f"m{i}": "x" for i in range(64)} | {"lone": "y"}
+    trainer, _, learners, together = grouped_trainer(shapes, seconds=0.01, per_member=0.0)
+    for _ in range(20):
+        for agent in shapes:
+            trainer.accept(Train(agent, 1))
+    order = [m.agent for m in run_all(trainer) if isinstance(m, Trained)]
+    assert all(learners[name].rounds == 20 for name in shapes)
+    last_member = max(i for i, agent in enumerate(order) if agent != "lone")
+    lone_meanwhile = order[:last_member].count("lone")
+    assert 2 <= lone_meanwhile <= 5, lone_meanwhile  # 20 / 6.4, give or take the first steps
+    # Once the step's time is known, most steps are of all 64 at once.
+    assert [len(group) for group in together.groups].count(64) >= 15, together.groups
+
+
+def test_a_round_waits_for_the_work_queued_before_it_and_folded_rounds_go_with_their_like():
+    shapes = {"a": "x", "saving": "x", "folded": "x", "folded2": "x"}
+    trainer, _, _, together = grouped_trainer(shapes)
+    trainer.accept(Train("a", 1))
+    trainer.accept(Save("saving", 1, 1, "/nonexistent", {}, False))  # its checkpoint first
+    trainer.accept(Train("saving", 1))
+    trainer.accept(Train("folded", 1, 3))
+    trainer.accept(Train("folded2", 1, 3))
+    run_all(trainer)
+    assert ["folded", "folded2"] in members(together)
+    assert all(batches == 3 for name, _, batches in together.groups[0] if "folded" in name)
+    assert all("saving" not in names or "a" not in names for names in members(together))
+
+
+def test_a_batched_round_takes_as_many_members_as_fit_in_its_slice() -> None:
+    shapes = {f"m{i}": "x" for i in range(64)}
+    # A member's round takes 10 ms: GROUP_SLICE_S fits 5 of them.
+    trainer, _, _, together = grouped_trainer(shapes, seconds=0.0, per_member=0.01)
+    for _ in range(3):
+        for agent in shapes:
+            trainer.accept(Train(agent, 1))
+    run_all(trainer)
+    sizes = [len(group) for group in together.groups]
+    assert sizes[0] == FIRST_GROUPED  # nothing measured yet
+    assert max(sizes[1:]) == round(GROUP_SLICE_S / 0.01), sizes
+
+
+def test_brains_trained_batched_in_a_trainer_end_as_each_would_trained_alone() -> None:
+    """Real learners: eight brains of one shape in a training process's Trainer, their rounds
+    batched, against the same messages in a Trainer that runs every round alone."""
+    hp = Hyperparameters(batch_size=8, buffer_size=64, epochs=2, nodes=16).to_wire()
+    batched, alone = new_trainer(torch.device("cpu")), new_trainer(torch.device("cpu"))
+    alone._together = None
+    rng = np.random.default_rng(0)
+    agents = [f"b{i}" for i in range(8)]
+    messages = [Create(agent, 1, hp, 4, seed) for seed, agent in enumerate(agents)]
+    for _ in range(6):
+        for agent in agents:
+            for _ in range(4):
+                obs, after = rng.random(4, np.float32), rng.random(4, np.float32)
+                step = Transition(obs, 0, int(rng.integers(1, 9)), float(rng.random()), after, False)
+                messages.append(Add(agent, 1, step.packed()))
+            messages.append(Train(agent, 1))
+    for trainer in (batched, alone):
+        for message in messages:
+            trainer.accept(message)
+    answers = {id(trainer): run_all(trainer) for trainer in (batched, alone)}
+    assert batched._member_seconds, "no round ran batched"
+    losses = {
+        key: {a: [m.loss for m in found if isinstance(m, Trained) and m.agent == a] for a in agents}
+        for key, found in answers.items()
+    }
+    for agent in agents:
+        assert len(losses[id(batched)][agent]) == 5  # the first Train found 4 of a batch of 8
+        assert losses[id(batched)][agent] == pytest.approx(losses[id(alone)][agent], rel=1e-4)
+    for agent in agents:
+        together, solo = batched.slots[agent].learner, alone.slots[agent].learner
+        assert together.rounds == solo.rounds
+        for a, b in zip(together.net.parameters(), solo.net.parameters(), strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
 
 
 # -- every Save is answered once ----------------------------------------------------------------
