@@ -25,7 +25,9 @@ Cases: one CartPole-sized brain (4 numbers, 2 x 128, 2 actions, BatchSize 64, Ep
 keys of ``clients/gym_bridge.GAME_SETTINGS``, the engine's defaults otherwise), 8 and 64 such
 brains on one Trainer against as many bare loops stepped one after another, and one
 MinAtar-sized image brain (10 x 10 frames of 4 channels, its one 3 x 3 convolution of
-``server/convspec.py``, 1 x 128, 6 actions, BatchSize 32) against a bare loop of the same CNN.
+``server/convspec.py``, 1 x 128, 6 actions, BatchSize 32) against a bare loop of the same CNN;
+and, for what a game that tunes nothing gets, 1 and 8 brains of the engine's defaults (2 x 64,
+8 actions, Epochs 10: ten gradient steps a round) and of 2 x 256 with Epochs 1.
 Each case runs without (``none``) and with (``busy``) the game beside it: ``busy`` is a second
 process spinning ``while True: pass`` for the whole measurement, standing in for a game that
 runs as fast as it can (on a 2-core machine it leaves this process one core, as a game would);
@@ -87,6 +89,10 @@ MINATAR = hyperparameter_payload(
     Epochs=1,
     Gamma=0.99,
 )
+# The engine's defaults (NeuroStudio's Epochs 10 among them) on a brain of 8 actions, and a
+# larger network: what a game that sends no tuning gets, for the PERFORMANCE.md paragraph.
+DEFAULTS = hyperparameter_payload(MaxActions=8)
+WIDE = hyperparameter_payload(GAME_SETTINGS, MaxActions=8, Nodes=256)
 MINATAR_FRAME = (4, 10, 10)  # (C, H, W): Breakout's 4 object channels
 FILL = 2_000  # transitions stored before the first measured round
 MAX_PENDING = 2  # the training process's rounds in flight (issue 26's lockstep)
@@ -190,14 +196,16 @@ class BareLoop:
             best = net(next_state).argmax(dim=1, keepdim=True)
             next_q = self.target(next_state).gather(1, best).squeeze(1)
             targets = self.reward[index] + hp.gamma * next_q * (1.0 - self.done[index])
-        q_taken = net(state).gather(1, self.action[index].unsqueeze(1)).squeeze(1)
-        loss = nn.functional.smooth_l1_loss(q_taken, targets)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        nn.utils.clip_grad_norm_(self.parameters, hp.grad_clip)
-        self.optimizer.step()
+        for _ in range(hp.epochs):  # a round: its targets fixed, Epochs steps towards them
+            q_taken = net(state).gather(1, self.action[index].unsqueeze(1)).squeeze(1)
+            loss = nn.functional.smooth_l1_loss(q_taken, targets)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(self.parameters, hp.grad_clip)
+            self.optimizer.step()
         with torch.no_grad():
-            torch._foreach_lerp_(self.target_parameters, self.parameters, hp.tau)
+            tau = 1.0 - (1.0 - hp.tau) ** hp.epochs
+            torch._foreach_lerp_(self.target_parameters, self.parameters, tau)
         return 1
 
 
@@ -385,6 +393,10 @@ CASES = [
     Case("CartPole, Trainer", 64, CARTPOLE, None, TrainerSide),
     Case("MinAtar image, Learner", 1, MINATAR, MINATAR_FRAME, LearnerSide),
     Case("MinAtar image, Trainer", 1, MINATAR, MINATAR_FRAME, TrainerSide),
+    Case("defaults (2 x 64, Epochs 10), Trainer", 1, DEFAULTS, None, TrainerSide),
+    Case("defaults (2 x 64, Epochs 10), Trainer", 8, DEFAULTS, None, TrainerSide),
+    Case("2 x 256, Epochs 1, Trainer", 1, WIDE, None, TrainerSide),
+    Case("2 x 256, Epochs 1, Trainer", 8, WIDE, None, TrainerSide),
 ]
 
 
@@ -442,7 +454,7 @@ def main() -> int:
         action="append",
         help="what runs beside (default: both, in turn)",
     )
-    parser.add_argument("--cases", type=int, nargs="*", help="indexes into the cases (0-6)")
+    parser.add_argument("--cases", type=int, nargs="*", help="indexes into the cases (0-10)")
     parser.add_argument(
         "--profile",
         type=int,

@@ -348,8 +348,7 @@ def _start(learner: Learner, batches: int) -> Round | None:
     hp = learner.hp
     if len(learner.buffer) < hp.batch_size:
         return None
-    for group in learner.optimizer.param_groups:
-        group["lr"] = hp.learning_rate * hp.learning_rate_decay**learner.rounds
+    learner.set_round_learning_rate(batches)
     batch, index = learner._sample(batches * hp.batch_size)
     if batch.steps is None:
         batch = batch._replace(steps=torch.ones_like(batch.reward))

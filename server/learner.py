@@ -172,13 +172,24 @@ class Learner:
         if len(self.buffer) < hp.batch_size:
             return None
         started = time.perf_counter()
-        for group in self.optimizer.param_groups:
-            group["lr"] = hp.learning_rate * hp.learning_rate_decay**self.rounds
+        self.set_round_learning_rate(batches)
         batch, index = self._sample(batches * hp.batch_size)
         targets = qnet.td_targets(
             self.net, batch, hp.gamma, self.target_net, hp.double_dqn, self.noise
         )
         return Round(batch, index, targets, hp.epochs, time.perf_counter() - started)
+
+    def set_round_learning_rate(self, batches: int) -> None:
+        """LearningRate for the next round: decayed by its rounds so far (LearningRateDecay),
+        and for a round of folded batches raised by the square root of their number, the
+        square-root rule for Adam (Malladi et al., 2022): one step on k batches then moves
+        about as far as the k steps it stands for would, in the noise the larger sample
+        leaves. Measured free-running (suite.py, CartPole-v1, 5 seeds, 2 cores): 4/5 seeds at
+        475 within 50k steps with it, 2/5 without (docs/PERFORMANCE.md)."""
+        hp = self.hp
+        rate = hp.learning_rate * hp.learning_rate_decay**self.rounds * batches**0.5
+        for group in self.optimizer.param_groups:
+            group["lr"] = rate
 
     def step_round(self, round_: "Round") -> None:
         """The round's next epoch. Raises qnet.TrainingDiverged if the loss was not finite (the

@@ -407,8 +407,11 @@ def test_a_folded_round_draws_the_owed_rounds_batches_into_its_sample() -> None:
     for _ in range(HP.batch_size + 1):
         observe(b)
     deliver(b, learner)
-    for batches in (1, 3):
+    for batches in (1, 4):
         assert len(learner.start_round(batches).batch.state) == batches * HP.batch_size
+        # One step on k batches, at sqrt(k) times the rate (the square-root rule for Adam).
+        rate = learner.optimizer.param_groups[0]["lr"]
+        assert rate == pytest.approx(HP.learning_rate * batches**0.5)
 
 
 def test_weights_lag_counts_the_rounds_whose_weights_have_not_come_yet() -> None:
