@@ -6,6 +6,7 @@ per sampled batch, then ``Epochs`` passes: the targets stay fixed during a round
 round from chasing its own updates.
 """
 
+import inspect
 import math
 import weakref
 from collections.abc import Callable
@@ -14,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 from torch import nn
+from torch.optim.adam import adam as adam_update
 
 from server import convspec
 from server.weights import Weights
@@ -259,12 +261,72 @@ def gradient_step(
     value = loss.item()
     if not math.isfinite(value):
         raise TrainingDiverged(f"loss {value} is not finite; keep rewards within about -1e6..1e6")
-    optimizer.zero_grad(set_to_none=True)
+    weights = parameters(net)
+    for weight in weights:  # optimizer.zero_grad(set_to_none=True), without its machinery
+        weight.grad = None
     loss.backward()
     if grad_clip > 0:
-        nn.utils.clip_grad_norm_(parameters(net), grad_clip)
-    optimizer.step()
+        clip_gradients(weights, grad_clip)
+    adam_step(optimizer)
     return value, errors
+
+
+# torch.nn.utils.clip_grad_norm_'s: the gradients are scaled by max / (norm + this), at most 1.
+CLIP_EPSILON = 1e-6
+
+
+def clip_gradients(weights: list[torch.Tensor], max_norm: float) -> None:
+    """``clip_grad_norm_(weights, max_norm)``: the same norm of the norms and the same scale,
+    in three foreach operations without its checks and grouping (about 0.1 ms a step)."""
+    grads = [w.grad for w in weights if w.grad is not None]
+    total = torch.linalg.vector_norm(torch.stack(torch._foreach_norm(grads)))
+    torch._foreach_mul_(grads, (max_norm / (total + CLIP_EPSILON)).clamp(max=1.0))
+
+
+# The keyword arguments this torch's functional Adam takes (they changed between 2.1 and 2.13).
+_ADAM_KEYWORDS = set(inspect.signature(adam_update).parameters)
+
+
+def adam_step(optimizer: torch.optim.Optimizer) -> None:
+    """``optimizer.step()`` for ``adam``'s optimizer (one group, no closure), without the
+    machinery around each call (hooks, profiler ranges, a compile guard, the grouping: about
+    0.2 ms, a tenth of a small network's round, in benchmarks/trainer_throughput.py's
+    profile): its state made as ``step`` makes it (``_init_group``), then the function
+    ``step`` calls, on the same settings. Another optimizer, or a torch without
+    ``_init_group``, steps as usual."""
+    if not isinstance(optimizer, torch.optim.Adam) or not hasattr(optimizer, "_init_group"):
+        optimizer.step()
+        return
+    group = optimizer.param_groups[0]
+    params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, steps = [], [], [], [], [], []
+    with torch.no_grad():
+        has_complex = optimizer._init_group(
+            group, params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, steps
+        )
+        settings = {
+            "amsgrad": group["amsgrad"],
+            "has_complex": has_complex,
+            "beta1": group["betas"][0],
+            "beta2": group["betas"][1],
+            "lr": group["lr"],
+            "weight_decay": group["weight_decay"],
+            "eps": group["eps"],
+            "maximize": group["maximize"],
+            "foreach": group["foreach"],
+            "capturable": group["capturable"],
+            "differentiable": group["differentiable"],
+            "fused": group["fused"],
+            "decoupled_weight_decay": group.get("decoupled_weight_decay", False),
+        }
+        adam_update(
+            params,
+            grads,
+            exp_avgs,
+            exp_avg_sqs,
+            max_exp_avg_sqs,
+            steps,
+            **{key: value for key, value in settings.items() if key in _ADAM_KEYWORDS},
+        )
 
 
 def train_round(

@@ -152,3 +152,29 @@ def test_numpy_forward_matches_torch_for_each_activation(activation) -> None:
     weights = qnet.snapshot(net)
     assert weights.activation == activation
     np.testing.assert_allclose(q_values(weights, states), expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("fused", [True, None], ids=["fused", "foreach"])
+def test_the_direct_adam_step_and_clip_are_the_optimizers_own_bit_for_bit(fused) -> None:
+    """gradient_step skips optimizer.step's and clip_grad_norm_'s machinery: the weights and
+    Adam's state must be exactly what they would have made (a checkpoint holds that state)."""
+    torch.manual_seed(0)
+    net = qnet.build_q_network(7, 32, 2, 3)
+    twin = copy.deepcopy(net)
+    fast = torch.optim.Adam(net.parameters(), lr=0.01, fused=fused)
+    usual = torch.optim.Adam(twin.parameters(), lr=0.01, fused=fused)
+    for _ in range(5):
+        x = torch.randn(16, 7)
+        for network in (net, twin):
+            for weight in network.parameters():
+                weight.grad = None
+            network(x).pow(2).mean().backward()
+        qnet.clip_gradients(qnet.parameters(net), 0.5)
+        qnet.adam_step(fast)
+        torch.nn.utils.clip_grad_norm_(twin.parameters(), 0.5)
+        usual.step()
+    for mine, theirs in zip(net.parameters(), twin.parameters(), strict=True):
+        assert torch.equal(mine, theirs)
+    for index, state in usual.state_dict()["state"].items():
+        for key, value in state.items():
+            assert torch.equal(fast.state_dict()["state"][index][key], value), key
