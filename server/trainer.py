@@ -229,7 +229,8 @@ class Trainer:
         slot = retired[0] if retired else self.slots[agent]
         started = self._clock()
         self._grouped: list[str] = []  # brains whose rounds ran beside this one's, batched
-        answers = self._run(agent, slot, stopping)
+        self._also: list[ToEngine] = []  # answers for brains that failed as they were looked at
+        answers = self._run(agent, slot, stopping) + self._also
         worked = [agent, *self._grouped]
         for brain in worked:  # a batched round's time is shared by its members
             self.queue.charge(brain, (self._clock() - started) / len(worked))
@@ -303,11 +304,11 @@ class Trainer:
         for other in self.queue.waiting():
             if len(members) >= most:
                 break
-            joined = self._joins(other, key, batches, answers)
+            joined = self._joins(other, key, batches)
             if joined is not None:
                 members.append((other, joined))
         if len(members) == 1:
-            return answers or None  # a brain that failed as it was looked at is answered
+            return None
         started = self._clock()
         try:
             outcomes = together.train([s.learner for _, s in members], batches)
@@ -321,11 +322,11 @@ class Trainer:
             answers += self._round_answer(other, member, outcomes.pop(0))
         return answers
 
-    def _joins(self, agent: str, key: Hashable, batches: int, answers: list) -> Slot | None:
+    def _joins(self, agent: str, key: Hashable, batches: int) -> Slot | None:
         """The slot of waiting brain ``agent`` if its next work is a round that can join a
         batched round of ``key`` and ``batches``; its transitions and tuning queued before
         the round are taken first, as its own unit of work would. A brain that fails meanwhile
-        adds its answers to ``answers``."""
+        is answered with this unit's answers, and leaves the queue."""
         slot = self.slots.get(agent)
         if agent in self.retired or slot is None or slot.failed or slot.round is not None:
             return None
@@ -342,9 +343,8 @@ class Trainer:
             if self._together.key(slot.learner) != key:
                 return None
         except Exception as error:
-            answers += self._failed(agent, slot, error)
+            self._also += self._failed(agent, slot, error)
             self.queue.take(agent)
-            self._grouped.append(agent)
             return None
         slot.queue.popleft()
         self.queue.take(agent)

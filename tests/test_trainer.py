@@ -386,6 +386,27 @@ def test_a_round_waits_for_the_work_queued_before_it_and_folded_rounds_go_with_t
     assert all("saving" not in names or "a" not in names for names in members(together))
 
 
+@pytest.mark.parametrize("others", [["b"], ["b", "c"]], ids=["alone", "with another"])
+def test_a_brain_that_fails_as_it_would_join_fails_alone_and_the_round_still_runs(others):
+    shapes = {name: "x" for name in ["a", *others]}
+    trainer, _, learners, together = grouped_trainer(shapes)
+
+    def broken(hp) -> None:
+        raise MemoryError("Unable to allocate 4.5 PiB for an array")
+
+    learners["b"].configure = broken
+    trainer.accept(Train("a", 1))
+    trainer.accept(Configure("b", 1, {"Gamma": 0.5}))
+    trainer.accept(Train("b", 1))
+    for other in others[1:]:
+        trainer.accept(Train(other, 1))
+    answers = run_all(trainer)
+    assert [m.agent for m in answers if isinstance(m, BrainFailed)] == ["b"]
+    trained = sorted(m.agent for m in answers if isinstance(m, Trained))
+    assert trained == sorted(["a", *others[1:]])  # every round that was due is answered
+    assert members(together) == ([["a", "c"]] if "c" in others else [])
+
+
 def test_a_batched_round_takes_as_many_members_as_fit_in_its_slice() -> None:
     shapes = {f"m{i}": "x" for i in range(64)}
     # A member's round takes 10 ms: GROUP_SLICE_S fits 5 of them.
