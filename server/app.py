@@ -787,6 +787,7 @@ class Engine:
         agent = decoded.message.agent
         unknown = self.registry.unknown_keys(agent, decoded.unknown_keys)
         entry = await self.registry.lives.delete(agent)
+        self.registry.holds.settle()  # answers held for a deleted brain go now
         if self.tensorboard is not None:
             self.tensorboard.forget(agent)
         for agents in self._agents_of.values():
@@ -811,6 +812,7 @@ class Engine:
         decoded = decode(model, payload, self.limits)
         request = decoded.message
         entry = await (act(request) if model is not AgentRequest else act(request.agent))
+        self.registry.holds.settle()  # a reset or load leaves no round pending to wait for
         await self._tell(
             sid, [entry, *self.registry.unknown_keys(entry.agent, decoded.unknown_keys)]
         )

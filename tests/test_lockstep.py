@@ -6,7 +6,7 @@ import asyncio
 import os
 import signal
 
-from harness import Recorder, problem_of, stop_cleanly, transition, unique_agent
+from harness import Recorder, problem_of, steady, stop_cleanly, transition, unique_agent
 from test_supervision import trainer_pids
 
 from clients.embedded import EmbeddedEngine
@@ -73,9 +73,49 @@ async def test_a_held_answer_goes_after_the_bound_and_says_training_was_behind(
         assert [a["TrainingBehind"] for a in answers] == [False, True, True, True], answers
         assert [a["PendingRounds"] for a in answers] == [1, 2, 3, 4]
         assert answers[0]["WaitedMs"] == 0
-        assert all(a["WaitedMs"] >= 300 for a in answers[1:]), answers
-        assert last["TrainingBehind"] and last["WaitedMs"] >= 300, last
+        # About the bound (the event loop's timers may fire a millisecond early).
+        assert all(a["WaitedMs"] >= 290 for a in answers[1:]), answers
+        assert last["TrainingBehind"] and last["WaitedMs"] >= 290, last
         await rec.trainers_running()
+    finally:
+        stop_cleanly(engine)
+
+
+async def test_a_held_answer_goes_when_its_brain_is_deleted_or_reset(recorder_factory) -> None:
+    """The bound is a minute here: the held answers come back because their brain no longer
+    has rounds to wait for, not because the bound passed."""
+    engine = EmbeddedEngine(["--lockstep-wait-ms", "60000"])
+    engine.start()
+    try:
+        rec = await recorder_factory(engine.url)
+        await rec.trainers_running()
+        small = {"BatchSize": 2, "BufferSize": 50, "Epochs": 1, "Lockstep": 1}
+        deleted, reset = unique_agent("deleted"), unique_agent("reset")
+        for agent in (deleted, reset):
+            await rec.learn(transition(agent, **small))
+            await rec.learn(transition(agent, PreviousObservations=None, **small))
+            await steady(rec, agent, timeout=60)  # its first round is done
+        (pid,) = await trainer_pids(rec)
+        os.kill(pid, signal.SIGSTOP)  # rounds stay pending: the next answers are held
+        try:
+            for agent in (deleted, reset):  # one round pending: within Lockstep 1
+                assert (await rec.learn(transition(agent, **small)))["PendingRounds"] == 1
+            games = [await recorder_factory(engine.url) for _ in range(2)]
+            held = [
+                asyncio.create_task(
+                    game.call("CallLearningEngine", transition(agent, **small), timeout=30)
+                )
+                for game, agent in zip(games, (deleted, reset), strict=True)
+            ]
+            await asyncio.sleep(0.5)  # both are held by now (nothing asserts on this time)
+            assert not any(task.done() for task in held)
+            await rec.call("DeleteBrain", {"Agent": deleted})
+            await rec.call("ResetBrain", {"Agent": reset})
+            answers = await asyncio.gather(*held)  # within their 30 s, not the bound's 60
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        assert all(answer["WaitedMs"] > 0 for answer in answers), answers
+        assert not any(answer["TrainingBehind"] for answer in answers), answers
     finally:
         stop_cleanly(engine)
 
