@@ -255,12 +255,8 @@ class Trainer:
                         return [Created(agent, slot.generation, slot.learner.weights())]
                     case Save() as save:
                         return [self._save(agent, slot, save)]
-                    case Add(transition=transition):
-                        slot.learner.add(transition)
-                    case Frame() as frame:
-                        slot.learner.add_frame(frame)
-                    case Configure(hyperparameters=hp):
-                        slot.learner.configure(self._parse_hp(hp))
+                    case Add() | Frame() | Configure() as taken:
+                        self._take(slot, taken)
                     case Train(batches=batches):
                         if self._together is not None and slot is self.slots.get(agent):
                             grouped = self._train_together(agent, slot, batches)
@@ -351,6 +347,7 @@ class Trainer:
         return slot
 
     def _take(self, slot: Slot, message: Add | Frame | Configure) -> None:
+        """A transition, a frame or new tuning into the brain's learner."""
         match message:
             case Add(transition=transition):
                 slot.learner.add(transition)

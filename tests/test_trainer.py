@@ -433,7 +433,9 @@ def test_brains_trained_batched_in_a_trainer_end_as_each_would_trained_alone() -
         for agent in agents:
             for _ in range(4):
                 obs, after = rng.random(4, np.float32), rng.random(4, np.float32)
-                step = Transition(obs, 0, int(rng.integers(1, 9)), float(rng.random()), after, False)
+                step = Transition(
+                    obs, 0, int(rng.integers(1, 9)), float(rng.random()), after, False
+                )
                 messages.append(Add(agent, 1, step.packed()))
             messages.append(Train(agent, 1))
     for trainer in (batched, alone):
