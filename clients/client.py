@@ -282,11 +282,12 @@ class EngineClient:
         """Wait until at most ``lag`` of the rounds pending at ``prediction`` are unfinished.
 
         For simulations that run faster than real time and want each step to see the
-        training a slower game would have given it ("lockstep"). The engine's answers never
-        wait for training; this waits on the client's side, for ``ReceiveLoss`` events.
-        With ``lag`` n the simulation may run up to n rounds ahead of training, so its steps
-        and the rounds overlap; keep n below the engine's --max-pending-rounds, past which
-        rounds are skipped.
+        training a slower game would have given it ("lockstep"). The engine's answers do not
+        wait for training unless the brain sends ``Lockstep`` (the engine's own lockstep, for
+        clients that cannot wait like this); this waits on the client's side, for
+        ``ReceiveLoss`` events. With ``lag`` n the simulation may run up to n rounds ahead of
+        training, so its steps and the rounds overlap; keep n below the engine's
+        --max-pending-rounds, past which rounds are folded into later ones.
         """
         target = prediction.model_version + prediction.pending_rounds - lag
         deadline = asyncio.get_running_loop().time() + (timeout or self.timeout)

@@ -284,23 +284,27 @@ def _adam_step(stack: _Stack, group: dict) -> None:
     for lr in set(lrs):
         mine = [j for j in range(len(params)) if lrs[j % len(stack)] == lr]
         every = len(mine) == len(params)
+        settings = {
+            "foreach": group["foreach"],
+            "fused": group["fused"],
+            "capturable": group["capturable"],
+            "differentiable": group["differentiable"],
+            "decoupled_weight_decay": group.get("decoupled_weight_decay", False),
+            "amsgrad": group["amsgrad"],
+            "beta1": group["betas"][0],
+            "beta2": group["betas"][1],
+            "lr": lr,
+            "weight_decay": group["weight_decay"],
+            "eps": group["eps"],
+            "maximize": group["maximize"],
+        }
         adam_update(
             *(ts if every else [ts[j] for j in mine] for ts in (params, grads, exp_avgs)),
             exp_avg_sqs if every else [exp_avg_sqs[j] for j in mine],
             [],
             steps if every else [steps[j] for j in mine],
-            foreach=group["foreach"],
-            fused=group["fused"],
-            capturable=group["capturable"],
-            differentiable=group["differentiable"],
-            decoupled_weight_decay=group.get("decoupled_weight_decay", False),
-            amsgrad=group["amsgrad"],
-            beta1=group["betas"][0],
-            beta2=group["betas"][1],
-            lr=lr,
-            weight_decay=group["weight_decay"],
-            eps=group["eps"],
-            maximize=group["maximize"],
+            # The keywords this torch takes (decoupled_weight_decay came in 2.7, say).
+            **{key: value for key, value in settings.items() if key in qnet.ADAM_KEYWORDS},
         )
     stack.online.grad = None
 
@@ -399,7 +403,7 @@ def _train(learners: Sequence[Learner], rounds: dict[int, Round], results: list)
             members, stack, targets = _peel(stack, members, rounds, finite_losses, results)
             continue  # the same epoch again for the brains that go on
         if epoch == 0:
-            for i, row in zip(members, errors.numpy(), strict=True):
+            for i, row in zip(members, errors.cpu().numpy(), strict=True):
                 rounds[i].td_error = row
         for i, value in zip(members, values, strict=True):
             rounds[i].losses.append(value)

@@ -361,7 +361,8 @@ class Brain:
             else:
                 self.rounds_skipped += 1
             return
-        batches, self._owed_rounds = 1 + self._owed_rounds, 0
+        # Within the cap as it is now: a tuning since may have made each batch dearer.
+        batches, self._owed_rounds = min(1 + self._owed_rounds, most_batches), 0
         self.rounds_folded += batches - 1
         self.pending_rounds += 1
         self.messages.append(Train(self.name, self.generation, batches))

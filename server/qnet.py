@@ -284,7 +284,7 @@ def clip_gradients(weights: list[torch.Tensor], max_norm: float) -> None:
 
 
 # The keyword arguments this torch's functional Adam takes (they changed between 2.1 and 2.13).
-_ADAM_KEYWORDS = set(inspect.signature(adam_update).parameters)
+ADAM_KEYWORDS = set(inspect.signature(adam_update).parameters)
 
 
 def adam_step(optimizer: torch.optim.Optimizer) -> None:
@@ -325,7 +325,7 @@ def adam_step(optimizer: torch.optim.Optimizer) -> None:
             exp_avg_sqs,
             max_exp_avg_sqs,
             steps,
-            **{key: value for key, value in settings.items() if key in _ADAM_KEYWORDS},
+            **{key: value for key, value in settings.items() if key in ADAM_KEYWORDS},
         )
 
 

@@ -182,6 +182,10 @@ class BrainRegistry:
         if lockstep:  # another call of the brain may come meanwhile: this one's state is kept
             bound = self.limits.lockstep_wait_ms / 1000
             waited = await self.holds.until_caught_up(brain, lockstep, bound)
+        if waited and len(features) != len(brain.newest_features):
+            # Another call rebuilt the brain for observations of another width meanwhile:
+            # this state cannot go through its network; its newest state's answer goes.
+            features = brain.newest_features
         prediction = brain.answer(features, call.action_selected)
         if waited:
             behind = self.holds.behind(brain, lockstep)

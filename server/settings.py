@@ -243,10 +243,17 @@ def auto_trainers(cores: int) -> int:
 
 
 def usable_cores() -> int:
-    """The CPU cores this process may run on (its affinity, where the system has one)."""
-    if hasattr(os, "sched_getaffinity"):
-        return len(os.sched_getaffinity(0))
-    return os.cpu_count() or 1
+    """The CPU cores this process may run on: its affinity where the system has one, and no
+    more than a container's CPU quota (cgroup v2 cpu.max: a pod limited to 2 CPUs on a
+    32-core host has 2)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    try:
+        quota, period = Path("/sys/fs/cgroup/cpu.max").read_text().split()[:2]
+        if quota != "max" and int(period) > 0:
+            cores = min(cores or 1, max(1, int(quota) // int(period)))
+    except (OSError, ValueError):  # no cgroup v2 here, or no quota
+        pass
+    return cores or 1
 
 
 RAY_ONLY = ("ray_token_file", "cluster_name", "learners", "learner_cpus", "learner_gpus")

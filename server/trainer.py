@@ -20,7 +20,8 @@ A round due joins the rounds due of other waiting brains of its shape (the same 
 Epochs and BatchSize: ``server/batched.py``), picked in the fair queue's order, and they run
 as one batched step, each brain's result as if it had trained alone; each is charged its share
 of the step's time, so fairness keeps its meaning. Small networks' rounds cost PyTorch's
-per-operation overhead more than arithmetic, which a batched step pays once for all.
+per-operation overhead more than arithmetic, which a batched step pays once for all; heavy
+rounds (more than half of GROUP_SLICE_S) are arithmetic, and train alone.
 
 Every Save it accepts is answered once, Saved or SaveFailed, since the engine marks the brain
 as saving until it hears (``store.py``): a Save asked before a newer Create (the
@@ -79,12 +80,14 @@ TIME_SLICE_S = 0.02
 # brain's next round, older than its newest round (docs/PERFORMANCE.md).
 WEIGHTS_EVERY_S = 0.005
 # Brains of one shape whose rounds are due train as one batched step (server/batched.py): at
-# most this many, and as many as their last batched round says fit in this long, so that a
-# batched round holds the trainer from other brains no longer than a heavy round's slice.
-# A shape not measured yet starts with FIRST_GROUPED (its rounds may be heavy).
+# most this many, and as many as their last round says fit in this long, so that a batched
+# round holds the trainer from other brains little longer than a heavy round's slice. A
+# shape's first round runs alone, to be measured; a shape whose round takes more than half of
+# this always runs alone (batching gains nothing on rounds of arithmetic, and a batched round
+# is not cut into slices).
 MOST_GROUPED = 64
-FIRST_GROUPED = 8
 GROUP_SLICE_S = 0.05
+UNKNOWN = object()  # a slot's group key before it is asked for
 # A stop's SIGTERM can overtake the Saves and the Stop the engine wrote just before it (they
 # may still wait in its end of the pipe): after a SIGTERM the process reads on until Stop
 # comes, for this long at most (a SIGTERM sent by someone else brings no Stop).
@@ -102,6 +105,7 @@ class Slot:
         "failed",
         "owes_weights",
         "weights_sent_at",
+        "key",
     )
 
     def __init__(self, generation: int):
@@ -112,6 +116,7 @@ class Slot:
         self.failed = False  # BrainFailed was answered: this generation's messages are dropped
         self.owes_weights = False  # its last round left its weights for the next to bring
         self.weights_sent_at = float("-inf")  # on the trainer's clock
+        self.key: Any = UNKNOWN  # its learner's group key (server/batched.py), once asked
 
 
 class Together(NamedTuple):
@@ -250,7 +255,7 @@ class Trainer:
             while slot.queue:
                 match slot.queue.popleft():
                     case Create() | Load() as build:
-                        slot.learner = self._make_learner(build)
+                        slot.learner, slot.key = self._make_learner(build), UNKNOWN
                         slot.weights_sent_at = self._clock()
                         return [Created(agent, slot.generation, slot.learner.weights())]
                     case Save() as save:
@@ -284,18 +289,17 @@ class Trainer:
 
     def _train_together(self, agent: str, slot: Slot, batches: int) -> list[ToEngine] | None:
         """The brain's round, and the rounds due of other waiting brains of its shape, as one
-        batched step (``server/batched.py``); None if no other brain can join it (the round
-        then runs alone). The members are the brains that have used the least of the
-        trainer's time, as the fair queue would have picked them next, and as many as fit in
-        GROUP_SLICE_S by their last batched round's time."""
-        together = self._together
-        key = together.key(slot.learner)
-        if key is None:
+        batched step (``server/batched.py``); None if it runs alone: no other brain can join
+        it, its shape has not been measured yet, or its rounds are too heavy. The members are
+        the brains that have used the least of the trainer's time, as the fair queue would
+        have picked them next, and as many as fit in GROUP_SLICE_S by the shape's last round."""
+        key = self._key(slot)
+        seconds = self._member_seconds.get(key)
+        if key is None or seconds is None:
             return None
-        most = FIRST_GROUPED
-        if key in self._member_seconds:
-            most = int(GROUP_SLICE_S / max(self._member_seconds[key], 1e-6))
-        most = max(2, min(MOST_GROUPED, most))
+        most = min(MOST_GROUPED, int(GROUP_SLICE_S / max(seconds, 1e-6)))
+        if most < 2:
+            return None
         members, answers = [(agent, slot)], []
         for other in self.queue.waiting():
             if len(members) >= most:
@@ -307,16 +311,25 @@ class Trainer:
             return None
         started = self._clock()
         try:
-            outcomes = together.train([s.learner for _, s in members], batches)
+            outcomes = self._together.train([s.learner for _, s in members], batches)
         except Exception as error:  # not one brain's: every member's round fails, they go on
             log.exception("a batched round of %d brains failed", len(members))
             outcomes = [error] * len(members)
         self._member_seconds[key] = (self._clock() - started) / len(members)
-        for other, member in members:
+        for (other, member), outcome in zip(members, outcomes, strict=True):
             if other != agent:
                 self._grouped.append(other)
-            answers += self._round_answer(other, member, outcomes.pop(0))
+            try:
+                answers += self._round_answer(other, member, outcome)
+            except Exception as error:  # that brain's alone: the others are answered
+                answers += self._failed(other, member, error)
         return answers
+
+    def _key(self, slot: Slot) -> Hashable | None:
+        """The group key of the slot's learner, kept until its tuning changes."""
+        if slot.key is UNKNOWN:
+            slot.key = self._together.key(slot.learner)
+        return slot.key
 
     def _joins(self, agent: str, key: Hashable, batches: int) -> Slot | None:
         """The slot of waiting brain ``agent`` if its next work is a round that can join a
@@ -336,7 +349,7 @@ class Trainer:
             head = slot.queue[0]
             if not isinstance(head, Train) or head.batches != batches:
                 return None
-            if self._together.key(slot.learner) != key:
+            if self._key(slot) != key:
                 return None
         except Exception as error:
             self._also += self._failed(agent, slot, error)
@@ -355,6 +368,7 @@ class Trainer:
                 slot.learner.add_frame(frame)
             case Configure(hyperparameters=hp):
                 slot.learner.configure(self._parse_hp(hp))
+                slot.key = UNKNOWN  # Epochs or BatchSize may have changed
 
     def _round_answer(self, agent: str, slot: Slot, outcome: Any) -> list[ToEngine]:
         """What the engine hears of a round of the brain that ran in a batched step."""
@@ -385,6 +399,8 @@ class Trainer:
         except Exception as error:  # a diverged round: the learner's weights are finite
             slot.round = None
             return self._round_answer(agent, slot, error)
+        if self._together is not None and (key := self._key(slot)) is not None:
+            self._member_seconds.setdefault(key, outcome.seconds)  # a shape's first: alone
         return [self._trained(agent, slot, outcome)]
 
     def _trained(self, agent: str, slot: Slot, outcome: Any) -> Trained:

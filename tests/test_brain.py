@@ -400,6 +400,11 @@ def test_rounds_owed_past_the_backlog_are_folded_into_the_next_round_s_sample() 
     b.pending_rounds -= 1
     b.schedule(max_pending=2, most_batches=4)  # nothing owed now: one batch again
     assert [t.batches for t in sent(b, Train)][-1] == 1
+    for _ in range(3):  # owed under a cap of 4, then a tuning makes each batch dearer
+        b.schedule(max_pending=2, most_batches=4)
+    b.pending_rounds -= 1
+    b.schedule(max_pending=2, most_batches=2)
+    assert [t.batches for t in sent(b, Train)][-1] == 2  # within the cap as it is now
 
 
 def test_a_folded_round_draws_the_owed_rounds_batches_into_its_sample() -> None:

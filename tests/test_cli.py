@@ -140,3 +140,18 @@ def test_trainers_auto_leaves_a_core_to_answers_and_one_to_the_game() -> None:
     for bad in ("0", "65", "many"):
         with pytest.raises(ValueError, match="trainers"):
             parse_settings(["--trainers", bad])
+
+
+def test_usable_cores_keeps_to_a_containers_cpu_quota(monkeypatch, tmp_path) -> None:
+    from server import settings as module
+
+    real = Path.read_text
+
+    def quota(path, *args, **kwargs):
+        if str(path) == "/sys/fs/cgroup/cpu.max":
+            return "150000 100000\n"  # 1.5 CPUs: a pod of --cpus 1.5
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(module.os, "sched_getaffinity", lambda _: set(range(32)), raising=False)
+    monkeypatch.setattr(Path, "read_text", quota)
+    assert module.usable_cores() == 1

@@ -39,7 +39,6 @@ from server.messages import (
 from server.scheduler import FairQueue
 from server.trainer import (
     DROPPED,
-    FIRST_GROUPED,
     GROUP_SLICE_S,
     REPLACED_BY_LOAD,
     WEIGHTS_EVERY_S,
@@ -324,12 +323,17 @@ class ScriptedTogether:
         return [RoundOutcome(0.5, 1, 4, share) for _ in learners]
 
 
-def grouped_trainer(shapes: dict, **kw) -> tuple[Trainer, Clock, dict, ScriptedTogether]:
+def grouped_trainer(
+    shapes: dict, measured: bool = True, **kw
+) -> tuple[Trainer, Clock, dict, ScriptedTogether]:
+    """Brains of 1 ms rounds alone; ``measured``: as if each shape's first round had run."""
     trainer, clock, learners = trainer_with(**{name: (0.001, []) for name in shapes})
     together = ScriptedTogether(clock, shapes, **kw)
     trainer._together = Together(together.key, together.train)
     run_all(trainer)  # the Creates
     together.names = {id(learner): name for name, learner in learners.items()}
+    if measured:
+        trainer._member_seconds = {shape: 0.001 for shape in shapes.values() if shape}
     return trainer, clock, learners, together
 
 
@@ -338,19 +342,37 @@ def members(together: ScriptedTogether) -> list[list[str]]:
 
 
 def test_due_rounds_of_brains_of_one_shape_run_as_one_batched_step() -> None:
-    shapes = {"a": "x", "b": "x", "c": "x", "other": "y", "alone": None}
-    trainer, _, learners, together = grouped_trainer(shapes)
+    shapes = {"first": "x", "a": "x", "b": "x", "c": "x", "other": "y", "alone": None}
+    trainer, _, learners, together = grouped_trainer(shapes, measured=False)
     for agent in shapes:
         trainer.accept(Add(agent, 1, f"{agent}-t"))
         trainer.accept(Train(agent, 1))
     answers = run_all(trainer)
-    assert members(together) == [["a", "b", "c"]]  # "other" and "alone" have no partner
+    # The shape's first round runs alone, measured; then the others of its shape as one.
+    # "other" and "alone" have no partner.
+    assert members(together) == [["a", "b", "c"]]
     trained = [m for m in answers if isinstance(m, Trained)]
     assert sorted(m.agent for m in trained) == sorted(shapes)  # every round answered once
     assert all(m.snapshot is not None for m in trained)  # no round of theirs is left queued
     # Each member's transitions queued before its round were taken before it ran.
     assert all(added == [f"{name}-t"] for name, added, _ in together.groups[0])
     assert all(learners[name].rounds == 1 for name in shapes)
+
+
+def test_brains_whose_rounds_are_heavy_train_alone() -> None:
+    """A batched round is not cut into slices: rounds that take more than half of
+    GROUP_SLICE_S alone are never batched, so a light brain is not held up behind them."""
+    shapes = {name: "big" for name in "abcd"}
+    trainer, clock, learners = trainer_with(**{n: (GROUP_SLICE_S * 0.6, []) for n in shapes})
+    together = ScriptedTogether(clock, shapes)
+    trainer._together = Together(together.key, together.train)
+    run_all(trainer)
+    together.names = {id(learner): name for name, learner in learners.items()}
+    for _ in range(3):
+        for agent in shapes:
+            trainer.accept(Train(agent, 1))
+    run_all(trainer)
+    assert together.groups == [] and all(learners[n].rounds == 3 for n in shapes)
 
 
 def test_a_batched_rounds_time_is_shared_by_its_members_and_a_light_brain_is_not_starved():
@@ -416,7 +438,7 @@ def test_a_batched_round_takes_as_many_members_as_fit_in_its_slice() -> None:
             trainer.accept(Train(agent, 1))
     run_all(trainer)
     sizes = [len(group) for group in together.groups]
-    assert sizes[0] == FIRST_GROUPED  # nothing measured yet
+    assert sizes[0] == round(GROUP_SLICE_S / 0.001)  # by the shape's first round: 1 ms
     assert max(sizes[1:]) == round(GROUP_SLICE_S / 0.01), sizes
 
 
