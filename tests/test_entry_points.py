@@ -297,6 +297,16 @@ def test_ipc_benchmark_smoke() -> None:
         assert f"| {end} |" in out, out
 
 
+def test_trainer_throughput_benchmark_smoke() -> None:
+    out = run(
+        "benchmarks/trainer_throughput.py",
+        *("--cases", "1", "8", "--game", "none", "--slices", "1", "--seconds", "0.2"),
+    ).stdout
+    for row in ("CartPole, Trainer | 1 |", "defaults (2 x 64, Epochs 10), Trainer | 8 |"):
+        [line] = [line for line in out.splitlines() if row in line]
+        assert re.search(r"\| \d+\.\d\dx \| none \|$", line), line
+
+
 def test_checkpoints_benchmark_smoke() -> None:
     out = run(
         "benchmarks/checkpoints.py",
