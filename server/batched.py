@@ -27,6 +27,7 @@ replay of that stream costs per-brain operations that would undo the gain).
 
 import math
 import time
+import weakref
 from collections.abc import Hashable, Sequence
 from typing import NamedTuple
 
@@ -92,9 +93,27 @@ def _parameters(net: nn.Module) -> list[torch.Tensor]:
     ]
 
 
+# Each learner's group key, with what it was computed from: a key is asked for every member of
+# every batched round, and computing one (~27 us) was 7% of a 64-brain step.
+_KEYS: "weakref.WeakKeyDictionary[Learner, tuple[tuple, Hashable | None]]" = (
+    weakref.WeakKeyDictionary()
+)
+
+
 def group_key(learner: Learner) -> Hashable | None:
     """Equal for learners whose rounds ``train_together`` runs as one step; None for one it
-    cannot batch (an image brain, noisy nets, an optimizer other than qnet.adam's)."""
+    cannot batch (an image brain, noisy nets, an optimizer other than qnet.adam's). Computed
+    again when the learner's tuning, networks, optimizer or frame store are new objects."""
+    sources = (learner.hp, learner.net, learner.target_net, learner.optimizer, learner.frames)
+    known = _KEYS.get(learner)
+    if known is not None and all(a is b for a, b in zip(known[0], sources, strict=True)):
+        return known[1]
+    key = _group_key(learner)
+    _KEYS[learner] = (sources, key)
+    return key
+
+
+def _group_key(learner: Learner) -> Hashable | None:
     hp = learner.hp
     layers = _layers(learner.net) if learner.frames is None else None
     if layers is None:
@@ -317,22 +336,17 @@ def _finite(stack: _Stack) -> list[bool]:
 
 
 def _update_targets(stack: _Stack, epochs: int) -> None:
-    """``Learner.finish_round``'s target rule per brain, after ``rounds`` counted the round:
-    a TargetUpdate hard copy when it is due, else Polyak by 1 - (1 - Tau)^epochs."""
+    """``Learner.target_rule`` per brain, after its round was counted: hard copies where
+    due, Polyak for the others, each as one operation on the stack."""
     if stack.target is None:
         return
-    hps = [learner.hp for learner in stack.learners]
-    copies = [
-        hp.target_update > 0 and learner.rounds % hp.target_update == 0
-        for hp, learner in zip(hps, stack.learners, strict=True)
-    ]
-    taus = [0.0 if hp.target_update > 0 else 1.0 - (1.0 - hp.tau) ** epochs for hp in hps]
+    rules = [learner.target_rule(epochs) for learner in stack.learners]
     with torch.no_grad():
-        if any(tau > 0 for tau in taus):
-            tau = stack.column(taus)
+        if any(tau > 0 for _, tau in rules):
+            tau = stack.column([tau for _, tau in rules])
             stack.target.mul_(1.0 - tau).addcmul_(stack.online.detach(), tau)
-        if any(copies):
-            rows = torch.tensor([i for i, copy in enumerate(copies) if copy])
+        if any(copy for copy, _ in rules):
+            rows = torch.tensor([i for i, (copy, _) in enumerate(rules) if copy])
             stack.target[rows] = stack.online.detach()[rows]
 
 
@@ -348,15 +362,11 @@ def _solo(learner: Learner, round_: Round) -> RoundOutcome | Exception:
 
 
 def _start(learner: Learner, batches: int) -> Round | None:
-    """``Learner.start_round(batches)`` up to its targets, which the group computes at once."""
-    hp = learner.hp
-    if len(learner.buffer) < hp.batch_size:
-        return None
-    learner.set_round_learning_rate(batches)
-    batch, index = learner._sample(batches * hp.batch_size)
-    if batch.steps is None:
-        batch = batch._replace(steps=torch.ones_like(batch.reward))
-    return Round(batch, index, torch.empty(0), hp.epochs, 0.0)
+    """``Learner.sample_round``, with the n-step counts that a group's targets take."""
+    round_ = learner.sample_round(batches)
+    if round_ is not None and round_.batch.steps is None:
+        round_.batch = round_.batch._replace(steps=torch.ones_like(round_.batch.reward))
+    return round_
 
 
 def train_together(
@@ -440,17 +450,7 @@ def _peel(
 def _finish(stack: _Stack, members: list[int], rounds: dict[int, Round], results: list) -> None:
     """``Learner.finish_round`` for brains whose weights are finite: rounds, priorities, the
     target network, then the stack back into each learner."""
-    for learner in stack.learners:
-        learner.rounds += 1
+    for i, learner in zip(members, stack.learners, strict=True):
+        results[i] = learner.count_round(rounds[i])
     _update_targets(stack, len(rounds[members[0]].losses))
     stack.scatter()
-    for i, learner in zip(members, stack.learners, strict=True):
-        round_ = rounds[i]
-        if learner.hp.prioritized_replay:
-            learner.buffer.update_priorities(round_.index, round_.td_error)
-        results[i] = RoundOutcome(
-            loss=sum(round_.losses) / len(round_.losses),
-            epochs=len(round_.losses),
-            buffer_fill=len(learner.buffer),
-            seconds=0.0,
-        )

@@ -168,16 +168,27 @@ class Learner:
         """A round of Epochs gradient steps on one sample of ``batches`` x BatchSize (more
         than one: rounds folded into it, ``messages.Train``), its targets computed now and
         fixed for all its epochs. None if the buffer holds fewer transitions than a batch."""
+        started = time.perf_counter()
+        round_ = self.sample_round(batches)
+        if round_ is None:
+            return None
+        hp = self.hp
+        round_.targets = qnet.td_targets(
+            self.net, round_.batch, hp.gamma, self.target_net, hp.double_dqn, self.noise
+        )
+        round_.seconds = time.perf_counter() - started
+        return round_
+
+    def sample_round(self, batches: int = 1) -> "Round | None":
+        """``start_round`` up to its targets (``server/batched.py`` computes a group's at
+        once): the round's learning rate and sample; None if the buffer holds fewer
+        transitions than a batch."""
         hp = self.hp
         if len(self.buffer) < hp.batch_size:
             return None
-        started = time.perf_counter()
         self.set_round_learning_rate(batches)
         batch, index = self._sample(batches * hp.batch_size)
-        targets = qnet.td_targets(
-            self.net, batch, hp.gamma, self.target_net, hp.double_dqn, self.noise
-        )
-        return Round(batch, index, targets, hp.epochs, time.perf_counter() - started)
+        return Round(batch, index, torch.empty(0), hp.epochs, 0.0)
 
     def set_round_learning_rate(self, batches: int) -> None:
         """LearningRate for the next round: decayed by its rounds so far (LearningRateDecay),
@@ -219,25 +230,38 @@ class Learner:
         """Priorities, the target network, and a check that the weights are finite (if not,
         WeightsDiverged: the learner is back at its last finite weights, with a fresh
         optimizer)."""
-        hp = self.hp
         started = time.perf_counter()
         qnet.reset_noise(self.net, self.noise)  # answers until the next round: unused noise
         self._keep_finite()
-        self.rounds += 1
-        if hp.prioritized_replay:
-            self.buffer.update_priorities(round_.index, round_.td_error)
+        outcome = self.count_round(round_)
         if self.target_net is not None:
-            if hp.target_update > 0:  # a game's hard copies win over the soft default
-                if self.rounds % hp.target_update == 0:
-                    self.target_net.load_state_dict(self.net.state_dict())
-            else:  # Tau is per gradient step, so one value suits any Epochs
-                qnet.polyak(self.target_net, self.net, 1.0 - (1.0 - hp.tau) ** len(round_.losses))
+            copy, tau = self.target_rule(len(round_.losses))
+            if copy:
+                self.target_net.load_state_dict(self.net.state_dict())
+            elif tau:
+                qnet.polyak(self.target_net, self.net, tau)
+        return outcome._replace(seconds=round_.seconds + time.perf_counter() - started)
+
+    def count_round(self, round_: "Round") -> RoundOutcome:
+        """A finished round counted, its priorities updated: its outcome (``seconds`` 0)."""
+        self.rounds += 1
+        if self.hp.prioritized_replay:
+            self.buffer.update_priorities(round_.index, round_.td_error)
         return RoundOutcome(
             loss=sum(round_.losses) / len(round_.losses),
             epochs=len(round_.losses),
             buffer_fill=len(self.buffer),
-            seconds=round_.seconds + time.perf_counter() - started,
+            seconds=0.0,
         )
+
+    def target_rule(self, epochs: int) -> tuple[bool, float]:
+        """What the target network takes after a round of ``epochs`` (counted): (a hard copy
+        now, Polyak's weight otherwise). A game's TargetUpdate hard copies win over the soft
+        default; Tau is per gradient step, so one value suits any Epochs."""
+        hp = self.hp
+        if hp.target_update > 0:
+            return self.rounds % hp.target_update == 0, 0.0
+        return False, 1.0 - (1.0 - hp.tau) ** epochs
 
     def train_round(self, stopping: Callable[[], bool] = lambda: False) -> RoundOutcome | None:
         """A whole round at once (``stopping`` is checked between epochs): what tests and

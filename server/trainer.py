@@ -87,7 +87,6 @@ WEIGHTS_EVERY_S = 0.005
 # is not cut into slices).
 MOST_GROUPED = 64
 GROUP_SLICE_S = 0.05
-UNKNOWN = object()  # a slot's group key before it is asked for
 # A stop's SIGTERM can overtake the Saves and the Stop the engine wrote just before it (they
 # may still wait in its end of the pipe): after a SIGTERM the process reads on until Stop
 # comes, for this long at most (a SIGTERM sent by someone else brings no Stop).
@@ -105,7 +104,6 @@ class Slot:
         "failed",
         "owes_weights",
         "weights_sent_at",
-        "key",
     )
 
     def __init__(self, generation: int):
@@ -116,7 +114,6 @@ class Slot:
         self.failed = False  # BrainFailed was answered: this generation's messages are dropped
         self.owes_weights = False  # its last round left its weights for the next to bring
         self.weights_sent_at = float("-inf")  # on the trainer's clock
-        self.key: Any = UNKNOWN  # its learner's group key (server/batched.py), once asked
 
 
 class Together(NamedTuple):
@@ -255,7 +252,7 @@ class Trainer:
             while slot.queue:
                 match slot.queue.popleft():
                     case Create() | Load() as build:
-                        slot.learner, slot.key = self._make_learner(build), UNKNOWN
+                        slot.learner = self._make_learner(build)
                         slot.weights_sent_at = self._clock()
                         return [Created(agent, slot.generation, slot.learner.weights())]
                     case Save() as save:
@@ -326,10 +323,7 @@ class Trainer:
         return answers
 
     def _key(self, slot: Slot) -> Hashable | None:
-        """The group key of the slot's learner, kept until its tuning changes."""
-        if slot.key is UNKNOWN:
-            slot.key = self._together.key(slot.learner)
-        return slot.key
+        return self._together.key(slot.learner)
 
     def _joins(self, agent: str, key: Hashable, batches: int) -> Slot | None:
         """The slot of waiting brain ``agent`` if its next work is a round that can join a
@@ -368,7 +362,6 @@ class Trainer:
                 slot.learner.add_frame(frame)
             case Configure(hyperparameters=hp):
                 slot.learner.configure(self._parse_hp(hp))
-                slot.key = UNKNOWN  # Epochs or BatchSize may have changed
 
     def _round_answer(self, agent: str, slot: Slot, outcome: Any) -> list[ToEngine]:
         """What the engine hears of a round of the brain that ran in a batched step."""

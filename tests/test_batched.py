@@ -281,6 +281,17 @@ def test_group_key_joins_what_may_differ_and_refuses_what_it_cannot_batch() -> N
     )
 
 
+def test_group_key_follows_new_tuning_once_it_was_asked_for() -> None:
+    base, other = learner(0), learner(1)
+    assert batched.group_key(base) == batched.group_key(other)
+    other.configure(Hyperparameters(**{**SMALL, "epochs": 2}))  # a game's Configure
+    assert batched.group_key(base) != batched.group_key(other)
+    with pytest.raises(ValueError, match="one group_key"):
+        batched.train_together([base, other])
+    other.configure(Hyperparameters(**SMALL))
+    assert batched.group_key(base) == batched.group_key(other)
+
+
 def test_the_batched_parameters_are_the_networks_own_in_their_order() -> None:
     for keys in ({}, {"dueling": True}, {"layers": 0}):
         made = learner(0, **keys)
