@@ -6,8 +6,10 @@ the same shape, and does nothing else) under the same load, in one run.
 answer is back), each driving its own agent with blueprint-style messages: every
 hyperparameter in every CallLearningEngine, as an Unreal blueprint sends them. The figure is
 CPU seconds of the serving process (utime + stime from /proc, the engine's training process
-not counted) per answered call. The bare server and the engine are measured in alternating
-slices, so that the machine's drift falls on both; medians over the slices, and the ratio.
+not counted) per answered call, and beside it the games' median round trip (the games'
+process shares the cores, so part of that is theirs). The bare server and the engine are
+measured in alternating slices, so that the machine's drift falls on both; medians over the
+slices, and the ratios.
 The engine is measured twice: with its default answers (the ack and the event, as the bare
 server sends them) and for clients that connect with ``Answers: "ack"`` (the ack alone).
 Training is kept out of the way (``LearningStarts`` above what a run sends): on 2 cores its
@@ -56,7 +58,7 @@ def _payload(event: str, agent: str, rng: random.Random, last: int, lights: str)
     }
 
 
-async def _game(url: str, agent: str, event: str, auth: dict | None, phase: dict) -> int:
+async def _game(url: str, agent: str, event: str, auth: dict | None, phase: dict) -> list[float]:
     import socketio
 
     client = socketio.AsyncClient(reconnection=False)
@@ -66,19 +68,22 @@ async def _game(url: str, agent: str, event: str, auth: dict | None, phase: dict
     first = _payload("CallLearningEngine", agent, rng, 0, "1011")
     await client.call("CallLearningEngine", first, timeout=30)
     phase["connected"] += 1
-    calls, last, lights = 0, 1, first["Observations"]
+    round_trips, last, lights = [], 1, first["Observations"]
     while phase["now"] != "stop":
         payload = _payload(event, agent, rng, last, lights)
+        sent = time.perf_counter()
         await client.call(event, payload, timeout=30)
-        calls += phase["now"] == "count"
+        if phase["now"] == "count":
+            round_trips.append(time.perf_counter() - sent)
         last, lights = payload.get("ActionSelected", last), payload["Observations"]
     await client.disconnect()
-    return calls
+    return round_trips
 
 
 def _games_main(url: str, prefix: str, event: str, auth: dict | None, commands, results) -> None:
     """The games' process: all connected, then the calls answered between "count" and
-    "stop" (free-running before, so the servers are warm when counting starts)."""
+    "stop" and their median round trip (free-running before, so the servers are warm when
+    counting starts)."""
 
     async def run() -> None:
         phase = {"now": "warm", "connected": 0}
@@ -93,13 +98,15 @@ def _games_main(url: str, prefix: str, event: str, auth: dict | None, commands, 
         for step in ("count", "stop"):
             assert await loop.run_in_executor(None, commands.get) == step
             phase["now"] = step
-        results.put(sum(await asyncio.gather(*games)))
+        round_trips = [t for game in await asyncio.gather(*games) for t in game]
+        results.put((len(round_trips), statistics.median(round_trips)))
 
     asyncio.run(run())
 
 
 def cpu_per_call(url: str, pid: int, prefix: str, event: str, seconds: float, auth: dict | None):
-    """One slice: (CPU µs of process ``pid`` per answered call, answered calls/s)."""
+    """One slice: (CPU µs of process ``pid`` per answered call, answered calls/s, the calls'
+    median round trip in ms)."""
     context = mp.get_context("spawn")
     commands, results = context.Queue(), context.Queue()
     games = context.Process(
@@ -113,9 +120,9 @@ def cpu_per_call(url: str, pid: int, prefix: str, event: str, seconds: float, au
     time.sleep(seconds)
     spent, elapsed = _cpu_seconds([pid]) - before, time.perf_counter() - started
     commands.put("stop")
-    calls = results.get(timeout=60)
+    calls, round_trip = results.get(timeout=60)
     games.join(10)
-    return spent / calls * 1e6, calls / elapsed
+    return spent / calls * 1e6, calls / elapsed, round_trip * 1e3
 
 
 SERVERS = {
@@ -146,17 +153,21 @@ def main() -> int:
     print(
         f"CPU of the serving process per answered call, {GAMES} free-running games, "
         f"{args.slices} alternating slices of {args.seconds:g} s each (medians; ratio: of "
-        "the slices' ratios to the bare server's slice beside them)"
+        "the slices' ratios to the bare server's slice beside them; p50: the games' median "
+        "round trip)"
     )
-    print("event              | server                | µs/call | ratio | calls/s")
+    print("event              | server                | µs/call | ratio | calls/s | p50 ms | ratio")
     for event in EVENTS:
         bare = figures[(event, "bare server")]
         for name in SERVERS:
             ours = figures[(event, name)]
             ratios = [o[0] / b[0] for o, b in zip(ours, bare, strict=True)]
+            p50_ratios = [o[2] / b[2] for o, b in zip(ours, bare, strict=True)]
             print(
                 f"{event:<18} | {name:<21} | {statistics.median(o[0] for o in ours):7.0f} | "
                 f"{statistics.median(ratios):5.2f} | {statistics.median(o[1] for o in ours):7.0f}"
+                f" | {statistics.median(o[2] for o in ours):6.2f} | "
+                f"{statistics.median(p50_ratios):5.2f}"
             )
     return 0
 

@@ -233,6 +233,15 @@ class EngineServer(socketio.AsyncServer):
         if not await self._cut_if_not_reading(eio_sid):
             await super()._send_eio_packet(eio_sid, eio_pkt)
 
+    async def emit_to(self, sid: str, event: str, data: Any) -> None:
+        """``emit(event, data, to=sid)``, sent at once: python-socketio's emit makes a task per
+        recipient and waits for it, which was a third of an answer's event (and let the
+        client's writer send the event and the ack apart). A client gone is sent nothing."""
+        eio_sid = self.manager.eio_sid_from_sid(sid, "/")
+        if eio_sid is not None:
+            event_packet = self.packet_class(packet.EVENT, namespace="/", data=[event, data])
+            await self._send_packet(eio_sid, event_packet)
+
     async def _cut_if_not_reading(self, eio_sid: str) -> bool:
         """True if the client has MaxQueuedBytes or MaxQueuedPackets waiting: it is then
         disconnected."""
@@ -608,7 +617,7 @@ class Engine:
             self.limits.max_events_per_second, self.limits.max_calls_in_flight, limits=self.limits
         )
         log.info("client %s connected from %s (%d connected)", sid, peer, self.connections)
-        await self.sio.emit(events.RECEIVE_ENGINE_INFO, self.engine_info().to_wire(), to=sid)
+        await self.sio.emit_to(sid, events.RECEIVE_ENGINE_INFO, self.engine_info().to_wire())
 
     async def _disconnect(self, sid: str, reason: Any = None) -> None:
         agents = self._agents_of.pop(sid, set())
@@ -734,7 +743,7 @@ class Engine:
 
     async def _tell(self, sid: str, logs: list[Log]) -> None:
         for entry in logs:
-            await self.sio.emit(events.RECEIVE_LOG, entry.to_wire(), to=sid)
+            await self.sio.emit_to(sid, events.RECEIVE_LOG, entry.to_wire())
 
     async def _answer(self, sid: str, observed: Observed) -> dict:
         await self._tell(sid, observed.logs)
@@ -745,7 +754,7 @@ class Engine:
         form, for the ack (made once for both)."""
         wire = answer.to_wire()
         if sid not in self._acks_only:
-            await self.sio.emit(event, wire, to=sid)
+            await self.sio.emit_to(sid, event, wire)
         return wire
 
     async def _get_status(self, sid: str, payload: Any) -> dict:
@@ -776,7 +785,7 @@ class Engine:
         # Its wire form made once for ack and event: with 1024 brains, encoding it is most of
         # a GetStatus's cost.
         wire = status.to_wire()
-        await self.sio.emit(events.RECEIVE_STATUS, wire, to=sid)
+        await self.sio.emit_to(sid, events.RECEIVE_STATUS, wire)
         return wire
 
     async def _reset_brain(self, sid: str, payload: Any) -> WireModel:

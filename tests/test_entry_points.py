@@ -138,6 +138,19 @@ def test_speed_benchmarks_smoke(script) -> None:
     assert len([line for line in out.splitlines() if line.count("|") >= 4]) >= 3
 
 
+def test_gateway_cost_benchmark_prints_cpu_and_round_trips_beside_the_bare_server() -> None:
+    port = str(free_port())
+    out = run("benchmarks/gateway_cost.py", "--slices", "1", "--seconds", "0.5", "--port", port)
+    rows = [line.split("|") for line in out.stdout.splitlines() if line.count("|") == 6]
+    assert "p50 ms" in rows[0][5]
+    figures = {(r[0].strip(), r[1].strip()): [float(v) for v in r[2:]] for r in rows[1:]}
+    assert len(figures) == 6  # two events x the bare server and the engine's two answers
+    for (event, server), (cpu, ratio, calls, p50, p50_ratio) in figures.items():
+        assert cpu > 0 and calls > 0 and p50 > 0, (event, server)
+        if server == "bare server":
+            assert ratio == p50_ratio == 1.0
+
+
 def test_tabular_baseline_table() -> None:
     out = run("-m", "clients.tabular").stdout
     assert "304" in out and "1200" in out
