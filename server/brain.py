@@ -367,6 +367,18 @@ class Brain:
         self.pending_rounds += 1
         self.messages.append(Train(self.name, self.generation, batches))
 
+    def pay_owed(self, most_batches: int) -> None:
+        """Rounds still owed once none is pending (the game stopped or paused after outrunning
+        its trainer, so no new round comes to carry them): asked for now, as one round of up to
+        ``most_batches`` batches; what is left waits for the next answer."""
+        if not self._owed_rounds or self.pending_rounds:
+            return
+        batches = min(self._owed_rounds, most_batches)
+        self._owed_rounds -= batches
+        self.rounds_folded += batches - 1
+        self.pending_rounds += 1
+        self.messages.append(Train(self.name, self.generation, batches))
+
     # -- what its learner says ------------------------------------------------------------
 
     def created(self, message: Created) -> Note | None:

@@ -45,10 +45,11 @@ from server.frames import frame_text
 from server.images import Frame, Preprocessing
 from server.lifecycle import Learners, Lifecycle, describe_new, log_note
 from server.lockstep import Holds
-from server.messages import ToEngine
+from server.messages import RoundFailed, ToEngine, Trained, Untrained
 from server.store import BrainStore
 
 log = logging.getLogger("neurostudio.registry")
+ROUND_ANSWERS = (Trained, Untrained, RoundFailed)  # what answers a round a brain asked for
 
 MAX_REMEMBERED_UNKNOWN_KEYS = 32  # per agent: past it, unknown keys are no longer reported
 MAX_NAMED_UNKNOWN_KEYS = 10  # per warning
@@ -96,8 +97,15 @@ class BrainRegistry:
         self.holds = Holds(self.brains)  # answers that Lockstep holds for training
 
     def trainer_answered(self, messages: list[ToEngine]) -> None:
-        """A training process's answers: applied, and the answers they caught up released."""
+        """A training process's answers: applied, rounds still owed asked for where none is
+        pending now, and the answers they caught up released."""
         self.lives.trainer_answered(messages)
+        rounds_answered = {m.agent for m in messages if isinstance(m, ROUND_ANSWERS)}
+        for agent in rounds_answered:
+            brain = self.brains.get(agent)
+            if brain is not None and brain.failed is None:
+                brain.pay_owed(self._most_batches(brain))
+                self.lives.flush(brain)
         self.holds.settle()
 
     def trainer_lost(self, index: int, reason: str) -> None:

@@ -407,6 +407,26 @@ def test_rounds_owed_past_the_backlog_are_folded_into_the_next_round_s_sample() 
     assert [t.batches for t in sent(b, Train)][-1] == 2  # within the cap as it is now
 
 
+def test_owed_rounds_are_asked_for_once_none_is_pending() -> None:
+    b = brain()
+    for _ in range(2 + 3):  # 2 go, 3 are owed (a round carrying them takes 4 batches at most)
+        b.schedule(max_pending=2, most_batches=4)
+    b.pay_owed(most_batches=4)
+    assert len(sent(b, Train)) == 2  # rounds are pending: a new round will carry the owed
+    b.pending_rounds = 0  # both answered, and no transition came since
+    b.pay_owed(most_batches=2)  # a tuning made batches dearer meanwhile: 2, then the rest
+    assert [t.batches for t in sent(b, Train)] == [1, 1, 2]
+    assert (b.pending_rounds, b.rounds_folded) == (1, 1)
+    b.pay_owed(most_batches=2)  # the rest waits for that round's answer
+    assert len(sent(b, Train)) == 3
+    b.pending_rounds = 0
+    b.pay_owed(most_batches=2)
+    b.pending_rounds = 0
+    b.pay_owed(most_batches=2)  # nothing owed now
+    assert [t.batches for t in sent(b, Train)] == [1, 1, 2, 1]
+    assert (b.pending_rounds, b.rounds_folded, b.rounds_skipped) == (0, 1, 0)
+
+
 def test_a_folded_round_draws_the_owed_rounds_batches_into_its_sample() -> None:
     b, learner = started()
     for _ in range(HP.batch_size + 1):

@@ -1,6 +1,7 @@
 """Lockstep (protocol 1.2): a brain's answers wait while it has more rounds pending than its
 Lockstep, for at most LockstepWaitMs, and say how long they waited and whether training was
-still behind. Without the key, answers never wait."""
+still behind. Without the key, answers never wait, and the rounds a game outran are owed and
+trained later, even once it stops sending."""
 
 import asyncio
 import os
@@ -116,6 +117,39 @@ async def test_a_held_answer_goes_when_its_brain_is_deleted_or_reset(recorder_fa
             os.kill(pid, signal.SIGCONT)
         assert all(answer["WaitedMs"] > 0 for answer in answers), answers
         assert not any(answer["TrainingBehind"] for answer in answers), answers
+    finally:
+        stop_cleanly(engine)
+
+
+async def test_rounds_a_game_outran_are_trained_after_it_stops_sending(recorder_factory) -> None:
+    """Rounds due while MaxPendingRounds (8) waited are owed; with no transition after them
+    to carry them, they go as one round of their batches once the pending ones are done."""
+    engine = EmbeddedEngine()
+    engine.start()
+    try:
+        rec = await recorder_factory(engine.url)
+        await rec.trainers_running()
+        agent, small = unique_agent("outran"), {"BatchSize": 2, "BufferSize": 100, "Epochs": 1}
+        await rec.learn(transition(agent, **small))
+        await rec.learn(transition(agent, PreviousObservations=None, **small))
+        await steady(rec, agent, timeout=60)  # its first round is done
+        rec.pending("ReceiveLoss")
+        (pid,) = await trainer_pids(rec)
+        os.kill(pid, signal.SIGSTOP)  # the game outruns its training by far
+        try:
+            for _ in range(8 + 5):  # 8 rounds pending, then 5 owed
+                await rec.learn(transition(agent, **small))
+            assert (await rec.brain(agent))["PendingRounds"] == 8
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        losses = [await rec.next("ReceiveLoss", timeout=60) for _ in range(8 + 1)]
+        assert {loss["Agent"] for loss in losses} == {agent}
+        status = await steady(rec, agent, timeout=60)
+        assert (status["PendingRounds"], status["RoundsFolded"], status["RoundsSkipped"]) == (
+            0,
+            5 - 1,  # the 5 owed rounds went as one round of 5 batches
+            0,
+        )
     finally:
         stop_cleanly(engine)
 
