@@ -43,13 +43,14 @@ from server.brain import Brain, Note
 from server.encoding import observation_features, observation_width, uses_convolutions
 from server.frames import frame_text
 from server.images import Frame, Preprocessing
-from server.lifecycle import Learners, Lifecycle, describe_new, log_note
+from server.lifecycle import Learners, Lifecycle, Phase, describe_new, log_note
 from server.lockstep import Holds
 from server.messages import RoundFailed, ToEngine, Trained, Untrained
 from server.store import BrainStore
 
 log = logging.getLogger("neurostudio.registry")
 ROUND_ANSWERS = (Trained, Untrained, RoundFailed)  # what answers a round a brain asked for
+PAYS = frozenset({Phase.RESIDENT, Phase.SAVING})  # phases in which owed rounds are asked for
 
 MAX_REMEMBERED_UNKNOWN_KEYS = 32  # per agent: past it, unknown keys are no longer reported
 MAX_NAMED_UNKNOWN_KEYS = 10  # per warning
@@ -100,12 +101,14 @@ class BrainRegistry:
         """A training process's answers: applied, rounds still owed asked for where none is
         pending now, and the answers they caught up released."""
         self.lives.trainer_answered(messages)
-        rounds_answered = {m.agent for m in messages if isinstance(m, ROUND_ANSWERS)}
-        for agent in rounds_answered:
-            brain = self.brains.get(agent)
-            if brain is not None and brain.failed is None:
-                brain.pay_owed(self._most_batches(brain))
-                self.lives.flush(brain)
+        if not self.lives.frozen:  # a stop has begun: nothing more is asked of training
+            for agent in dict.fromkeys(m.agent for m in messages if isinstance(m, ROUND_ANSWERS)):
+                brain = self.brains.get(agent)
+                # Not while it is being evicted (it is idle and leaving), failed, or its
+                # learner's queue is over its bound.
+                if brain is not None and not brain.behind and self.lives.phase(agent) in PAYS:
+                    brain.pay_owed(self._most_batches(brain))
+                    self.lives.flush(brain)
         self.holds.settle()
 
     def trainer_lost(self, index: int, reason: str) -> None:
