@@ -2,7 +2,7 @@
 
 Observations are stored as encoded features (float32), actions as ints; the action part of
 the state is encoded at sample time, so a transition costs 8 * width + 19 bytes, plus 8 for
-its priority and 16 for the sum tree once prioritized sampling starts
+its priority and 8 for its sum tree leaf once prioritized sampling starts
 (``bytes_per_transition``). The arrays are allocated zeroed; the OS maps their pages on first
 write, so resident memory grows with the transitions stored, not with the capacity. Budgets
 count the whole allocation, though (``allocated_bytes``): a buffer may fill.
@@ -23,6 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from server import sumtree
 from server.sumtree import SumTree
 
 PRIORITY_EPSILON = 0.01  # keeps every transition drawable once its TD error is ~0
@@ -237,16 +238,16 @@ def bytes_per_transition(
     obs_width: int, prioritized: bool = True, obs_dtype: type = np.float32
 ) -> int:
     """Resident bytes one stored transition adds (benchmarks/memory.py measures it): its
-    arrays, its priority, and with prioritized sampling a leaf and, on average, one inner node
-    of the sum tree (8 bytes each). An image brain's frames come on top (``frame_bytes``)."""
-    return _array_bytes(obs_width, obs_dtype) + 8 + (16 if prioritized else 0)
+    arrays, its priority, and with prioritized sampling its leaf of the sum tree (8 bytes
+    each; the tree's inner nodes add about a thirty-second of a leaf). An image brain's frames
+    come on top (``frame_bytes``)."""
+    return _array_bytes(obs_width, obs_dtype) + 8 + (8 if prioritized else 0)
 
 
 def allocated_bytes(room: int, obs_width: int, obs_dtype: type = np.float32) -> int:
     """Bytes a buffer of ``room`` allocates, all of which it may come to use: the arrays, the
-    priorities and the sum tree (two float64 per leaf, leaves a power of two)."""
-    leaves = 1 << max(0, (room - 1).bit_length())
-    return room * (_array_bytes(obs_width, obs_dtype) + 8) + 2 * leaves * 8
+    priorities and the sum tree."""
+    return room * (_array_bytes(obs_width, obs_dtype) + 8) + sumtree.allocated_bytes(room)
 
 
 def _array_bytes(obs_width: int, obs_dtype: type = np.float32) -> int:

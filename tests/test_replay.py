@@ -167,19 +167,22 @@ def test_after_a_shrink_only_held_transitions_are_drawn(alpha) -> None:
 
 
 def test_allocated_bytes_counts_what_a_buffer_may_come_to_use() -> None:
-    # 8 * 4 + 19 bytes per transition, a float64 priority, and a sum tree of two float64
-    # per leaf, leaves a power of two (8 for 5).
-    assert allocated_bytes(5, 4) == 5 * (51 + 8) + 2 * 8 * 8
-    assert allocated_bytes(1, 1) == 27 + 8 + 2 * 8
+    # 8 * 4 + 19 bytes per transition, a float64 priority, and a sum tree of float64 nodes:
+    # leaves in whole blocks of 32, and above them one node a block (and more levels past
+    # 1024 blocks).
+    assert allocated_bytes(5, 4) == 5 * (51 + 8) + 8 * (32 + 1)
+    assert allocated_bytes(1, 1) == 27 + 8 + 8 * (32 + 1)
+    assert allocated_bytes(10_000, 1) == 10_000 * 35 + 8 * (10_016 + 313)
+    assert allocated_bytes(40_000, 1) == 40_000 * 35 + 8 * (40_000 + 1_280 + 40)
 
 
 def test_bytes_per_transition() -> None:
     # obs and next_obs float32 (4 bytes each per input), three int32 actions (last, taken,
     # next last), a float32 reward, one bool, an int16 step count: 8 * width + 19; then a
-    # float64 priority, and for prioritized sampling a leaf and an inner node of the sum tree.
+    # float64 priority, and for prioritized sampling its leaf of the sum tree.
     assert bytes_per_transition(1, prioritized=False) == 27 + 8
     assert bytes_per_transition(4, prioritized=False) == 51 + 8
-    assert bytes_per_transition(100) == 819 + 8 + 16
+    assert bytes_per_transition(100) == 819 + 8 + 8
 
 
 # -- prioritized replay ---------------------------------------------------------------------
@@ -207,9 +210,32 @@ def test_a_leaf_set_alone_keeps_every_sum_as_a_batch_set_does() -> None:
     for i, v in zip(index, value, strict=True):
         one_by_one.set(np.array([i]), np.array([v]))
     batched.set(index, value)
-    np.testing.assert_allclose(one_by_one._tree, batched._tree)
+    for single, batch in zip(one_by_one._levels, batched._levels, strict=True):
+        np.testing.assert_allclose(single, batch)
     mass = rng.random(64) * batched.total
     assert one_by_one.find(mass, 1000).tolist() == batched.find(mass, 1000).tolist()
+
+
+@pytest.mark.parametrize("capacity", [1, 31, 32, 33, 1000, 40_000])
+def test_a_sum_tree_of_any_size_finds_what_a_cumulative_sum_does(capacity) -> None:
+    """Against the plain definition: the first leaf whose running sum passes the mass, over
+    trees of one level, of two, and of three (40,000 leaves: blocks of blocks)."""
+    from server.sumtree import SumTree
+
+    rng = np.random.default_rng(capacity)
+    tree = SumTree(capacity)
+    priorities = rng.random(capacity) * (rng.random(capacity) > 0.2)  # some have no mass
+    tree.set(np.arange(capacity), priorities)
+    changed = rng.integers(0, capacity, 64)
+    priorities[changed] = rng.random(64)
+    tree.set(changed, priorities[changed])
+    tree.set(changed[:1], np.array([2.5]))
+    priorities[changed[0]] = 2.5
+    assert tree.total == pytest.approx(priorities.sum())
+    mass = rng.random(500) * priorities.sum() * (1 - 1e-9)
+    expected = np.searchsorted(np.cumsum(priorities), mass, side="right")
+    assert tree.find(mass, capacity).tolist() == expected.tolist()
+    assert (tree.values(tree.find(mass, capacity)) > 0).all()
 
 
 def test_prioritized_sampling_follows_priority_to_the_alpha() -> None:
