@@ -8,7 +8,7 @@ import numpy as np
 import onnx
 import onnxruntime
 import pytest
-from harness import Recorder, stop_cleanly, transition, unique_agent
+from harness import Recorder, steady, stop_cleanly, transition, unique_agent
 
 from clients.embedded import EmbeddedEngine
 
@@ -36,6 +36,8 @@ async def test_an_exported_brain_answers_as_predict_does(tmp_path, options) -> N
         for i in range(30):
             payload = transition(agent, ActionSelected=i % 8 + 1, Reward=float(i % 2), BatchSize=8)
             await rec.learn({**payload, **options, "PreviousObservations": OBSERVATIONS[i % 6]})
+        # Its training done, the rounds it owed too: nothing changes it after the save.
+        await steady(rec, agent, timeout=120)
         await rec.call("SaveBrain", {"Agent": agent})
         answers = {
             (obs, last): await rec.call(
