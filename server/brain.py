@@ -363,18 +363,24 @@ class Brain:
             return
         # Within the cap as it is now: a tuning since may have made each batch dearer.
         batches, self._owed_rounds = min(1 + self._owed_rounds, most_batches), 0
-        self.rounds_folded += batches - 1
-        self.pending_rounds += 1
-        self.messages.append(Train(self.name, self.generation, batches))
+        self._ask_round(batches)
+
+    @property
+    def owes_while_idle(self) -> bool:
+        """Rounds are owed and none is pending: no round asked for will carry them."""
+        return bool(self._owed_rounds) and not self.pending_rounds
 
     def pay_owed(self, most_batches: int) -> None:
         """Rounds still owed once none is pending (the game stopped or paused after outrunning
         its trainer, so no new round comes to carry them): asked for now, as one round of up to
         ``most_batches`` batches; what is left waits for the next answer."""
-        if not self._owed_rounds or self.pending_rounds:
-            return
-        batches = min(self._owed_rounds, most_batches)
-        self._owed_rounds -= batches
+        if self.owes_while_idle:
+            batches = min(self._owed_rounds, most_batches)
+            self._owed_rounds -= batches
+            self._ask_round(batches)
+
+    def _ask_round(self, batches: int) -> None:
+        """A round of ``batches`` batches (all but one folded) goes to the learner."""
         self.rounds_folded += batches - 1
         self.pending_rounds += 1
         self.messages.append(Train(self.name, self.generation, batches))

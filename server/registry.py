@@ -104,9 +104,11 @@ class BrainRegistry:
         if not self.lives.frozen:  # a stop has begun: nothing more is asked of training
             for agent in dict.fromkeys(m.agent for m in messages if isinstance(m, ROUND_ANSWERS)):
                 brain = self.brains.get(agent)
+                if brain is None or not brain.owes_while_idle:
+                    continue  # nearly always: only a game that outran training and stopped
                 # Not while it is being evicted (it is idle and leaving), failed, or its
                 # learner's queue is over its bound.
-                if brain is not None and not brain.behind and self.lives.phase(agent) in PAYS:
+                if not brain.behind and self.lives.phase(agent) in PAYS:
                     brain.pay_owed(self._most_batches(brain))
                     self.lives.flush(brain)
         self.holds.settle()

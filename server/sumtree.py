@@ -6,9 +6,9 @@ from the root. The tree is wide rather than binary: each node has FANOUT childre
 top level, up to TOP_MOST nodes, is searched with one cumulative sum. In NumPy each
 operation costs more than its arithmetic, so fewer levels are cheaper: for the default
 10,000 leaves, a draw of 64 is two levels instead of fourteen, and setting 64 priorities
-after a round is one sum of their blocks instead of fourteen levels of pairs (about 51 against
-156 us in all, draw and set). Both are vectorised over the whole batch; one leaf, as each
-stored transition sets, is a walk of scalars.
+after a round is one sum of their blocks instead of fourteen levels of pairs (about 54 against
+165 us in all, draw and set, in one process). Both are vectorised over the whole batch; one
+leaf, as each stored transition sets, is a walk of scalars.
 """
 
 import itertools
