@@ -3,7 +3,8 @@
 A 2 x 128 CartPole-sized round is a few dozen tiny PyTorch operations, and PyTorch's cost per
 operation (~5-10 us on this CPU), not arithmetic, is most of its ~2.5 ms. So a training process
 with many such brains stacks them: every brain's parameters are one row of a (brains, P)
-tensor, its layers are views of that row batched with ``torch.baddbmm``, the targets, loss,
+tensor, its layers are views of that row batched with ``torch.baddbmm``, the targets, the
+loss and its gradient (by hand, ``server/handgrad.py``, as the solo path computes it), the
 gradient clip, finiteness check and Polyak run once on the whole stack with a per-brain Gamma,
 clip norm and Tau, and Adam is each learner's own (torch's functional Adam, the code its
 ``step`` runs) over the stacked rows and the learner's own moments and step counts, one call
@@ -29,66 +30,27 @@ import math
 import time
 import weakref
 from collections.abc import Hashable, Sequence
-from typing import NamedTuple
 
 import torch
 from torch import nn
 from torch.optim.adam import adam as adam_update
 
-from server import qnet
+from server import handgrad, qnet
+from server.layers import DuelingHead
 from server.learner import Learner, Round, RoundOutcome, WeightsDiverged
 
 # The Adam that ``qnet.adam`` builds: anything else is not what the batched update computes.
 _ADAM_DEFAULTS = {"weight_decay": 0, "amsgrad": False, "maximize": False}
-_ACTIVATIONS = (nn.ReLU, nn.ELU, nn.Tanh)
 _CLIP_EPSILON = 1e-6  # torch.nn.utils.clip_grad_norm_'s: coefficient max / (norm + 1e-6)
 
 
-class _Layer(NamedTuple):
-    """One step of the forward pass: ``linear`` (weight, bias indices into the parameter
-    list), ``dueling`` (value weight, bias, advantage weight, bias) or an activation."""
-
-    kind: str
-    params: tuple[int, ...] = ()
-    activation: nn.Module | None = None
-
-
-def _layers(net: nn.Module) -> tuple[list[_Layer], list[torch.Tensor]] | None:
-    """The network as batched steps and its parameters in ``net.parameters()`` order, or None
-    if it is not an MLP this module can batch."""
-    if type(net) is not nn.Sequential:
-        return None
-    steps: list[_Layer] = []
-    parameters: list[torch.Tensor] = []
-    for module in net:
-        kind = type(module)
-        if kind in _ACTIVATIONS:
-            steps.append(_Layer("activation", activation=module))
-            continue
-        if kind is nn.Linear:
-            linears = (module,)
-        elif kind is qnet.DuelingHead and type(module.value) is type(module.advantage) is nn.Linear:
-            linears = (module.value, module.advantage)  # the order DuelingHead registers them
-        else:
-            return None
-        if any(m.bias is None for m in linears):
-            return None
-        first = len(parameters)
-        parameters += [t for m in linears for t in (m.weight, m.bias)]
-        indices = tuple(range(first, len(parameters)))
-        steps.append(_Layer("linear" if kind is nn.Linear else "dueling", indices))
-    return steps, parameters
-
-
 def _parameters(net: nn.Module) -> list[torch.Tensor]:
-    """``list(net.parameters())`` of a network ``_layers`` accepts: 1.4 against 9.7 us here
+    """``list(net.parameters())`` of a network ``handgrad.plan`` takes: 1.4 against 9.7 us here
     (``parameters()`` walks every submodule), paid for each brain's two networks a call."""
     return [
         t
         for module in net._modules.values()
-        for m in (
-            (module.value, module.advantage) if type(module) is qnet.DuelingHead else (module,)
-        )
+        for m in ((module.value, module.advantage) if type(module) is DuelingHead else (module,))
         for t in m._parameters.values()
     ]
 
@@ -115,8 +77,8 @@ def group_key(learner: Learner) -> Hashable | None:
 
 def _group_key(learner: Learner) -> Hashable | None:
     hp = learner.hp
-    layers = _layers(learner.net) if learner.frames is None else None
-    if layers is None:
+    plan = handgrad.plan(learner.net) if learner.frames is None else None
+    if plan is None:
         return None
     groups = learner.optimizer.param_groups
     if not isinstance(learner.optimizer, torch.optim.Adam) or len(groups) != 1:
@@ -124,7 +86,7 @@ def _group_key(learner: Learner) -> Hashable | None:
     adam = groups[0]
     if any(adam[key] != value for key, value in _ADAM_DEFAULTS.items()):
         return None
-    parameters = layers[1]
+    parameters = plan.parameters
     has_target = learner.target_net is not None
     return (
         parameters[0].device,
@@ -152,7 +114,8 @@ class _Stack:
 
     def __init__(self, learners: Sequence[Learner], rounds: Sequence[Round]):
         self.learners = list(learners)
-        self.layers, parameters = _layers(self.learners[0].net)
+        self.grad: torch.Tensor | None = None  # (brains, P), the epoch's gradient
+        self.layers, parameters = handgrad.plan(self.learners[0].net)
         self.device = parameters[0].device
         self.shapes = [p.shape for p in parameters]
         self.sizes = [p.numel() for p in parameters]
@@ -162,7 +125,7 @@ class _Stack:
             [_parameters(learner.target_net) for learner in self.learners] if has_target else []
         )
         with torch.no_grad():
-            self.online = self._gather(self.params).requires_grad_(True)
+            self.online = self._gather(self.params)
             self.target = self._gather(self.target_params) if has_target else None
         hps = [learner.hp for learner in self.learners]
         self.max_norm = self.column([hp.grad_clip if hp.grad_clip > 0 else math.inf for hp in hps])
@@ -197,18 +160,7 @@ class _Stack:
 
     def forward(self, flat: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
         """Q-values (brains, N, actions) of each brain's own states (brains, N, inputs)."""
-        p = self.views(flat)
-        x = states
-        for layer in self.layers:
-            if layer.kind == "linear":
-                x = _linear(x, p[layer.params[0]], p[layer.params[1]])
-            elif layer.kind == "dueling":
-                value = _linear(x, p[layer.params[0]], p[layer.params[1]])
-                advantage = _linear(x, p[layer.params[2]], p[layer.params[3]])
-                x = value + advantage - advantage.mean(dim=2, keepdim=True)
-            else:
-                x = layer.activation(x)
-        return x
+        return handgrad.forward(self.layers, self.views(flat), states)[0]
 
     def scatter(self) -> None:
         """Copy the stacked parameters back into every learner's own networks."""
@@ -251,11 +203,6 @@ def _tensor_major(rows: list[list[torch.Tensor]]) -> list[torch.Tensor]:
 _FIELDS = ("state", "action", "reward", "next_state", "done", "weight", "steps")
 
 
-def _linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """nn.Linear for every brain at once: x (B, N, in) @ weight (B, out, in)^T + bias (B, out)."""
-    return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
-
-
 def _targets(stack: _Stack, double: bool) -> torch.Tensor:
     """``qnet.td_targets`` for every brain: (brains, N), fixed for the round."""
     batch = stack.batch
@@ -271,20 +218,24 @@ def _targets(stack: _Stack, double: bool) -> torch.Tensor:
         return batch.reward + discount * next_q * (1.0 - batch.done)
 
 
-def _losses(
-    stack: _Stack, targets: torch.Tensor, huber: bool, td_error: bool
-) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """``qnet.gradient_step``'s weighted loss per brain (brains,), and with ``td_error``
-    Q(s, a) - y."""
+def _loss_gradients(
+    stack: _Stack, targets: torch.Tensor, huber: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``qnet.gradient_step``'s weighted loss per brain (brains,) and its errors
+    Q(s, a) - y (brains, N); each brain's gradient goes to ``stack.grad``."""
     batch = stack.batch
-    q = stack.forward(stack.online, batch.state)
-    q_taken = q.gather(2, batch.action.unsqueeze(2)).squeeze(2)
-    if huber:
-        per_item = nn.functional.smooth_l1_loss(q_taken, targets, reduction="none")
-    else:
-        per_item = (q_taken - targets) ** 2
-    errors = q_taken.detach() - targets if td_error else None
-    return (batch.weight * per_item).mean(dim=1), errors
+    with torch.no_grad():
+        losses, errors, grads = handgrad.loss_gradients(
+            stack.layers,
+            stack.views(stack.online),
+            batch.state,
+            batch.action,
+            targets,
+            batch.weight,
+            huber,
+        )
+        stack.grad = torch.cat([g.flatten(1) for g in grads], dim=1)
+    return losses, errors
 
 
 def _adam_step(stack: _Stack, group: dict) -> None:
@@ -292,7 +243,7 @@ def _adam_step(stack: _Stack, group: dict) -> None:
     learners' own Adam (``torch.optim.adam.adam``, the function their ``step`` calls, with
     their settings ``group``) on the stacked parameters and the learners' own moments and
     step counts: one call per learning rate in the group."""
-    grad = stack.online.grad
+    grad = stack.grad
     norms = torch.stack([g.flatten(1).norm(dim=1) for g in stack.views(grad)], dim=1)
     total = norms.norm(dim=1, keepdim=True)  # clip_grad_norm_'s norm of the norms
     grad.mul_((stack.max_norm / (total + _CLIP_EPSILON)).clamp(max=1.0))
@@ -325,7 +276,7 @@ def _adam_step(stack: _Stack, group: dict) -> None:
             # The keywords this torch takes (decoupled_weight_decay came in 2.7, say).
             **{key: value for key, value in settings.items() if key in qnet.ADAM_KEYWORDS},
         )
-    stack.online.grad = None
+    stack.grad = None
 
 
 def _finite(stack: _Stack) -> list[bool]:
@@ -406,7 +357,7 @@ def _train(learners: Sequence[Learner], rounds: dict[int, Round], results: list)
         rounds[i].targets = row
     epoch = 0
     while epoch < hp.epochs and members:
-        losses, errors = _losses(stack, targets, huber, td_error=epoch == 0)
+        losses, errors = _loss_gradients(stack, targets, huber)
         values = losses.tolist()
         finite_losses = [math.isfinite(v) for v in values]
         if not all(finite_losses):
@@ -417,7 +368,6 @@ def _train(learners: Sequence[Learner], rounds: dict[int, Round], results: list)
                 rounds[i].td_error = row
         for i, value in zip(members, values, strict=True):
             rounds[i].losses.append(value)
-        losses.sum().backward()
         _adam_step(stack, adam)
         epoch += 1
     if not members:

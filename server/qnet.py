@@ -17,56 +17,13 @@ import torch
 from torch import nn
 from torch.optim.adam import adam as adam_update
 
-from server import convspec
+from server import convspec, handgrad
+from server.layers import DuelingHead, NoisyLinear
 from server.weights import Weights
 
 _TORCH_VERSION = tuple(int(part) for part in torch.__version__.split(".")[:2])
 
 _ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
-
-NOISY_SIGMA0 = 0.5  # Fortunato et al.'s initial noise scale for factorised noise
-
-
-class NoisyLinear(nn.Module):
-    """A linear layer with learned, factorised Gaussian noise (Fortunato et al., 2018).
-
-    weight = mu_w + sigma_w * (f(eps_out) f(eps_in)^T), bias = mu_b + sigma_b * f(eps_out),
-    f(x) = sign(x) sqrt(|x|). The noise changes only at ``reset_noise``; in eval mode the
-    layer is its means, which is what a greedy answer uses.
-    """
-
-    def __init__(self, fan_in: int, fan_out: int):
-        super().__init__()
-        bound = fan_in**-0.5
-        self.weight_mu = nn.Parameter(torch.empty(fan_out, fan_in).uniform_(-bound, bound))
-        self.weight_sigma = nn.Parameter(torch.full((fan_out, fan_in), NOISY_SIGMA0 * bound))
-        self.bias_mu = nn.Parameter(torch.empty(fan_out).uniform_(-bound, bound))
-        self.bias_sigma = nn.Parameter(torch.full((fan_out,), NOISY_SIGMA0 * bound))
-        self.register_buffer("eps_in", torch.zeros(fan_in))
-        self.register_buffer("eps_out", torch.zeros(fan_out))
-        self.reset_noise()
-
-    def reset_noise(self, generator: torch.Generator | None = None) -> None:
-        with torch.no_grad():
-            for eps in (self.eps_in, self.eps_out):
-                eps.normal_(generator=generator)
-                eps.copy_(eps.sign() * eps.abs().sqrt())
-
-    @property
-    def weight(self) -> torch.Tensor:
-        if not self.training:
-            return self.weight_mu
-        return self.weight_mu + self.weight_sigma * torch.outer(self.eps_out, self.eps_in)
-
-    @property
-    def bias(self) -> torch.Tensor:
-        if not self.training:
-            return self.bias_mu
-        return self.bias_mu + self.bias_sigma * self.eps_out
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return nn.functional.linear(x, self.weight, self.bias)
-
 
 # A network's noisy layers and its parameters, found once: walking a network's modules costs
 # tens of microseconds each time, and a round asked for them about ten times (a sixth of a
@@ -100,25 +57,6 @@ def reset_noise(net: nn.Module, generator: torch.Generator | None = None) -> Non
 
 def is_noisy(net: nn.Module) -> bool:
     return bool(noisy_layers(net))
-
-
-class DuelingHead(nn.Module):
-    """Q = V + A - mean(A) from one hidden representation (Wang et al., 2016)."""
-
-    def __init__(self, width: int, actions: int, linear: type[nn.Module] = nn.Linear):
-        super().__init__()
-        self.value = linear(width, 1)
-        self.advantage = linear(width, actions)
-
-    def forward(self, hidden: torch.Tensor) -> torch.Tensor:
-        advantage = self.advantage(hidden)
-        return self.value(hidden) + advantage - advantage.mean(dim=1, keepdim=True)
-
-    def folded(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The single linear layer this head equals: Q is linear in the hidden units."""
-        weight = self.advantage.weight - self.advantage.weight.mean(dim=0) + self.value.weight
-        bias = self.advantage.bias - self.advantage.bias.mean() + self.value.bias
-        return weight, bias
 
 
 def build_q_network(
@@ -219,14 +157,23 @@ def td_targets(
     evaluator = target_net if target_net is not None else net
     with torch.no_grad():
         reset_noise(evaluator, noise)  # noisy nets: the targets see noise of their own
-        next_q_all = evaluator(batch.next_state)
+        next_q_all = _q_values(evaluator, batch.next_state)
         if double:
-            best = net(batch.next_state).argmax(dim=1, keepdim=True)
+            best = _q_values(net, batch.next_state).argmax(dim=1, keepdim=True)
             next_q = next_q_all.gather(1, best).squeeze(1)
         else:
             next_q = next_q_all.max(dim=1).values
         discount = gamma if batch.steps is None else gamma**batch.steps
         return batch.reward + discount * next_q * (1.0 - batch.done)
+
+
+def _q_values(net: nn.Module, states: torch.Tensor) -> torch.Tensor:
+    """``net(states)``; for a plain MLP without the module calls (about 5 us each, a tenth
+    of a small network's targets)."""
+    by_hand = handgrad.plan(net)
+    if by_hand is None:
+        return net(states)
+    return handgrad.forward(by_hand.layers, by_hand.parameters, states)[0]
 
 
 class TrainingDiverged(ArithmeticError):
@@ -251,20 +198,32 @@ def gradient_step(
     loss is not finite.
     """
     reset_noise(net, noise)  # noisy nets: new noise for every gradient step
-    q_taken = net(batch.state).gather(1, batch.action.unsqueeze(1)).squeeze(1)
-    errors = (q_taken - targets).detach().cpu().numpy() if td_error else None
-    if huber:
-        per_item = nn.functional.smooth_l1_loss(q_taken, targets, reduction="none")
+    weights = parameters(net)
+    by_hand = handgrad.plan(net)
+    if by_hand is not None:  # a plain MLP: its gradient by hand, without autograd's graph
+        with torch.no_grad():
+            loss, difference, grads = handgrad.loss_gradients(
+                by_hand.layers, weights, batch.state, batch.action, targets, batch.weight, huber
+            )
     else:
-        per_item = (q_taken - targets) ** 2
-    loss = (batch.weight * per_item).mean()
+        q_taken = net(batch.state).gather(1, batch.action.unsqueeze(1)).squeeze(1)
+        difference = (q_taken - targets).detach()
+        if huber:
+            per_item = nn.functional.smooth_l1_loss(q_taken, targets, reduction="none")
+        else:
+            per_item = (q_taken - targets) ** 2
+        loss = (batch.weight * per_item).mean()
+    errors = difference.cpu().numpy() if td_error else None
     value = loss.item()
     if not math.isfinite(value):
         raise TrainingDiverged(f"loss {value} is not finite; keep rewards within about -1e6..1e6")
-    weights = parameters(net)
-    for weight in weights:  # optimizer.zero_grad(set_to_none=True), without its machinery
-        weight.grad = None
-    loss.backward()
+    if by_hand is not None:
+        for weight, grad in zip(weights, grads, strict=True):
+            weight.grad = grad
+    else:
+        for weight in weights:  # optimizer.zero_grad(set_to_none=True), without its machinery
+            weight.grad = None
+        loss.backward()
     if grad_clip > 0:
         clip_gradients(weights, grad_clip)
     adam_step(optimizer)

@@ -8,7 +8,7 @@ from torch import nn
 
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS, Hyperparameters
 from protocol.inbound import CallLearningEngine
-from server import qnet
+from server import layers, qnet
 from server.brain import Brain
 from server.encoding import observation_features
 from server.learner import Learner
@@ -179,7 +179,7 @@ def test_explored_answers_are_random_and_say_so() -> None:
 
 
 def test_dueling_aggregation_and_its_folded_numpy_forward() -> None:
-    head = qnet.DuelingHead(2, 3)
+    head = layers.DuelingHead(2, 3)
     with torch.no_grad():
         head.value.weight.copy_(torch.tensor([[1.0, 0.0]]))
         head.value.bias.copy_(torch.tensor([0.5]))
@@ -276,7 +276,7 @@ def test_replay_ratio_schedules_rounds_to_keep_gradient_steps_per_transition(
 
 
 def test_noisy_linear_is_its_means_plus_factorised_noise() -> None:
-    layer = qnet.NoisyLinear(2, 2)
+    layer = layers.NoisyLinear(2, 2)
     with torch.no_grad():
         layer.weight_mu.copy_(torch.tensor([[1.0, 2.0], [3.0, 4.0]]))
         layer.weight_sigma.fill_(0.5)
@@ -295,7 +295,7 @@ def test_noisy_linear_is_its_means_plus_factorised_noise() -> None:
 
 def test_noise_is_resampled_with_the_signed_square_root() -> None:
     torch.manual_seed(0)
-    layer = qnet.NoisyLinear(3, 2)
+    layer = layers.NoisyLinear(3, 2)
     before = layer.weight.detach().clone()
     torch.manual_seed(1)
     z = torch.randn(3)
