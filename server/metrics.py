@@ -98,8 +98,30 @@ class Tally:
         return window
 
 
+class ScalarWriter:
+    """One run's event file of scalars, as torch's ``SummaryWriter.add_scalar`` writes them,
+    from the tensorboard package's own writer: the engine's process never imports torch (its
+    memory and its seconds at start), ``--logdir`` or not."""
+
+    def __init__(self, logdir: str, flush_secs: float):
+        # Imported here: only an engine with --logdir pays for loading tensorboard.
+        from tensorboard.compat.proto import event_pb2, summary_pb2
+        from tensorboard.summary.writer.event_file_writer import EventFileWriter
+
+        self._event, self._summary = event_pb2.Event, summary_pb2.Summary
+        self._file = EventFileWriter(logdir, flush_secs=flush_secs)
+
+    def add_scalar(self, tag: str, value: float, step: int) -> None:
+        point = self._summary.Value(tag=tag, simple_value=float(value))
+        summary = self._summary(value=[point])
+        self._file.add_event(self._event(wall_time=time.time(), step=int(step), summary=summary))
+
+    def close(self) -> None:
+        self._file.close()
+
+
 # A brain that has reported nothing this long has its event file closed (a file and a thread
-# each, in torch's SummaryWriter): an engine that has seen thousands of agents keeps only the
+# each, in tensorboard's writer): an engine that has seen thousands of agents keeps only the
 # recent ones open. Its next second opens a new event file in the same run, which TensorBoard
 # reads with the others. At most MAX_OPEN_WRITERS are open at once, the least recently
 # written closed first.
@@ -123,13 +145,9 @@ class TensorBoard:
         *,
         idle_s: float = IDLE_WRITER_S,
         max_open: int = MAX_OPEN_WRITERS,
-        writer_type: Callable[..., Any] | None = None,
+        writer_type: Callable[..., Any] = ScalarWriter,
         clock: Callable[[], float] = time.monotonic,
     ):
-        if writer_type is None:
-            from torch.utils.tensorboard import SummaryWriter  # needs the tensorboard package
-
-            writer_type = SummaryWriter
         self._writer_type = writer_type
         self.logdir = logdir
         self.idle_s, self.max_open = idle_s, max_open

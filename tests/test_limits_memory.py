@@ -119,7 +119,7 @@ async def test_a_flood_of_refused_payloads_is_answered_every_time_but_logged_bri
 
 
 class Writers:
-    """SummaryWriter's stand-in: which runs are open, and every one opened."""
+    """ScalarWriter's stand-in: which runs are open, and every one opened."""
 
     def __init__(self):
         self.opened: list[str] = []

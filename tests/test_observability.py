@@ -74,6 +74,10 @@ async def test_logdir_gets_one_run_per_brain_that_tensorboard_reads(tmp_path) ->
             await play(rec, agent, 60)
         await rec.next("ReceiveLoss")
         await rec.disconnect()
+        # The answering process writes the event files without torch (README: it never
+        # imports it); its training process, a child of its own, does.
+        loaded = Path(f"/proc/{engine.process.pid}/maps").read_text()
+        assert "libtorch" not in loaded
     finally:
         stop_cleanly(engine)  # the last second is written, and the files closed
     for agent in agents:
