@@ -10,8 +10,9 @@ against 403 us by autograd, medians of 7 alternating slices on this 2-core machi
 One implementation for one network (states (N, inputs), parameters as ``net.parameters()``
 gives them) and for a stack of brains (states (brains, N, inputs), each parameter
 (brains, *shape): ``server/batched.py``). Networks it takes (``plan``): ``nn.Sequential`` of
-``nn.Linear``, ReLU / ELU / Tanh, and a last ``layers.DuelingHead`` or ``nn.Linear``, every
-linear with a bias, as ``qnet.build_q_network`` builds them without noisy layers. Anything
+``nn.Linear``, ReLU / Tanh / ELU (alpha 0 or more) and ``layers.DuelingHead``, ending in a linear
+layer or a dueling head, every linear with a bias and no parameter shared, as
+``qnet.build_q_network`` builds them without noisy layers. Anything
 else (noisy nets, image brains) keeps autograd. ``tests/test_handgrad.py`` checks every kind
 against autograd.
 """
@@ -38,6 +39,8 @@ class Layer(NamedTuple):
 
 
 class Plan(NamedTuple):
+    """A network as ``forward`` and ``loss_gradients`` take it."""
+
     layers: tuple[Layer, ...]
     parameters: tuple[torch.Tensor, ...]  # in net.parameters() order
 
@@ -54,6 +57,7 @@ def plan(net: nn.Module) -> Plan | None:
 
 
 def _plan(net: nn.Module) -> Plan | None:
+    """The plan of a network this module takes, else None (the network keeps autograd)."""
     if type(net) is not nn.Sequential:
         return None
     steps: list[Layer] = []
@@ -61,7 +65,10 @@ def _plan(net: nn.Module) -> Plan | None:
     for module in net:
         kind = type(module)
         if kind in _ACTIVATIONS:
-            steps.append(Layer(_ACTIVATIONS[kind], alpha=getattr(module, "alpha", 1.0)))
+            alpha = getattr(module, "alpha", 1.0)
+            if alpha < 0:  # elu_backward from the output needs alpha >= 0
+                return None
+            steps.append(Layer(_ACTIVATIONS[kind], alpha=alpha))
             continue
         if kind is nn.Linear:
             linears = (module,)
@@ -76,6 +83,8 @@ def _plan(net: nn.Module) -> Plan | None:
         indices = tuple(range(first, len(parameters)))
         steps.append(Layer("linear" if kind is nn.Linear else "dueling", indices))
     if not steps or steps[-1].kind in _ACTIVATIONS.values():
+        return None
+    if len({id(t) for t in parameters}) < len(parameters):  # tied weights: one gradient each
         return None
     return Plan(tuple(steps), tuple(parameters))
 
@@ -126,7 +135,7 @@ def loss_gradients(
         per_item = errors * errors
         slope = 2.0 * errors
     loss = (weights * per_item).mean(dim=-1)
-    d_chosen = weights * slope * (1.0 / errors.shape[-1])
+    d_chosen = (weights * slope * (1.0 / errors.shape[-1])).to(q.dtype)
     d_out = torch.zeros_like(q).scatter_(-1, chosen, d_chosen.unsqueeze(-1))
     return loss, errors, _backward(layers, params, inputs, q, d_out)
 
@@ -138,6 +147,8 @@ def _backward(
     out: torch.Tensor,
     d_out: torch.Tensor,
 ) -> list[torch.Tensor]:
+    """Every parameter's gradient, from the network's output ``out`` and the loss's gradient
+    there, layer by layer back from the last (an activation's is found from its output)."""
     grads: list[torch.Tensor | None] = [None] * len(params)
     d_x, y = d_out, out  # the gradient at a layer's output, and that output
     for index in range(len(layers) - 1, -1, -1):

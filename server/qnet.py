@@ -198,8 +198,8 @@ def gradient_step(
     loss is not finite.
     """
     reset_noise(net, noise)  # noisy nets: new noise for every gradient step
-    weights = parameters(net)
     by_hand = handgrad.plan(net)
+    weights = list(by_hand.parameters) if by_hand is not None else parameters(net)
     if by_hand is not None:  # a plain MLP: its gradient by hand, without autograd's graph
         with torch.no_grad():
             loss, difference, grads = handgrad.loss_gradients(

@@ -120,4 +120,23 @@ def test_networks_it_does_not_take_keep_autograd():
     assert handgrad.plan(nn.Sequential(nn.Linear(4, 8), nn.Sigmoid(), nn.Linear(8, 2))) is None
     assert handgrad.plan(nn.Sequential(nn.Linear(4, 8, bias=False))) is None
     assert handgrad.plan(nn.Sequential(nn.Linear(4, 8), nn.ReLU())) is None
+    assert handgrad.plan(nn.Sequential(nn.Linear(4, 4), nn.ELU(-0.5), nn.Linear(4, 2))) is None
+    shared = nn.Linear(4, 4)
+    assert handgrad.plan(nn.Sequential(shared, nn.ReLU(), shared)) is None
     assert isinstance(noisy[0], NoisyLinear)
+
+
+def test_double_weights_give_the_network_its_own_dtype():
+    """Importance weights in float64 (NumPy's default) against a float32 network, as autograd
+    promoted them: the gradients stay float32."""
+    net = qnet.build_q_network(5, nodes=8, layers=1, actions=3)
+    states, chosen, targets, weights = random_batch(torch.Generator().manual_seed(7))
+    with torch.no_grad():
+        _, _, grads = handgrad.loss_gradients(
+            handgrad.plan(net).layers, list(net.parameters()), states, chosen,
+            targets, weights.double(), huber=False,
+        )  # fmt: skip
+    want = autograd_reference(net, states, chosen, targets, weights, huber=False)[2]
+    for got, expected in zip(grads, want, strict=True):
+        assert got.dtype == torch.float32
+        torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)

@@ -75,7 +75,13 @@ async def test_logdir_gets_one_run_per_brain_that_tensorboard_reads(tmp_path) ->
         await rec.next("ReceiveLoss")
         await rec.disconnect()
         # The answering process writes the event files without torch (README: it never
-        # imports it); its training process, a child of its own, does.
+        # imports it); its training process, a child of its own, does. Its writers open at
+        # their first second: wait until one wrote.
+        for _ in range(100):
+            if list((tmp_path / "runs").glob("*/events.out.tfevents.*")):
+                break
+            await asyncio.sleep(0.1)
+        assert list((tmp_path / "runs").glob("*/events.out.tfevents.*"))
         loaded = Path(f"/proc/{engine.process.pid}/maps").read_text()
         assert "libtorch" not in loaded
     finally:
