@@ -136,9 +136,9 @@ def forward_passes(repeats: int = 300) -> dict[str, float]:
     import torch
 
     from protocol.hyperparameters import Hyperparameters
-    from server.encoding import encode_state
-    from server.learner import Learner
-    from server.weights import q_values
+    from server.common.encoding import encode_state
+    from server.common.weights import q_values
+    from server.learning.dqn.learner import Learner
 
     torch.set_num_threads(1)
     cases = {

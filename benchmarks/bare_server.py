@@ -49,7 +49,7 @@ def started(port: int, *flags: str) -> Iterator[subprocess.Popen]:
 
 def _serializer(packet: str):
     if packet == "orjson":
-        from server.app import EnginePacket
+        from server.serving.app import EnginePacket
 
         return EnginePacket
     return {"json": "default", "msgpack": "msgpack"}[packet]

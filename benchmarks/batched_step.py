@@ -25,9 +25,9 @@ import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
 from protocol.hyperparameters import Hyperparameters  # noqa: E402
-from server import batched, qnet  # noqa: E402
-from server.learner import Learner  # noqa: E402
-from server.messages import Transition  # noqa: E402
+from server.common.messages import Transition  # noqa: E402
+from server.learning.dqn import batched, qnet  # noqa: E402
+from server.learning.dqn.learner import Learner  # noqa: E402
 
 OBS_WIDTH = 4  # CartPole's
 

@@ -26,7 +26,7 @@ import numpy as np  # noqa: E402
 import socketio  # noqa: E402
 
 from clients.embedded import EmbeddedEngine  # noqa: E402
-from server import checkpoints  # noqa: E402
+from server.storage import checkpoints  # noqa: E402
 
 AGENT = "kept"
 HP = {"BufferSize": 100_000}

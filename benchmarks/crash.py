@@ -33,7 +33,7 @@ engine's own replacement is waited for. Per brain, then:
     from its journal alone, having had no checkpoint, from fresh weights its learner builds:
     it is asked once its training process is up);
   - from journal alone: brains that had no checkpoint yet and came back from their journal
-    (``server/wal.py``, written at each autosave tick, training process or not);
+    (``server/storage/wal.py``, written at each autosave tick, training process or not);
   - mismatch: a resumed brain whose Step - TransitionsDropped is not its BufferFill (the
     counters are not those of the buffer it resumed);
   - resume: seconds from the restart (or the trainer kill) to the first answered GetStatus of
@@ -75,7 +75,7 @@ import numpy as np  # noqa: E402
 import socketio  # noqa: E402
 
 from clients.embedded import EmbeddedEngine  # noqa: E402
-from server.checkpoints import folder_for  # noqa: E402  (the layout; no torch)
+from server.storage.checkpoints import folder_for  # noqa: E402  (the layout; no torch)
 
 TARGETS = ("engine", "trainer", "both")
 MOMENTS = ("start", "random", "write")

@@ -37,8 +37,8 @@ from benchmarks.load import engine_processes, rss_mib  # noqa: E402
 from clients.embedded import EmbeddedEngine  # noqa: E402
 from protocol.hyperparameters import Hyperparameters  # noqa: E402
 from protocol.limits import Limits  # noqa: E402
-from server import budget  # noqa: E402
-from server.replay import allocated_bytes  # noqa: E402
+from server.brains import budget  # noqa: E402
+from server.learning.dqn.replay import allocated_bytes  # noqa: E402
 
 HEAVY = {"Nodes": 1024, "Layers": 2, "BatchSize": 256, "BufferSize": 256, "Epochs": 14}
 GYM_SIZED = {"Nodes": 256, "Layers": 2, "BatchSize": 64, "Epochs": 10}

@@ -2,10 +2,10 @@
 
     python benchmarks/ipc.py --messages 20000 --repeats 3
 
-Each carries the engine's frames (server/channel.py's encode) to a child process that
+Each carries the engine's frames (server/common/channel.py's encode) to a child process that
 answers every frame holding a "ping", under uvloop:
   transport   asyncio's pipe transports (connect_read_pipe / connect_write_pipe): what the
-              engine uses (server/channel.py's LoopChannel)
+              engine uses (server/common/channel.py's LoopChannel)
   reader      the loop's own add_reader and os.write on non-blocking pipes, the remainder
               buffered by hand (the engine's design before the learner service)
   connection  multiprocessing.connection: the loop reads a Connection when add_reader says
@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import uvloop  # noqa: E402
 
-from server.channel import BlockingEnd, FrameDecoder, LoopChannel, encode  # noqa: E402
+from server.common.channel import BlockingEnd, FrameDecoder, LoopChannel, encode  # noqa: E402
 
 TRANSITION = ("add", "agent", 1, b"\x00" * 16, 0, 1, 0.0, b"\x00" * 16, False, None, 1)
 

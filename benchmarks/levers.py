@@ -81,9 +81,9 @@ def _inside() -> None:
     import torch
 
     from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS
-    from server import qnet
-    from server.learner import build_network
-    from server.weights import q_values
+    from server.common.weights import q_values
+    from server.learning.dqn import qnet
+    from server.learning.dqn.learner import build_network
 
     torch.set_num_threads(1)
     net = build_network(DEFAULT_HYPERPARAMETERS, 4, seed=0)

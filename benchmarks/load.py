@@ -203,7 +203,7 @@ def bare_training_steps_per_s(seconds: float = 2.0) -> float:
     """The physical floor: Adam steps of the default network and batch, nothing else."""
     import torch
 
-    from server.learner import build_network
+    from server.learning.dqn.learner import build_network
 
     torch.set_num_threads(1)
     hp = DEFAULT_HYPERPARAMETERS

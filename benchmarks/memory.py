@@ -50,8 +50,8 @@ def measure_learner(
     import torch
 
     from protocol.hyperparameters import Hyperparameters
-    from server.learner import Learner, Transition
-    from server.messages import Frame
+    from server.common.messages import Frame
+    from server.learning.dqn.learner import Learner, Transition
 
     if side:
         hp = Hyperparameters(buffer_size=capacity, batch_size=32, max_actions=4, frame_stack=STACK)
@@ -126,8 +126,8 @@ async def _fill(
 
 
 def main() -> int:
-    from server.budget import frame_bytes
-    from server.replay import bytes_per_transition
+    from server.brains.budget import frame_bytes
+    from server.learning.dqn.replay import bytes_per_transition
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--transitions", type=int, default=20_000)

@@ -38,9 +38,9 @@ from benchmarks.answer_latency import round_trips, summarise  # noqa: E402
 from benchmarks.load import run_load  # noqa: E402
 from clients.client import EngineClient  # noqa: E402
 from clients.embedded import EmbeddedEngine  # noqa: E402
-from server.channel import encode  # noqa: E402
-from server.cluster import TOTALS_S  # noqa: E402
-from server.messages import Add, Create, Transition  # noqa: E402
+from server.common.channel import encode  # noqa: E402
+from server.common.messages import Add, Create, Transition  # noqa: E402
+from server.service.cluster import TOTALS_S  # noqa: E402
 
 GAMES = 16
 BATCHES = (1, 64, 1024)  # transitions per delivery, for the hop's cost
@@ -182,7 +182,7 @@ def _hops() -> dict[str, float]:
     import ray
 
     from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS
-    from server.cluster import LearnerHost
+    from server.service.cluster import LearnerHost
 
     host = ray.remote(LearnerHost).remote("cpu", 1)
     try:

@@ -12,21 +12,21 @@ snapshot the serving process answers from), at three depths:
 Learner            ``server/learner.Learner`` in this process: per round one ``add``,
                    ``train_round``, then ``weights()``, as the trainer ships them.
 Trainer            ``server/trainer.new_trainer`` in this process, driven with its messages
-                   only (``server/messages.py``): a Create per brain, Adds to fill the buffers,
-                   then per tick one Add and one Train for every brain, and ``work()`` until it
-                   is idle; the rounds are the Trained answers. What the Trainer does inside
-                   (a round a brain, or brains of one shape batched) is what is measured.
+                   only (``server/common/messages.py``): a Create per brain, Adds to fill the
+                   buffers, then per tick one Add and one Train for every brain, and ``work()``
+                   until it is idle; the rounds are the Trained answers. What the Trainer does
+                   inside (a round a brain, or brains of one shape batched) is what is measured.
 training process   ``server/trainer.trainer_main`` in a process of its own, over the pipes of
-                   ``server/channel.py``, as the engine starts it (niceness 0 here): per round
-                   an Add and a Train, at most 2 rounds pending (the lockstep of issue 26's
+                   ``server/common/channel.py``, as the engine starts it (niceness 0 here): per
+                   round an Add and a Train, at most 2 rounds pending (the lockstep of issue 26's
                    table); rounds are the Trained answers that come back.
 
 Cases: one CartPole-sized brain (4 numbers, 2 x 128, 2 actions, BatchSize 64, Epochs 1: the
 keys of ``clients/gym_bridge.GAME_SETTINGS``, the engine's defaults otherwise), 8 and 64 such
 brains on one Trainer against as many bare loops stepped one after another, and one
 MinAtar-sized image brain (10 x 10 frames of 4 channels, its one 3 x 3 convolution of
-``server/convspec.py``, 1 x 128, 6 actions, BatchSize 32) against a bare loop of the same CNN;
-and, for what a game that tunes nothing gets, 1 and 8 brains of the engine's defaults (2 x 64,
+``server/common/convspec.py``, 1 x 128, 6 actions, BatchSize 32) against a bare loop of the same
+CNN; and, for what a game that tunes nothing gets, 1 and 8 brains of the engine's defaults (2 x 64,
 8 actions, Epochs 10: ten gradient steps a round) and of 2 x 256 with Epochs 1.
 Each case runs without (``none``) and with (``busy``) the game beside it: ``busy`` is a second
 process spinning ``while True: pass`` for the whole measurement, standing in for a game that
@@ -68,12 +68,12 @@ from torch import nn  # noqa: E402
 from clients.client import hyperparameter_payload  # noqa: E402
 from clients.gym_bridge import GAME_SETTINGS  # noqa: E402
 from protocol.hyperparameters import Hyperparameters  # noqa: E402
-from server import convspec  # noqa: E402
-from server.channel import BlockingEnd  # noqa: E402
-from server.encoding import action_width  # noqa: E402
-from server.learner import Learner  # noqa: E402
-from server.messages import Add, Create, Frame, Stop, Train, Trained, Transition  # noqa: E402
-from server.trainer import new_trainer, trainer_main  # noqa: E402
+from server.common import convspec  # noqa: E402
+from server.common.channel import BlockingEnd  # noqa: E402
+from server.common.encoding import action_width  # noqa: E402
+from server.common.messages import Add, Create, Frame, Stop, Train, Trained, Transition  # noqa: E402
+from server.learning.dqn.learner import Learner  # noqa: E402
+from server.learning.trainer import new_trainer, trainer_main  # noqa: E402
 
 CARTPOLE = hyperparameter_payload(GAME_SETTINGS, MaxActions=2)
 CARTPOLE_OBS = 4

@@ -42,7 +42,7 @@ def _trainer(stop, publish, nodes: int, layers: int, batch: int, epochs: int) ->
     """Back-to-back training rounds on random transitions; publish(weights) after each."""
     import torch
 
-    from server import qnet
+    from server.learning.dqn import qnet
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -77,8 +77,8 @@ async def _serve(mode: str, port_out, done, args) -> None:
     import torch
     from aiohttp import web
 
-    from server import qnet
-    from server.weights import q_values
+    from server.common.weights import q_values
+    from server.learning.dqn import qnet
 
     torch.set_num_threads(1)
     state = {"weights": qnet.snapshot(qnet.build_q_network(13, args.nodes, args.layers, 8))}

@@ -16,13 +16,13 @@ import threading
 from collections.abc import Sequence
 
 _LISTENING = re.compile(r"listening on (https?://\S+)")
-# The engine logs "HH:MM:SS LEVEL logger: message" (server/cli.py). A failure is told by the
+# The engine logs "HH:MM:SS LEVEL logger: message" (server/serving/cli.py). A failure is told by the
 # level's place in that line or by a traceback's first line, never by words anywhere in it:
 # a refusal quotes what the client sent, and a client may send " ERROR ".
 _FAILURE_LEVELS = ("ERROR", "CRITICAL")
 _RAY_PREFIX = re.compile(r"^\(\w+ pid=\d+(, ip=\S+)?\) ")
-# Longer than the engine's own stop can take (server/app.py: at most 11 s, while it waits for
-# a starting training process to save what arrived).
+# Longer than the engine's own stop can take (server/serving/app.py: at most 11 s, while it waits
+# for a starting training process to save what arrived).
 STOP_TIMEOUT_S = 20.0
 
 

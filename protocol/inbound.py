@@ -38,7 +38,7 @@ AgentName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9 _.\-]{1,64}$"
 DEFAULT_AGENT = "default"
 
 # A digit string ("1011", NeuroStudio's form) or a tuple of finite numbers; with ObsFormat,
-# an image's bytes (protocol 1.1), decoded into a frame by the engine (server/images.py).
+# an image's bytes (protocol 1.1), decoded into a frame by the engine (server/brains/images.py).
 Observation = str | tuple[float, ...] | bytes
 
 MAX_IMAGE_CHANNELS = 16  # raw frames: RGB(A), or the planes of a MinAtar-style grid

@@ -13,7 +13,7 @@ from protocol.wire import WireModel
 
 def flag_of(name: str) -> str:
     """The engine's command-line flag for setting ``name`` (a Limits or EngineSettings field),
-    as server/cli.py makes them: what a message tells an operator to change."""
+    as server/serving/cli.py makes them: what a message tells an operator to change."""
     return "--" + name.replace("_", "-")
 
 
@@ -61,9 +61,10 @@ class Limits(WireModel):
         "counts, by its size: a GetStatus of 1024 brains is about 1 MB); past it, the client "
         "is not reading, and is disconnected. Accepts units like 16MiB",
     )
-    # What one event costs the engine, paced apart from MaxEventsPerSecond (server/pacing.py):
-    # with 1024 brains one GetStatus takes 20-30 ms of the event loop, so 40 a second from one
-    # connection took the whole loop while its 5000 events a second allowed far more.
+    # What one event costs the engine, paced apart from MaxEventsPerSecond
+    # (server/serving/pacing.py): with 1024 brains one GetStatus takes 20-30 ms of the event loop,
+    # so 40 a second from one connection took the whole loop while its 5000 events a second allowed
+    # far more.
     max_status_brains_per_second: int = Field(
         2048,
         ge=1,

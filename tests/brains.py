@@ -6,9 +6,9 @@ from collections.abc import Callable
 import torch
 
 from protocol.hyperparameters import Hyperparameters
-from server.brain import Brain
-from server.learner import Learner
-from server.messages import Create, Created
+from server.brains.brain import Brain
+from server.common.messages import Create, Created
+from server.learning.dqn.learner import Learner
 
 
 def generations() -> Callable[[], int]:

@@ -26,7 +26,7 @@ from test_observability import CHROMIUM, CHROMIUM_ARGS
 
 from clients.client import EngineClient
 from clients.embedded import EmbeddedEngine
-from server.app import JOIN_WITHIN_S
+from server.serving.app import JOIN_WITHIN_S
 
 TOKEN = "correct-horse-battery"
 
@@ -217,7 +217,7 @@ async def test_a_rebinding_page_is_refused_on_the_socketio_handshake_and_the_pag
 
 
 async def test_a_flood_of_made_up_hosts_is_refused_with_a_bounded_log(named) -> None:
-    from server.access import SAID_AT_MOST
+    from server.serving.access import SAID_AT_MOST
 
     for n in range(SAID_AT_MOST + 20):
         status, body = await answer(named.url, "/", Host=f"flood-{n}.example")

@@ -1,4 +1,5 @@
-"""server/batched.py: brains of one shape trained as one batched step, each as if alone.
+"""server/learning/dqn/batched.py: brains of one shape trained as one batched step, each as if
+alone.
 
 Every check trains the same learners twice from one start (``copy.deepcopy``): once through
 ``train_together``, once through each learner's own ``train_round``, and compares everything a
@@ -16,9 +17,9 @@ import pytest
 import torch
 
 from protocol.hyperparameters import Hyperparameters
-from server import batched, qnet
-from server.learner import Learner, RoundOutcome, WeightsDiverged
-from server.messages import Transition
+from server.common.messages import Transition
+from server.learning.dqn import batched, qnet
+from server.learning.dqn.learner import Learner, RoundOutcome, WeightsDiverged
 
 WIDTH = 3
 TOLERANCE = {"rtol": 1e-4, "atol": 1e-6}

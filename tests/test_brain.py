@@ -1,4 +1,5 @@
-"""server/brain.py (the event loop's half) and server/learner.py (the trainer's half)."""
+"""server/brains/brain.py (the event loop's half) and server/learning/dqn/learner.py (the trainer's
+half)."""
 
 import brains
 import numpy as np
@@ -9,11 +10,9 @@ from brains import generations, learner_for
 from protocol.hyperparameters import ActionEncoding, Hyperparameters, ObsEncoding
 from protocol.inbound import CallLearningEngine
 from protocol.wire import ProtocolError
-from server import qnet
-from server.brain import Brain
-from server.encoding import observation_features
-from server.learner import Learner, WeightsDiverged
-from server.messages import (
+from server.brains.brain import Brain
+from server.common.encoding import observation_features
+from server.common.messages import (
     Add,
     BrainFailed,
     Configure,
@@ -26,6 +25,8 @@ from server.messages import (
     Trained,
     Transition,
 )
+from server.learning.dqn import qnet
+from server.learning.dqn.learner import Learner, WeightsDiverged
 
 CPU = torch.device("cpu")
 HP = Hyperparameters(batch_size=2, buffer_size=10, epochs=1, max_actions=4)
@@ -453,7 +454,8 @@ def test_weights_lag_counts_the_rounds_whose_weights_have_not_come_yet() -> None
 
 
 def test_a_round_another_gateway_asked_for_brings_weights_but_leaves_its_own_pending() -> None:
-    """A learner that several engines share (server/sharing.py) answers every round to each."""
+    """A learner that several engines share (server/service/sharing.py) answers every round to
+    each."""
     b, learner = started()
     for _ in range(3):
         observe(b)

@@ -1,4 +1,4 @@
-"""server/lifecycle.py: a brain's life as one state machine. Its table is what the docs show,
+"""server/brains/lifecycle.py: a brain's life as one state machine. Its table is what the docs show,
 and what events do in each phase, in-process with a recorder for the learner service."""
 
 import asyncio
@@ -11,12 +11,21 @@ from test_registry import Recorded, call, evicting_registry, next_save, written
 
 from protocol.limits import Limits
 from protocol.wire import ProtocolError
-from server import checkpoints, wal
-from server.lifecycle import AT_ONCE, CHANGES, STOPPING, TABLE, Act, Event, Phase, table_markdown
-from server.messages import BrainFailed, Create, Save
-from server.registry import BrainRegistry
-from server.store import BrainStore
-from server.weights import to_arrays
+from server.brains.lifecycle import (
+    AT_ONCE,
+    CHANGES,
+    STOPPING,
+    TABLE,
+    Act,
+    Event,
+    Phase,
+    table_markdown,
+)
+from server.brains.registry import BrainRegistry
+from server.common.messages import BrainFailed, Create, Save
+from server.common.weights import to_arrays
+from server.storage import checkpoints, wal
+from server.storage.store import BrainStore
 
 ROOT = Path(__file__).resolve().parent.parent
 

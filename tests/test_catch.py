@@ -22,7 +22,7 @@ from clients.client import EngineClient, image_payload
 from clients.gym_bridge import ClientExploration, _observation, is_image_space, make_env, train_gym
 from protocol.inbound import ObsFormat
 from protocol.limits import Limits
-from server.images import Preprocessing, decode
+from server.brains.images import Preprocessing, decode
 
 
 def ball_and_paddle(frame: np.ndarray) -> tuple[tuple[int, int], list[int]]:

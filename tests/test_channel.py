@@ -1,4 +1,4 @@
-"""server/channel.py: framed messages over pipes, whatever the chunks and however full."""
+"""server/common/channel.py: framed messages over pipes, whatever the chunks and however full."""
 
 import asyncio
 import os
@@ -6,8 +6,8 @@ import os
 import numpy as np
 import pytest
 
-from server.channel import BlockingEnd, FrameDecoder, LoopChannel, encode
-from server.messages import Add, Train, Transition
+from server.common.channel import BlockingEnd, FrameDecoder, LoopChannel, encode
+from server.common.messages import Add, Train, Transition
 
 
 def transition(k: int) -> Transition:

@@ -1,4 +1,4 @@
-"""server/checkpoints.py, and the learner and buffer as a checkpoint holds them."""
+"""server/storage/checkpoints.py, and the learner and buffer as a checkpoint holds them."""
 
 import errno
 import json
@@ -16,12 +16,12 @@ import torch
 from brains import learner_for
 
 from protocol.hyperparameters import Hyperparameters
-from server import checkpoints
-from server.brain import Brain
-from server.learner import Learner
-from server.messages import Create, Transition
-from server.replay import ReplayBuffer
-from server.weights import Snapshot, from_arrays, to_arrays
+from server.brains.brain import Brain
+from server.common.messages import Create, Transition
+from server.common.weights import Snapshot, from_arrays, to_arrays
+from server.learning.dqn.learner import Learner
+from server.learning.dqn.replay import ReplayBuffer
+from server.storage import checkpoints
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -287,7 +287,7 @@ WRITER = textwrap.dedent(
     import io, os, shutil, sys
     import numpy as np
     from pathlib import Path
-    from server import checkpoints
+    from server.storage import checkpoints
     folder, stage = Path(sys.argv[1]), sys.argv[2]
     stopped = []
 

@@ -1,4 +1,4 @@
-"""server/cli.py: flags into EngineSettings and Limits."""
+"""server/serving/cli.py: flags into EngineSettings and Limits."""
 
 from pathlib import Path
 
@@ -6,8 +6,8 @@ import platformdirs
 import pytest
 
 from protocol.limits import Limits
-from server.cli import build_parser, main, parse_settings
-from server.settings import EngineSettings, auto_trainers, machine_memory, usable_cores
+from server.serving.cli import build_parser, main, parse_settings
+from server.serving.settings import EngineSettings, auto_trainers, machine_memory, usable_cores
 
 
 def test_defaults() -> None:
@@ -143,7 +143,7 @@ def test_trainers_auto_leaves_a_core_to_answers_and_one_to_the_game() -> None:
 
 
 def test_usable_cores_keeps_to_a_containers_cpu_quota(monkeypatch, tmp_path) -> None:
-    from server import settings as module
+    from server.serving import settings as module
 
     real = Path.read_text
 

@@ -17,7 +17,7 @@ from harness import Recorder, run_cli, steady, stop_engine, transition, unique_a
 
 from benchmarks import scale_out
 from clients.embedded import EmbeddedEngine
-from server.cluster import TOTALS_S, takes_connections
+from server.service.cluster import TOTALS_S, takes_connections
 
 ray = pytest.importorskip("ray")
 

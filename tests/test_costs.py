@@ -19,10 +19,12 @@ from clients.embedded import EmbeddedEngine
 from protocol import events
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS
 from protocol.limits import Limits
-from server import budget, checkpoints, cluster
-from server.messages import Saved
-from server.pacing import ConnectionPace
-from server.store import BrainStore, StateFull
+from server.brains import budget
+from server.common.messages import Saved
+from server.service import cluster
+from server.serving.pacing import ConnectionPace
+from server.storage import checkpoints
+from server.storage.store import BrainStore, StateFull
 
 # -- each costly event's own pace ------------------------------------------------------------
 
@@ -303,7 +305,7 @@ async def _until(condition, timeout: float = 10.0) -> None:
 
 
 async def test_what_waits_in_the_gateway_for_a_stopped_actor_counts_as_queued() -> None:
-    from server.messages import Drop
+    from server.common.messages import Drop
 
     learners = _learners()
     learners.send("a", [Drop("a", forget=False)])
@@ -319,7 +321,7 @@ async def test_what_waits_in_the_gateway_for_a_stopped_actor_counts_as_queued() 
 
 
 async def test_a_delivery_a_stopped_actor_never_answers_is_given_up_as_lost(monkeypatch) -> None:
-    from server.messages import Drop
+    from server.common.messages import Drop
 
     monkeypatch.setattr(cluster, "ANSWER_S", 0.05)
     learners = _learners()
@@ -345,7 +347,7 @@ async def test_a_collect_a_stopped_actor_never_answers_is_given_up(monkeypatch) 
 def _registry(tmp_path: Path, max_bytes: int = 0):
     from test_registry import LIMITS, Recorded
 
-    from server.registry import BrainRegistry
+    from server.brains.registry import BrainRegistry
 
     learners = Recorded()
     store = BrainStore(tmp_path, with_buffer=True, max_bytes=max_bytes)
@@ -361,7 +363,7 @@ async def _learn(registry, agent: str, observations: str = "1011") -> None:
 
 
 def _saves(learners) -> list:
-    from server.messages import Save
+    from server.common.messages import Save
 
     return [message for message in learners.sent if isinstance(message, Save)]
 
@@ -387,7 +389,7 @@ def _written(save, state_dir: Path) -> Saved:
 async def test_an_autosave_round_reserves_each_save_so_together_they_stay_in_the_budget(
     tmp_path: Path,
 ) -> None:
-    from server.lifecycle import checkpoint_bound
+    from server.brains.lifecycle import checkpoint_bound
 
     registry, learners = _registry(tmp_path)
     for index in range(10):

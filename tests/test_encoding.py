@@ -1,10 +1,10 @@
-"""server/encoding.py: (observation, last action) -> network input, exact values."""
+"""server/common/encoding.py: (observation, last action) -> network input, exact values."""
 
 import numpy as np
 import pytest
 
 from protocol.hyperparameters import Hyperparameters
-from server.encoding import (
+from server.common.encoding import (
     action_width,
     encode_state,
     encode_states,

@@ -54,7 +54,7 @@ async def test_an_exported_brain_answers_as_predict_does(tmp_path, options) -> N
         [
             sys.executable,
             "-m",
-            "server.export",
+            "server.learning.export",
             "--state-dir",
             str(tmp_path / "state"),
             "--agent",
@@ -80,7 +80,9 @@ async def test_an_exported_brain_answers_as_predict_does(tmp_path, options) -> N
 
 
 # neurostudio-export, and the engine's own command line (the standalone program's way to it).
-@pytest.mark.parametrize("command", [["server.export"], ["server", "export"]], ids=" ".join)
+@pytest.mark.parametrize(
+    "command", [["server.learning.export"], ["server", "export"]], ids=" ".join
+)
 def test_export_of_a_brain_that_was_never_saved_says_so(tmp_path, command) -> None:
     done = subprocess.run(
         [

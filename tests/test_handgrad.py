@@ -1,12 +1,12 @@
-"""The hand-computed DQN gradient (server/handgrad.py) against autograd's, for every network
-it takes, for one network and for a stack of brains."""
+"""The hand-computed DQN gradient (server/learning/dqn/handgrad.py) against autograd's, for every
+network it takes, for one network and for a stack of brains."""
 
 import pytest
 import torch
 from torch import nn
 
-from server import handgrad, qnet
-from server.layers import NoisyLinear
+from server.learning.dqn import handgrad, qnet
+from server.learning.dqn.layers import NoisyLinear
 
 KINDS = [
     dict(layers=layers, activation=activation, dueling=dueling, huber=huber)

@@ -1,6 +1,6 @@
-"""Image observations without an engine: decoding and preprocessing (server/images.py), the
-frames stored once (server/frames.py), the conv stacks and their NumPy forward pass
-(server/convspec.py), and what an image brain costs (server/budget.py)."""
+"""Image observations without an engine: decoding and preprocessing (server/brains/images.py), the
+frames stored once (server/common/frames.py), the conv stacks and their NumPy forward pass
+(server/common/convspec.py), and what an image brain costs (server/brains/budget.py)."""
 
 import io
 
@@ -13,13 +13,15 @@ from protocol.hyperparameters import Hyperparameters
 from protocol.inbound import ObsFormat
 from protocol.limits import Limits
 from protocol.wire import ProtocolError
-from server import budget, convspec, qnet
-from server.frames import FrameHistory, FrameStore, frame_room
-from server.images import Frame, Preprocessing, decode
-from server.learner import Learner
-from server.messages import Frame as FrameMessage
-from server.messages import Transition
-from server.weights import from_arrays, q_values, to_arrays
+from server.brains import budget
+from server.brains.images import Preprocessing, decode
+from server.common import convspec
+from server.common.frames import Frame, FrameHistory, FrameStore, frame_room
+from server.common.messages import Frame as FrameMessage
+from server.common.messages import Transition
+from server.common.weights import from_arrays, q_values, to_arrays
+from server.learning.dqn import qnet
+from server.learning.dqn.learner import Learner
 
 LIMITS = Limits()
 AS_SENT = Preprocessing(None, False)

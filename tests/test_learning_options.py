@@ -8,13 +8,13 @@ from torch import nn
 
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS, Hyperparameters
 from protocol.inbound import CallLearningEngine
-from server import layers, qnet
-from server.brain import Brain
-from server.encoding import observation_features
-from server.learner import Learner
-from server.messages import Transition
-from server.nstep import NStepAccumulator
-from server.weights import q_values
+from server.brains.brain import Brain
+from server.common.encoding import observation_features
+from server.common.messages import Transition
+from server.common.weights import q_values
+from server.learning.dqn import layers, qnet
+from server.learning.dqn.learner import Learner
+from server.learning.dqn.nstep import NStepAccumulator
 
 CPU = torch.device("cpu")
 

@@ -12,9 +12,9 @@ from harness import EVENT_TIMEOUT_S, stop_cleanly, unique_agent
 
 from clients.embedded import EmbeddedEngine
 from protocol.keys import MAX_AUTH_KEYS, MAX_KEY_LENGTH, auth_problem, normalise_key, value_of
-from server import statedir
-from server.logthrottle import LogThrottle
-from server.metrics import TensorBoard
+from server.brains.metrics import TensorBoard
+from server.serving.logthrottle import LogThrottle
+from server.storage import statedir
 
 # -- the key cache -------------------------------------------------------------------------------
 

@@ -1,4 +1,4 @@
-"""server/monitor.py: the event-loop lag that GetStatus reports.
+"""server/serving/monitor.py: the event-loop lag that GetStatus reports.
 
 The loop's clock is the test's: each timer fires as late as the test says, so the figures are
 exact and no test waits for, or blocks, the real loop (benchmarks/ measure real lag).
@@ -9,12 +9,12 @@ import types
 
 import pytest
 
-from server import monitor
-from server.monitor import INTERVAL_S, WINDOW_S, LoopLag
+from server.serving import monitor
+from server.serving.monitor import INTERVAL_S, WINDOW_S, LoopLag
 
 
 class LateTimers:
-    """Stands in for ``time`` and ``asyncio`` in server/monitor.py: the n-th timer fires
+    """Stands in for ``time`` and ``asyncio`` in server/serving/monitor.py: the n-th timer fires
     ``late[n]`` s after it was due, and the clock moves on only by what the timers take."""
 
     def __init__(self, late: list[float]):

@@ -10,8 +10,8 @@ from harness import Recorder, stop_cleanly, transition, unique_agent
 from needs import CHROMIUM, needs_chromium
 
 from clients.embedded import EmbeddedEngine
-from server import checkpoints
-from server.metrics import Tally, TensorBoard, scalars
+from server.brains.metrics import Tally, TensorBoard, scalars
+from server.storage import checkpoints
 
 # As the machine's own probe runs it: no sandbox (root), no GPU, and none of the background
 # traffic this closed network would refuse.

@@ -9,7 +9,7 @@ import pytest
 from harness import Recorder, TrainerGate, logged, stop_cleanly, transition, unique_agent
 
 from clients.embedded import EmbeddedEngine
-from server.pacing import TELL_EVERY_S, ConnectionPace
+from server.serving.pacing import TELL_EVERY_S, ConnectionPace
 
 
 class Clock:

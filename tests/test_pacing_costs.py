@@ -11,8 +11,8 @@ from harness import Recorder, stop_cleanly, transition, unique_agent
 
 from clients.embedded import EmbeddedEngine
 from protocol.limits import Limits
-from server import checkpoints
-from server.pacing import status_cost
+from server.serving.pacing import status_cost
+from server.storage import checkpoints
 
 LIMITS = Limits()
 

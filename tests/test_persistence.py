@@ -19,7 +19,7 @@ from harness import (
 )
 
 from clients.embedded import EmbeddedEngine
-from server import checkpoints
+from server.storage import checkpoints
 
 SMALL = {"BatchSize": 4, "Epochs": 1}
 PROBE = {"Observations": "0110", "LastAction": 2}

@@ -286,7 +286,7 @@ def test_an_image_brain_is_saved_resumed_and_exported(tmp_path) -> None:
     out = tmp_path / "policy.onnx"
     export = ["--state-dir", str(state), "--agent", agent, "--out", str(out)]
     done = subprocess.run(
-        [sys.executable, "-m", "server.export", *export],
+        [sys.executable, "-m", "server.learning.export", *export],
         capture_output=True,
         text=True,
         timeout=120,

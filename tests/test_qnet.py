@@ -1,4 +1,4 @@
-"""server/qnet.py: the network, the DQN update, and the NumPy forward pass."""
+"""server/learning/dqn/qnet.py: the network, the DQN update, and the NumPy forward pass."""
 
 import copy
 
@@ -7,8 +7,8 @@ import pytest
 import torch
 from torch import nn
 
-from server import qnet
-from server.weights import q_values
+from server.common.weights import q_values
+from server.learning.dqn import qnet
 
 
 def hand_net() -> nn.Sequential:

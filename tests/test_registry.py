@@ -1,4 +1,4 @@
-"""server/registry.py in-process: what a CallLearningEngine stores, seen in the messages the
+"""server/brains/registry.py in-process: what a CallLearningEngine stores, seen in the messages the
 registry hands the learner service (a recorder here: this is about what is sent, not how)."""
 
 import asyncio
@@ -13,10 +13,10 @@ import pytest
 from protocol.inbound import CallLearningEngine, decode
 from protocol.limits import Limits
 from protocol.wire import ProtocolError
-from server import checkpoints
-from server.messages import Add, Save, Saved
-from server.registry import BrainRegistry
-from server.store import BrainStore
+from server.brains.registry import BrainRegistry
+from server.common.messages import Add, Save, Saved
+from server.storage import checkpoints
+from server.storage.store import BrainStore
 
 LIMITS = Limits(memory_budget=1 << 30)
 

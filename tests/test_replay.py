@@ -1,9 +1,9 @@
-"""server/replay.py: the ring buffer of transitions."""
+"""server/learning/dqn/replay.py: the ring buffer of transitions."""
 
 import numpy as np
 import pytest
 
-from server.replay import ReplayBuffer, allocated_bytes, bytes_per_transition
+from server.learning.dqn.replay import ReplayBuffer, allocated_bytes, bytes_per_transition
 
 WIDTH = 3
 
@@ -189,7 +189,7 @@ def test_bytes_per_transition() -> None:
 
 
 def test_sum_tree_sums_and_finds_by_cumulative_mass() -> None:
-    from server.sumtree import SumTree
+    from server.learning.dqn.sumtree import SumTree
 
     tree = SumTree(5)
     tree.set(np.arange(5), np.array([1.0, 0.0, 3.0, 2.0, 4.0]))
@@ -202,7 +202,7 @@ def test_sum_tree_sums_and_finds_by_cumulative_mass() -> None:
 
 
 def test_a_leaf_set_alone_keeps_every_sum_as_a_batch_set_does() -> None:
-    from server.sumtree import SumTree
+    from server.learning.dqn.sumtree import SumTree
 
     rng = np.random.default_rng(0)
     one_by_one, batched = SumTree(1000), SumTree(1000)
@@ -220,7 +220,7 @@ def test_a_leaf_set_alone_keeps_every_sum_as_a_batch_set_does() -> None:
 def test_a_sum_tree_of_any_size_finds_what_a_cumulative_sum_does(capacity) -> None:
     """Against the plain definition: the first leaf whose running sum passes the mass, over
     trees of one level, of two, and of three (40,000 leaves: blocks of blocks)."""
-    from server.sumtree import SumTree
+    from server.learning.dqn.sumtree import SumTree
 
     rng = np.random.default_rng(capacity)
     tree = SumTree(capacity)

@@ -26,7 +26,7 @@ from protocol.hyperparameters import (
 )
 from protocol.limits import Limits
 from protocol.wire import ProtocolError
-from server import checkpoints
+from server.storage import checkpoints
 
 LIMITS = Limits()
 ROUND_S = 60.0
@@ -39,7 +39,8 @@ def made(given: dict, limits: Limits = LIMITS) -> Hyperparameters:
 
 
 def written(hp: Hyperparameters) -> dict:
-    """What a checkpoint holds of them: ``to_wire()`` through JSON (server/brain.py's meta)."""
+    """What a checkpoint holds of them: ``to_wire()`` through JSON (server/brains/brain.py's
+    meta)."""
     return json.loads(json.dumps(hp.to_wire()))
 
 

@@ -1,4 +1,4 @@
-"""server/sharing.py: one learner that several engines (gateways) share, driven in-process
+"""server/service/sharing.py: one learner that several engines (gateways) share, driven in-process
 with a real Trainer and real learners, two engine names and a clock the test moves."""
 
 import asyncio
@@ -9,8 +9,7 @@ import pytest
 import torch
 
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS
-from server import sharing
-from server.messages import (
+from server.common.messages import (
     Add,
     BrainFailed,
     Counters,
@@ -27,8 +26,9 @@ from server.messages import (
     Trained,
     Transition,
 )
-from server.sharing import SharedBrains
-from server.trainer import new_trainer
+from server.learning.trainer import new_trainer
+from server.service import sharing
+from server.service.sharing import SharedBrains
 
 HP = DEFAULT_HYPERPARAMETERS.model_copy(update={"batch_size": 4, "epochs": 1}).to_wire()
 WIDTH = 4
@@ -237,8 +237,8 @@ def test_an_eviction_lets_go_while_a_delete_drops_the_learner_for_every_engine(b
 
 async def test_a_learner_actor_tells_an_engine_it_had_let_go_of_once_it_collects_again() -> None:
     """The actor's body (server/cluster.LearnerHost) is plain Python: no Ray needed here."""
-    from server.channel import FrameDecoder, encode
-    from server.cluster import LearnerHost
+    from server.common.channel import FrameDecoder, encode
+    from server.service.cluster import LearnerHost
 
     host = LearnerHost("cpu", 1)
     host.deliver("A", encode([create(1)]))

@@ -17,7 +17,7 @@ import pytest
 from harness import TrainerGate, logged, run_cli, stop_cleanly
 
 from clients.embedded import EmbeddedEngine
-from server.statedir import LOCK_FILE, StateDirLock, hold_for_trainer, lock_state_dir
+from server.storage.statedir import LOCK_FILE, StateDirLock, hold_for_trainer, lock_state_dir
 
 REFUSED_WITHIN_S = 60  # a second engine exits at start: only a hung one takes this long
 STARTED_WITHIN_S = 60  # an engine's start imports torch: seconds on a busy machine

@@ -14,9 +14,19 @@ from harness import Recorder, engine_failures, stop_engine, transition, unique_a
 
 from clients.embedded import EmbeddedEngine
 from protocol.hyperparameters import Hyperparameters
-from server import checkpoints
-from server.messages import Add, Create, Created, Save, Saved, Stop, Train, Trained, Transition
-from server.supervisor import TrainerProcess, stop_deadline
+from server.common.messages import (
+    Add,
+    Create,
+    Created,
+    Save,
+    Saved,
+    Stop,
+    Train,
+    Trained,
+    Transition,
+)
+from server.service.supervisor import TrainerProcess, stop_deadline
+from server.storage import checkpoints
 
 SMALL = {"BatchSize": 4, "Epochs": 1}
 RESTART_S = 60.0  # a new training process imports torch: seconds on a busy machine

@@ -1,4 +1,5 @@
-"""server/trainer.py and server/scheduler.py: a training process's work, and whose is next.
+"""server/learning/trainer.py and server/learning/scheduler.py: a training process's work, and whose
+is next.
 
 The Trainer is driven in-process with scripted learners and a clock the script moves, so
 fairness is checked by the time each brain's rounds take, without timing anything. Its
@@ -17,9 +18,7 @@ from harness import EVENT_TIMEOUT_S, Recorder, TrainerGate, stop_cleanly, transi
 
 from clients.embedded import EmbeddedEngine
 from protocol.hyperparameters import Hyperparameters
-from server import checkpoints
-from server.learner import Round, RoundOutcome
-from server.messages import (
+from server.common.messages import (
     Add,
     BrainFailed,
     Configure,
@@ -36,8 +35,10 @@ from server.messages import (
     Transition,
     Untrained,
 )
-from server.scheduler import FairQueue
-from server.trainer import (
+from server.common.weights import Snapshot
+from server.learning.dqn.learner import Round, RoundOutcome
+from server.learning.scheduler import FairQueue
+from server.learning.trainer import (
     DROPPED,
     GROUP_SLICE_S,
     REPLACED_BY_LOAD,
@@ -46,7 +47,7 @@ from server.trainer import (
     Trainer,
     new_trainer,
 )
-from server.weights import Snapshot
+from server.storage import checkpoints
 
 
 class Clock:
@@ -302,8 +303,8 @@ def test_fair_queue_orders_by_time_used() -> None:
 
 
 class ScriptedTogether:
-    """Stands in for server/batched.py: learners share a key by their ``shape``; a batched
-    round of n costs ``seconds`` + n x ``per_member`` on the clock, and records its members
+    """Stands in for server/learning/dqn/batched.py: learners share a key by their ``shape``; a
+    batched round of n costs ``seconds`` + n x ``per_member`` on the clock, and records its members
     (each learner's added transitions as they were when it ran)."""
 
     def __init__(self, clock: Clock, shapes: dict, seconds=0.001, per_member=0.0001):
@@ -481,7 +482,7 @@ def test_brains_trained_batched_in_a_trainer_end_as_each_would_trained_alone() -
 
 # -- every Save is answered once ----------------------------------------------------------------
 # The engine marks a brain as saving from its Save until it hears Saved or SaveFailed
-# (server/registry.py): a Save never answered kept autosave, the stop's save and every later
+# (server/brains/registry.py): a Save never answered kept autosave, the stop's save and every later
 # SaveBrain from the brain for good.
 
 HP = Hyperparameters(batch_size=2, buffer_size=8, epochs=1).to_wire()

@@ -1,4 +1,4 @@
-"""server/wal.py, a brain's journal on disk: its format, a torn segment, trimming by a
+"""server/storage/wal.py, a brain's journal on disk: its format, a torn segment, trimming by a
 checkpoint, a new build, the --max-state-bytes budget, and a brain made again from it; then
 through real engine processes, killed: an engine and its training process killed before that
 process was up, and an image brain's training process killed after a checkpoint."""
@@ -19,13 +19,13 @@ from harness import TrainerGate, steady, stop_engine, transition, unique_agent
 from clients.embedded import EmbeddedEngine
 from protocol.hyperparameters import Hyperparameters
 from protocol.inbound import CallLearningEngine
-from server import checkpoints, wal
-from server.brain import Brain
-from server.encoding import observation_features
-from server.images import Frame
-from server.messages import Add, Create, Saved
-from server.messages import Frame as FrameMessage
-from server.store import BrainStore
+from server.brains.brain import Brain
+from server.common.encoding import observation_features
+from server.common.frames import Frame
+from server.common.messages import Add, Create, Saved
+from server.common.messages import Frame as FrameMessage
+from server.storage import checkpoints, wal
+from server.storage.store import BrainStore
 
 HP = Hyperparameters(batch_size=2, buffer_size=50, epochs=1, max_actions=4)
 IMAGE_HP = Hyperparameters(batch_size=2, buffer_size=50, epochs=1, max_actions=2, frame_stack=2)

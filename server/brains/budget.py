@@ -1,0 +1,232 @@
+"""What a brain costs, counted before anything is allocated, and the budgets it must fit.
+
+Each size a game sends has a limit of its own (``protocol/limits.py``), but their products do
+not: at the limits a brain would have 8.4 million parameters, a replay buffer of 8 GiB and
+rounds of seconds, and a few hundred such brains would take any machine. The budgets bound
+the products, per brain (parameters, round cost, replay bytes) and over all brains (memory),
+and a refusal says which budget, what was asked, and how much room there is.
+"""
+
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+
+from protocol.hyperparameters import Hyperparameters
+from protocol.limits import Limits
+from protocol.wire import FieldProblem, ProtocolError
+from server.common import convspec
+from server.common.encoding import action_width, stacked_shape, uses_convolutions
+from server.common.frames import frame_room
+from server.learning.dqn.replay import allocated_bytes
+
+Frame = tuple[int, int, int] | None  # an image brain's frames, (C, H, W); None for an MLP
+
+# Copies of a brain's parameters that live as long as it does: in its training process the
+# network, its gradients, Adam's two moments, a target network (counted always: TargetUpdate
+# can be turned on without a rebuild) and the last finite snapshot kept for recoveries; on the
+# event loop the snapshot that answers, and one more on its way through the pipe.
+PARAMETER_COPIES = 8
+FLOAT_BYTES = 4
+# The event loop keeps each transition of a vector brain that no checkpoint holds yet, as many
+# as its buffer, for a training process that is lost (server/brains/brain.py's journal): its two
+# observations (float32) and about this much of Python objects around them (measured with
+# tracemalloc at widths 4, 32 and 256: 350 to 360 bytes). An image brain's frames wait in
+# memory only until the next journal write (server/storage/wal.py), and are not counted.
+JOURNAL_ENTRY_BYTES = 360
+
+
+class Cost(NamedTuple):
+    parameters: int
+    round_cost: int  # Epochs x BatchSize x parameters
+    replay_bytes: int  # the buffer's whole allocation
+    memory_bytes: int  # what the brain counts against the engine's memory budget
+
+
+def _convolutions(hp: Hyperparameters, frame: Frame) -> tuple[int, int, int]:
+    """An image brain's convolutions: (parameters, multiply-adds per state, features out)."""
+    image = stacked_shape(frame, hp)
+    if not uses_convolutions(hp):
+        return 0, 0, math.prod(image)
+    return (
+        convspec.parameters(*image),
+        convspec.multiply_adds(*image),
+        math.prod(convspec.output_shape(*image)),
+    )
+
+
+def parameter_count(hp: Hyperparameters, obs_width: int, frame: Frame = None) -> int:
+    """Weights and biases of the brain's network (noisy layers have a scale for each); an
+    image brain's (``frame``: one frame's (C, H, W)) with its convolutions."""
+    per_value = 2 if hp.noisy_nets else 1
+    convolutions, features = 0, 0
+    if frame is not None:
+        convolutions, _, features = _convolutions(hp, frame)
+    total, width = 0, features + obs_width + action_width(hp)
+    for _ in range(hp.layers):
+        total += (width + 1) * hp.nodes
+        width = hp.nodes
+    outputs = hp.max_actions + (1 if hp.dueling else 0)  # a dueling head adds V(s)
+    return convolutions + per_value * (total + (width + 1) * outputs)
+
+
+def replay_bytes(hp: Hyperparameters, replay_room: int, obs_width: int, frame: Frame) -> int:
+    """What a buffer of ``replay_room`` transitions allocates. An image brain's names each
+    state by its FrameStack frames' serials, and keeps the frames once, in a ring a little
+    larger than the buffer (``server/common/frames.py``)."""
+    if frame is None:
+        return allocated_bytes(replay_room, obs_width)
+    refs = allocated_bytes(replay_room, hp.frame_stack, np.int64)
+    return refs + frame_room(replay_room) * frame_bytes(frame, obs_width)
+
+
+def journal_bytes(replay_room: int, obs_width: int, frame: Frame) -> int:
+    """What the event loop's journal of a brain holds at most (``JOURNAL_ENTRY_BYTES``)."""
+    if frame is not None:
+        return 0
+    return replay_room * (JOURNAL_ENTRY_BYTES + 2 * FLOAT_BYTES * obs_width)
+
+
+def frame_bytes(frame: tuple[int, int, int], obs_width: int) -> int:
+    """One stored frame: its uint8 pixels, its float32 VectorObservations and its serial."""
+    return math.prod(frame) + FLOAT_BYTES * obs_width + 8
+
+
+def cost_of(
+    hp: Hyperparameters, obs_width: int, replay_room: int, frame: Frame = None, journal: bool = True
+) -> Cost:
+    """``replay_room``: the transitions its buffer's arrays hold (the largest BufferSize asked
+    for since the buffer was made: a smaller one does not give memory back). ``journal``:
+    whether the engine keeps its transitions for a lost training process (not with --ray)."""
+    parameters = parameter_count(hp, obs_width, frame)
+    replay = replay_bytes(hp, replay_room, obs_width, frame)
+    inputs = obs_width + action_width(hp)
+    round_cost = hp.epochs * hp.batch_size * parameters
+    # A round's batch: its observations and states, and each layer's activations and their
+    # gradients, forward and backward.
+    batch = hp.batch_size * (2 * (obs_width + inputs) + 4 * (hp.layers * hp.nodes + hp.max_actions))
+    if frame is not None:
+        _, multiply_adds, features = _convolutions(hp, frame)
+        # Convolutions cost far more than their parameters: a round counts multiply-adds.
+        round_cost = hp.epochs * hp.batch_size * (multiply_adds + parameters)
+        pixels = math.prod(stacked_shape(frame, hp))
+        batch += hp.batch_size * 2 * (3 * pixels + 4 * features)  # states, convs' activations
+    memory = (
+        replay
+        + (journal_bytes(replay_room, obs_width, frame) if journal else 0)
+        + PARAMETER_COPIES * FLOAT_BYTES * parameters
+        + FLOAT_BYTES * batch
+    )
+    return Cost(parameters, round_cost, replay, memory)
+
+
+def check_brain(
+    name: str, cost: Cost, hp: Hyperparameters, width: int, limits: Limits, frame: Frame = None
+) -> None:
+    """The per-brain budgets. Raises ProtocolError naming each that ``cost`` is over."""
+    errors = []
+    if cost.parameters > limits.max_parameters:
+        fits = _largest(
+            lambda n: parameter_count(_with(hp, nodes=n), width, frame),
+            limits.max_nodes,
+            limits.max_parameters,
+        )
+        room = (
+            f"at Layers {hp.layers}, Nodes up to {fits} fit"
+            if fits
+            else "even Nodes 1 does not fit: fewer Layers, a shorter observation or fewer "
+            "MaxActions" + (" (or smaller frames: ObsResize)" if frame else "")
+        )
+        inputs = f"{width} observation inputs"
+        if frame is not None:
+            _, _, features = _convolutions(hp, frame)
+            inputs = f"{features:,} features of the frames and {width} numbers"
+        errors.append(
+            (
+                "Nodes",
+                f"Layers {hp.layers} x Nodes {hp.nodes} on {inputs} and "
+                f"{hp.max_actions} actions is {cost.parameters:,} parameters, above this "
+                f"engine's budget of {limits.max_parameters:,} per brain (--max-parameters): "
+                f"{room}",
+            )
+        )
+    elif cost.round_cost > limits.max_round_cost:
+        per_state = cost.round_cost // (hp.epochs * hp.batch_size)
+        epochs = limits.max_round_cost // (hp.batch_size * per_state)
+        room = (
+            f"Epochs up to {epochs} at BatchSize {hp.batch_size}"
+            if epochs
+            else f"BatchSize up to {limits.max_round_cost // per_state} at Epochs 1"
+        )
+        what = "parameters" if frame is None else "multiply-adds and parameters"
+        errors.append(
+            (
+                "Epochs",
+                f"a round of Epochs {hp.epochs} x BatchSize {hp.batch_size} x "
+                f"{per_state:,} {what} costs {cost.round_cost:.3g}, above this "
+                f"engine's budget of {limits.max_round_cost:.3g} per round "
+                f"(--max-round-cost): {room} fit",
+            )
+        )
+    if cost.replay_bytes > limits.max_replay_bytes:
+        fits = _largest(
+            lambda n: replay_bytes(hp, n, width, frame),
+            limits.max_buffer_size,
+            limits.max_replay_bytes,
+        )
+        each = f"{width} inputs" if frame is None else f"{math.prod(frame):,}-byte frames"
+        size = "observation width" if frame is None else "frame size"
+        errors.append(
+            (
+                "BufferSize",
+                f"a buffer of {hp.buffer_size:,} transitions of {each} takes "
+                f"{_bytes(cost.replay_bytes)}, above this engine's budget of "
+                f"{_bytes(limits.max_replay_bytes)} per brain (--max-replay-bytes): BufferSize "
+                f"up to {fits:,} fits at this {size}",
+            )
+        )
+    if errors:
+        raise ProtocolError(
+            f"brain '{name}' would be over budget: {', '.join(f for f, _ in errors)}",
+            [FieldProblem(field=field, problem=problem) for field, problem in errors],
+        )
+
+
+def check_engine(name: str, needed: int, others: int, count: int, limits: Limits) -> None:
+    """The engine's memory budget: ``needed`` bytes for this brain, ``others`` held by the
+    ``count`` other brains."""
+    budget = limits.memory_budget
+    if needed + others <= budget:
+        return
+    left = max(0, budget - others)
+    raise ProtocolError.single(
+        "Agent",
+        f"brain '{name}' needs {_bytes(needed)}, and the engine's memory budget of "
+        f"{_bytes(budget)} (--memory-budget) has {_bytes(left)} left ({count} other brains "
+        "hold the rest): make it smaller (BufferSize, Nodes, Layers) or delete brains that "
+        "are no longer needed (DeleteBrain)",
+    )
+
+
+def _with(hp: Hyperparameters, **update: int) -> Hyperparameters:
+    return hp.model_copy(update=update)
+
+
+def _largest(size: Callable[[int], int], upper: int, budget: int) -> int:
+    """The largest n in 1..upper with size(n) <= budget (size grows with n); 0 if none."""
+    low, high = 0, upper
+    while low < high:
+        middle = (low + high + 1) // 2
+        if size(middle) <= budget:
+            low = middle
+        else:
+            high = middle - 1
+    return low
+
+
+def _bytes(count: int) -> str:
+    if count < 1024:
+        return f"{count} B"
+    exponent = min(int(math.log(count, 1024)), 4)
+    return f"{count / 1024**exponent:.1f} {('B', 'KiB', 'MiB', 'GiB', 'TiB')[exponent]}"

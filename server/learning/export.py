@@ -1,0 +1,241 @@
+"""Export a saved brain's greedy policy as ONNX, for inference inside a game build.
+
+    neurostudio-export --state-dir DIR --agent NAME --out FILE.onnx
+    python -m server.learning.export --state-dir DIR --agent NAME --out FILE.onnx
+
+The file has one input, ``observations`` (float32, batch x inputs: the brain's own encoding
+of an observation followed by its encoding of the last action, as docs/EXPORT.md spells out),
+and two outputs: ``q_values`` (batch x MaxActions) and ``action`` (int64, 1-based, as the
+engine answers). It is the network the engine's Predict answers with: a dueling head folded
+into one layer, noisy layers as their means.
+
+Why the graph is written here, layer by layer, rather than traced by ``torch.onnx.export``:
+PyTorch 2.9 and later export through the dynamo exporter, which needs onnxscript and traces
+torch code; the engine's answering weights are plain matrices already
+(``server/common/weights.py``), so a graph of Gemm and activation nodes built with onnx's own
+helpers is exactly them, needs only the ``onnx`` package, and cannot drift from what the engine
+computes. The command then checks the file (onnx.checker) and runs it in onnxruntime against the
+engine's own NumPy forward pass on a set of states, and says how they compare.
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from protocol.hyperparameters import ActionEncoding, Hyperparameters, ObsEncoding
+from server import ENGINE_NAME, __version__
+from server.common.encoding import action_width, encode_states
+from server.common.weights import Weights, from_arrays, q_values
+from server.storage import checkpoints, statedir
+
+OPSET = 15  # Unity Sentis reads opsets 7-15; these ops are unchanged since 13
+CHECK_STATES = 256
+TOLERANCE = 1e-5
+
+
+def build_model(weights: Weights, hp: Hyperparameters, obs_width: int) -> onnx.ModelProto:
+    """The greedy policy of ``weights`` as an ONNX model. An image brain's has a second
+    input, ``frames`` (float32, batch x C x H x W, pixel values 0..255: its FrameStack frames,
+    channel after channel, oldest first), and ``observations`` is then its
+    VectorObservations followed by the last action."""
+    inputs = obs_width + action_width(hp)
+    nodes, initializers, x = [], [], "observations"
+    graph_inputs = [
+        helper.make_tensor_value_info("observations", TensorProto.FLOAT, ["batch", inputs])
+    ]
+    if weights.image is not None and inputs == 0:
+        graph_inputs = []  # frames alone: no VectorObservations, no last action
+    if weights.image is not None:
+        graph_inputs.insert(
+            0, helper.make_tensor_value_info("frames", TensorProto.FLOAT, ["batch", *weights.image])
+        )
+        x = _convolutions(weights, nodes, initializers, joined=inputs > 0)
+    last = len(weights.matrices) - 1
+    for i, (matrix, bias) in enumerate(zip(weights.matrices, weights.biases, strict=True)):
+        initializers += [
+            numpy_helper.from_array(np.asarray(matrix, np.float32), f"W{i}"),
+            numpy_helper.from_array(np.asarray(bias, np.float32), f"b{i}"),
+        ]
+        out = "q_values" if i == last else f"z{i}"
+        nodes.append(helper.make_node("Gemm", [x, f"W{i}", f"b{i}"], [out]))
+        if i < last:
+            x = f"h{i}"
+            nodes.append(_activation(weights.activation, out, x))
+    initializers.append(numpy_helper.from_array(np.array(1, np.int64), "one"))
+    nodes += [
+        helper.make_node("ArgMax", ["q_values"], ["best"], axis=1, keepdims=0),
+        helper.make_node("Add", ["best", "one"], ["action"]),  # keys are 1..MaxActions
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "neurostudio_policy",
+        graph_inputs,
+        [
+            helper.make_tensor_value_info("q_values", TensorProto.FLOAT, ["batch", hp.max_actions]),
+            helper.make_tensor_value_info("action", TensorProto.INT64, ["batch"]),
+        ],
+        initializers,
+    )
+    model = helper.make_model(
+        graph,
+        producer_name=ENGINE_NAME,
+        producer_version=__version__,
+        opset_imports=[helper.make_opsetid("", OPSET)],
+    )
+    model.ir_version = 8  # what onnxruntime and game engines' runtimes (NNE, Sentis) read
+    frame_shape = None
+    if weights.image is not None:
+        channels, height, width = weights.image
+        frame_shape = (channels // hp.frame_stack, height, width)
+    layout = input_layout(hp, obs_width, frame_shape)
+    helper.set_model_props(model, {"neurostudio.input": json.dumps(layout)})
+    return model
+
+
+def _convolutions(weights: Weights, nodes: list, initializers: list, joined: bool) -> str:
+    """Nodes from ``frames`` through the convolutions, joined to ``observations``: the name
+    of the joined row."""
+    initializers.append(numpy_helper.from_array(np.array(1 / 255, np.float32), "scale"))
+    nodes.append(helper.make_node("Mul", ["frames", "scale"], ["c_in"]))
+    x = "c_in"
+    layers = zip(weights.kernels, weights.kernel_biases, weights.strides, strict=True)
+    for i, (kernel, bias, stride) in enumerate(layers):
+        initializers += [
+            numpy_helper.from_array(np.asarray(kernel, np.float32), f"K{i}"),
+            numpy_helper.from_array(np.asarray(bias, np.float32), f"kb{i}"),
+        ]
+        nodes += [
+            helper.make_node("Conv", [x, f"K{i}", f"kb{i}"], [f"c{i}"], strides=[stride] * 2),
+            helper.make_node("Relu", [f"c{i}"], [f"r{i}"]),
+        ]
+        x = f"r{i}"
+    nodes.append(helper.make_node("Flatten", [x], ["features"], axis=1))
+    if not joined:
+        return "features"
+    nodes.append(helper.make_node("Concat", ["features", "observations"], ["joined"], axis=1))
+    return "joined"
+
+
+def _activation(name: str, x: str, out: str) -> onnx.NodeProto:
+    if name == "elu":
+        return helper.make_node("Elu", [x], [out], alpha=1.0)
+    return helper.make_node({"relu": "Relu", "tanh": "Tanh"}[name], [x], [out])
+
+
+def input_layout(hp: Hyperparameters, obs_width: int, frame_shape: tuple | None = None) -> dict:
+    """How a game builds the ``observations`` row: written into the file's metadata too."""
+    if hp.obs_encoding is ObsEncoding.REDUCED:
+        observation = f"1 input: int(digits) / {hp.obs_reducer} (lists of numbers: as given)"
+    else:
+        observation = f"{obs_width} inputs: each digit as a number 0..9, or each number as given"
+    last = {
+        ActionEncoding.ONEHOT: f"{hp.max_actions + 1} inputs: 1 at LastAction (0 = none yet)",
+        ActionEncoding.SCALAR: f"1 input: LastAction / {hp.max_actions}",
+        ActionEncoding.NONE: "none",
+    }[hp.action_encoding]
+    layout = {
+        "inputs": obs_width + action_width(hp),
+        "observation": observation,
+        "last_action": last,
+        "max_actions": hp.max_actions,
+    }
+    if frame_shape is not None:
+        channels, height, width = frame_shape
+        layout["observation"] = f"{obs_width} inputs: the VectorObservations, as given"
+        layout["frames"] = (
+            f"float32 [batch, {channels * hp.frame_stack}, {height}, {width}]: the last "
+            f"{hp.frame_stack} frames ({channels} channel(s) each, after ObsResize and "
+            "ObsGrayscale), oldest first, pixel values 0..255"
+        )
+    return layout
+
+
+def check(model: onnx.ModelProto, weights: Weights, hp: Hyperparameters, obs_width: int):
+    """onnx.checker, then onnxruntime against the engine's forward pass on random states:
+    (states, actions that differ, largest Q-value difference)."""
+    import onnxruntime
+
+    onnx.checker.check_model(model, full_check=True)
+    rng = np.random.default_rng(0)
+    features = rng.integers(0, 10, (CHECK_STATES, obs_width)).astype(np.float32)
+    if obs_width == 1 and hp.obs_encoding is ObsEncoding.REDUCED:
+        features = rng.random((CHECK_STATES, 1), dtype=np.float32)
+    last_actions = rng.integers(0, hp.max_actions + 1, CHECK_STATES)
+    states = encode_states(features, last_actions, hp)
+    session = onnxruntime.InferenceSession(
+        model.SerializeToString(), providers=["CPUExecutionProvider"]
+    )
+    feed = {"observations": states} if states.shape[1] else {}
+    if weights.image is not None:
+        frames = rng.integers(0, 256, (CHECK_STATES, *weights.image)).astype(np.float32)
+        feed["frames"] = frames
+        states = np.concatenate([frames.reshape(CHECK_STATES, -1), states], axis=1)
+    q, action = session.run(["q_values", "action"], feed)
+    expected = q_values(weights, states)
+    differing = int(np.sum(action != np.argmax(expected, axis=1) + 1))
+    return CHECK_STATES, differing, float(np.max(np.abs(q - expected)))
+
+
+def export(state_dir: Path, agent: str, out: Path) -> str:
+    """Write ``out`` from the agent's newest checkpoint; the check's result, in words.
+    CheckpointError or ValueError if there is nothing to export or it does not check."""
+    checkpoint = checkpoints.newest(checkpoints.folder_for(state_dir, agent))
+    if checkpoint is None:
+        raise ValueError(f"no checkpoint of brain '{agent}' in {state_dir}")
+    meta = checkpoints.read_meta(checkpoint)
+    hp = Hyperparameters.model_validate(meta["hyperparameters"])
+    obs_width = int(meta["obs_width"])
+    snapshot = from_arrays(
+        checkpoints.read_tensors(checkpoint, meta, checkpoints.ANSWER), hp.activation.value
+    )
+    model = build_model(snapshot.greedy, hp, obs_width)
+    states, differing, largest = check(model, snapshot.greedy, hp, obs_width)
+    if differing or largest > TOLERANCE:
+        raise ValueError(
+            f"the exported model does not match the engine: {differing} of {states} actions "
+            f"differ, Q-values by up to {largest:.2e}"
+        )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(model, out)
+    frame_shape = meta.get("frame_shape")
+    layout = input_layout(hp, obs_width, tuple(frame_shape) if frame_shape else None)
+    frames = f"input 'frames': {layout['frames']}.\n" if "frames" in layout else ""
+    return (
+        f"wrote {out} ({out.stat().st_size:,} bytes) from {checkpoint}: brain '{agent}', "
+        f"Step {meta['step']}, ModelVersion {meta['model_version']}.\n"
+        f"checked: onnx.checker passed; on {states} states onnxruntime picks the engine's "
+        f"action on all of them, Q-values within {largest:.1e} (tolerance {TOLERANCE:g}).\n"
+        f"{frames}input 'observations': float32 [batch, {layout['inputs']}] = the observation "
+        f"({layout['observation']}) then the last action ({layout['last_action']}); outputs "
+        f"'q_values' [batch, {hp.max_actions}] and 'action' (int64, 1..{hp.max_actions})."
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="neurostudio-export", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument(
+        "--state-dir",
+        type=Path,
+        default=statedir.DEFAULT_STATE_DIR,
+        help="the engine's --state-dir (default: %(default)s)",
+    )
+    parser.add_argument("--agent", required=True, help="the brain's name")
+    parser.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
+    args = parser.parse_args(argv)
+    try:
+        print(export(args.state_dir, args.agent, args.out))
+    except (checkpoints.CheckpointError, ValueError) as error:
+        print(f"neurostudio-export: {error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
