@@ -216,6 +216,7 @@ class EngineClient:
         reward: float,
         observations: Observation,
         agent: str = DEFAULT_AGENT,
+        instance: str | None = None,
         last_action: int = 0,
         previous_observations: Observation | None = None,
         done: bool = False,
@@ -227,9 +228,11 @@ class EngineClient:
     ) -> Prediction:
         """Send one transition (and any hyperparameters); returns the next action's prediction.
         A uint8 array is an image frame (``observation_keys``): send one per call, and
-        ``previous_observations`` only on an episode's first call."""
+        ``previous_observations`` only on an episode's first call. ``instance``: which NPC of
+        the brain this is (protocol 1.2), so several share it; None: this connection's own."""
         payload = {
             "Agent": agent,
+            **({"Instance": instance} if instance is not None else {}),
             "LastAction": last_action,
             "ActionSelected": action_selected,
             "Reward": reward,
@@ -247,14 +250,16 @@ class EngineClient:
         observations: Observation,
         *,
         agent: str = DEFAULT_AGENT,
+        instance: str | None = None,
         last_action: int = 0,
         vector_observations: list[float] | None = None,
         obs_format: str | None = None,
     ) -> Prediction:
-        """The greedy answer, without learning. For an image brain this connection keeps a
-        frame stack of its own, started afresh by ``last_action`` 0."""
+        """The greedy answer, without learning. For an image brain each ``instance`` (None:
+        this connection) keeps a frame stack of its own, started afresh by ``last_action`` 0."""
         payload = {
             "Agent": agent,
+            **({"Instance": instance} if instance is not None else {}),
             "LastAction": last_action,
             **observation_keys(observations, None, vector_observations, obs_format),
         }

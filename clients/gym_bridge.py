@@ -198,6 +198,18 @@ def _observation(obs: Any) -> list[float] | np.ndarray:
     return array.astype(np.float64).reshape(-1).tolist()
 
 
+@dataclass
+class _EnvSlot:
+    """One copy of the environment and where its episode stands."""
+
+    env: Any
+    instance: str | None  # its Instance; None: the connection's own
+    action: int  # the action it takes next
+    obs: Any = None
+    last_action: int = 0
+    episode_start: bool = True
+
+
 async def evaluate(
     engine: EngineClient,
     env: Any,
@@ -240,8 +252,11 @@ async def train_gym(
     progress: Callable[[int, GymResult], None] | None = None,
     client_exploration: ClientExploration | None = None,
     obs_format: str | None = None,
+    envs: int = 1,
 ) -> GymResult:
     """Train ``env_id`` for ``steps`` environment steps; evaluate greedily along the way.
+    ``envs`` copies of it step together, each an Instance of the one brain (steps count all
+    of theirs).
 
     The engine's keys are the bridge's, then ``settings`` (by default the zoo's for
     ``env_id``), then ``overrides`` on top of them. With ``client_exploration`` the client
@@ -252,6 +267,8 @@ async def train_gym(
     """
     import gymnasium as gym
 
+    if envs < 1:
+        raise ValueError(f"envs is {envs}: at least 1 copy of the environment")
     env, eval_env = make_env(env_id), make_env(env_id)
     if not isinstance(env.action_space, gym.spaces.Discrete):
         raise ValueError(f"{env_id} has a {env.action_space} action space: only Discrete works")
@@ -273,42 +290,73 @@ async def train_gym(
     images = is_image_space(env.observation_space)
     result = GymResult(env_id, seed, steps)
     started = time.perf_counter()
-    obs, _ = env.reset(seed=seed)
-    episode_start = True
-    action, last_action = int(rng.integers(1, env.action_space.n + 1)), 0
-    for step in range(1, steps + 1):
-        new_obs, reward, terminated, truncated, _ = env.step(action - 1)
+    # N copies of the environment are N NPCs of one brain (protocol 1.2 Instance), as SB3's
+    # n_envs; one copy names none, and is this connection's own.
+    slots = [
+        _EnvSlot(
+            env if i == 0 else make_env(env_id),
+            None if envs == 1 else f"env-{i}",
+            int(rng.integers(1, actions + 1)),
+        )
+        for i in range(envs)
+    ]
+    for i, slot in enumerate(slots):
+        slot.obs, _ = slot.env.reset(seed=seed + i)
+
+    async def advance(slot: _EnvSlot, step: int):
+        """One step of one copy: sent, answered, and its next action chosen."""
+        new_obs, reward, terminated, truncated, _ = slot.env.step(slot.action - 1)
         prediction = await engine.call_learning_engine(
             agent=agent,
-            last_action=last_action,
-            action_selected=action,
+            instance=slot.instance,
+            last_action=slot.last_action,
+            action_selected=slot.action,
             reward=float(reward),
             done=bool(terminated),
             truncated=bool(truncated),
             observations=_observation(new_obs),
             # Frames go once: the engine remembers the last one within an episode.
-            previous_observations=_observation(obs) if episode_start or not images else None,
+            previous_observations=(
+                _observation(slot.obs) if slot.episode_start or not images else None
+            ),
             obs_format=obs_format if images else None,
             hyperparameters=hp,
         )
-        episode_start = False
+        slot.episode_start = False
         result.waited_s += prediction.waited_ms / 1000
         result.answers_behind += prediction.training_behind
-        if lockstep:
-            await engine.wait_for_training(prediction, lag=lag)
         if terminated or truncated:
             result.episodes += 1
-            obs, _ = env.reset()
-            last_action, episode_start = 0, True
+            slot.obs, _ = slot.env.reset()
+            slot.last_action, slot.episode_start = 0, True
             # The first action of an episode: the engine's greedy choice for the start state
             # (its exploration schedule applies to CallLearningEngine answers, every step after).
-            action = explored(step) or (
-                (await engine.predict(_observation(obs), agent=agent, obs_format=obs_format)).action
+            slot.action = (
+                explored(step)
+                or (
+                    await engine.predict(
+                        _observation(slot.obs),
+                        agent=agent,
+                        instance=slot.instance,
+                        obs_format=obs_format,
+                    )
+                ).action
             )
         else:
-            obs, last_action = new_obs, action
-            action = explored(step) or prediction.action
-        if step % eval_every == 0 or step == steps:
+            slot.obs, slot.last_action = new_obs, slot.action
+            slot.action = explored(step) or prediction.action
+        return prediction
+
+    step = 0
+    while step < steps:
+        ticking = slots[: steps - step]  # the budget's last tick may step fewer copies
+        predictions = await asyncio.gather(
+            *(advance(slot, step + i + 1) for i, slot in enumerate(ticking))
+        )
+        before, step = step, step + len(ticking)
+        if lockstep:
+            await engine.wait_for_training(predictions[-1], lag=lag)
+        if step // eval_every > before // eval_every or step == steps:
             eval_started = time.perf_counter()
             returns = await evaluate(
                 engine, eval_env, agent, eval_episodes, seed + 10_000, obs_format
@@ -319,6 +367,8 @@ async def train_gym(
             result.curve.append(EvalPoint(step, statistics.mean(returns), std, wall))
         if progress:
             progress(step, result)
+    for slot in slots[1:]:
+        slot.env.close()
     result.wall_s = time.perf_counter() - started
     env.close()
     eval_env.close()
@@ -409,6 +459,13 @@ def _parser() -> argparse.ArgumentParser:
         help="rounds training may fall behind the environment (0: strict lockstep; a few let "
         "steps and training overlap, for less wall time)",
     )
+    parser.add_argument(
+        "--envs",
+        type=int,
+        default=1,
+        help="copies of the environment that step together, each an NPC (Instance) of the "
+        "one brain, as SB3's n_envs; --steps counts the steps of all of them",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument(
         "--obs-format",
@@ -462,6 +519,7 @@ async def _run(url: str, args: argparse.Namespace) -> GymResult:
             overrides=dict(args.overrides),
             progress=None if args.quiet else progress_bar(args.steps),
             obs_format=args.obs_format,
+            envs=args.envs,
         )
 
 

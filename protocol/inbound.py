@@ -5,6 +5,7 @@ import functools
 import json
 import math
 import operator
+import re
 import urllib.parse
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -12,6 +13,7 @@ from enum import StrEnum
 from typing import Annotated, Any
 
 from pydantic import (
+    AfterValidator,
     Field,
     StringConstraints,
     ValidationError,
@@ -34,8 +36,28 @@ from protocol.keys import (
 from protocol.limits import Limits
 from protocol.wire import FieldProblem, ProtocolError, WireModel, protocol_error_from
 
-AgentName = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9 _.\-]{1,64}$")]
+
+def _name(pattern: str, allowed: str) -> Any:
+    """A string type whose refusal says in words what is allowed (not the pattern)."""
+    matches = re.compile(pattern).fullmatch
+
+    def check(value: str) -> str:
+        if not matches(value):
+            raise ValueError(f"must be {allowed}")
+        return value
+
+    return Annotated[str, StringConstraints(strict=True), AfterValidator(check)]
+
+
+AgentName = _name(r"[A-Za-z0-9 _.\-]{1,64}", "1-64 letters, digits, spaces, '_', '.' or '-'")
 DEFAULT_AGENT = "default"
+# Which NPC of a brain a call is about (protocol 1.2): printable text, so a game can name its
+# NPCs as it likes ("Guard 3", "car#2"); absent, the connection's id.
+InstanceName = _name(r"[^\x00-\x1f\x7f]{1,64}", "1-64 characters, none of them a control character")
+INSTANCE_HELP = (
+    "which NPC of the brain this is (1-64 printable characters); absent: the connection's id. "
+    "Each instance has its own remembered observation, episode and frame stack"
+)
 
 # A digit string ("1011", NeuroStudio's form) or a tuple of finite numbers; with ObsFormat,
 # an image's bytes (protocol 1.1), decoded into a frame by the engine (server/brains/images.py).
@@ -217,6 +239,7 @@ class CallLearningEngine(ImageFields):
     The image keys come first: the observations are read by what ObsFormat says."""
 
     agent: AgentName = Field(DEFAULT_AGENT, description="the brain this transition trains")
+    instance: InstanceName | None = Field(None, description=INSTANCE_HELP)
     last_action: int = Field(0, ge=0, description="action before ActionSelected; 0 = none yet")
     action_selected: int = Field(ge=1, description="the action just taken, 1..MaxActions")
     reward: float = Field(
@@ -250,6 +273,11 @@ class Predict(ImageFields):
     """Ask for the best action in a state, without learning."""
 
     agent: AgentName = DEFAULT_AGENT
+    instance: InstanceName | None = Field(
+        None,
+        description="whose frame stack an image brain's Predict goes on; absent: the "
+        "connection's id",
+    )
     observations: Observation
     last_action: int = Field(0, ge=0)
 

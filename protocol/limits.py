@@ -113,6 +113,13 @@ class Limits(WireModel):
         description="most named brains the engine holds at once; past it a new name is "
         "refused (DeleteBrain makes room)",
     )
+    max_instances: int = Field(
+        1024,
+        ge=1,
+        description="most NPCs (Instance values, or connections that name none) one brain "
+        "remembers at once; past it, the one unheard from longest is forgotten: its next "
+        "call starts an episode, as its first did",
+    )
     max_pending_rounds: int = Field(
         8,
         ge=1,

@@ -13,6 +13,9 @@ class Prediction(WireModel):
     """``ReceivePrediction``: the best next action, and where the brain stands."""
 
     agent: str
+    instance: str = Field(
+        "", description="the NPC this answer is for: the call's Instance, else the connection's id"
+    )
     action: int = Field(description="int key, 1..MaxActions")
     q_values: list[float] = Field(description="Q-value of every action, key 1 first")
     explored: bool = Field(False, description="true when an exploration schedule chose at random")
@@ -83,6 +86,11 @@ class BrainStatus(WireModel):
         "network of ModelVersion minus this",
     )
     clients: int = Field(description="connected clients driving this brain")
+    instances: int = Field(
+        0,
+        description="NPCs (Instance values, or connections that named none) whose episode "
+        "the brain remembers now",
+    )
     observation_width: int | None = Field(
         description="network inputs from the observation (an image brain: its VectorObservations)"
     )

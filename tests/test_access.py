@@ -431,7 +431,7 @@ async def test_a_game_that_connects_before_the_engine_is_up_gets_in_and_survives
         while not game.connected:
             assert time.monotonic() < deadline, "the game did not reconnect"
             await asyncio.sleep(0.05)
-        ack = await game.learn(transition(agent, PreviousObservations=None))
+        ack = await game.learn(transition(agent))  # reconnected: it says where it starts
         assert ack["Step"] == 2  # its brain came back from the stop's checkpoint (fresh: 1)
     finally:
         await game.disconnect()

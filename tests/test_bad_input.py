@@ -352,8 +352,10 @@ async def test_past_max_brains_an_idle_brain_is_evicted_to_disk_and_comes_back(
     assert len(resident) == 2 and newcomer in resident
     [evicted] = set(KEEPERS) - resident  # the least recently used, saved first
     assert status["SavedBrains"] == [evicted]
-    # Its next call brings it back as it was (evicting the other idle keeper).
-    ack = await game.learn(transition(evicted, PreviousObservations=None))
+    # Its next call brings it back as it was (evicting the other idle keeper). This is
+    # another connection than the one that drove it, so another NPC (Instance): it sends
+    # the observation its transition starts from.
+    ack = await game.learn(transition(evicted))
     assert ack["Step"] == before[evicted]["Step"] + 1
     logs = game.pending("ReceiveLog")
     assert any("resumed from its checkpoint" in log["Message"] for log in logs), logs

@@ -43,11 +43,19 @@ def brain(hp: Hyperparameters = HP, seed: int = 0) -> Brain:
     return b
 
 
-def observe(b: Brain, previous: str | None = "1011", **fields) -> None:
-    """A validated call as the registry hands it over: both observations encoded."""
+def observe(b: Brain, previous: str | None = "1011", instance: str = "npc", **fields) -> None:
+    """A validated call of NPC ``instance`` as the registry hands it over: both observations
+    encoded."""
     c = call(**fields)
     old = None if previous is None else observation_features(previous, b.hp)
-    b.observe(c, old, observation_features(c.observations, b.hp))
+    b.observe(c, b.trajectory(instance)[0], old, observation_features(c.observations, b.hp))
+
+
+def remembered(b: Brain, instance: str = "npc"):
+    """The observation the brain remembers of NPC ``instance`` (None: its next call starts
+    an episode)."""
+    trajectory = b.instances.find(instance)
+    return None if trajectory is None else trajectory.last_observations
 
 
 def sent(b: Brain, kind: type) -> list:
@@ -84,14 +92,14 @@ def test_done_ends_bootstrap_but_truncated_does_not(done, truncated, stored_done
     assert t.done is stored_done
     assert t.obs.tolist() == [0, 0, 0, 0] and t.next_obs.tolist() == [1, 0, 1, 1]
     # Either end of an episode forgets the last observation; otherwise it is remembered.
-    assert b.last_observations == (None if done or truncated else "1011")
+    assert remembered(b) == (None if done or truncated else "1011")
 
 
 def test_a_call_that_starts_an_episode_stores_nothing_and_remembers() -> None:
     b = brain()
     observe(b, None, observations="0110")
     assert sent(b, Add) == [] and b.step == 0 and b.buffer_fill == 0
-    assert b.last_observations == "0110"
+    assert remembered(b) == "0110"
     observe(b, "0110", observations="1111")
     assert len(sent(b, Add)) == 1 and b.step == 1
 
@@ -234,7 +242,8 @@ def test_obs_reducer_is_a_rebuild_so_no_buffer_mixes_two_scales() -> None:
 def answered_and_taken(b: Brain, observations: str, last_action: int) -> int:
     """The brain's answer for a state, as a CallLearningEngine gets it: the action a game
     that follows the engine takes next."""
-    return b.answer(observation_features(observations, b.hp), last_action).action
+    features = observation_features(observations, b.hp)
+    return b.answer(features, last_action, b.trajectory("npc")[0], "npc").action
 
 
 def test_an_n_steps_change_stores_the_partial_sums_first() -> None:
@@ -304,7 +313,7 @@ def test_reset_keeps_name_and_hyperparameters() -> None:
     b.reported_unknown.add("X")
     b.reset()
     assert (b.step, b.model_version, b.train_step, b.last_loss) == (0, 0, 0, None)
-    assert b.buffer_fill == 0 and b.last_observations is None
+    assert b.buffer_fill == 0 and remembered(b) is None
     assert b.hp.gamma == 0.3 and b.name == "b"
     assert sent(b, Create)[-1].generation == b.generation
 

@@ -152,3 +152,29 @@ async def test_the_bridge_drives_a_catch_brain_through_the_engine(
     assert brain.observation_frame == [side, side, 1] and brain.step == 220
     assert brain.model_version > 0 and brain.training and brain.problem is None
     assert brain.hyperparameters.lockstep == 2
+
+
+async def test_the_bridge_drives_copies_of_an_env_as_instances_of_one_brain(
+    client: EngineClient,
+) -> None:
+    agent = unique_agent("catch-envs")
+    small = {"BatchSize": 8, "BufferSize": 500, "Nodes": 32, "Layers": 1, "Epochs": 1}
+    steps = 100  # 34, 33 and 33 steps of the three copies: 3 episodes each
+    result = await train_gym(
+        client,
+        "Catch-v0",
+        steps=steps,
+        eval_every=50,
+        eval_episodes=1,
+        overrides=small,
+        agent=agent,
+        lockstep=False,
+        client_exploration=ClientExploration(steps=50),
+        envs=3,
+    )
+    assert result.episodes == 3 * (33 // EPISODE_STEPS)
+    assert [p.step for p in result.curve] == [51, 100]  # the tick that passes each 50
+    [brain] = (await client.status(agent)).brains
+    # Every step a transition (each copy's episodes start with a PreviousObservations), from
+    # three NPCs the brain keeps apart (tests/test_instances.py: that their frames do not mix).
+    assert brain.step == steps and brain.instances == 3

@@ -21,7 +21,8 @@ from server.service.cluster import TOTALS_S, takes_connections
 
 ray = pytest.importorskip("ray")
 
-SMALL = {"BatchSize": 4, "Epochs": 1}
+# A named NPC: its remembered observation outlives connections, restarts and gateways.
+SMALL = {"BatchSize": 4, "Epochs": 1, "Instance": "Hero"}
 LEARNER_S = 120.0  # a learner actor imports torch and warms up: seconds on a busy machine
 
 

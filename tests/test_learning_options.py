@@ -168,7 +168,7 @@ def test_explored_answers_are_random_and_say_so() -> None:
     brain, _ = started(hp)
     call = CallLearningEngine(action_selected=1, reward=0.0, observations="1011")
     features = observation_features("1011", hp)
-    brain.observe(call, features, features)
+    brain.observe(call, brain.trajectory("npc")[0], features, features)
     greedy = brain.predict("1011", 1)
     answers = [brain.explore(greedy) for _ in range(200)]
     assert all(a.explored for a in answers)

@@ -203,8 +203,9 @@ async def test_a_client_that_disconnects_leaves_engine_and_brain(
 ) -> None:
     agent = unique_agent("returning")
     first = await recorder_factory(verbose_engine.url)
+    keys = {"BatchSize": 4, "Epochs": 1}
     for i in range(5):
-        await first.learn(transition(agent, ActionSelected=i + 1, BatchSize=4, Epochs=1))
+        await first.learn(transition(agent, ActionSelected=i + 1, Instance="Hero", **keys))
     await first.next("ReceiveLoss")
     await first.disconnect()
     await asyncio.wait_for(first.disconnected.wait(), 5)
@@ -216,9 +217,11 @@ async def test_a_client_that_disconnects_leaves_engine_and_brain(
     assert brain["Step"] == 5 and brain["BufferFill"] == 5
     assert brain["ModelVersion"] >= 1
     assert brain["Clients"] == 0  # nobody drives it now
-    # The game picks up where it left: the last observation is still remembered.
-    ack = await again.learn(transition(agent, BatchSize=4, Epochs=1, PreviousObservations=None))
-    assert ack["Step"] == 6
+    # An NPC it named picks up where it left: its last observation is still remembered.
+    omitted = {"PreviousObservations": None, **keys}
+    assert (await again.learn(transition(agent, Instance="Hero", **omitted)))["Step"] == 6
+    # One it did not name was the connection's own: it went with it, so this starts an episode.
+    assert (await again.learn(transition(agent, **omitted)))["Step"] == 6
     # Its training now reaches the new connection.
     assert (await again.next("ReceiveLoss"))["Agent"] == agent
     assert (await again.brain(agent))["Clients"] == 1

@@ -28,14 +28,15 @@ CHROMIUM_ARGS = [
 def test_a_tally_takes_a_window_of_means_and_episodes() -> None:
     tally = Tally()
     assert tally.take("a", 0, 0, 0, 0.0) is None  # nothing happened
-    for step, reward in enumerate([1.0, 0.0, 2.0], start=1):
-        tally.transition(reward, ends=step == 2, step=step)
+    for reward in [1.0, 0.0, 2.0]:
+        tally.transition(reward)
+    tally.episode(2, 1.0, 2)
     tally.answered(0.5)
     tally.answered(1.5)
     tally.round(0.2, 3.0)
     second = tally.take("a", 3, 1, 40, 0.1)
     assert (second.reward, second.max_q, second.loss, second.round_ms) == (1.0, 1.0, 0.2, 3.0)
-    assert second.episodes == [(2, 1.0, 2)]  # the third transition's episode goes on
+    assert second.episodes == [(2, 1.0, 2)]
     tags = {tag: value for tag, value, _ in scalars(second, 1.0)}
     assert tags["episode/return"] == 1.0 and tags["rounds_per_s"] == 1.0
     assert tags["buffer_fill"] == 40 and tags["epsilon"] == pytest.approx(0.1)

@@ -21,7 +21,8 @@ from harness import (
 from clients.embedded import EmbeddedEngine
 from server.storage import checkpoints
 
-SMALL = {"BatchSize": 4, "Epochs": 1}
+# A named NPC: its remembered observation outlives connections, restarts and gateways.
+SMALL = {"BatchSize": 4, "Epochs": 1, "Instance": "Hero"}
 PROBE = {"Observations": "0110", "LastAction": 2}
 RESTART_S = 60.0
 
@@ -199,7 +200,7 @@ async def test_a_clean_stop_refuses_new_calls_and_loses_none_it_acknowledged(
     assert engine.process.wait(30) == 0, "".join(engine.output[-20:])
 
     engine, rec = await engines()
-    ack = await rec.learn(transition(agent, PreviousObservations=None))
+    ack = await rec.learn(transition(agent))  # a new connection: it says where it starts
     assert ack["Step"] == acked + 1, "".join(engine.output[-20:])
 
 

@@ -536,6 +536,7 @@ def test_outbound_models_speak_pascal_case_and_refuse_non_finite() -> None:
     prediction = Prediction(agent="a", action=1, q_values=[0.5], model_version=0, step=1)
     assert prediction.to_wire() == {
         "Agent": "a",
+        "Instance": "",
         "Action": 1,
         "QValues": [0.5],
         "Explored": False,

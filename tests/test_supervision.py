@@ -28,7 +28,8 @@ from server.common.messages import (
 from server.service.supervisor import TrainerProcess, stop_deadline
 from server.storage import checkpoints
 
-SMALL = {"BatchSize": 4, "Epochs": 1}
+# A named NPC: its remembered observation outlives connections, restarts and gateways.
+SMALL = {"BatchSize": 4, "Epochs": 1, "Instance": "Hero"}
 RESTART_S = 60.0  # a new training process imports torch: seconds on a busy machine
 
 
@@ -214,7 +215,7 @@ async def test_two_trainers_hold_brains_by_name_and_one_lost_leaves_the_other(
     assert [t["Brains"] for t in status["Trainers"]] == [len(on[0]), len(on[1])]
     victim, spared = on[0][0], on[1][0]
     watcher = await recorder_factory(engine.url)
-    await watcher.learn(transition(spared, PreviousObservations=None))
+    await watcher.learn(transition(spared))
     watcher.pending("ReceiveLog")
     os.kill(status["Trainers"][0]["Pid"], signal.SIGKILL)
     await next_matching(

@@ -53,14 +53,16 @@ def feed(brain: Brain, calls: int, start: int = 0) -> None:
     for i in range(start, start + calls):
         call = CallLearningEngine(action_selected=1 + i % 4, reward=float(i), observations="1011")
         features = observation_features("1011", brain.hp)
-        brain.observe(call, features, features)
+        brain.observe(call, brain.trajectory("npc")[0], features, features)
 
 
 def feed_frames(brain: Brain, calls: int) -> None:
     for i in range(calls):
         call = CallLearningEngine(action_selected=1 + i % 2, reward=float(i), observations="1")
         pixels = np.full((1, 4, 4), i % 256, np.uint8)
-        brain.observe_frames(call, None, Frame(pixels, np.array([i / 10], np.float32)))
+        brain.observe_frames(
+            call, brain.trajectory("npc")[0], None, Frame(pixels, np.array([i / 10], np.float32))
+        )
 
 
 def flush(store: BrainStore, *brains: Brain) -> int:

@@ -21,8 +21,10 @@ import numpy as np
 
 from protocol.hyperparameters import Change, Hyperparameters, changes
 from protocol.inbound import CallLearningEngine, Observation
+from protocol.limits import Limits
 from protocol.outbound import BrainSecond, BrainStatus, Loss, Prediction
 from protocol.wire import ProtocolError
+from server.brains.instances import Instances, Trajectory
 from server.brains.metrics import Tally
 from server.common.encoding import encode_state, observation_features, observation_width
 from server.common.frames import Frame, FrameHistory, frame_room, frame_text
@@ -45,14 +47,18 @@ from server.common.messages import (
 )
 from server.common.messages import Frame as FrameMessage
 from server.common.weights import Snapshot, Weights, q_values
-from server.learning.dqn.nstep import NStepAccumulator
 from server.storage.wal import Batch, Entry, Journal, Segment
 
 BUILDING = "its learner is being built"
 MAX_PREDICT_STACKS = 64  # an image brain's Predict stacks: one per connection, the newest
+MOST_INSTANCES = Limits.model_fields["max_instances"].default
 # The journal header's keys that name the brain's network (server/storage/wal.py): a change rewrites
 # it.
 IDENTITY = ("agent", "hyperparameters", "obs_width", "frame_shape", "seed", "builds")
+
+
+def _as_json(obs: tuple[float, ...] | str) -> list[float] | str:
+    return list(obs) if isinstance(obs, tuple) else obs
 
 
 def _hwc(frame_shape: tuple[int, int, int]) -> list[int]:
@@ -82,6 +88,7 @@ class Brain:
         journal: bool = True,
         build: int = 1,
         disk_journal: bool = True,
+        most_instances: int = MOST_INSTANCES,
     ):
         """A new brain; or, with ``checkpoint``, the one it holds (``resume`` then gives it its
         counters) with a learner loaded from it. ``frame_shape``: an image brain's frames, (C,
@@ -89,11 +96,13 @@ class Brain:
         ``journal``: keep the transitions no checkpoint holds yet, for a lost learner and for
         the journal on disk (``server/storage/wal.py``; ``disk_journal`` False: none is written, so
         no entry waits in memory for it). ``build``: a new brain's build number (a brain made
-        again from its journal alone is of the build its journal says)."""
+        again from its journal alone is of the build its journal says). ``most_instances``:
+        the NPCs it remembers at once (MaxInstances, ``server/brains/instances.py``)."""
         self.name = name
         self.hp = hp
         self.frame_shape = frame_shape
-        self.history: FrameHistory | None = None  # an image brain's stack, in an episode
+        self.instances = Instances(most_instances)  # each NPC's episode in progress
+        self.said_instances_full = False  # a warning that MaxInstances forgot one, said once
         self._serial = 0  # the next frame's
         self._predict_stacks: collections.OrderedDict[str, FrameHistory] = collections.OrderedDict()
         self.seed = seed
@@ -112,16 +121,15 @@ class Brain:
         self._owed_rounds = 0  # rounds due while too many waited: the next one's sample holds them
         self.transitions_dropped = 0
         self.behind = False  # its transitions were last dropped, the trainer being behind
-        self.last_observations: Observation | None = None
-        self.newest_features = np.zeros(0, np.float32)  # the last observe's new observation
+        # The last observe's new observation, whichever NPC sent it: what a Lockstep answer
+        # falls back on when another call rebuilt the brain while it waited.
+        self.newest_features = np.zeros(0, np.float32)
         self.reported_unknown: set[str] = set()
         self.given: dict | None = None  # the hyperparameter keys that gave ``hp``, as sent
         self.messages: list[ToLearner] = []
         self.snapshot: Snapshot | None = None  # None until its learner's first weights arrive
         self.weights_lag = 0  # rounds done since the weights it answers from (WeightsLag)
         self._explore_rng = np.random.default_rng(seed)
-        self._nstep = NStepAccumulator()
-        self._answered: int | None = None  # the policy's action in the last answer, if any
         self._step_credit = 0.0  # gradient steps owed under ReplayRatio
         self.saved_at: str | None = None  # when its newest checkpoint was written (UTC)
         self.checkpoint: Path | None = None  # that checkpoint, while it is of this network
@@ -157,44 +165,69 @@ class Brain:
 
     # -- transitions and predictions ------------------------------------------------------
 
+    def trajectory(self, instance: str) -> tuple[Trajectory, int]:
+        """``instance``'s episode in progress (a new one on its first call), for a call that
+        was checked whole, and how many others were forgotten to make room (MaxInstances):
+        their n-step chains are stored first."""
+        trajectory, forgotten = self.instances.take(instance)
+        for gone in forgotten:
+            self._end_chain(gone)
+        return trajectory, len(forgotten)
+
+    def forget_instance(self, instance: str) -> None:
+        """Its connection went away (the instance was the connection's id): store its n-step
+        chain and forget it."""
+        gone = self.instances.pop(instance)
+        if gone is not None:
+            self._end_chain(gone)
+
+    def _end_chain(self, trajectory: Trajectory) -> None:
+        for transition in trajectory.nstep.flush(self.hp.gamma):
+            self._store(transition, keep=True)
+
     def observe(
         self,
         call: CallLearningEngine,
+        trajectory: Trajectory,
         old: np.ndarray | None,
         new: np.ndarray,
         keep: bool = True,
     ) -> bool:
-        """Take a validated transition whose old and new observations are encoded (``old``
-        None: the call starts an episode, and stores nothing). ``keep`` False: answer it,
-        count it, but store nothing (the trainer is too far behind). True if it was a
-        transition."""
-        self.newest_features = new
-        self._record(call, old, new, keep)
+        """Take a validated transition of ``trajectory``'s NPC whose old and new observations
+        are encoded (``old`` None: the call starts an episode, and stores nothing). ``keep``
+        False: answer it, count it, but store nothing (the trainer is too far behind). True if
+        it was a transition."""
+        self.newest_features = trajectory.features = new
+        self._record(call, trajectory, old, new, keep)
         # After an episode ends, nothing carries over: the next call says where it starts.
-        self.last_observations = None if call.done or call.truncated else call.observations
+        ended = call.done or call.truncated
+        trajectory.last_observations = None if ended else call.observations
         return old is not None
 
     def observe_frames(
-        self, call: CallLearningEngine, previous: Frame | None, new: Frame, keep: bool = True
+        self,
+        call: CallLearningEngine,
+        trajectory: Trajectory,
+        previous: Frame | None,
+        new: Frame,
+        keep: bool = True,
     ) -> bool:
         """An image brain's ``observe``: ``previous`` as sent (None: omitted, so the stack
         goes on, or the call starts an episode). A previous frame that is not the stack's
         newest starts a new stack from it. Each new frame goes to the learner once."""
-        if previous is not None and (
-            self.history is None or not self.history.newest.same_as(previous)
-        ):
-            self.history = FrameHistory(self.hp.frame_stack, self._send(previous, keep), previous)
-        if self.history is None:  # the episode's first call: its first state, nothing stored
-            self.history = FrameHistory(self.hp.frame_stack, self._send(new, keep), new)
+        history = trajectory.history
+        if previous is not None and (history is None or not history.newest.same_as(previous)):
+            history = FrameHistory(self.hp.frame_stack, self._send(previous, keep), previous)
+        if history is None:  # the episode's first call: its first state, nothing stored
+            history = FrameHistory(self.hp.frame_stack, self._send(new, keep), new)
             old = None
         else:
-            old = self.history.refs()
-            self.history.push(self._send(new, keep), new)
-        self.newest_features = self.history.state()
-        self._record(call, old, self.history.refs(), keep)
-        if call.done or call.truncated:
-            self.history = None
-        self.last_observations = None  # the stack is what it remembers
+            old = history.refs()
+            history.push(self._send(new, keep), new)
+        self.newest_features = trajectory.features = history.state()
+        self._record(call, trajectory, old, history.refs(), keep)
+        trajectory.history = None if call.done or call.truncated else history
+        trajectory.last_observations = None  # the stack is what it remembers
         return old is not None
 
     def _send(self, frame: Frame, keep: bool) -> int:
@@ -209,7 +242,12 @@ class Brain:
         return serial
 
     def _record(
-        self, call: CallLearningEngine, old: np.ndarray | None, new: np.ndarray, keep: bool
+        self,
+        call: CallLearningEngine,
+        trajectory: Trajectory,
+        old: np.ndarray | None,
+        new: np.ndarray,
+        keep: bool,
     ) -> None:
         if old is None:
             return
@@ -217,11 +255,17 @@ class Brain:
             old, call.last_action, call.action_selected, call.reward, new, call.done
         )
         ends = call.done or call.truncated
-        cut = self.hp.n_step_cut and call.action_selected != self._answered
-        for stored in self._nstep.push(transition, self.hp.n_steps, self.hp.gamma, ends, cut):
+        cut = self.hp.n_step_cut and call.action_selected != trajectory.answered
+        chain = trajectory.nstep
+        for stored in chain.push(transition, self.hp.n_steps, self.hp.gamma, ends, cut):
             self._store(stored, keep)
         self.step += 1
-        self.tally.transition(call.reward, ends, self.step)
+        self.tally.transition(call.reward)
+        trajectory.episode_return += call.reward
+        trajectory.episode_length += 1
+        if ends:
+            self.tally.episode(self.step, trajectory.episode_return, trajectory.episode_length)
+            trajectory.episode_return, trajectory.episode_length = 0.0, 0
 
     def _store(self, transition: Transition, keep: bool) -> None:
         if self.failed is not None:
@@ -307,13 +351,15 @@ class Brain:
             pending_rounds=self.pending_rounds,
         )
 
-    def answer(self, features: np.ndarray, last_action: int) -> Prediction:
-        """A CallLearningEngine's answer for its new state: the policy's action, remembered so
-        that the next transition tells whether the game followed it (NStepCut), or the
-        exploration schedule's random one."""
+    def answer(
+        self, features: np.ndarray, last_action: int, trajectory: Trajectory, instance: str
+    ) -> Prediction:
+        """A CallLearningEngine's answer for its NPC's new state: the policy's action,
+        remembered so that the NPC's next transition tells whether the game followed it
+        (NStepCut), or the exploration schedule's random one."""
         prediction = self.predict_features(features, last_action)
-        self._answered = prediction.action
-        return self.explore(prediction)
+        trajectory.answered = prediction.action
+        return self.explore(prediction).model_copy(update={"instance": instance})
 
     def epsilon(self) -> float:
         """The exploration schedule's chance of a random answer now (linear in transitions)."""
@@ -687,8 +733,9 @@ class Brain:
             )
         elif found[Change.TUNE]:
             if hp.n_steps != old.n_steps:  # the partial sums so far, as an episode's end would
-                for transition in self._nstep.flush(old.gamma):
-                    self._store(transition, keep=True)
+                for trajectory in self.instances:
+                    for transition in trajectory.nstep.flush(old.gamma):
+                        self._store(transition, keep=True)
             self.buffer_fill = min(self.buffer_fill, hp.buffer_size)
             self.replay_room = max(self.replay_room, hp.buffer_size)
             self._journal = collections.deque(self._journal, maxlen=self.replay_room)
@@ -707,7 +754,7 @@ class Brain:
         self.rounds_folded = self.transitions_dropped = 0
         self._fresh_learner(self.obs_width)  # after the counters: its Create carries them
         self.last_loss = None
-        self.last_observations = None
+        self.instances.clear()
         self._predict_stacks.clear()
 
     def restore(self, reason: str, written: list[Segment] = ()) -> Note:
@@ -756,8 +803,9 @@ class Brain:
 
     def loop_state(self) -> dict[str, Any]:
         """This half of the brain as a checkpoint's meta.json holds it (plain JSON). The n-step
-        chain in progress (at most NSteps - 1 transitions) is not kept."""
-        obs = self.last_observations
+        chains in progress (at most NSteps - 1 transitions each) are not kept, nor an image
+        brain's frame stacks: after a restore, each NPC's episode goes on from the observation
+        it last sent (unless it was mid-stack)."""
         return {
             **self._identity(),  # what makes the brain again, as its journal's header says
             # Serials go on from here after a restore: its learner's ring holds frames by
@@ -772,7 +820,11 @@ class Brain:
             "rounds_skipped": self.rounds_skipped,
             "rounds_folded": self.rounds_folded,
             "transitions_dropped": self.transitions_dropped,
-            "last_observations": list(obs) if isinstance(obs, tuple) else obs,
+            "instances": {
+                name: _as_json(t.last_observations)
+                for name, t in self.instances.items()
+                if isinstance(t.last_observations, tuple | str)  # an image brain's: in its stack
+            },
             "stored_since_build": self.stored_since_build,
             "step_credit": self._step_credit,
             "explore_rng": self._explore_rng.bit_generator.state,
@@ -789,8 +841,14 @@ class Brain:
             self.transitions_dropped = int(meta["transitions_dropped"])
             self.rounds_folded = int(meta.get("rounds_folded", 0))  # 0: saved before folding
             self.last_loss = None if meta["last_loss"] is None else float(meta["last_loss"])
-            obs = meta["last_observations"]
-            self.last_observations = tuple(float(x) for x in obs) if isinstance(obs, list) else obs
+            # A checkpoint from before protocol 1.2 remembers one observation, of no NPC
+            # known now: each NPC's next call then starts an episode.
+            self.instances.clear()
+            for name, obs in meta.get("instances", {}).items():
+                trajectory, _ = self.instances.take(str(name))
+                trajectory.last_observations = (
+                    tuple(float(x) for x in obs) if isinstance(obs, list) else str(obs)
+                )
             self.stored_since_build = int(meta["stored_since_build"])
             self._serial = int(meta.get("frame_serial", 0))  # 0: an MLP brain's
             self._step_credit = float(meta["step_credit"])
@@ -826,6 +884,7 @@ class Brain:
             rounds_folded=self.rounds_folded,
             weights_lag=self.weights_lag,
             clients=clients,
+            instances=len(self.instances),
             observation_width=self.obs_width,
             observation_frame=None if self.frame_shape is None else _hwc(self.frame_shape),
             training=self.problem is None,
@@ -854,8 +913,8 @@ class Brain:
         """Ask for a learner of a new generation: from ``checkpoint``, else from ``weights``,
         else from the seed's."""
         self.generation = self._next_generation()
-        self._nstep.clear()
-        self.history = None  # a new learner holds no frames: the next call starts a stack
+        for trajectory in self.instances:  # a new learner holds no frames or chains of theirs
+            trajectory.forget_episode()
         self.obs_width = obs_width
         self.buffer_fill = 0
         self.replay_room = self.hp.buffer_size

@@ -343,6 +343,7 @@ class Lifecycle:
                 frame_shape=tuple(int(side) for side in frame_shape) if frame_shape else None,
                 journal=self.journal,
                 build=journal.builds,
+                most_instances=self.limits.max_instances,
                 disk_journal=self.journal_to_disk,
             )
         except OverLimits as error:  # whole: above a limit lowered since, or a newer engine's
@@ -387,6 +388,7 @@ class Lifecycle:
                 tuple(int(side) for side in frame_shape) if frame_shape else None,
                 journal=self.journal,
                 disk_journal=self.journal_to_disk,
+                most_instances=self.limits.max_instances,
             )
             brain.resume(stored.meta)
         except OverLimits as error:  # whole: above a limit lowered since, or a newer engine's
@@ -461,6 +463,7 @@ class Lifecycle:
             frame_shape=frame_shape,
             journal=self.journal,
             disk_journal=self.journal_to_disk,
+            most_instances=self.limits.max_instances,
         )
         self.brains[name] = brain
         self.costs[name] = cost

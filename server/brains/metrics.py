@@ -49,19 +49,17 @@ class Tally:
     losses: float = 0.0
     rounds: int = 0
     round_ms: float = 0.0
-    episode_return: float = 0.0  # of the episode in progress
-    episode_length: int = 0
     episodes: list[tuple[int, float, int]] = field(default_factory=list)
 
-    def transition(self, reward: float, ends: bool, step: int) -> None:
+    def transition(self, reward: float) -> None:
         self.rewards += reward
         self.transitions += 1
-        self.episode_return += reward
-        self.episode_length += 1
-        if ends:
-            if len(self.episodes) < 1000:  # a window's worth of very short episodes is plenty
-                self.episodes.append((step, self.episode_return, self.episode_length))
-            self.episode_return, self.episode_length = 0.0, 0
+
+    def episode(self, step: int, total: float, length: int) -> None:
+        """An episode ended at ``step`` (its NPC's own return and length: several NPCs on one
+        brain each have their own, ``server/brains/instances.py``)."""
+        if len(self.episodes) < 1000:  # a window's worth of very short episodes is plenty
+            self.episodes.append((step, total, length))
 
     def answered(self, max_q: float) -> None:
         self.max_q += max_q

@@ -35,12 +35,13 @@ from protocol.inbound import (
     raise_if,
     resolve_previous,
 )
-from protocol.limits import Limits
+from protocol.limits import Limits, flag_of
 from protocol.outbound import BrainStatus, Log, Prediction
 from protocol.wire import FieldProblem, ProtocolError, WireModel
 from server.brains import images
 from server.brains.brain import Brain, Note
 from server.brains.images import Preprocessing
+from server.brains.instances import Trajectory
 from server.brains.lifecycle import Learners, Lifecycle, Phase, describe_new, log_note
 from server.brains.lockstep import Holds
 from server.common import convspec
@@ -120,15 +121,18 @@ class BrainRegistry:
 
     # -- transitions ----------------------------------------------------------------------
 
-    async def observe(self, decoded: Decoded) -> Observed:
+    async def observe(self, decoded: Decoded, stream: str = "") -> Observed:
         """Resolve and check a CallLearningEngine whole; then store it, schedule training, and
-        answer."""
+        answer. ``stream``: the connection, the NPC a call naming no Instance is about."""
         call: CallLearningEngine = decoded.message
+        instance = call.instance or stream
         given = decoded.hyperparameters
         # Images are decoded first, off the loop where that is costly, and under the
         # preprocessing the brain has now: checked again below, with no await in between.
         decoded_frames = await self._decode_frames(call, given) if call.obs_format else None
         brain, logs = await self.lives.for_call(call.agent)
+        # Read only, until the call is checked whole: a refused call touches no NPC's episode.
+        held = brain.instances.find(instance) if brain is not None else None
         resent = brain is not None and given == brain.given
         if resent:
             hp = brain.hp  # blueprints resend the same values on every call
@@ -138,19 +142,19 @@ class BrainRegistry:
         frame_shape = frames = None
         if decoded_frames is None:
             previous = resolve_previous(
-                call, hp, self.limits, brain.last_observations if brain else None
+                call, hp, self.limits, held.last_observations if held else None
             )
             width = observation_width(call.observations, hp)
             new = observation_features(call.observations, hp)
             if previous is None:
                 old = None
-            elif _continues(brain, hp, previous, width):
-                old = brain.newest_features  # encoded (and checked) by the last call
+            elif _continues(brain, held, hp, previous, width):
+                old = held.features  # encoded (and checked) by the NPC's last call
             else:
                 old = observation_features(previous, hp)
             _check_finite(new, old)
         else:
-            frames = self._frames_under(call, hp, decoded_frames, brain)
+            frames = self._frames_under(call, hp, decoded_frames, brain, held)
             width, frame_shape = len(frames[1].vector), frames[1].pixels.shape
         cost = None
         if brain is None:
@@ -178,10 +182,14 @@ class BrainRegistry:
         if not keep and not brain.behind:  # said once each time it falls behind
             logs.append(log_note(brain.name, _behind_note(brain.name, self.queue_bytes)))
         brain.behind = not keep
+        trajectory, forgotten = brain.trajectory(instance)
+        if forgotten and not brain.said_instances_full:  # once per brain in memory
+            brain.said_instances_full = True
+            logs.append(log_note(brain.name, _instances_note(brain.name, self.limits)))
         if frames is None:
-            stored = brain.observe(call, old, new, keep)
+            stored = brain.observe(call, trajectory, old, new, keep)
         else:
-            stored = brain.observe_frames(call, *frames, keep)
+            stored = brain.observe_frames(call, trajectory, *frames, keep)
         logs += self.unknown_keys(brain.name, decoded.unknown_keys)
         if stored:
             self.transitions += 1
@@ -200,12 +208,20 @@ class BrainRegistry:
             # Another call rebuilt the brain for observations of another width meanwhile:
             # this state cannot go through its network; its newest state's answer goes.
             features = brain.newest_features
-        prediction = brain.answer(features, call.action_selected)
+        prediction = brain.answer(features, call.action_selected, trajectory, instance)
         if waited:
             behind = self.holds.behind(brain, lockstep)
             update = {"waited_ms": round(waited * 1000, 3), "training_behind": behind}
             prediction = prediction.model_copy(update=update)
         return Observed(prediction, logs)
+
+    def forget_stream(self, stream: str) -> None:
+        """A connection went away: the NPCs that were its own (their calls named no Instance)
+        end their episodes, their n-step chains stored."""
+        for brain in self.brains.values():
+            if brain.instances.find(stream) is not None:
+                brain.forget_instance(stream)
+                self.lives.flush(brain)
 
     def _most_batches(self, brain: Brain) -> int:
         """The most batches one round of ``brain`` may draw when rounds were owed: the limit,
@@ -240,10 +256,16 @@ class BrainRegistry:
         return preprocessing, *decoded
 
     def _frames_under(
-        self, call: CallLearningEngine, hp: Hyperparameters, decoded: tuple, brain: Brain | None
+        self,
+        call: CallLearningEngine,
+        hp: Hyperparameters,
+        decoded: tuple,
+        brain: Brain | None,
+        trajectory: Trajectory | None,
     ) -> tuple[Frame | None, Frame]:
         """An image call's (previous, new) frames under ``hp``, checked against each other and
-        against the episode its brain is in. ProtocolError naming each field that does not."""
+        against the episode its NPC is in (``trajectory``, None on its first call).
+        ProtocolError naming each field that does not."""
         preprocessing, new_pixels, previous_pixels = decoded
         if preprocessing != Preprocessing(hp.obs_resize, hp.obs_grayscale):
             # This call changed them, or another did meanwhile: decode again, here (rare).
@@ -256,7 +278,8 @@ class BrainRegistry:
             )
         vector = np.asarray(call.vector_observations or (), np.float32)
         new = Frame(new_pixels, vector)
-        held = brain.history.newest if brain is not None and brain.history else None
+        history = trajectory.history if trajectory is not None else None
+        held = history.newest if history is not None else None
         if held is not None and _rebuilds_frames(brain.hp, hp):
             held = None  # a new preprocessing or stack rebuilds the brain: its episode ends
         problems = action_problems(call, hp) + _core_problems(hp, new_pixels.shape)
@@ -293,8 +316,10 @@ class BrainRegistry:
         )
 
     async def predict(self, decoded: Decoded, stream: str = "") -> Observed:
-        """Predict; ``stream`` (the connection) keeps an image brain's frames of its own."""
+        """Predict; its Instance, else ``stream`` (the connection), keeps an image brain's
+        frames of its own."""
         request: Predict = decoded.message
+        stream = request.instance or stream
         if request.obs_format is not None:
             decoded_frames = await self._decode_frames(request, {})
         brain, logs = await self.lives.resident(request.agent)
@@ -372,14 +397,16 @@ class BrainRegistry:
         return [Log(level="warning", message=message, agent=agent if brain else None)]
 
 
-def _continues(brain: Brain | None, hp: Hyperparameters, previous, width: int) -> bool:
-    """Whether a call's old observation is the brain's last one, under the same encoding:
-    the features the last call encoded for it are then this call's old features."""
+def _continues(
+    brain: Brain | None, trajectory: Trajectory | None, hp: Hyperparameters, previous, width: int
+) -> bool:
+    """Whether a call's old observation is its NPC's last one, under the same encoding: the
+    features its last call encoded for it are then this call's old features."""
     return (
-        brain is not None
+        trajectory is not None
         and hp is brain.hp
-        and len(brain.newest_features) == width
-        and previous == brain.last_observations
+        and len(trajectory.features) == width
+        and previous == trajectory.last_observations
     )
 
 
@@ -392,6 +419,15 @@ def _check_finite(*features: np.ndarray | None) -> None:
             raise ProtocolError.single(
                 "Observations", "encodes to values that are not finite: nothing was stored"
             )
+
+
+def _instances_note(agent: str, limits: Limits) -> Note:
+    return Note(
+        "warning",
+        f"brain '{agent}' is driven by more than {limits.max_instances} NPCs (Instance values, "
+        f"or connections that name none; {flag_of('max_instances')}): the one unheard from "
+        "longest was forgotten, and its next call starts an episode (said once)",
+    )
 
 
 def _behind_note(agent: str, queue_bytes: int) -> Note:

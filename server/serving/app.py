@@ -625,6 +625,7 @@ class Engine:
         self._paces.pop(sid, None)
         self._acks_only.discard(sid)
         self._client_log.forget(sid, log)
+        self.registry.forget_stream(sid)
         log.info(
             "client %s disconnected (%s); its brains stay: %s",
             sid,
@@ -720,7 +721,9 @@ class Engine:
         )
 
     async def _call_learning_engine(self, sid: str, payload: Any) -> dict:
-        observed = await self.registry.observe(decode(CallLearningEngine, payload, self.limits))
+        observed = await self.registry.observe(
+            decode(CallLearningEngine, payload, self.limits), sid
+        )
         agent = observed.prediction.agent
         agents = self._agents_of.get(sid)
         if agents is not None and agent not in agents:  # None: it has just disconnected
