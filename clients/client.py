@@ -118,7 +118,7 @@ def hyperparameter_payload(
     hyperparameters: Hyperparameters | dict[str, Any] | None = None, **more: Any
 ) -> dict[str, Any]:
     """PascalCase hyperparameter keys from a model, a dict, or keyword arguments in any case."""
-    given = hyperparameters.to_wire() if isinstance(hyperparameters, Hyperparameters) else {}
+    given = hyperparameters.to_message() if isinstance(hyperparameters, Hyperparameters) else {}
     if isinstance(hyperparameters, dict):
         given = dict(hyperparameters)
     given.update(more)

@@ -54,6 +54,13 @@ class LossFunction(StrEnum):
     HUBER = "huber"  # quadratic within 1 of the target, linear beyond (less hurt by outliers)
 
 
+class Algorithm(StrEnum):
+    """How a brain learns (protocol 1.2); each has its own keys (``OWNED_KEYS``)."""
+
+    DQN = "dqn"  # Q-learning from a replay buffer: NeuroStudio's, every v1 brain
+    PPO = "ppo"  # proximal policy optimisation: on-policy, from rollouts of its own answers
+
+
 class Change(StrEnum):
     """What a change of a hyperparameter does to a running brain."""
 
@@ -61,12 +68,26 @@ class Change(StrEnum):
     REBUILD = "rebuild"  # what the network sees or is changes: fresh weights, empty buffer
 
 
-def _field(default: Any, *, change: Change = Change.TUNE, limit: str | None = None, **kw) -> Any:
-    """A hyperparameter: pydantic's Field, plus its Change and the Limits field bounding it."""
+def _field(
+    default: Any,
+    *,
+    change: Change = Change.TUNE,
+    limit: str | None = None,
+    owner: Algorithm | None = None,
+    **kw,
+) -> Any:
+    """A hyperparameter: pydantic's Field, plus its Change, the Limits field bounding it, and
+    the algorithm that owns it (None: every algorithm's)."""
     extra: dict[str, Any] = {"change": change.value}
     if limit is not None:
         extra["limit"] = limit
+    if owner is not None:
+        extra["owner"] = owner.value
+        kw["description"] = f"{owner.value.upper()}: {kw['description']}"
     return Field(default, json_schema_extra=extra, **kw)
+
+
+DQN, PPO = Algorithm.DQN, Algorithm.PPO
 
 
 REBUILD = Change.REBUILD
@@ -80,6 +101,13 @@ class Hyperparameters(WireModel):
     lists, one message away.
     """
 
+    algorithm: Algorithm = _field(
+        Algorithm.DQN,
+        change=REBUILD,
+        description="how the brain learns: `dqn` (Q-learning from replay, every v1 brain) or "
+        "`ppo` (proximal policy optimisation from rollouts); each owns its keys (marked DQN: "
+        "or PPO:), and a key of the other is refused",
+    )
     # A rebuild: a buffer must never mix transitions of two input scales.
     obs_reducer: float = _field(
         10000.0, change=REBUILD, gt=0, description="NeuroStudio's divisor for the reduced encoding"
@@ -87,12 +115,14 @@ class Hyperparameters(WireModel):
     gamma: float = _field(0.8, ge=0, le=1, description="discount rate")
     buffer_size: int = _field(
         10000,
+        owner=DQN,
         limit="max_buffer_size",
         ge=1,
         description="replay buffer capacity (>= BatchSize); NeuroStudio used 200",
     )
     batch_size: int = _field(
         64,
+        owner=DQN,
         limit="max_batch_size",
         ge=1,
         description="transitions sampled per training round; NeuroStudio used 32",
@@ -101,7 +131,8 @@ class Hyperparameters(WireModel):
         10,
         limit="max_epochs",
         ge=1,
-        description="gradient steps on the sampled batch per training round; NeuroStudio used 5",
+        description="DQN: gradient steps on the sampled batch per training round (NeuroStudio "
+        "used 5); PPO: passes over each rollout, in minibatches of MiniBatchSize",
     )
     learning_rate: float = _field(0.001, gt=0, le=1, description="Adam learning rate")
     nodes: int = _field(
@@ -122,11 +153,13 @@ class Hyperparameters(WireModel):
     )
     dueling: bool = _field(
         False,
+        owner=DQN,
         change=REBUILD,
         description="dueling head: Q = V(s) + A(s, a) - mean A(s, .) (Wang et al., 2016)",
     )
     noisy_nets: bool = _field(
         False,
+        owner=DQN,
         change=REBUILD,
         description="noisy linear layers (factorised Gaussian, sigma0 0.5; Fortunato et al., "
         "2018): answers explore through the weights' noise, resampled every round; Predict "
@@ -134,28 +167,40 @@ class Hyperparameters(WireModel):
     )
     prioritized_replay: bool = _field(
         True,
+        owner=DQN,
         description="sample transitions in proportion to their TD error (false: uniformly, as "
         "NeuroStudio did)",
     )
     priority_alpha: float = _field(
-        0.6, ge=0, le=1, description="how strongly priorities shape sampling (0 = uniform)"
+        0.6,
+        owner=DQN,
+        ge=0,
+        le=1,
+        description="how strongly priorities shape sampling (0 = uniform)",
     )
     priority_beta: float = _field(
-        0.4, ge=0, le=1, description="importance-weight correction of prioritized sampling"
+        0.4,
+        owner=DQN,
+        ge=0,
+        le=1,
+        description="importance-weight correction of prioritized sampling",
     )
     priority_beta_rounds: int = _field(
         0,
+        owner=DQN,
         ge=0,
         description="rounds over which PriorityBeta rises linearly to 1 (0 = it stays)",
     )
     learning_starts: int = _field(
         0,
+        owner=DQN,
         ge=0,
         description="transitions a network stores before its first training round (a rebuild "
         "or reset counts again; a BatchSize sample is needed too); 0 = train at one batch",
     )
     replay_ratio: float = _field(
         0.0,
+        owner=DQN,
         ge=0,
         le=64,
         description="gradient steps per transition, kept to by scheduling a round of Epochs "
@@ -177,6 +222,7 @@ class Hyperparameters(WireModel):
     # returns value a game's random exploration (match-to-sample: 2/20 seeds with 3).
     n_steps: int = _field(
         1,
+        owner=DQN,
         ge=1,
         le=100,
         description="n-step returns: transitions store the discounted sum of the next n "
@@ -185,18 +231,21 @@ class Hyperparameters(WireModel):
     )
     n_step_cut: bool = _field(
         True,
+        owner=DQN,
         description="end an n-step chain where the game's ActionSelected departs from the "
         "engine's answer for that state (Watkins's cut), so returns stay the learned "
         "policy's under the game's own exploration; false: sum whatever the game did",
     )
     target_update: int = _field(
         0,
+        owner=DQN,
         ge=0,
         description="rounds between hard copies into a target network that gives the TD "
         "targets (above 0 it replaces Tau's soft updates); 0 = none, unless Tau asks for one",
     )
     tau: float = _field(
         0.005,
+        owner=DQN,
         ge=0,
         le=1,
         description="Polyak rate of a target network per gradient step (a round of n epochs "
@@ -206,15 +255,17 @@ class Hyperparameters(WireModel):
     )
     double_dqn: bool = _field(
         True,
+        owner=DQN,
         description="Double DQN: the online network picks the next action, the target "
         "network values it (needs TargetUpdate or Tau)",
     )
     loss_function: LossFunction = _field(
         LossFunction.HUBER,
+        owner=DQN,
         description="TD regression loss: `mse` (NeuroStudio's) or `huber` (linear beyond 1)",
     )
     grad_clip: float = _field(
-        10.0, ge=0, description="largest gradient norm per step; 0 = no clipping"
+        10.0, owner=DQN, ge=0, description="largest gradient norm per step; 0 = no clipping"
     )
     learning_rate_decay: float = _field(
         1.0,
@@ -224,14 +275,17 @@ class Hyperparameters(WireModel):
     )
     epsilon_start: float = _field(
         0.0,
+        owner=DQN,
         ge=0,
         le=1,
         description="engine-side exploration: chance that a CallLearningEngine answer is a "
         "random action, at the first transition (0 with EpsilonEnd 0 = off, as NeuroStudio)",
     )
-    epsilon_end: float = _field(0.0, ge=0, le=1, description="that chance after the decay")
+    epsilon_end: float = _field(
+        0.0, owner=DQN, ge=0, le=1, description="that chance after the decay"
+    )
     epsilon_decay_steps: int = _field(
-        10000, ge=1, description="transitions over which the chance falls linearly"
+        10000, owner=DQN, ge=1, description="transitions over which the chance falls linearly"
     )
     obs_encoding: ObsEncoding = _field(
         ObsEncoding.DIGITS,
@@ -280,12 +334,71 @@ class Hyperparameters(WireModel):
         description="the agent's last frames the network sees at once (Atari agents use 4); "
         "Done or Truncated starts a new stack, filled with the episode's first frame",
     )
+    # PPO's own (Schulman et al., 2017). Defaults: Stable-Baselines3's PPO defaults, the
+    # most used starting point (docs/LEARNING.md says what was measured with them).
+    rollout_steps: int = _field(
+        2048,
+        owner=PPO,
+        limit="max_buffer_size",
+        ge=2,
+        description="transitions (of all the brain's instances) collected between updates",
+    )
+    mini_batch_size: int = _field(
+        64,
+        owner=PPO,
+        limit="max_batch_size",
+        ge=1,
+        description="transitions per gradient step of an update (<= RolloutSteps)",
+    )
+    gae_lambda: float = _field(
+        0.95, owner=PPO, ge=0, le=1, description="GAE's lambda: 1 = Monte Carlo, 0 = one step"
+    )
+    clip_range: float = _field(
+        0.2, owner=PPO, gt=0, le=1, description="the surrogate's clip of the probability ratio"
+    )
+    entropy_coef: float = _field(
+        0.0, owner=PPO, ge=0, le=1, description="weight of the entropy bonus in the loss"
+    )
+    value_coef: float = _field(
+        0.5, owner=PPO, ge=0, le=10, description="weight of the value loss in the loss"
+    )
+    max_grad_norm: float = _field(
+        0.5, owner=PPO, ge=0, description="largest gradient norm per step; 0 = no clipping"
+    )
     action_encoding: ActionEncoding = _field(
         ActionEncoding.ONEHOT,
         change=REBUILD,
         description="last-action encoding: `onehot` (MaxActions+1 inputs), `scalar` (one) or "
         "`none` (left out: for observations that already hold the whole state)",
     )
+
+    def to_message(self) -> dict:
+        """The keys a client sends to give a brain these values: every key of its algorithm
+        and the shared ones (the other algorithm's would be refused, protocol 1.2)."""
+        return {
+            field.alias: value
+            for (name, field), value in zip(_FIELDS.items(), self.to_wire().values(), strict=True)
+            if owner_of(name) in (None, self.algorithm)
+        }
+
+    # What the engine counts, whatever the algorithm: a learner's memory and a round's work.
+    @property
+    def buffer_capacity(self) -> int:
+        """Transitions the learner holds: the replay buffer, or a PPO brain's rollout."""
+        return self.rollout_steps if self.algorithm is Algorithm.PPO else self.buffer_size
+
+    @property
+    def capacity_key(self) -> str:
+        return "RolloutSteps" if self.algorithm is Algorithm.PPO else "BufferSize"
+
+    @property
+    def round_samples(self) -> int:
+        """Transitions one epoch of a round computes on: a batch, or a PPO brain's rollout."""
+        return self.rollout_steps if self.algorithm is Algorithm.PPO else self.batch_size
+
+    @property
+    def samples_key(self) -> str:
+        return "RolloutSteps" if self.algorithm is Algorithm.PPO else "BatchSize"
 
 
 HYPERPARAMETER_KEYS = Hyperparameters.wire_keys()
@@ -304,6 +417,20 @@ def limit_of(name: str) -> str | None:
 
 
 REBUILD_KEYS = [f.alias for n, f in _FIELDS.items() if change_of(n) is Change.REBUILD]
+
+
+def owner_of(name: str) -> Algorithm | None:
+    """The algorithm that owns field ``name`` (snake_case); None: every algorithm's."""
+    owner = _FIELDS[name].json_schema_extra.get("owner")
+    return None if owner is None else Algorithm(owner)
+
+
+# Each algorithm's own keys, as sent (PascalCase): a brain of another refuses them.
+OWNED_KEYS = {
+    algorithm: frozenset(f.alias for n, f in _FIELDS.items() if owner_of(n) is algorithm)
+    for algorithm in Algorithm
+}
+_ALIASES = {f.alias: n for n, f in _FIELDS.items()} | {n: n for n in _FIELDS}
 
 
 def changes(old: Hyperparameters, new: Hyperparameters) -> dict[Change, list[str]]:
@@ -349,14 +476,23 @@ def resolve_hyperparameters(
         resolved = Hyperparameters.model_validate({**current.to_wire(), **given})
     except ValidationError as error:
         raise protocol_error_from(error, "bad hyperparameters") from None
-    problems = []
+    if resolved.algorithm is not current.algorithm:
+        # A new algorithm starts from its own defaults: none of the old one's keys lingers.
+        owned = [n for n in _FIELDS if owner_of(n) not in (None, resolved.algorithm)]
+        resolved = resolved.model_copy(
+            update={n: getattr(DEFAULT_HYPERPARAMETERS, n) for n in owned}
+        )
+    problems = _owned_by_another(resolved, given)
     for excess in _above_limits(resolved, limits):
         problem = f"{excess.value} is above this engine's limit of {excess.bound}"
         if excess.unit:
             problem += f" {excess.unit} ({excess.flag})"
         problems.append(FieldProblem(field=excess.key, problem=problem))
     if problem := _batch_problem(resolved):
-        field = "BufferSize" if "BufferSize" in given else "BatchSize"
+        if resolved.algorithm is Algorithm.PPO:
+            field = "RolloutSteps" if "RolloutSteps" in given else "MiniBatchSize"
+        else:
+            field = "BufferSize" if "BufferSize" in given else "BatchSize"
         problems.append(FieldProblem(field=field, problem=problem))
     # Asked for in this message with no target network: say so. (Where DoubleDqn is the
     # default and a game turns the target network off, it is plain DQN, as documented.) A
@@ -423,7 +559,8 @@ def stored_hyperparameters(values: Any, limits: Limits) -> Hyperparameters:
     except ValidationError as error:
         raise _not_valid(protocol_error_from(error, "").problems) from None
     if problem := _batch_problem(hp):
-        raise _not_valid([FieldProblem(field="BufferSize", problem=problem)])
+        field = "RolloutSteps" if hp.algorithm is Algorithm.PPO else "BufferSize"
+        raise _not_valid([FieldProblem(field=field, problem=problem)])
     excesses = _above_limits(hp, limits)
     if not excesses:
         return hp
@@ -507,6 +644,8 @@ def _above_limits(hp: Hyperparameters, limits: Limits) -> list[_Excess]:
     found = []
     for name, field in _FIELDS.items():
         limit = limit_of(name)
+        if limit is None or owner_of(name) not in (None, hp.algorithm):
+            continue  # another algorithm's key: the brain does not use it
         value = getattr(hp, name)
         if limit is not None and value > (bound := getattr(limits, limit)):
             found.append(_Excess(field.alias, str(value), bound, flag_of(limit), value))
@@ -528,8 +667,32 @@ def _above_limits(hp: Hyperparameters, limits: Limits) -> list[_Excess]:
     return found
 
 
+def _owned_by_another(hp: Hyperparameters, given: dict[str, Any]) -> list[FieldProblem]:
+    """A key a message sends that belongs to an algorithm other than the brain's: refused,
+    never silently ignored (protocol 1.2)."""
+    problems = []
+    for key in given:
+        owner = owner_of(_ALIASES[key]) if key in _ALIASES else None
+        if owner is not None and owner is not hp.algorithm:
+            problems.append(
+                FieldProblem(
+                    field=key,
+                    problem=f"is a key of Algorithm {owner.value}, and this brain's Algorithm "
+                    f"is {hp.algorithm.value}: leave it out (or send Algorithm {owner.value})",
+                )
+            )
+    return problems
+
+
 def _batch_problem(hp: Hyperparameters) -> str | None:
     """A rule between keys that every brain keeps (a client's call or a checkpoint's)."""
+    if hp.algorithm is Algorithm.PPO:
+        if hp.mini_batch_size <= hp.rollout_steps:
+            return None
+        return (
+            f"MiniBatchSize {hp.mini_batch_size} is larger than RolloutSteps "
+            f"{hp.rollout_steps}: a rollout must hold at least one minibatch"
+        )
     if hp.buffer_size >= hp.batch_size:
         return None
     return (

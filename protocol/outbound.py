@@ -17,8 +17,19 @@ class Prediction(WireModel):
         "", description="the NPC this answer is for: the call's Instance, else the connection's id"
     )
     action: int = Field(description="int key, 1..MaxActions")
-    q_values: list[float] = Field(description="Q-value of every action, key 1 first")
-    explored: bool = Field(False, description="true when an exploration schedule chose at random")
+    q_values: list[float] = Field(
+        description="Q-value of every action, key 1 first (a PPO brain: empty)"
+    )
+    probabilities: list[float] = Field(
+        default_factory=list,
+        description="a PPO brain: its policy's probability of every action, key 1 first "
+        "(a DQN brain: empty)",
+    )
+    explored: bool = Field(
+        False,
+        description="true when the answer is not the brain's most likely action: a DQN's "
+        "exploration schedule chose at random, or a PPO brain's draw from its policy",
+    )
     model_version: int = Field(description="training rounds completed so far")
     step: int = Field(description="transitions seen")
     pending_rounds: int = Field(0, description="training rounds waiting behind this answer")

@@ -30,7 +30,9 @@ def test_hyperparameter_payload_takes_any_spelling_and_models() -> None:
 
 def test_blueprint_messages_carry_every_hyperparameter() -> None:
     hp = blueprint_hyperparameters()
-    assert set(hyperparameter_payload(hp)) == set(DEFAULT_HYPERPARAMETERS.to_wire())
+    # Every key of its algorithm's (a DQN's, as NeuroStudio's), none that a DQN would refuse.
+    assert set(hyperparameter_payload(hp)) == set(DEFAULT_HYPERPARAMETERS.to_message())
+    assert "ClipRange" not in hyperparameter_payload(hp)
     assert (hp.max_actions, hp.obs_reducer) == (8, 10000)
 
 

@@ -23,8 +23,11 @@ def encoded(observation: str, last_action: int, max_actions: int) -> np.ndarray:
     return np.array([row], np.float32)
 
 
+PPO = {"Algorithm": "ppo", "RolloutSteps": 16, "MiniBatchSize": 8}
+
+
 @pytest.mark.parametrize(
-    "options", [{}, {"Dueling": True, "Activation": "relu"}, {"NoisyNets": True}]
+    "options", [{}, {"Dueling": True, "Activation": "relu"}, {"NoisyNets": True}, PPO]
 )
 async def test_an_exported_brain_answers_as_predict_does(tmp_path, options) -> None:
     engine = EmbeddedEngine(["--state-dir", str(tmp_path / "state")])
@@ -35,6 +38,8 @@ async def test_an_exported_brain_answers_as_predict_does(tmp_path, options) -> N
         await rec.trainers_running()  # SaveBrain below waits for the trainer to write
         for i in range(30):
             payload = transition(agent, ActionSelected=i % 8 + 1, Reward=float(i % 2), BatchSize=8)
+            if options is PPO:  # its own keys, not the DQN's
+                payload = {k: v for k, v in payload.items() if k not in ("BatchSize", "BufferSize")}
             await rec.learn({**payload, **options, "PreviousObservations": OBSERVATIONS[i % 6]})
         # Its training done, the rounds it owed too: nothing changes it after the save.
         await steady(rec, agent, timeout=120)
@@ -71,12 +76,17 @@ async def test_an_exported_brain_answers_as_predict_does(tmp_path, options) -> N
     assert "onnx.checker passed" in done.stdout and "on all of them" in done.stdout
     model = onnx.load(out)
     assert [i.name for i in model.graph.input] == ["observations"]
-    assert [o.name for o in model.graph.output] == ["q_values", "action"]
+    scores = "logits" if options is PPO else "q_values"
+    assert [o.name for o in model.graph.output] == [scores, "action"]
     session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     for (obs, last), answer in answers.items():
         q, action = session.run(None, {"observations": encoded(obs, last, 8)})
-        assert int(action[0]) == answer["Action"]
-        np.testing.assert_allclose(q[0], answer["QValues"], atol=1e-5)
+        assert int(action[0]) == answer["Action"]  # the most likely action, as Predict's
+        if options is PPO:  # the policy's probabilities are the logits' softmax
+            p = np.exp(q[0] - q[0].max())
+            np.testing.assert_allclose(p / p.sum(), answer["Probabilities"], atol=1e-5)
+        else:
+            np.testing.assert_allclose(q[0], answer["QValues"], atol=1e-5)
 
 
 # neurostudio-export, and the engine's own command line (the standalone program's way to it).

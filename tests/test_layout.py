@@ -8,8 +8,18 @@ from pathlib import Path
 
 SERVER = Path(__file__).resolve().parents[1] / "server"
 
-# Top to bottom: a package may import itself and what is below it, never what is above.
-LAYERS = ["serving", "service", "brains", "learning", "learning.dqn", "storage", "common"]
+# Top to bottom: a package may import itself and what is below it, never what is above, nor
+# a sibling of its own layer (each algorithm's package stands alone: learning/ picks one).
+LAYERS = [
+    ("serving",),
+    ("service",),
+    ("brains",),
+    ("learning",),
+    ("learning.dqn", "learning.ppo"),
+    ("storage",),
+    ("common",),
+]
+RANK = {package: rank for rank, layer in enumerate(LAYERS) for package in layer}
 
 
 def package_of(module: str) -> str | None:
@@ -37,7 +47,7 @@ def test_every_module_is_in_a_package_of_the_layers():
         for p in SERVER.rglob("*.py")
         if p.parent != SERVER
     }
-    assert packages == set(LAYERS)
+    assert packages == set(RANK)
 
 
 def test_imports_run_down_the_layers_only():
@@ -50,13 +60,13 @@ def test_imports_run_down_the_layers_only():
         for name in imported(path):
             # ``from server.x import y`` names y: the package is x's when x is a package.
             target = next(
-                (layer for layer in sorted(LAYERS, key=len, reverse=True)
+                (layer for layer in sorted(RANK, key=len, reverse=True)
                  if name.startswith(f"server.{layer}.")),
                 None,
             )  # fmt: skip
             if target is None:
                 continue  # server itself: its version and name
-            if LAYERS.index(target) < LAYERS.index(mine):
+            if RANK[target] < RANK[mine] or (RANK[target] == RANK[mine] and target != mine):
                 wrong.append(f"{module} imports {name}")
     assert wrong == []
 

@@ -286,6 +286,14 @@ def test_bad_agent_names(agent) -> None:
 
 def test_hyperparameter_keys_and_defaults() -> None:
     assert set(HYPERPARAMETER_KEYS) == {
+        "Algorithm",
+        "RolloutSteps",
+        "MiniBatchSize",
+        "GaeLambda",
+        "ClipRange",
+        "EntropyCoef",
+        "ValueCoef",
+        "MaxGradNorm",
         "Lockstep",
         "ObsReducer",
         "Gamma",
@@ -537,6 +545,7 @@ def test_outbound_models_speak_pascal_case_and_refuse_non_finite() -> None:
     assert prediction.to_wire() == {
         "Agent": "a",
         "Instance": "",
+        "Probabilities": [],
         "Action": 1,
         "QValues": [0.5],
         "Explored": False,
@@ -558,6 +567,7 @@ def test_outbound_models_speak_pascal_case_and_refuse_non_finite() -> None:
 
 def test_each_hyperparameter_declares_what_a_change_does() -> None:
     assert set(REBUILD_KEYS) == {
+        "Algorithm",
         "ObsReducer",
         "Nodes",
         "Layers",

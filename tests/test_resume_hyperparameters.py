@@ -17,10 +17,12 @@ from test_persistence import PROBE, SMALL, engines  # noqa: F401
 from protocol.hyperparameters import (
     DEFAULT_HYPERPARAMETERS,
     NEUROSTUDIO_PROFILE,
+    Algorithm,
     Hyperparameters,
     NewerCheckpoint,
     OverLimits,
     limit_of,
+    owner_of,
     resolve_hyperparameters,
     stored_hyperparameters,
 )
@@ -53,7 +55,7 @@ def test_a_brain_made_with_tau_0_is_stored_with_double_dqn_and_resumes_so() -> N
     # Resent as a client's message, those values meet the rule about what a message asks:
     # what today's resume did, moving the checkpoint aside.
     with pytest.raises(ProtocolError) as refused:
-        resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, written(hp), LIMITS)
+        resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, hp.to_message(), LIMITS)
     assert [p.field for p in refused.value.problems] == ["DoubleDqn"]
     assert stored_hyperparameters(written(hp), LIMITS) == hp
 
@@ -76,13 +78,14 @@ def test_what_a_client_made_comes_back_equal(given: dict) -> None:
     assert stored_hyperparameters(written(hp), LIMITS) == hp
 
 
-def test_every_limited_value_at_its_limit_comes_back_equal() -> None:
+@pytest.mark.parametrize("algorithm", list(Algorithm))
+def test_every_limited_value_at_its_limit_comes_back_equal(algorithm: Algorithm) -> None:
     at_limits = {
         field.alias: getattr(LIMITS, limit)
         for name, field in FIELDS.items()
-        if (limit := limit_of(name))
+        if (limit := limit_of(name)) and owner_of(name) in (None, algorithm)
     }
-    hp = made(at_limits)
+    hp = made({"Algorithm": algorithm.value, **at_limits})
     assert stored_hyperparameters(written(hp), LIMITS) == hp
 
 
@@ -150,7 +153,10 @@ def test_a_value_above_a_lowered_limit_names_the_flag_and_the_value_that_loads_i
 ) -> None:
     limit = limit_of(name)
     trained_with = getattr(LIMITS, limit)
-    hp = made({FIELDS[name].alias: trained_with})
+    algorithm = {"Algorithm": (owner_of(name) or Algorithm.DQN).value}
+    if name == "mini_batch_size":  # a rollout holds at least a minibatch
+        algorithm["RolloutSteps"] = LIMITS.max_buffer_size
+    hp = made({**algorithm, FIELDS[name].alias: trained_with})
     lowered = Limits(**{limit: trained_with - 1})
     with pytest.raises(OverLimits) as caught:
         stored_hyperparameters(written(hp), lowered)
@@ -164,7 +170,7 @@ def test_a_value_above_a_lowered_limit_names_the_flag_and_the_value_that_loads_i
     assert error.needed[flag] == trained_with
     # The client's own message of that value is still a plain refusal of what it asked.
     with pytest.raises(ProtocolError) as client:
-        made({key: trained_with}, lowered)
+        made({**algorithm, key: trained_with}, lowered)
     assert not isinstance(client.value, OverLimits)
 
 

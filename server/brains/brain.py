@@ -19,7 +19,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from protocol.hyperparameters import Change, Hyperparameters, changes
+from protocol.hyperparameters import Algorithm, Change, Hyperparameters, changes
 from protocol.inbound import CallLearningEngine, Observation
 from protocol.limits import Limits
 from protocol.outbound import BrainSecond, BrainStatus, Loss, Prediction
@@ -55,6 +55,11 @@ MOST_INSTANCES = Limits.model_fields["max_instances"].default
 # The journal header's keys that name the brain's network (server/storage/wal.py): a change rewrites
 # it.
 IDENTITY = ("agent", "hyperparameters", "obs_width", "frame_shape", "seed", "builds")
+
+
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    shifted = np.exp(logits - logits.max(), dtype=np.float64)
+    return shifted / shifted.sum()
 
 
 def _as_json(obs: tuple[float, ...] | str) -> list[float] | str:
@@ -103,6 +108,7 @@ class Brain:
         self.frame_shape = frame_shape
         self.instances = Instances(most_instances)  # each NPC's episode in progress
         self.said_instances_full = False  # a warning that MaxInstances forgot one, said once
+        self.said_departures = False  # a PPO brain's note on actions it did not propose
         self._serial = 0  # the next frame's
         self._predict_stacks: collections.OrderedDict[str, FrameHistory] = collections.OrderedDict()
         self.seed = seed
@@ -131,6 +137,7 @@ class Brain:
         self.weights_lag = 0  # rounds done since the weights it answers from (WeightsLag)
         self._explore_rng = np.random.default_rng(seed)
         self._step_credit = 0.0  # gradient steps owed under ReplayRatio
+        self._rollout_fill = 0  # a PPO brain's transitions since it last asked for an update
         self.saved_at: str | None = None  # when its newest checkpoint was written (UTC)
         self.checkpoint: Path | None = None  # that checkpoint, while it is of this network
         self.unsaved = True  # it changed since its last checkpoint was asked for
@@ -142,12 +149,12 @@ class Brain:
         # Bounded by the buffer's size: older ones would have left the buffer anyway.
         self._journals = journal
         self._disk_journal = journal and disk_journal
-        self._journal: collections.deque[Entry] = collections.deque(maxlen=hp.buffer_size)
+        self._journal: collections.deque[Entry] = collections.deque(maxlen=hp.buffer_capacity)
         # What the journal on disk does not hold yet (Adds, and an image brain's Frames), and
         # the batch being written: an image brain keeps its entries only until they are
         # written (frames are large), a vector brain keeps them in ``_journal`` too.
         self._unflushed: collections.deque[Entry] = collections.deque(
-            maxlen=self._journal_room(hp.buffer_size)
+            maxlen=self._journal_room(hp.buffer_capacity)
         )
         self._flushing: Batch | None = None
         self.journal_build: int | None = None  # the build whose header the journal holds
@@ -252,7 +259,14 @@ class Brain:
         if old is None:
             return
         transition = Transition(
-            old, call.last_action, call.action_selected, call.reward, new, call.done
+            old,
+            call.last_action,
+            call.action_selected,
+            call.reward,
+            new,
+            call.done,
+            instance=trajectory.number,
+            truncated=call.truncated,
         )
         ends = call.done or call.truncated
         cut = self.hp.n_step_cut and call.action_selected != trajectory.answered
@@ -275,7 +289,8 @@ class Brain:
             return
         add = Add(self.name, self.generation, transition.packed())
         self.messages.append(add)
-        self.buffer_fill = min(self.buffer_fill + 1, self.hp.buffer_size)
+        self.buffer_fill = min(self.buffer_fill + 1, self.hp.buffer_capacity)
+        self._rollout_fill += 1
         self.stored_since_build += 1
         if self._journals:
             entry = Entry(self.stored_since_build, add)
@@ -341,7 +356,18 @@ class Brain:
         else:
             weights = self.snapshot.greedy if greedy else self.snapshot.weights
             q = q_values(weights, encode_state(features, last_action, self.hp))[0]
-            self.tally.answered(float(q.max()))
+            if self.hp.algorithm is Algorithm.DQN:
+                self.tally.answered(float(q.max()))
+        if self.hp.algorithm is Algorithm.PPO:  # q: the policy's logits
+            return Prediction(
+                agent=self.name,
+                action=int(np.argmax(q)) + 1,
+                q_values=[],
+                probabilities=_softmax(q).tolist(),
+                model_version=self.model_version,
+                step=self.step,
+                pending_rounds=self.pending_rounds,
+            )
         return Prediction(
             agent=self.name,
             action=int(np.argmax(q)) + 1,
@@ -358,8 +384,23 @@ class Brain:
         remembered so that the NPC's next transition tells whether the game followed it
         (NStepCut), or the exploration schedule's random one."""
         prediction = self.predict_features(features, last_action)
+        if self.hp.algorithm is Algorithm.PPO:
+            prediction = self._sample(prediction)
+        else:
+            prediction = self.explore(prediction)
         trajectory.answered = prediction.action
-        return self.explore(prediction).model_copy(update={"instance": instance})
+        return prediction.model_copy(update={"instance": instance})
+
+    def _sample(self, prediction: Prediction) -> Prediction:
+        """An on-policy brain's answer: an action drawn from its policy (Explored: it was not
+        the most likely one). Its next transition learns from the action the game played."""
+        chosen = (
+            int(self._explore_rng.choice(len(prediction.probabilities), p=prediction.probabilities))
+            + 1
+        )
+        if chosen == prediction.action:
+            return prediction
+        return prediction.model_copy(update={"action": chosen, "explored": True})
 
     def epsilon(self) -> float:
         """The exploration schedule's chance of a random answer now (linear in transitions)."""
@@ -379,15 +420,19 @@ class Brain:
 
     def ready_to_train(self) -> bool:
         hp = self.hp
-        return (
-            self.failed is None
-            and self.buffer_fill >= hp.batch_size
-            and self.stored_since_build >= hp.learning_starts
-        )
+        if self.failed is not None:
+            return False
+        if hp.algorithm is Algorithm.PPO:  # an update once a rollout is full
+            return self._rollout_fill >= hp.rollout_steps
+        return self.buffer_fill >= hp.batch_size and self.stored_since_build >= hp.learning_starts
 
     def rounds_due(self) -> int:
-        """Rounds this transition schedules: one, or as many as ReplayRatio has built up."""
+        """Rounds this transition schedules: one, or as many as ReplayRatio has built up (a
+        PPO brain: the update of the rollout just filled)."""
         hp = self.hp
+        if hp.algorithm is Algorithm.PPO:
+            self._rollout_fill = self.buffer_fill = 0  # the update takes its rollout
+            return 1
         if hp.replay_ratio == 0:
             return 1
         self._step_credit += hp.replay_ratio
@@ -503,7 +548,7 @@ class Brain:
         """``checkpoint`` (holding ``buffer_fill`` transitions, and the counters of ``meta``)
         is the one a restore of this network loads."""
         self.checkpoint = checkpoint
-        self._checkpoint_fill = min(buffer_fill, self.hp.buffer_size)
+        self._checkpoint_fill = min(buffer_fill, self.hp.buffer_capacity)
         held = int(meta["stored_since_build"])
         self._checkpoint_counters = (int(meta["model_version"]), int(meta["train_step"]), held)
         for entries in (self._journal, self._unflushed):
@@ -536,7 +581,7 @@ class Brain:
             self.messages.append(message._replace(generation=self.generation))
             if isinstance(message, Add):
                 again.append(message)
-        self.buffer_fill = min(self.buffer_fill + len(again), self.hp.buffer_size)
+        self.buffer_fill = min(self.buffer_fill + len(again), self.hp.buffer_capacity)
         if again:  # what its learner holds now, no checkpoint does yet
             self.unsaved = True
         return again
@@ -661,7 +706,7 @@ class Brain:
         self.step = max(self.step, counters.step)
         self.model_version = max(self.model_version, counters.model_version)
         self.train_step = max(self.train_step, counters.train_step)
-        self.buffer_fill = min(max(self.buffer_fill, counters.buffer_fill), self.hp.buffer_size)
+        self.buffer_fill = min(max(self.buffer_fill, counters.buffer_fill), self.hp.buffer_capacity)
         self.stored_since_build = max(self.stored_since_build, counters.stored)
 
     def counters(self) -> Counters:
@@ -694,7 +739,9 @@ class Brain:
             or frame_shape != self.frame_shape
             or bool(changes(self.hp, hp)[Change.REBUILD])
         )
-        return rebuilds, hp.buffer_size if rebuilds else max(self.replay_room, hp.buffer_size)
+        return rebuilds, hp.buffer_capacity if rebuilds else max(
+            self.replay_room, hp.buffer_capacity
+        )
 
     def apply(
         self, hp: Hyperparameters, obs_width: int, frame_shape: tuple | None = None
@@ -736,8 +783,8 @@ class Brain:
                 for trajectory in self.instances:
                     for transition in trajectory.nstep.flush(old.gamma):
                         self._store(transition, keep=True)
-            self.buffer_fill = min(self.buffer_fill, hp.buffer_size)
-            self.replay_room = max(self.replay_room, hp.buffer_size)
+            self.buffer_fill = min(self.buffer_fill, hp.buffer_capacity)
+            self.replay_room = max(self.replay_room, hp.buffer_capacity)
             self._journal = collections.deque(self._journal, maxlen=self.replay_room)
             self._unflushed = collections.deque(
                 self._unflushed, maxlen=self._journal_room(self.replay_room)
@@ -854,7 +901,7 @@ class Brain:
             self._step_credit = float(meta["step_credit"])
             self._explore_rng.bit_generator.state = meta["explore_rng"]
             self.saved_at = str(meta["saved_at"])
-            self.buffer_fill = min(int(meta["learner"]["buffer_fill"]), self.hp.buffer_size)
+            self.buffer_fill = min(int(meta["learner"]["buffer_fill"]), self.hp.buffer_capacity)
             self._checkpoint_fill = self.buffer_fill
             self._checkpoint_counters = (
                 self.model_version,
@@ -902,8 +949,8 @@ class Brain:
         self.builds = max(self.builds, self.builds_seen) + 1
         self.builds_seen = self.builds
         self.stored_since_build = 0  # LearningStarts counts for each new network
-        self._journal = collections.deque(maxlen=self.hp.buffer_size)
-        self._unflushed = collections.deque(maxlen=self._journal_room(self.hp.buffer_size))
+        self._journal = collections.deque(maxlen=self.hp.buffer_capacity)
+        self._unflushed = collections.deque(maxlen=self._journal_room(self.hp.buffer_capacity))
         self.snapshot, self.weights_lag = None, 0  # another network's cannot answer for it
         self._learner(obs_width, None)
 
@@ -913,11 +960,12 @@ class Brain:
         """Ask for a learner of a new generation: from ``checkpoint``, else from ``weights``,
         else from the seed's."""
         self.generation = self._next_generation()
+        self._rollout_fill = 0
         for trajectory in self.instances:  # a new learner holds no frames or chains of theirs
             trajectory.forget_episode()
         self.obs_width = obs_width
         self.buffer_fill = 0
-        self.replay_room = self.hp.buffer_size
+        self.replay_room = self.hp.buffer_capacity
         self.pending_rounds = self._owed_rounds = 0
         self.failed: str | None = None
         self.problem: str | None = BUILDING

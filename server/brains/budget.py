@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from protocol.hyperparameters import Hyperparameters
+from protocol.hyperparameters import Algorithm, Hyperparameters
 from protocol.limits import Limits
 from protocol.wire import FieldProblem, ProtocolError
 from server.common import convspec
@@ -67,6 +67,8 @@ def parameter_count(hp: Hyperparameters, obs_width: int, frame: Frame = None) ->
     for _ in range(hp.layers):
         total += (width + 1) * hp.nodes
         width = hp.nodes
+    if hp.algorithm is Algorithm.PPO:  # an actor and a critic of the same shape
+        return convolutions + 2 * total + (width + 1) * (hp.max_actions + 1)
     outputs = hp.max_actions + (1 if hp.dueling else 0)  # a dueling head adds V(s)
     return convolutions + per_value * (total + (width + 1) * outputs)
 
@@ -102,16 +104,17 @@ def cost_of(
     parameters = parameter_count(hp, obs_width, frame)
     replay = replay_bytes(hp, replay_room, obs_width, frame)
     inputs = obs_width + action_width(hp)
-    round_cost = hp.epochs * hp.batch_size * parameters
+    samples = hp.round_samples
+    round_cost = hp.epochs * samples * parameters
     # A round's batch: its observations and states, and each layer's activations and their
     # gradients, forward and backward.
-    batch = hp.batch_size * (2 * (obs_width + inputs) + 4 * (hp.layers * hp.nodes + hp.max_actions))
+    batch = samples * (2 * (obs_width + inputs) + 4 * (hp.layers * hp.nodes + hp.max_actions))
     if frame is not None:
         _, multiply_adds, features = _convolutions(hp, frame)
         # Convolutions cost far more than their parameters: a round counts multiply-adds.
-        round_cost = hp.epochs * hp.batch_size * (multiply_adds + parameters)
+        round_cost = hp.epochs * samples * (multiply_adds + parameters)
         pixels = math.prod(stacked_shape(frame, hp))
-        batch += hp.batch_size * 2 * (3 * pixels + 4 * features)  # states, convs' activations
+        batch += samples * 2 * (3 * pixels + 4 * features)  # states, convs' activations
     memory = (
         replay
         + (journal_bytes(replay_room, obs_width, frame) if journal else 0)
@@ -152,18 +155,19 @@ def check_brain(
             )
         )
     elif cost.round_cost > limits.max_round_cost:
-        per_state = cost.round_cost // (hp.epochs * hp.batch_size)
-        epochs = limits.max_round_cost // (hp.batch_size * per_state)
+        samples, key = hp.round_samples, hp.samples_key
+        per_state = cost.round_cost // (hp.epochs * samples)
+        epochs = limits.max_round_cost // (samples * per_state)
         room = (
-            f"Epochs up to {epochs} at BatchSize {hp.batch_size}"
+            f"Epochs up to {epochs} at {key} {samples}"
             if epochs
-            else f"BatchSize up to {limits.max_round_cost // per_state} at Epochs 1"
+            else f"{key} up to {limits.max_round_cost // per_state} at Epochs 1"
         )
         what = "parameters" if frame is None else "multiply-adds and parameters"
         errors.append(
             (
                 "Epochs",
-                f"a round of Epochs {hp.epochs} x BatchSize {hp.batch_size} x "
+                f"a round of Epochs {hp.epochs} x {key} {samples} x "
                 f"{per_state:,} {what} costs {cost.round_cost:.3g}, above this "
                 f"engine's budget of {limits.max_round_cost:.3g} per round "
                 f"(--max-round-cost): {room} fit",
@@ -177,12 +181,13 @@ def check_brain(
         )
         each = f"{width} inputs" if frame is None else f"{math.prod(frame):,}-byte frames"
         size = "observation width" if frame is None else "frame size"
+        key = hp.capacity_key
         errors.append(
             (
-                "BufferSize",
-                f"a buffer of {hp.buffer_size:,} transitions of {each} takes "
+                key,
+                f"a buffer of {hp.buffer_capacity:,} transitions of {each} takes "
                 f"{_bytes(cost.replay_bytes)}, above this engine's budget of "
-                f"{_bytes(limits.max_replay_bytes)} per brain (--max-replay-bytes): BufferSize "
+                f"{_bytes(limits.max_replay_bytes)} per brain (--max-replay-bytes): {key} "
                 f"up to {fits:,} fits at this {size}",
             )
         )

@@ -23,6 +23,7 @@ from server.learning.dqn.nstep import NStepAccumulator
 class Trajectory:
     """One NPC's episode in progress, as its brain remembers it between calls."""
 
+    number: int = 0  # the brain's own number for it, in the transitions it sends (trajectories)
     last_observations: Observation | None = None  # None: its next call starts an episode
     features: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     history: FrameHistory | None = None  # an image brain's stack
@@ -43,6 +44,7 @@ class Instances:
     def __init__(self, most: int):
         self.most = most
         self._by_name: collections.OrderedDict[str, Trajectory] = collections.OrderedDict()
+        self._numbered = 0
 
     def __len__(self) -> int:
         return len(self._by_name)
@@ -62,7 +64,8 @@ class Instances:
         ones forgotten to make room for it."""
         trajectory = self._by_name.pop(name, None)
         if trajectory is None:
-            trajectory = Trajectory()
+            self._numbered += 1
+            trajectory = Trajectory(self._numbered)
         self._by_name[name] = trajectory
         forgotten = []
         while len(self._by_name) > self.most:

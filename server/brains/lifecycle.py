@@ -26,7 +26,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
-from protocol.hyperparameters import Hyperparameters, OverLimits, stored_hyperparameters
+from protocol.hyperparameters import (
+    Algorithm,
+    Hyperparameters,
+    OverLimits,
+    stored_hyperparameters,
+)
 from protocol.inbound import Checkpoint
 from protocol.limits import Limits
 from protocol.outbound import Log
@@ -493,7 +498,7 @@ class Lifecycle:
                 "(each is driven by a connected client): DeleteBrain removes one",
             )
         return self._check_budgets(
-            name, hp, width, hp.buffer_size, self.memory_used, len(self.brains), frame_shape
+            name, hp, width, hp.buffer_capacity, self.memory_used, len(self.brains), frame_shape
         )
 
     def check_change(
@@ -927,8 +932,12 @@ def describe_new(brain: Brain) -> str:
             f"frames {frame_text(brain.frame_shape, brain.obs_width)}, {hp.frame_stack} "
             f"stacked ({core})"
         )
+    if hp.algorithm is Algorithm.PPO:
+        learns = f"PPO: rollout {hp.rollout_steps}, minibatch {hp.mini_batch_size}"
+    else:
+        learns = f"DQN: buffer {hp.buffer_size}, batch {hp.batch_size}"
     return (
         f"new brain '{brain.name}': {hp.layers} x {hp.nodes} {hp.activation.upper()} -> "
-        f"{hp.max_actions} actions, {sees}, buffer {hp.buffer_size}, batch {hp.batch_size}, "
-        f"{hp.epochs} epochs, lr {hp.learning_rate}, gamma {hp.gamma}"
+        f"{hp.max_actions} actions, {sees}, {learns}, {hp.epochs} epochs, "
+        f"lr {hp.learning_rate}, gamma {hp.gamma}"
     )

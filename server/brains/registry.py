@@ -22,6 +22,7 @@ import numpy as np
 
 from protocol.hyperparameters import (
     DEFAULT_HYPERPARAMETERS,
+    Algorithm,
     Core,
     Hyperparameters,
     resolve_hyperparameters,
@@ -186,6 +187,13 @@ class BrainRegistry:
         if forgotten and not brain.said_instances_full:  # once per brain in memory
             brain.said_instances_full = True
             logs.append(log_note(brain.name, _instances_note(brain.name, self.limits)))
+        if (
+            brain.hp.algorithm is Algorithm.PPO
+            and not brain.said_departures
+            and _departs(trajectory, call.action_selected)
+        ):
+            brain.said_departures = True
+            logs.append(log_note(brain.name, _departure_note(brain.name, call, trajectory)))
         if frames is None:
             stored = brain.observe(call, trajectory, old, new, keep)
         else:
@@ -421,6 +429,26 @@ def _check_finite(*features: np.ndarray | None) -> None:
             )
 
 
+def _departs(trajectory: Trajectory, played: int) -> bool:
+    """Whether the game played another action than the one proposed to this NPC, mid-episode
+    (an episode's first action may come from anywhere: Predict, a script)."""
+    in_episode = trajectory.last_observations is not None or trajectory.history is not None
+    return in_episode and trajectory.answered is not None and played != trajectory.answered
+
+
+def _departure_note(agent: str, call: CallLearningEngine, trajectory: Trajectory) -> Note:
+    return Note(
+        "info",
+        f"brain '{agent}' (PPO) proposed action {trajectory.answered} and the game played "
+        f"{call.action_selected}: a PPO brain learns from the action played as if its policy "
+        "had drawn it (the update weighs it by its probability under the policy, and ClipRange "
+        "bounds how far one such step moves it). A few departures (a scripted override) cost "
+        "little; a game that explores on its own makes the update off-policy and slows "
+        "learning: play the proposed Action, which is already drawn from the policy (said "
+        "once)",
+    )
+
+
 def _instances_note(agent: str, limits: Limits) -> Note:
     return Note(
         "warning",
@@ -476,7 +504,13 @@ def _pair_problems(previous: Frame, new: Frame) -> list[FieldProblem]:
 
 
 def _core_problems(hp: Hyperparameters, frame_shape: tuple[int, int, int]) -> list[FieldProblem]:
-    """Convolutions need frames of at least 3 x 3."""
+    """Convolutions need frames of at least 3 x 3; a PPO brain takes no frames yet."""
+    if hp.algorithm is Algorithm.PPO:
+        problem = (
+            "is an image, and a PPO brain takes numbers only in this engine version: send "
+            "the observation as numbers, or use Algorithm dqn for images"
+        )
+        return [FieldProblem(field="ObsFormat", problem=problem)]
     if not uses_convolutions(hp):
         return []
     try:

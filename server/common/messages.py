@@ -47,6 +47,10 @@ class Transition(NamedTuple):
     done: bool
     next_last_action: int | None = None  # None: the action (a one-step transition)
     steps: int = 1  # rewards summed in ``reward``: the bootstrap is discounted gamma**steps
+    # An on-policy learner's (server/learning/ppo): whose trajectory it is (a number of the
+    # brain's Instance), and whether a time limit ended the episode here (bootstrap, then cut).
+    instance: int = 0
+    truncated: bool = False
 
     def packed(self) -> "Transition":
         """For the pipe: the observations as float32 bytes, which pickle in about a tenth of

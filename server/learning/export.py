@@ -5,9 +5,10 @@
 
 The file has one input, ``observations`` (float32, batch x inputs: the brain's own encoding
 of an observation followed by its encoding of the last action, as docs/EXPORT.md spells out),
-and two outputs: ``q_values`` (batch x MaxActions) and ``action`` (int64, 1-based, as the
-engine answers). It is the network the engine's Predict answers with: a dueling head folded
-into one layer, noisy layers as their means.
+and two outputs: ``q_values`` (batch x MaxActions; a PPO brain's: ``logits``, its policy's) and
+``action`` (int64, 1-based, as the engine answers: the most likely). It is the network the
+engine's Predict answers with: a dueling head folded into one layer, noisy layers as their
+means, a PPO brain's actor.
 
 Why the graph is written here, layer by layer, rather than traced by ``torch.onnx.export``:
 PyTorch 2.9 and later export through the dynamo exporter, which needs onnxscript and traces
@@ -27,7 +28,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from protocol.hyperparameters import ActionEncoding, Hyperparameters, ObsEncoding
+from protocol.hyperparameters import ActionEncoding, Algorithm, Hyperparameters, ObsEncoding
 from server import ENGINE_NAME, __version__
 from server.common.encoding import action_width, encode_states
 from server.common.weights import Weights, from_arrays, q_values
@@ -36,6 +37,12 @@ from server.storage import checkpoints, statedir
 OPSET = 15  # Unity Sentis reads opsets 7-15; these ops are unchanged since 13
 CHECK_STATES = 256
 TOLERANCE = 1e-5
+
+
+def scores_name(hp: Hyperparameters) -> str:
+    """The output that scores each action: a DQN's Q-values, a PPO policy's logits (softmax
+    gives its probabilities; their argmax is Predict's answer)."""
+    return "logits" if hp.algorithm is Algorithm.PPO else "q_values"
 
 
 def build_model(weights: Weights, hp: Hyperparameters, obs_width: int) -> onnx.ModelProto:
@@ -61,14 +68,14 @@ def build_model(weights: Weights, hp: Hyperparameters, obs_width: int) -> onnx.M
             numpy_helper.from_array(np.asarray(matrix, np.float32), f"W{i}"),
             numpy_helper.from_array(np.asarray(bias, np.float32), f"b{i}"),
         ]
-        out = "q_values" if i == last else f"z{i}"
+        out = scores_name(hp) if i == last else f"z{i}"
         nodes.append(helper.make_node("Gemm", [x, f"W{i}", f"b{i}"], [out]))
         if i < last:
             x = f"h{i}"
             nodes.append(_activation(weights.activation, out, x))
     initializers.append(numpy_helper.from_array(np.array(1, np.int64), "one"))
     nodes += [
-        helper.make_node("ArgMax", ["q_values"], ["best"], axis=1, keepdims=0),
+        helper.make_node("ArgMax", [scores_name(hp)], ["best"], axis=1, keepdims=0),
         helper.make_node("Add", ["best", "one"], ["action"]),  # keys are 1..MaxActions
     ]
     graph = helper.make_graph(
@@ -76,7 +83,9 @@ def build_model(weights: Weights, hp: Hyperparameters, obs_width: int) -> onnx.M
         "neurostudio_policy",
         graph_inputs,
         [
-            helper.make_tensor_value_info("q_values", TensorProto.FLOAT, ["batch", hp.max_actions]),
+            helper.make_tensor_value_info(
+                scores_name(hp), TensorProto.FLOAT, ["batch", hp.max_actions]
+            ),
             helper.make_tensor_value_info("action", TensorProto.INT64, ["batch"]),
         ],
         initializers,
@@ -175,7 +184,7 @@ def check(model: onnx.ModelProto, weights: Weights, hp: Hyperparameters, obs_wid
         frames = rng.integers(0, 256, (CHECK_STATES, *weights.image)).astype(np.float32)
         feed["frames"] = frames
         states = np.concatenate([frames.reshape(CHECK_STATES, -1), states], axis=1)
-    q, action = session.run(["q_values", "action"], feed)
+    q, action = session.run([scores_name(hp), "action"], feed)
     expected = q_values(weights, states)
     differing = int(np.sum(action != np.argmax(expected, axis=1) + 1))
     return CHECK_STATES, differing, float(np.max(np.abs(q - expected)))
@@ -212,7 +221,8 @@ def export(state_dir: Path, agent: str, out: Path) -> str:
         f"action on all of them, Q-values within {largest:.1e} (tolerance {TOLERANCE:g}).\n"
         f"{frames}input 'observations': float32 [batch, {layout['inputs']}] = the observation "
         f"({layout['observation']}) then the last action ({layout['last_action']}); outputs "
-        f"'q_values' [batch, {hp.max_actions}] and 'action' (int64, 1..{hp.max_actions})."
+        f"'{scores_name(hp)}' [batch, {hp.max_actions}] and 'action' (int64, "
+        f"1..{hp.max_actions}: the most likely action)."
     )
 
 

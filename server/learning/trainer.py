@@ -491,18 +491,19 @@ def warmed_up(device: str, threads: int) -> Any:
 def new_trainer(torch_device: Any) -> Trainer:
     """A Trainer whose learners train on ``torch_device`` (a warmed-up one)."""
     from protocol.hyperparameters import Hyperparameters
+    from server.learning.algorithms import learner_class
     from server.learning.dqn import batched
-    from server.learning.dqn.learner import Learner
 
-    def make_learner(build: Create | Load) -> Learner:
+    def make_learner(build: Create | Load) -> Any:
         hp = Hyperparameters.model_validate(build.hyperparameters)
+        learner = learner_class(hp.algorithm)
         if isinstance(build, Create):
-            return Learner(
+            return learner(
                 hp, build.obs_width, torch_device, build.seed, build.weights, build.frame_shape
             )
         checkpoint = Path(build.checkpoint)
         meta = checkpoints.read_meta(checkpoint)
-        return Learner.from_checkpoint(
+        return learner.from_checkpoint(
             hp,
             build.obs_width,
             torch_device,

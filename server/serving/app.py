@@ -731,12 +731,14 @@ class Engine:
             await self.sio.enter_room(sid, _room(agent))
         if self.settings.verbose:
             p = observed.prediction
+            values = p.q_values or p.probabilities  # a PPO brain's: its policy's
             log.info(
-                "%s step %d: predict %d (q max %.4f, model v%d)",
+                "%s step %d: predict %d (%s max %.4f, model v%d)",
                 agent,
                 p.step,
                 p.action,
-                max(p.q_values),
+                "q" if p.q_values else "p",
+                max(values),
                 p.model_version,
             )
         return await self._answer(sid, observed)

@@ -232,6 +232,8 @@ def encode(entries: list[Entry], counters: dict[str, int]) -> bytes:
                     int(t.steps),
                     len(t.obs),
                     len(t.next_obs),
+                    int(t.instance),
+                    bool(t.truncated),
                 ]
             )
             blobs += [bytes(t.obs), bytes(t.next_obs)]
@@ -264,11 +266,23 @@ def decode(data: bytes) -> tuple[list[Entry], dict[str, int]]:
                 at += n_pixels + n_vector
                 entries.append(Entry(int(number), Frame(agent, 0, int(serial), pixels, vector)))
             else:
-                _, number, last_action, action, reward, done, next_last, steps, n_obs, n_next = row
+                _, number, last_action, action, reward, done, next_last, steps, n_obs, n_next = row[
+                    :10
+                ]
+                instance, truncated = row[10:] or (0, False)  # absent: written before PPO
                 obs, next_obs = body[at : at + n_obs], body[at + n_obs : at + n_obs + n_next]
                 at += n_obs + n_next
                 transition = Transition(
-                    obs, last_action, action, float(reward), next_obs, bool(done), next_last, steps
+                    obs,
+                    last_action,
+                    action,
+                    float(reward),
+                    next_obs,
+                    bool(done),
+                    next_last,
+                    steps,
+                    int(instance),
+                    bool(truncated),
                 )
                 entries.append(Entry(int(number), Add(agent, 0, transition)))
     except (KeyError, TypeError, ValueError, IndexError) as error:

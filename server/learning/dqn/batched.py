@@ -66,6 +66,8 @@ def group_key(learner: Learner) -> Hashable | None:
     """Equal for learners whose rounds ``train_together`` runs as one step; None for one it
     cannot batch (an image brain, noisy nets, an optimizer other than qnet.adam's). Computed
     again when the learner's tuning, networks, optimizer or frame store are new objects."""
+    if not isinstance(learner, Learner):
+        return None  # another algorithm's: its update is its own
     sources = (learner.hp, learner.net, learner.target_net, learner.optimizer, learner.frames)
     known = _KEYS.get(learner)
     if known is not None and all(a is b for a, b in zip(known[0], sources, strict=True)):

@@ -10,7 +10,7 @@ import copy
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 import torch
@@ -19,22 +19,10 @@ from protocol.hyperparameters import Hyperparameters
 from server.common.encoding import action_width, encode_states, stacked_shape, uses_convolutions
 from server.common.frames import FrameStore, frame_room
 from server.common.messages import Frame, Transition
+from server.common.rounds import RoundOutcome, WeightsDiverged
 from server.common.weights import Snapshot, Weights, to_arrays
 from server.learning.dqn import qnet
 from server.learning.dqn.replay import ReplayBuffer
-
-
-class RoundOutcome(NamedTuple):
-    """What one training round did."""
-
-    loss: float
-    epochs: int
-    buffer_fill: int
-    seconds: float
-
-
-class WeightsDiverged(ArithmeticError):
-    """A round left non-finite weights; the learner went back to its last finite ones."""
 
 
 @dataclass
@@ -144,14 +132,14 @@ class Learner:
         if self.frames is None:
             if isinstance(transition.obs, bytes):
                 transition = transition.unpacked()
-            self.buffer.add(*transition)
+            self.buffer.add(*transition[:8])  # a replay buffer keeps no trajectories
             return
         obs, next_obs = (
             np.frombuffer(refs, np.int64) if isinstance(refs, bytes) else refs
             for refs in (transition.obs, transition.next_obs)
         )
         if self.frames.holds(obs) and self.frames.holds(next_obs):
-            self.buffer.add(*transition._replace(obs=obs, next_obs=next_obs))
+            self.buffer.add(*transition._replace(obs=obs, next_obs=next_obs)[:8])
 
     def add_frame(self, frame: Frame) -> None:
         """Keep an image brain's new frame; transitions naming the one it overwrites leave."""

@@ -1,0 +1,367 @@
+"""A PPO brain's training half (Schulman et al., 2017): an actor and a critic, and the rollout
+they learn from. Lives in a training process, as the DQN's ``Learner`` does, and speaks the
+same interface to it (``server/learning/trainer.py``): transitions in, rounds out, snapshots
+of the actor for the serving process, checkpoints.
+
+What it does, and why:
+
+- **Networks**: an actor (MaxActions logits) and a critic (one value), separate MLPs of
+  Layers x Nodes, as Stable-Baselines3's ``MlpPolicy`` (no shared layers: the two losses never
+  pull one trunk two ways), with its orthogonal initialisation (hidden gain sqrt 2, the
+  actor's last layer 0.01 so the first policy is near uniform, the critic's 1). The serving
+  process answers from the actor's snapshot: the same NumPy forward pass as a DQN's.
+- **Rollout**: the brain's transitions, at most RolloutSteps, of any number of instances
+  (NPCs). A round (an update) is asked each time RolloutSteps have arrived. Its old log
+  probabilities and values are the networks' at the round's start: those of the policy that
+  answered, unless the serving process was still answering from the weights before (a few
+  milliseconds after an update: PPO's clip bounds what that costs).
+- **GAE** (lambda) per instance, in arrival order: a transition's advantage takes the next
+  one's only where that one continues its trajectory (the same instance, from the state this
+  one reached, no Done or Truncated between). Done does not bootstrap; Truncated, or a
+  trajectory the rollout ends in the middle of, bootstraps from the critic's value.
+- **Update**: Epochs passes over the rollout in shuffled minibatches of MiniBatchSize;
+  advantages normalised per minibatch; clipped surrogate, value MSE (ValueCoef), entropy bonus
+  (EntropyCoef), gradients clipped to MaxGradNorm, Adam (eps 1e-5, as SB3's PPO).
+"""
+
+import collections
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from protocol.hyperparameters import Hyperparameters
+from server.common.encoding import action_width, encode_states
+from server.common.messages import Frame, Transition
+from server.common.rounds import RoundOutcome, WeightsDiverged
+from server.common.weights import Snapshot, Weights, to_arrays
+
+_ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh}
+
+
+def _mlp(inputs: int, hp: Hyperparameters, outputs: int, last_gain: float) -> nn.Sequential:
+    modules: list[nn.Module] = []
+    width = inputs
+    for _ in range(hp.layers):
+        layer = nn.Linear(width, hp.nodes)
+        nn.init.orthogonal_(layer.weight, math.sqrt(2))
+        nn.init.zeros_(layer.bias)
+        modules += [layer, _ACTIVATIONS[hp.activation]()]
+        width = hp.nodes
+    last = nn.Linear(width, outputs)
+    nn.init.orthogonal_(last.weight, last_gain)
+    nn.init.zeros_(last.bias)
+    return nn.Sequential(*modules, last)
+
+
+class ActorCritic(nn.Module):
+    def __init__(self, inputs: int, hp: Hyperparameters):
+        super().__init__()
+        self.actor = _mlp(inputs, hp, hp.max_actions, 0.01)
+        self.critic = _mlp(inputs, hp, 1, 1.0)
+
+
+def actor_weights(actor: nn.Sequential, activation: str) -> Weights:
+    """The actor as the serving process runs it (``server/common/weights.q_values``: logits)."""
+    linears = [m for m in actor if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        return Weights(
+            tuple(m.weight.detach().cpu().numpy().T.copy() for m in linears),
+            tuple(m.bias.detach().cpu().numpy().copy() for m in linears),
+            activation,
+        )
+
+
+def load_actor(actor: nn.Sequential, weights: Weights) -> None:
+    """Make ``actor`` answer as ``weights`` do (a restore from the serving process's snapshot:
+    the critic then starts afresh). ValueError if the shapes differ."""
+    linears = [m for m in actor if isinstance(m, nn.Linear)]
+    shapes = [m.weight.shape[::-1] for m in linears]
+    if [tuple(w.shape) for w in weights.matrices] != [tuple(s) for s in shapes]:
+        raise ValueError(f"weights of layers {[w.shape for w in weights.matrices]} for {shapes}")
+    with torch.no_grad():
+        for m, w, b in zip(linears, weights.matrices, weights.biases, strict=True):
+            m.weight.copy_(torch.from_numpy(np.ascontiguousarray(w.T)))
+            m.bias.copy_(torch.from_numpy(b))
+
+
+@dataclass
+class Round:
+    """An update in progress: the rollout's tensors, and the minibatches still to run."""
+
+    states: torch.Tensor
+    actions: torch.Tensor
+    old_log_probs: torch.Tensor
+    advantages: torch.Tensor
+    returns: torch.Tensor
+    minibatches: list[np.ndarray]
+    seconds: float
+    losses: list[float] = field(default_factory=list)
+
+    @property
+    def epochs(self) -> int:
+        return len(self.minibatches)
+
+    @property
+    def finished(self) -> bool:
+        return len(self.losses) >= len(self.minibatches)
+
+
+def advantages(
+    rewards: np.ndarray,
+    values: np.ndarray,
+    next_values: np.ndarray,
+    done: np.ndarray,
+    continues: np.ndarray,
+    gamma: float,
+    lam: float,
+) -> np.ndarray:
+    """GAE(lambda) of a rollout in arrival order. ``continues[i]``: the index of the
+    transition that continues i's trajectory, or -1 (its trajectory ends or leaves the
+    rollout there: its own bootstrap, ``next_values[i]`` unless ``done``, is all)."""
+    deltas = rewards + gamma * next_values * (1.0 - done) - values
+    found = np.zeros_like(deltas)
+    for i in range(len(deltas) - 1, -1, -1):
+        after = continues[i]
+        found[i] = deltas[i] + (gamma * lam * found[after] if after >= 0 else 0.0)
+    return found
+
+
+def continuations(
+    instances: np.ndarray, obs: np.ndarray, next_obs: np.ndarray, ends: np.ndarray
+) -> np.ndarray:
+    """For each transition, the next one of its instance if that one starts from the state
+    it reached and no episode ended between; else -1."""
+    found = np.full(len(instances), -1, np.int64)
+    last: dict[int, int] = {}
+    for i, instance in enumerate(instances.tolist()):
+        before = last.get(instance)
+        if before is not None and not ends[before] and np.array_equal(next_obs[before], obs[i]):
+            found[before] = i
+        last[instance] = i
+    return found
+
+
+class PPOLearner:
+    """A PPO brain's learner (the trainer's interface: see ``server/learning/dqn/learner.py``)."""
+
+    def __init__(
+        self,
+        hp: Hyperparameters,
+        obs_width: int,
+        device: torch.device,
+        seed: int,
+        weights: Weights | None = None,
+        frame_shape: tuple[int, int, int] | None = None,
+    ):
+        if frame_shape is not None:
+            raise ValueError("a PPO brain takes vector observations only (not yet images)")
+        self.hp = hp
+        self.device = device
+        self.obs_width = obs_width
+        self.rng = np.random.default_rng(seed)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.net = ActorCritic(obs_width + action_width(hp), hp)
+        if weights is not None:
+            load_actor(self.net.actor, weights)
+        self.net.to(device)
+        self.optimizer = _adam(self.net, hp.learning_rate)
+        self.rollout: collections.deque[Transition] = collections.deque(maxlen=hp.rollout_steps)
+        self.rounds = 0
+        self._last_finite = self.weights()
+
+    # -- transitions ------------------------------------------------------------------------
+
+    def configure(self, hp: Hyperparameters) -> None:
+        """New tuning (never a new architecture): applies from the next round."""
+        if hp.rollout_steps != self.rollout.maxlen:
+            self.rollout = collections.deque(self.rollout, maxlen=hp.rollout_steps)
+        self.hp = hp
+
+    def add(self, transition: Transition) -> None:
+        """One transition of the rollout; past RolloutSteps (training fell behind), the
+        oldest leave: they are the furthest from the policy an update would learn."""
+        if isinstance(transition.obs, bytes):
+            transition = transition.unpacked()
+        self.rollout.append(transition)
+
+    def add_frame(self, frame: Frame) -> None:
+        raise ValueError("a PPO brain takes vector observations only (not yet images)")
+
+    # -- rounds -----------------------------------------------------------------------------
+
+    def start_round(self, batches: int = 1) -> Round | None:
+        """An update on the rollout as it is (``batches`` is the DQN's folding: an update
+        already takes every transition there is). None if it holds less than a minibatch."""
+        hp = self.hp
+        if len(self.rollout) < hp.mini_batch_size:
+            return None
+        started = time.perf_counter()
+        taken = list(self.rollout)
+        self.rollout.clear()  # the update owns them: what arrives next is the next rollout
+        obs = np.stack([t.obs for t in taken])
+        next_obs = np.stack([t.next_obs for t in taken])
+        last_action = np.array([t.last_action for t in taken], np.int64)
+        action = np.array([t.action for t in taken], np.int64)
+        next_last = np.array(
+            [t.action if t.next_last_action is None else t.next_last_action for t in taken],
+            np.int64,
+        )
+        reward = np.array([t.reward for t in taken], np.float32)
+        done = np.array([t.done for t in taken], np.float32)
+        ends = np.array([t.done or t.truncated for t in taken])
+        instance = np.array([t.instance for t in taken], np.int64)
+        states = torch.from_numpy(encode_states(obs, last_action, hp)).to(self.device)
+        next_states = torch.from_numpy(encode_states(next_obs, next_last, hp)).to(self.device)
+        actions = torch.from_numpy(action - 1).to(self.device)
+        with torch.no_grad():
+            values = self.net.critic(states).squeeze(1).cpu().numpy()
+            next_values = self.net.critic(next_states).squeeze(1).cpu().numpy()
+            log_probs = torch.log_softmax(self.net.actor(states), dim=1)
+            old_log_probs = log_probs.gather(1, actions[:, None]).squeeze(1)
+        follows = continuations(instance, obs, next_obs, ends)
+        found = advantages(reward, values, next_values, done, follows, hp.gamma, hp.gae_lambda)
+        rate = hp.learning_rate * hp.learning_rate_decay**self.rounds
+        for group in self.optimizer.param_groups:
+            group["lr"] = rate
+        minibatches = []
+        for _ in range(hp.epochs):
+            order = self.rng.permutation(len(taken))
+            # Full minibatches only (a short last one would weigh its few transitions more);
+            # each pass drops a different remainder.
+            whole = len(order) // hp.mini_batch_size * hp.mini_batch_size
+            minibatches += list(order[:whole].reshape(-1, hp.mini_batch_size))
+        return Round(
+            states,
+            actions,
+            old_log_probs,
+            torch.from_numpy(found).to(self.device),
+            torch.from_numpy(found + values).to(self.device),
+            minibatches,
+            time.perf_counter() - started,
+        )
+
+    def step_round(self, round_: Round) -> None:
+        """The update's next minibatch: one gradient step."""
+        hp = self.hp
+        started = time.perf_counter()
+        index = torch.from_numpy(round_.minibatches[len(round_.losses)]).to(self.device)
+        states, actions = round_.states[index], round_.actions[index]
+        advantage = round_.advantages[index]
+        if len(advantage) > 1:
+            advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)
+        log_probs = torch.log_softmax(self.net.actor(states), dim=1)
+        log_prob = log_probs.gather(1, actions[:, None]).squeeze(1)
+        ratio = torch.exp(log_prob - round_.old_log_probs[index])
+        surrogate = torch.min(
+            ratio * advantage, torch.clamp(ratio, 1 - hp.clip_range, 1 + hp.clip_range) * advantage
+        )
+        value_loss = torch.nn.functional.mse_loss(
+            self.net.critic(states).squeeze(1), round_.returns[index]
+        )
+        entropy = -(log_probs.exp() * log_probs).sum(1).mean()
+        loss = -surrogate.mean() + hp.value_coef * value_loss - hp.entropy_coef * entropy
+        if not torch.isfinite(loss):
+            raise WeightsDiverged(
+                "the PPO loss was not finite (rewards far too large, or a learning rate too "
+                "high?): this step was not applied"
+            )
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if hp.max_grad_norm > 0:
+            nn.utils.clip_grad_norm_(self.net.parameters(), hp.max_grad_norm)
+        self.optimizer.step()
+        round_.losses.append(float(loss.detach()))
+        round_.seconds += time.perf_counter() - started
+
+    def finish_round(self, round_: Round) -> RoundOutcome:
+        started = time.perf_counter()
+        self.rounds += 1
+        self._keep_finite()
+        return RoundOutcome(
+            loss=sum(round_.losses) / max(1, len(round_.losses)),
+            epochs=len(round_.losses),
+            buffer_fill=len(self.rollout),
+            seconds=round_.seconds + time.perf_counter() - started,
+        )
+
+    def train_round(self, stopping: Callable[[], bool] = lambda: False) -> RoundOutcome | None:
+        """A whole update at once: what tests use; a trainer runs it a slice at a time."""
+        round_ = self.start_round()
+        if round_ is None:
+            return None
+        while not round_.finished and not (round_.losses and stopping()):
+            self.step_round(round_)
+        return self.finish_round(round_)
+
+    def _keep_finite(self) -> None:
+        if all(torch.isfinite(p).all() for p in self.net.parameters()):
+            return
+        load_actor(self.net.actor, self._last_finite.weights)
+        self.optimizer = _adam(self.net, self.hp.learning_rate)
+        raise WeightsDiverged(
+            "the weights became non-finite (rewards far too large, or a learning rate too "
+            "high?): back to the last finite actor, with a fresh optimizer"
+        )
+
+    # -- weights and checkpoints ------------------------------------------------------------
+
+    def weights(self) -> Snapshot:
+        """The actor, for the serving process: its logits are what answers sample from."""
+        self._last_finite = Snapshot(actor_weights(self.net.actor, self.hp.activation))
+        return self._last_finite
+
+    def checkpoint(self, with_buffer: bool) -> tuple[dict, dict, dict | None, dict[str, Any]]:
+        """What a checkpoint holds (``server/storage/checkpoints.py``): the actor it answers
+        with, both networks and Adam's state. Not the rollout in progress: at most
+        RolloutSteps transitions of the policy as it was, which the restored brain collects
+        afresh (its trajectories' instance numbers would not survive a restart anyway)."""
+        learner = {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net.state_dict().items()}
+        for i, parameter in enumerate(self.net.parameters()):
+            for key, value in self.optimizer.state.get(parameter, {}).items():
+                learner[f"adam.{i}.{key}"] = value.detach().cpu().numpy().reshape(value.shape or 1)
+        facts = {"rounds": self.rounds, "rng": self.rng.bit_generator.state, "buffer_fill": 0}
+        return to_arrays(self.weights()), learner, None, facts
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        hp: Hyperparameters,
+        obs_width: int,
+        device: torch.device,
+        seed: int,
+        learner: dict[str, np.ndarray],
+        buffer: dict[str, np.ndarray] | None,
+        facts: dict[str, Any],
+        frame_shape: tuple[int, int, int] | None = None,
+    ) -> "PPOLearner":
+        """The learner a checkpoint holds. ValueError (or torch's RuntimeError) if its arrays
+        do not fit the networks ``hp`` and ``obs_width`` give."""
+        made = cls(hp, obs_width, device, seed, frame_shape=frame_shape)
+        state = {k[4:]: torch.tensor(v) for k, v in learner.items() if k.startswith("net.")}
+        made.net.load_state_dict(state)
+        optimizer = made.optimizer.state_dict()
+        for i, _ in enumerate(made.net.parameters()):
+            moments = {
+                key.rsplit(".", 1)[1]: torch.tensor(value)
+                for key, value in learner.items()
+                if key.startswith(f"adam.{i}.")
+            }
+            if moments:
+                moments["step"] = moments["step"].reshape(())
+                optimizer["state"][i] = moments
+        made.optimizer.load_state_dict(optimizer)
+        made.rounds = int(facts["rounds"])
+        made.rng.bit_generator.state = facts["rng"]
+        made._last_finite = made.weights()
+        return made
+
+
+def _adam(net: nn.Module, rate: float) -> torch.optim.Adam:
+    return torch.optim.Adam(net.parameters(), lr=rate, eps=1e-5)
