@@ -32,11 +32,17 @@ AGENT = "kept"
 HP = {"BufferSize": 100_000}
 
 
-def message(previous: bool) -> dict:
-    payload = {"Agent": AGENT, "ActionSelected": 3, "Reward": 0.0, "Observations": "1011", **HP}
-    if previous:
-        payload["PreviousObservations"] = "1011"
-    return payload
+def message() -> dict:
+    """A transition that says where it starts: the games are NPCs (connections) of their own,
+    and each one's first call stores one too (protocol 1.2 Instance)."""
+    return {
+        "Agent": AGENT,
+        "ActionSelected": 3,
+        "Reward": 0.0,
+        "Observations": "1011",
+        "PreviousObservations": "1011",
+        **HP,
+    }
 
 
 async def connect(url: str) -> socketio.AsyncClient:
@@ -46,13 +52,13 @@ async def connect(url: str) -> socketio.AsyncClient:
 
 
 async def fill(url: str, count: int) -> None:
-    """``count`` transitions, eight games at a time (the first says where it starts)."""
+    """``count`` transitions, eight games at a time."""
     clients = [await connect(url) for _ in range(8)]
-    await clients[0].call("CallLearningEngine", message(previous=True))
+    await clients[0].call("CallLearningEngine", message())
 
     async def game(client: socketio.AsyncClient, calls: int) -> None:
         for _ in range(calls):
-            await client.call("CallLearningEngine", message(previous=False), timeout=60)
+            await client.call("CallLearningEngine", message(), timeout=60)
 
     await asyncio.gather(*(game(c, (count - 1) // 8) for c in clients))
     for client in clients:
@@ -64,7 +70,7 @@ async def round_trips(url: str, calls: int) -> list[float]:
     times = []
     for _ in range(calls):
         sent = time.perf_counter()
-        await client.call("CallLearningEngine", message(previous=False), timeout=60)
+        await client.call("CallLearningEngine", message(), timeout=60)
         times.append(time.perf_counter() - sent)
     await client.disconnect()
     return times

@@ -82,6 +82,44 @@ ZOO_SETTINGS: dict[str, dict[str, Any]] = {
     },
 }
 ZOO_SETTINGS["LunarLander-v3"] = ZOO_SETTINGS["Acrobot-v1"]  # the zoo tunes both alike
+
+# rl-baselines3-zoo's PPO settings (hyperparams/ppo.yml), for Algorithm ppo, with its n_envs
+# as the bridge's envs (copies driven as Instances of one brain): RolloutSteps is n_steps x
+# n_envs, a rollout of all of them. SB3's MlpPolicy is two 64 x 64 tanh networks and reads
+# no last action. The zoo's linear schedules of the learning rate and the clip range (to 0 at
+# the budget's end) have no engine key: LearningRateDecay's geometric fall is the nearest
+# (to a twentieth over CartPole's 390 updates), the clip range stays.
+PPO_ZOO_SETTINGS: dict[str, dict[str, Any]] = {
+    "CartPole-v1": {
+        "envs": 8,
+        "RolloutSteps": 32 * 8,
+        "MiniBatchSize": 256,
+        "GaeLambda": 0.8,
+        "Gamma": 0.98,
+        "Epochs": 20,
+        "EntropyCoef": 0.0,
+        "LearningRate": 0.001,
+        "LearningRateDecay": 0.9924,
+        "ClipRange": 0.2,
+    },
+    "LunarLander-v3": {
+        "envs": 16,
+        "RolloutSteps": 1024 * 16,
+        "MiniBatchSize": 64,
+        "GaeLambda": 0.98,
+        "Gamma": 0.999,
+        "Epochs": 4,
+        "EntropyCoef": 0.01,
+        "LearningRate": 3e-4,
+    },
+}
+PPO_BRIDGE_SETTINGS = {
+    "Algorithm": "ppo",
+    "Nodes": 64,
+    "Layers": 2,
+    "Activation": "tanh",
+    "ActionEncoding": "none",
+}
 # What the bridge sends for every task, under the task's own settings. 3-step returns,
 # measured by benchmarks/gym_vs_sb3.py (docs/GYM.md, "Against Stable-Baselines3"): CartPole reached
 # 475 in half the steps. Not an engine default (docs/LEARNING.md): under a game's
@@ -252,11 +290,13 @@ async def train_gym(
     progress: Callable[[int, GymResult], None] | None = None,
     client_exploration: ClientExploration | None = None,
     obs_format: str | None = None,
-    envs: int = 1,
+    envs: int | None = None,
+    algorithm: str = "dqn",
 ) -> GymResult:
     """Train ``env_id`` for ``steps`` environment steps; evaluate greedily along the way.
     ``envs`` copies of it step together, each an Instance of the one brain (steps count all
-    of theirs).
+    of theirs; None: the zoo's n_envs for a PPO task, else 1). ``algorithm`` ``ppo``: the
+    zoo's PPO settings (PPO_ZOO_SETTINGS) instead of its DQN ones.
 
     The engine's keys are the bridge's, then ``settings`` (by default the zoo's for
     ``env_id``), then ``overrides`` on top of them. With ``client_exploration`` the client
@@ -267,6 +307,13 @@ async def train_gym(
     """
     import gymnasium as gym
 
+    if algorithm == "ppo":
+        zoo = dict(PPO_ZOO_SETTINGS.get(env_id, {}))
+        envs = envs or zoo.pop("envs", 1)
+        zoo.pop("envs", None)
+        bridge = PPO_BRIDGE_SETTINGS
+    else:
+        zoo, bridge, envs = ZOO_SETTINGS.get(env_id, {}), BRIDGE_SETTINGS, envs or 1
     if envs < 1:
         raise ValueError(f"envs is {envs}: at least 1 copy of the environment")
     env, eval_env = make_env(env_id), make_env(env_id)
@@ -274,7 +321,7 @@ async def train_gym(
         raise ValueError(f"{env_id} has a {env.action_space} action space: only Discrete works")
     agent = agent or f"gym-{env_id.replace('/', '-')}-s{seed}"  # agent names have no slash
     if client_exploration is None:
-        keys = {**BRIDGE_SETTINGS, **(settings or ZOO_SETTINGS.get(env_id, {}))}
+        keys = {**bridge, **(settings or zoo)}
     else:
         keys = dict(settings or GAME_SETTINGS)
     hp = hyperparameter_payload({**keys, **(overrides or {})}, MaxActions=int(env.action_space.n))
@@ -354,8 +401,9 @@ async def train_gym(
             *(advance(slot, step + i + 1) for i, slot in enumerate(ticking))
         )
         before, step = step, step + len(ticking)
-        if lockstep:
-            await engine.wait_for_training(predictions[-1], lag=lag)
+        if lockstep:  # until the rounds every answer of the tick saw pending are done
+            newest = max(predictions, key=lambda p: p.model_version + p.pending_rounds)
+            await engine.wait_for_training(newest, lag=lag)
         if step // eval_every > before // eval_every or step == steps:
             eval_started = time.perf_counter()
             returns = await evaluate(
@@ -462,9 +510,16 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--envs",
         type=int,
-        default=1,
+        default=None,
         help="copies of the environment that step together, each an NPC (Instance) of the "
-        "one brain, as SB3's n_envs; --steps counts the steps of all of them",
+        "one brain, as SB3's n_envs; --steps counts the steps of all of them (default: the "
+        "zoo's n_envs with --algorithm ppo, else 1)",
+    )
+    parser.add_argument(
+        "--algorithm",
+        choices=["dqn", "ppo"],
+        default="dqn",
+        help="the brain's Algorithm, with the zoo's settings for it",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument(
@@ -520,6 +575,7 @@ async def _run(url: str, args: argparse.Namespace) -> GymResult:
             progress=None if args.quiet else progress_bar(args.steps),
             obs_format=args.obs_format,
             envs=args.envs,
+            algorithm=args.algorithm,
         )
 
 

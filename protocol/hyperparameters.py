@@ -476,13 +476,13 @@ def resolve_hyperparameters(
         resolved = Hyperparameters.model_validate({**current.to_wire(), **given})
     except ValidationError as error:
         raise protocol_error_from(error, "bad hyperparameters") from None
+    problems = _owned_by_another(resolved, given)
     if resolved.algorithm is not current.algorithm:
         # A new algorithm starts from its own defaults: none of the old one's keys lingers.
         owned = [n for n in _FIELDS if owner_of(n) not in (None, resolved.algorithm)]
         resolved = resolved.model_copy(
             update={n: getattr(DEFAULT_HYPERPARAMETERS, n) for n in owned}
         )
-    problems = _owned_by_another(resolved, given)
     for excess in _above_limits(resolved, limits):
         problem = f"{excess.value} is above this engine's limit of {excess.bound}"
         if excess.unit:
@@ -667,13 +667,25 @@ def _above_limits(hp: Hyperparameters, limits: Limits) -> list[_Excess]:
     return found
 
 
+def foreign_keys(hp: Hyperparameters, given: dict[str, Any]) -> list[str]:
+    """The keys of ``given`` that belong to an algorithm other than ``hp``'s."""
+    return [
+        key
+        for key in given
+        if key in _ALIASES and owner_of(_ALIASES[key]) not in (None, hp.algorithm)
+    ]
+
+
 def _owned_by_another(hp: Hyperparameters, given: dict[str, Any]) -> list[FieldProblem]:
-    """A key a message sends that belongs to an algorithm other than the brain's: refused,
-    never silently ignored (protocol 1.2)."""
+    """A key of an algorithm other than the brain's, with a value of its own: refused, never
+    silently ignored (protocol 1.2). At its default it asks for nothing (a client that
+    echoes ReceiveEngineInfo's Defaults sends every key): it is let through, and the
+    registry says once that it is ignored. ``hp``: ``given`` applied, nothing reset yet."""
     problems = []
-    for key in given:
-        owner = owner_of(_ALIASES[key]) if key in _ALIASES else None
-        if owner is not None and owner is not hp.algorithm:
+    for key in foreign_keys(hp, given):
+        name = _ALIASES[key]
+        owner = owner_of(name)
+        if getattr(hp, name) != getattr(DEFAULT_HYPERPARAMETERS, name):
             problems.append(
                 FieldProblem(
                     field=key,

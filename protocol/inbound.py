@@ -5,17 +5,14 @@ import functools
 import json
 import math
 import operator
-import re
 import urllib.parse
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Annotated, Any
+from typing import Any
 
 from pydantic import (
-    AfterValidator,
     Field,
-    StringConstraints,
     ValidationError,
     ValidationInfo,
     field_validator,
@@ -34,26 +31,23 @@ from protocol.keys import (
     value_of,
 )
 from protocol.limits import Limits
-from protocol.wire import FieldProblem, ProtocolError, WireModel, protocol_error_from
+from protocol.wire import (
+    FieldProblem,
+    ProtocolError,
+    WireModel,
+    named_string,
+    protocol_error_from,
+)
 
-
-def _name(pattern: str, allowed: str) -> Any:
-    """A string type whose refusal says in words what is allowed (not the pattern)."""
-    matches = re.compile(pattern).fullmatch
-
-    def check(value: str) -> str:
-        if not matches(value):
-            raise ValueError(f"must be {allowed}")
-        return value
-
-    return Annotated[str, StringConstraints(strict=True), AfterValidator(check)]
-
-
-AgentName = _name(r"[A-Za-z0-9 _.\-]{1,64}", "1-64 letters, digits, spaces, '_', '.' or '-'")
+AgentName = named_string(
+    r"^[A-Za-z0-9 _.\-]{1,64}$", "1-64 letters, digits, spaces, '_', '.' or '-'"
+)
 DEFAULT_AGENT = "default"
 # Which NPC of a brain a call is about (protocol 1.2): printable text, so a game can name its
 # NPCs as it likes ("Guard 3", "car#2"); absent, the connection's id.
-InstanceName = _name(r"[^\x00-\x1f\x7f]{1,64}", "1-64 characters, none of them a control character")
+InstanceName = named_string(
+    r"^[^\x00-\x1f\x7f]{1,64}$", "1-64 characters, none of them a control character"
+)
 INSTANCE_HELP = (
     "which NPC of the brain this is (1-64 printable characters); absent: the connection's id. "
     "Each instance has its own remembered observation, episode and frame stack"

@@ -1,7 +1,18 @@
 """The base of every wire model, and the error type that carries field problems."""
 
-from pydantic import BaseModel, ConfigDict, ValidationError
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, StringConstraints, ValidationError
 from pydantic.alias_generators import to_pascal
+
+# What a pattern allows, in words: a refusal says these, not the regular expression.
+_PATTERN_WORDS: dict[str, str] = {}
+
+
+def named_string(pattern: str, allowed: str) -> Any:
+    """A string type of ``pattern`` whose refusal says ``allowed`` ("1-64 letters, ...")."""
+    _PATTERN_WORDS[pattern] = allowed
+    return Annotated[str, StringConstraints(pattern=pattern)]
 
 
 class WireModel(BaseModel):
@@ -52,6 +63,8 @@ def protocol_error_from(error: ValidationError, message: str) -> ProtocolError:
         field = ".".join(str(part) for part in item["loc"]) or "(payload)"
         # pydantic prefixes messages of custom validators; the field name says enough.
         problem = item["msg"].removeprefix("Value error, ")
+        if item["type"] == "string_pattern_mismatch":
+            problem = f"must be {_PATTERN_WORDS.get(item['ctx']['pattern'], problem)}"
         if item["type"] not in ("missing", "extra_forbidden"):
             got = repr(item.get("input"))
             problem += f" (got {got if len(got) <= 80 else got[:77] + '...'})"

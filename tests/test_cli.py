@@ -64,6 +64,7 @@ def test_limit_flags_map_into_limits() -> None:
         "max_actions": 16,
         "max_observation_length": 32,
         "max_brains": 2,
+        "max_instances": 5,
         "max_pending_rounds": 4,
         "lockstep_wait_ms": 500,
         "max_folded_batches": 3,

@@ -46,6 +46,14 @@ def test_a_key_of_another_algorithm_is_refused_by_name() -> None:
     assert "'dqn' or 'ppo'" in refused(ppo, {"Algorithm": "sac"})["Algorithm"]
 
 
+def test_a_key_of_another_algorithm_at_its_default_asks_for_nothing_and_passes() -> None:
+    # A client that echoes ReceiveEngineInfo's Defaults sends every key of both algorithms.
+    echoed = DEFAULT_HYPERPARAMETERS.to_wire()
+    assert resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, echoed, LIMITS).algorithm == "dqn"
+    ppo = resolve_hyperparameters(DEFAULT_HYPERPARAMETERS, {**echoed, **PPO}, LIMITS)
+    assert ppo.algorithm is Algorithm.PPO
+
+
 def test_a_new_algorithm_starts_from_its_own_defaults() -> None:
     explorer = resolve_hyperparameters(
         DEFAULT_HYPERPARAMETERS, {"EpsilonStart": 1.0, "NSteps": 3, "Gamma": 0.95}, LIMITS
@@ -193,6 +201,12 @@ async def test_a_dqn_key_sent_to_a_ppo_brain_is_refused_and_stores_nothing(rec) 
     payload = {**ppo_call(agent), "BufferSize": 200}
     ack = await rec.refused("CallLearningEngine", payload, "BufferSize")
     assert "Algorithm dqn" in problem_of(ack, "BufferSize")
+    # At its default it asks for nothing: taken, and said once to be ignored.
+    rec.pending("ReceiveLog")
+    for _ in range(2):
+        await rec.learn({**ppo_call(agent), "BufferSize": 10000})
+    [note] = [log for log in rec.pending("ReceiveLog") if "ignores" in log["Message"]]
+    assert "ignores BufferSize" in note["Message"]
 
 
 async def test_a_game_that_plays_another_action_is_told_once_how_ppo_takes_it(rec) -> None:

@@ -131,6 +131,7 @@ class Brain:
         # falls back on when another call rebuilt the brain while it waited.
         self.newest_features = np.zeros(0, np.float32)
         self.reported_unknown: set[str] = set()
+        self.reported_foreign: set[str] = set()  # another algorithm's keys, said ignored
         self.given: dict | None = None  # the hyperparameter keys that gave ``hp``, as sent
         self.messages: list[ToLearner] = []
         self.snapshot: Snapshot | None = None  # None until its learner's first weights arrive

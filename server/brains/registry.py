@@ -25,6 +25,7 @@ from protocol.hyperparameters import (
     Algorithm,
     Core,
     Hyperparameters,
+    foreign_keys,
     resolve_hyperparameters,
 )
 from protocol.inbound import (
@@ -199,6 +200,8 @@ class BrainRegistry:
         else:
             stored = brain.observe_frames(call, trajectory, *frames, keep)
         logs += self.unknown_keys(brain.name, decoded.unknown_keys)
+        if not resent:
+            logs += _foreign_keys_ignored(brain, given)
         if stored:
             self.transitions += 1
             if keep and brain.ready_to_train():
@@ -427,6 +430,22 @@ def _check_finite(*features: np.ndarray | None) -> None:
             raise ProtocolError.single(
                 "Observations", "encodes to values that are not finite: nothing was stored"
             )
+
+
+def _foreign_keys_ignored(brain: Brain, given: dict) -> list[Log]:
+    """Keys of another algorithm, sent at their defaults (a client that echoes the engine's
+    Defaults): let through, and said once per key per brain, never silently ignored."""
+    new = [k for k in foreign_keys(brain.hp, given) if k not in brain.reported_foreign]
+    if not new:
+        return []
+    brain.reported_foreign.update(new)
+    algorithm = brain.hp.algorithm.value
+    message = (
+        f"brain '{brain.name}' (Algorithm {algorithm}) ignores {', '.join(new)}: keys of "
+        "another algorithm, sent at their defaults (with another value they are refused; "
+        "said once)"
+    )
+    return [Log(level="info", message=message, agent=brain.name)]
 
 
 def _departs(trajectory: Trajectory, played: int) -> bool:

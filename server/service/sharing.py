@@ -42,7 +42,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocol.hyperparameters import Change, changes
+from protocol.hyperparameters import Algorithm, Change, changes
 from server.common.messages import (
     Add,
     BrainFailed,
@@ -338,7 +338,9 @@ def _more(
     epochs: int = 0,
     fill: int | None = None,
 ) -> Counters:
-    buffer_size = int(build.hyperparameters.get("BufferSize", counters.buffer_fill + stored))
+    given = build.hyperparameters  # wire form: a PPO brain's rollout is its buffer
+    key = "RolloutSteps" if given.get("Algorithm") == Algorithm.PPO.value else "BufferSize"
+    buffer_size = int(given.get(key, counters.buffer_fill + stored))
     return Counters(
         step=counters.step + stored,
         model_version=counters.model_version + rounds,
