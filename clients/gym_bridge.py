@@ -87,8 +87,9 @@ ZOO_SETTINGS["LunarLander-v3"] = ZOO_SETTINGS["Acrobot-v1"]  # the zoo tunes bot
 # as the bridge's envs (copies driven as Instances of one brain): RolloutSteps is n_steps x
 # n_envs, a rollout of all of them. SB3's MlpPolicy is two 64 x 64 tanh networks and reads
 # no last action. The zoo's linear schedules of the learning rate and the clip range (to 0 at
-# the budget's end) have no engine key: LearningRateDecay's geometric fall is the nearest
-# (to a twentieth over CartPole's 390 updates), the clip range stays.
+# the budget's end) have no engine key; both stay constant. LearningRateDecay's geometric
+# fall, the nearest the engine has, was slower on CartPole (benchmarks/ppo_vs_sb3.py, 5
+# seeds: median 25000 steps to 475 with 0.9924 per update, 17504 without; docs/LEARNING.md).
 PPO_ZOO_SETTINGS: dict[str, dict[str, Any]] = {
     "CartPole-v1": {
         "envs": 8,
@@ -99,7 +100,6 @@ PPO_ZOO_SETTINGS: dict[str, dict[str, Any]] = {
         "Epochs": 20,
         "EntropyCoef": 0.0,
         "LearningRate": 0.001,
-        "LearningRateDecay": 0.9924,
         "ClipRange": 0.2,
     },
     "LunarLander-v3": {
