@@ -307,6 +307,11 @@ async def train_gym(
     """
     import gymnasium as gym
 
+    if algorithm == "ppo" and client_exploration is not None:
+        raise ValueError(
+            "a PPO brain learns from the actions it proposes, drawn from its policy: the "
+            "client's own exploration (ClientExploration) is for a DQN brain"
+        )
     if algorithm == "ppo":
         zoo = dict(PPO_ZOO_SETTINGS.get(env_id, {}))
         envs = envs or zoo.pop("envs", 1)

@@ -106,7 +106,8 @@ class Hyperparameters(WireModel):
         change=REBUILD,
         description="how the brain learns: `dqn` (Q-learning from replay, every v1 brain) or "
         "`ppo` (proximal policy optimisation from rollouts); each owns its keys (marked DQN: "
-        "or PPO:), and a key of the other is refused",
+        "or PPO:), and a key of the other is refused (at its default it is ignored, and "
+        "said so once)",
     )
     # A rebuild: a buffer must never mix transitions of two input scales.
     obs_reducer: float = _field(

@@ -141,3 +141,20 @@ async def test_a_bad_instance_is_refused_by_name_and_stores_nothing(
     ack = await rec.refused("CallLearningEngine", transition(agent, Instance=instance), "Instance")
     assert why in problem_of(ack, "Instance")
     assert (await rec.brain(agent))["Step"] == 1
+
+
+async def test_only_the_npcs_a_game_named_go_into_a_checkpoint(tmp_path) -> None:
+    registry, learners = registry_of(tmp_path)
+    await step(registry, learners, "0001", stream="c1")  # the connection's own NPC
+    await step(registry, learners, "0010", stream="c1", Instance="Named")
+    saved = registry.brains["Crowd"].loop_state()["instances"]
+    assert saved == {"Named": "0010"}
+
+
+@pytest.mark.parametrize("saved", [["0001"], {"A": None}, {"A": "12a"}, {"A": [1, "x"]}])
+def test_a_checkpoint_whose_npcs_do_not_read_is_refused_whole(saved) -> None:
+    from server.brains.brain import _saved_instances
+
+    with pytest.raises(ValueError):
+        _saved_instances(saved)
+    assert _saved_instances({"A": [1, 2.5], "B": "0110"}) == [("A", (1.0, 2.5)), ("B", "0110")]

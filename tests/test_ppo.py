@@ -19,6 +19,7 @@ from protocol.limits import Limits
 from protocol.wire import ProtocolError
 from server.common.encoding import encode_state
 from server.common.messages import Transition
+from server.common.rounds import WeightsDiverged
 from server.common.weights import q_values
 from server.learning.algorithms import learner_class
 from server.learning.ppo.learner import PPOLearner, advantages, continuations
@@ -185,8 +186,9 @@ async def test_a_ppo_brain_learns_from_its_own_answers_through_the_engine(rec) -
 
 def ppo_call(agent: str, **keys) -> dict:
     """A PPO brain's call: harness.transition's without its DQN keys (BufferSize, BatchSize)."""
-    keys = {"Observations": "10", "PreviousObservations": "01", **keys}
-    payload = transition(agent, **BANDIT, **keys)
+    payload = transition(
+        agent, **{**BANDIT, "Observations": "10", "PreviousObservations": "01", **keys}
+    )
     return {k: v for k, v in payload.items() if k not in ("BufferSize", "BatchSize")}
 
 
@@ -254,3 +256,44 @@ async def test_an_image_call_to_a_ppo_brain_is_refused_naming_obs_format(rec) ->
     ack = await rec.refused("CallLearningEngine", payload, "ObsFormat")
     assert "PPO brain takes numbers only" in problem_of(ack, "ObsFormat")
     assert await rec.brain(agent) is None  # nothing was made of it
+
+
+def test_a_diverged_update_puts_back_both_networks() -> None:
+    hp = Hyperparameters(algorithm="ppo", max_actions=2, rollout_steps=8, mini_batch_size=4)
+    learner = PPOLearner(hp, 2, torch.device("cpu"), seed=0)
+    before = {k: v.clone() for k, v in learner.net.state_dict().items()}
+    obs = np.array([1.0, 0.0], np.float32)
+    for _ in range(8):
+        learner.add(Transition(obs, 0, 1, 1.0, obs, False, instance=1))
+    with torch.no_grad():
+        learner.net.critic[0].weight.fill_(float("nan"))  # as a round gone wrong would leave it
+    with pytest.raises(WeightsDiverged):
+        learner.train_round()
+    for key, value in learner.net.state_dict().items():
+        assert torch.equal(value, before[key]), key  # critic too, not only the actor
+    assert np.isfinite(learner.weights().weights.matrices[0]).all()
+
+
+async def test_lockstep_1_holds_the_answer_that_fills_a_rollout_until_its_update(rec) -> None:
+    agent = unique_agent("ppo-lockstep")
+    keys = {"RolloutSteps": 16, "MiniBatchSize": 8, "Lockstep": 1}
+    answers = []
+    for i in range(16):
+        payload = ppo_call(agent, ActionSelected=1 + i % 2, **keys)
+        answers.append(await rec.learn(payload))
+    assert [a["ModelVersion"] for a in answers[:15]] == [0] * 15
+    filled = answers[15]  # its transition filled the rollout: answered from the update's policy
+    assert filled["ModelVersion"] == 1 and filled["WaitedMs"] > 0, filled
+
+
+async def test_the_bridge_refuses_client_exploration_for_ppo(client) -> None:
+    from clients.gym_bridge import ClientExploration, train_gym
+
+    with pytest.raises(ValueError, match="learns from the actions it proposes"):
+        await train_gym(
+            client,
+            "CartPole-v1",
+            steps=1,
+            algorithm="ppo",
+            client_exploration=ClientExploration(steps=1),
+        )

@@ -52,14 +52,36 @@ from server.storage.wal import Batch, Entry, Journal, Segment
 BUILDING = "its learner is being built"
 MAX_PREDICT_STACKS = 64  # an image brain's Predict stacks: one per connection, the newest
 MOST_INSTANCES = Limits.model_fields["max_instances"].default
+# An image brain's NPCs each hold a frame stack: no more of them than of Predict's stacks.
+MOST_IMAGE_INSTANCES = MAX_PREDICT_STACKS
 # The journal header's keys that name the brain's network (server/storage/wal.py): a change rewrites
 # it.
 IDENTITY = ("agent", "hyperparameters", "obs_width", "frame_shape", "seed", "builds")
 
 
 def _softmax(logits: np.ndarray) -> np.ndarray:
+    """The policy's probabilities; uniform for logits that are not finite (weights a failed
+    round left behind must not stop the brain answering)."""
+    if not np.isfinite(logits).all():
+        return np.full(len(logits), 1.0 / len(logits))
     shifted = np.exp(logits - logits.max(), dtype=np.float64)
     return shifted / shifted.sum()
+
+
+def _saved_instances(saved: Any) -> list[tuple[str, tuple[float, ...] | str]]:
+    """A checkpoint's remembered NPCs, as ``loop_state`` wrote them. ValueError if they are not
+    (a damaged meta.json): the checkpoint is then set aside, not half-read."""
+    if not isinstance(saved, dict):
+        raise ValueError("its instances are not a map of names to observations")
+    found = []
+    for name, obs in saved.items():
+        if isinstance(obs, list) and all(isinstance(x, int | float) for x in obs):
+            found.append((str(name), tuple(float(x) for x in obs)))
+        elif isinstance(obs, str) and obs.isdigit():
+            found.append((str(name), obs))
+        else:
+            raise ValueError(f"instance {str(name)[:64]!r} remembers no observation")
+    return found
 
 
 def _as_json(obs: tuple[float, ...] | str) -> list[float] | str:
@@ -106,6 +128,7 @@ class Brain:
         self.name = name
         self.hp = hp
         self.frame_shape = frame_shape
+        self._most_instances = most_instances
         self.instances = Instances(most_instances)  # each NPC's episode in progress
         self.said_instances_full = False  # a warning that MaxInstances forgot one, said once
         self.said_departures = False  # a PPO brain's note on actions it did not propose
@@ -173,11 +196,12 @@ class Brain:
 
     # -- transitions and predictions ------------------------------------------------------
 
-    def trajectory(self, instance: str) -> tuple[Trajectory, int]:
+    def trajectory(self, instance: str, named: bool = True) -> tuple[Trajectory, int]:
         """``instance``'s episode in progress (a new one on its first call), for a call that
         was checked whole, and how many others were forgotten to make room (MaxInstances):
-        their n-step chains are stored first."""
-        trajectory, forgotten = self.instances.take(instance)
+        their n-step chains are stored first. ``named``: the game named it (Instance), so it
+        outlives its connection and goes into checkpoints; else it is the connection's."""
+        trajectory, forgotten = self.instances.take(instance, named)
         for gone in forgotten:
             self._end_chain(gone)
         return trajectory, len(forgotten)
@@ -232,7 +256,7 @@ class Brain:
         else:
             old = history.refs()
             history.push(self._send(new, keep), new)
-        self.newest_features = trajectory.features = history.state()
+        self.newest_features = history.state()  # an image NPC's state is its stack
         self._record(call, trajectory, old, history.refs(), keep)
         trajectory.history = None if call.done or call.truncated else history
         trajectory.last_observations = None  # the stack is what it remembers
@@ -418,6 +442,11 @@ class Brain:
         return prediction.model_copy(update={"action": action, "explored": True})
 
     # -- training rounds ------------------------------------------------------------------
+
+    @property
+    def held_behind_update(self) -> int:
+        """1 for a PPO brain: Lockstep counts its pending update as the one to wait for."""
+        return 1 if self.hp.algorithm is Algorithm.PPO else 0
 
     def ready_to_train(self) -> bool:
         hp = self.hp
@@ -868,10 +897,10 @@ class Brain:
             "rounds_skipped": self.rounds_skipped,
             "rounds_folded": self.rounds_folded,
             "transitions_dropped": self.transitions_dropped,
-            "instances": {
+            "instances": {  # the NPCs the game named: a connection's own end with it
                 name: _as_json(t.last_observations)
                 for name, t in self.instances.items()
-                if isinstance(t.last_observations, tuple | str)  # an image brain's: in its stack
+                if t.named and isinstance(t.last_observations, tuple | str)
             },
             "stored_since_build": self.stored_since_build,
             "step_credit": self._step_credit,
@@ -892,11 +921,9 @@ class Brain:
             # A checkpoint from before protocol 1.2 remembers one observation, of no NPC
             # known now: each NPC's next call then starts an episode.
             self.instances.clear()
-            for name, obs in meta.get("instances", {}).items():
-                trajectory, _ = self.instances.take(str(name))
-                trajectory.last_observations = (
-                    tuple(float(x) for x in obs) if isinstance(obs, list) else str(obs)
-                )
+            for name, obs in _saved_instances(meta.get("instances", {})):
+                trajectory, _ = self.instances.take(name, named=True)
+                trajectory.last_observations = obs
             self.stored_since_build = int(meta["stored_since_build"])
             self._serial = int(meta.get("frame_serial", 0))  # 0: an MLP brain's
             self._step_credit = float(meta["step_credit"])
@@ -964,6 +991,13 @@ class Brain:
         self._rollout_fill = 0
         for trajectory in self.instances:  # a new learner holds no frames or chains of theirs
             trajectory.forget_episode()
+        self.instances.most = (
+            self._most_instances
+            if self.frame_shape is None
+            else min(self._most_instances, MOST_IMAGE_INSTANCES)
+        )
+        self.reported_foreign.clear()  # a new algorithm's keys are others'
+
         self.obs_width = obs_width
         self.buffer_fill = 0
         self.replay_room = self.hp.buffer_capacity

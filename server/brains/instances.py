@@ -9,6 +9,7 @@ longest is forgotten (its n-step chain stored first, bootstrapping from where it
 """
 
 import collections
+import random
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
@@ -23,7 +24,10 @@ from server.learning.dqn.nstep import NStepAccumulator
 class Trajectory:
     """One NPC's episode in progress, as its brain remembers it between calls."""
 
-    number: int = 0  # the brain's own number for it, in the transitions it sends (trajectories)
+    # Its number in the transitions it sends (an on-policy learner's trajectories): random,
+    # so the NPCs of gateways that share one learner never take each other's.
+    number: int = 0
+    named: bool = True  # the game named it; else it is a connection's, and ends with it
     last_observations: Observation | None = None  # None: its next call starts an episode
     features: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     history: FrameHistory | None = None  # an image brain's stack
@@ -36,6 +40,7 @@ class Trajectory:
         """The network changed under it: nothing it remembers fits the new one."""
         self.nstep.clear()
         self.history = None
+        self.answered = None
 
 
 class Instances:
@@ -44,7 +49,6 @@ class Instances:
     def __init__(self, most: int):
         self.most = most
         self._by_name: collections.OrderedDict[str, Trajectory] = collections.OrderedDict()
-        self._numbered = 0
 
     def __len__(self) -> int:
         return len(self._by_name)
@@ -59,13 +63,12 @@ class Instances:
         """``name``'s trajectory if it has one, touching nothing."""
         return self._by_name.get(name)
 
-    def take(self, name: str) -> tuple[Trajectory, list[Trajectory]]:
+    def take(self, name: str, named: bool = True) -> tuple[Trajectory, list[Trajectory]]:
         """``name``'s trajectory (a new one on its first call), now the most recent, and the
         ones forgotten to make room for it."""
         trajectory = self._by_name.pop(name, None)
         if trajectory is None:
-            self._numbered += 1
-            trajectory = Trajectory(self._numbered)
+            trajectory = Trajectory(random.getrandbits(62), named=named)
         self._by_name[name] = trajectory
         forgotten = []
         while len(self._by_name) > self.most:

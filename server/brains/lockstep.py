@@ -53,10 +53,11 @@ class Holds:
 
     def behind(self, brain: Brain, most_pending: int) -> bool:
         """Whether an answer of ``brain`` is still held: it has more rounds pending than
-        ``most_pending``, trains, and is the engine's brain of its name (not deleted, evicted
-        or replaced meanwhile)."""
+        ``most_pending`` (a PPO brain: as many, since its one pending round is the update the
+        next answers should come from), trains, and is the engine's brain of its name (not
+        deleted, evicted or replaced meanwhile)."""
         return (
-            brain.pending_rounds > most_pending
+            brain.pending_rounds > most_pending - brain.held_behind_update
             and brain.failed is None
             and self._brains.get(brain.name) is brain
         )

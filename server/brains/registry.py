@@ -184,7 +184,7 @@ class BrainRegistry:
         if not keep and not brain.behind:  # said once each time it falls behind
             logs.append(log_note(brain.name, _behind_note(brain.name, self.queue_bytes)))
         brain.behind = not keep
-        trajectory, forgotten = brain.trajectory(instance)
+        trajectory, forgotten = brain.trajectory(instance, named=call.instance is not None)
         if forgotten and not brain.said_instances_full:  # once per brain in memory
             brain.said_instances_full = True
             logs.append(log_note(brain.name, _instances_note(brain.name, self.limits)))

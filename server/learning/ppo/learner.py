@@ -13,8 +13,11 @@ What it does, and why:
 - **Rollout**: the brain's transitions, at most RolloutSteps, of any number of instances
   (NPCs). A round (an update) is asked each time RolloutSteps have arrived. Its old log
   probabilities and values are the networks' at the round's start: those of the policy that
-  answered, unless the serving process was still answering from the weights before (a few
-  milliseconds after an update: PPO's clip bounds what that costs).
+  answered while the game waits for each update (the Gym bridge, Lockstep). A real-time game
+  plays on during an update, with the policy before it, and the snapshot may skip an update
+  while another is queued: those transitions' ratios start away from 1, and PPO's clip
+  bounds what that costs. (Carrying the answering policy's probability with each
+  transition would make them exact: not done yet.)
 - **GAE** (lambda) per instance, in arrival order: a transition's advantage takes the next
   one's only where that one continues its trajectory (the same instance, from the state this
   one reached, no Done or Truncated between). Done does not bootstrap; Truncated, or a
@@ -174,6 +177,7 @@ class PPOLearner:
         self.optimizer = _adam(self.net, hp.learning_rate)
         self.rollout: collections.deque[Transition] = collections.deque(maxlen=hp.rollout_steps)
         self.rounds = 0
+        self._finite_state = _copied(self.net)  # both networks, for a round that diverges
         self._last_finite = self.weights()
 
     # -- transitions ------------------------------------------------------------------------
@@ -268,6 +272,7 @@ class PPOLearner:
         entropy = -(log_probs.exp() * log_probs).sum(1).mean()
         loss = -surrogate.mean() + hp.value_coef * value_loss - hp.entropy_coef * entropy
         if not torch.isfinite(loss):
+            self._keep_finite()  # an earlier step of the round may have left them so
             raise WeightsDiverged(
                 "the PPO loss was not finite (rewards far too large, or a learning rate too "
                 "high?): this step was not applied"
@@ -301,13 +306,16 @@ class PPOLearner:
         return self.finish_round(round_)
 
     def _keep_finite(self) -> None:
+        """Both networks back at their last finite weights (and a fresh optimizer) if a step
+        left either non-finite: WeightsDiverged. Else the finite copy becomes these."""
         if all(torch.isfinite(p).all() for p in self.net.parameters()):
+            self._finite_state = _copied(self.net)
             return
-        load_actor(self.net.actor, self._last_finite.weights)
+        self.net.load_state_dict(self._finite_state)
         self.optimizer = _adam(self.net, self.hp.learning_rate)
         raise WeightsDiverged(
             "the weights became non-finite (rewards far too large, or a learning rate too "
-            "high?): back to the last finite actor, with a fresh optimizer"
+            "high?): back to the last finite actor and critic, with a fresh optimizer"
         )
 
     # -- weights and checkpoints ------------------------------------------------------------
@@ -359,8 +367,13 @@ class PPOLearner:
         made.optimizer.load_state_dict(optimizer)
         made.rounds = int(facts["rounds"])
         made.rng.bit_generator.state = facts["rng"]
+        made._finite_state = _copied(made.net)
         made._last_finite = made.weights()
         return made
+
+
+def _copied(net: nn.Module) -> dict[str, torch.Tensor]:
+    return {key: value.detach().clone() for key, value in net.state_dict().items()}
 
 
 def _adam(net: nn.Module, rate: float) -> torch.optim.Adam:
