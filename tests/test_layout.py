@@ -16,6 +16,7 @@ LAYERS = [
     ("brains",),
     ("learning",),
     ("learning.dqn", "learning.ppo"),
+    ("learning.shared",),
     ("storage",),
     ("common",),
 ]

@@ -23,6 +23,7 @@ from server.common.rounds import RoundOutcome, WeightsDiverged
 from server.common.weights import Snapshot, Weights, to_arrays
 from server.learning.dqn import qnet
 from server.learning.dqn.replay import ReplayBuffer
+from server.learning.shared.state import adam_arrays, load_adam_arrays, prefixed, unprefixed
 
 
 @dataclass
@@ -277,12 +278,10 @@ class Learner:
         """What a checkpoint holds of this learner (``server/storage/checkpoints.py``): the arrays
         of the weights it answers with, of its networks and Adam's state, of its buffer (or
         None), and the facts for meta.json."""
-        learner = _prefixed("online", self.net.state_dict())
+        learner = prefixed("online", self.net.state_dict())
         if self.target_net is not None:
-            learner.update(_prefixed("target", self.target_net.state_dict()))
-        for i, parameter in enumerate(self.net.parameters()):
-            for key, value in self.optimizer.state.get(parameter, {}).items():
-                learner[f"adam.{i}.{key}"] = value.detach().cpu().numpy().reshape(value.shape or 1)
+            learner.update(prefixed("target", self.target_net.state_dict()))
+        learner.update(adam_arrays(self.net, self.optimizer))
         learner["noise"] = self.noise.get_state().numpy()
         facts = {
             "rounds": self.rounds,
@@ -309,21 +308,11 @@ class Learner:
         """The learner a checkpoint holds. ValueError (or torch's RuntimeError) if its arrays
         do not fit the architecture ``hp``, ``obs_width`` and ``frame_shape`` give."""
         made = cls(hp, obs_width, device, seed, frame_shape=frame_shape)
-        made.net.load_state_dict(_unprefixed("online", learner))
+        made.net.load_state_dict(unprefixed("online", learner))
         if made.target_net is not None:
-            target = _unprefixed("target", learner)
+            target = unprefixed("target", learner)
             made.target_net.load_state_dict(target or made.net.state_dict())
-        state = made.optimizer.state_dict()
-        for i, _ in enumerate(made.net.parameters()):
-            moments = {
-                key.rsplit(".", 1)[1]: torch.tensor(value)
-                for key, value in learner.items()
-                if key.startswith(f"adam.{i}.")
-            }
-            if moments:
-                moments["step"] = moments["step"].reshape(())
-                state["state"][i] = moments
-        made.optimizer.load_state_dict(state)
+        load_adam_arrays(made.net, made.optimizer, learner)
         made.rounds = int(facts["rounds"])
         made.rng.bit_generator.state = facts["rng"]
         if "noise" in learner:
@@ -371,15 +360,6 @@ class Learner:
         )
         tensors = qnet.TensorBatch(*(torch.from_numpy(p).to(self.device) for p in parts))
         return tensors, drawn.index
-
-
-def _prefixed(prefix: str, state: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
-    return {f"{prefix}.{key}": value.detach().cpu().numpy() for key, value in state.items()}
-
-
-def _unprefixed(prefix: str, arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    start = len(prefix) + 1
-    return {k[start:]: torch.tensor(v) for k, v in arrays.items() if k.startswith(prefix + ".")}
 
 
 def warm_up(device: torch.device) -> None:

@@ -43,6 +43,7 @@ from server.common.encoding import action_width, encode_states
 from server.common.messages import Frame, Transition
 from server.common.rounds import RoundOutcome, WeightsDiverged
 from server.common.weights import Snapshot, Weights, to_arrays
+from server.learning.shared.state import adam_arrays, load_adam_arrays, prefixed, unprefixed
 
 _ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh}
 
@@ -330,10 +331,10 @@ class PPOLearner:
         with, both networks and Adam's state. Not the rollout in progress: at most
         RolloutSteps transitions of the policy as it was, which the restored brain collects
         afresh (its trajectories' instance numbers would not survive a restart anyway)."""
-        learner = {f"net.{k}": v.detach().cpu().numpy() for k, v in self.net.state_dict().items()}
-        for i, parameter in enumerate(self.net.parameters()):
-            for key, value in self.optimizer.state.get(parameter, {}).items():
-                learner[f"adam.{i}.{key}"] = value.detach().cpu().numpy().reshape(value.shape or 1)
+        learner = {
+            **prefixed("net", self.net.state_dict()),
+            **adam_arrays(self.net, self.optimizer),
+        }
         facts = {"rounds": self.rounds, "rng": self.rng.bit_generator.state, "buffer_fill": 0}
         return to_arrays(self.weights()), learner, None, facts
 
@@ -352,19 +353,8 @@ class PPOLearner:
         """The learner a checkpoint holds. ValueError (or torch's RuntimeError) if its arrays
         do not fit the networks ``hp`` and ``obs_width`` give."""
         made = cls(hp, obs_width, device, seed, frame_shape=frame_shape)
-        state = {k[4:]: torch.tensor(v) for k, v in learner.items() if k.startswith("net.")}
-        made.net.load_state_dict(state)
-        optimizer = made.optimizer.state_dict()
-        for i, _ in enumerate(made.net.parameters()):
-            moments = {
-                key.rsplit(".", 1)[1]: torch.tensor(value)
-                for key, value in learner.items()
-                if key.startswith(f"adam.{i}.")
-            }
-            if moments:
-                moments["step"] = moments["step"].reshape(())
-                optimizer["state"][i] = moments
-        made.optimizer.load_state_dict(optimizer)
+        made.net.load_state_dict(unprefixed("net", learner))
+        load_adam_arrays(made.net, made.optimizer, learner)
         made.rounds = int(facts["rounds"])
         made.rng.bit_generator.state = facts["rng"]
         made._finite_state = _copied(made.net)
