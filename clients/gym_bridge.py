@@ -314,9 +314,8 @@ async def train_gym(
         )
     if algorithm == "ppo":
         zoo = dict(PPO_ZOO_SETTINGS.get(env_id, {}))
-        envs = envs or zoo.pop("envs", 1)
-        zoo.pop("envs", None)
-        bridge = PPO_BRIDGE_SETTINGS
+        zoo_envs = zoo.pop("envs", 1)  # the zoo's n_envs, not an engine key
+        envs, bridge = envs or zoo_envs, PPO_BRIDGE_SETTINGS
     else:
         zoo, bridge, envs = ZOO_SETTINGS.get(env_id, {}), BRIDGE_SETTINGS, envs or 1
     if envs < 1:

@@ -377,9 +377,9 @@ class Hyperparameters(WireModel):
         """The keys a client sends to give a brain these values: every key of its algorithm
         and the shared ones (the other algorithm's would be refused, protocol 1.2)."""
         return {
-            field.alias: value
-            for (name, field), value in zip(_FIELDS.items(), self.to_wire().values(), strict=True)
-            if owner_of(name) in (None, self.algorithm)
+            key: value
+            for key, value in self.to_wire().items()
+            if owner_of(_ALIASES[key]) in (None, self.algorithm)
         }
 
     # What the engine counts, whatever the algorithm: a learner's memory and a round's work.

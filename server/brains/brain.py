@@ -383,20 +383,12 @@ class Brain:
             q = q_values(weights, encode_state(features, last_action, self.hp))[0]
             if self.hp.algorithm is Algorithm.DQN:
                 self.tally.answered(float(q.max()))
-        if self.hp.algorithm is Algorithm.PPO:  # q: the policy's logits
-            return Prediction(
-                agent=self.name,
-                action=int(np.argmax(q)) + 1,
-                q_values=[],
-                probabilities=_softmax(q).tolist(),
-                model_version=self.model_version,
-                step=self.step,
-                pending_rounds=self.pending_rounds,
-            )
+        ppo = self.hp.algorithm is Algorithm.PPO  # then q is its policy's logits
         return Prediction(
             agent=self.name,
             action=int(np.argmax(q)) + 1,
-            q_values=q.tolist(),
+            q_values=[] if ppo else q.tolist(),
+            probabilities=_softmax(q).tolist() if ppo else [],
             model_version=self.model_version,
             step=self.step,
             pending_rounds=self.pending_rounds,

@@ -108,10 +108,6 @@ class Round:
     losses: list[float] = field(default_factory=list)
 
     @property
-    def epochs(self) -> int:
-        return len(self.minibatches)
-
-    @property
     def finished(self) -> bool:
         return len(self.losses) >= len(self.minibatches)
 
@@ -167,7 +163,6 @@ class PPOLearner:
             raise ValueError("a PPO brain takes vector observations only (not yet images)")
         self.hp = hp
         self.device = device
-        self.obs_width = obs_width
         self.rng = np.random.default_rng(seed)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
