@@ -212,9 +212,10 @@ class EngineClient:
     async def call_learning_engine(
         self,
         *,
-        action_selected: int,
+        action_selected: int | None = None,
         reward: float,
         observations: Observation,
+        continuous_action_selected: list[float] | np.ndarray | None = None,
         agent: str = DEFAULT_AGENT,
         instance: str | None = None,
         last_action: int = 0,
@@ -229,12 +230,19 @@ class EngineClient:
         """Send one transition (and any hyperparameters); returns the next action's prediction.
         A uint8 array is an image frame (``observation_keys``): send one per call, and
         ``previous_observations`` only on an episode's first call. ``instance``: which NPC of
-        the brain this is (protocol 1.2), so several share it; None: this connection's own."""
+        the brain this is (protocol 1.2), so several share it; None: this connection's own.
+        A brain with ContinuousActions takes the values played in
+        ``continuous_action_selected`` (and no ``action_selected`` if MaxActions is 0)."""
         payload = {
             "Agent": agent,
             **({"Instance": instance} if instance is not None else {}),
             "LastAction": last_action,
-            "ActionSelected": action_selected,
+            **({"ActionSelected": action_selected} if action_selected is not None else {}),
+            **(
+                {"ContinuousActionSelected": [float(v) for v in continuous_action_selected]}
+                if continuous_action_selected is not None
+                else {}
+            ),
             "Reward": reward,
             "Done": done,
             "Truncated": truncated,

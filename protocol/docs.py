@@ -55,6 +55,8 @@ def _default(field: FieldInfo) -> str:
         return f"`{str(value).lower()}`"  # as JSON writes it
     if isinstance(value, ByteSize):
         return f"`{value}` ({value.human_readable()})" if value else "`0`"
+    if isinstance(value, tuple) and len(value) == 1:  # a bound: one number for every action
+        return f"`{value[0]:g}`"
     return f"`{value.value if isinstance(value, Enum) else value}`"
 
 
@@ -62,6 +64,8 @@ def _type(field: FieldInfo) -> str:
     annotation = field.annotation
     if isinstance(annotation, type) and issubclass(annotation, Enum):
         return "string"
+    if annotation == tuple[float, ...]:
+        return "number or list"
     return {int: "int", float: "number", bool: "bool", str: "string"}.get(annotation, "see below")
 
 

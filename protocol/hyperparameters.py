@@ -61,6 +61,14 @@ class Algorithm(StrEnum):
     PPO = "ppo"  # proximal policy optimisation: on-policy, from rollouts of its own answers
 
 
+# The algorithms whose policies can take real-valued actions (protocol 1.2, "Continuous
+# actions"): a brain of another refuses ContinuousActions, naming these.
+CONTINUOUS_ALGORITHMS = (Algorithm.PPO,)
+MAX_CONTINUOUS_ACTIONS = 64
+# A bound's magnitude, as observations' (protocol/inbound.py): float32 arithmetic stays finite.
+MAX_BOUND = 1e9
+
+
 class Change(StrEnum):
     """What a change of a hyperparameter does to a running brain."""
 
@@ -144,9 +152,47 @@ class Hyperparameters(WireModel):
         8,
         change=REBUILD,
         limit="max_actions",
-        ge=1,
-        description="size of the action space (keys 1..MaxActions)",
+        ge=0,
+        description="size of the action space (keys 1..MaxActions); 0: none, for an agent "
+        "with ContinuousActions alone",
     )
+    continuous_actions: int = _field(
+        0,
+        change=REBUILD,
+        ge=0,
+        le=MAX_CONTINUOUS_ACTIONS,
+        description="real-valued actions, beside the discrete ones or instead of them "
+        "(MaxActions 0): answers carry ContinuousAction, calls ContinuousActionSelected. "
+        "Algorithms that learn them: " + ", ".join(f"`{a.value}`" for a in CONTINUOUS_ALGORITHMS),
+    )
+    action_low: tuple[float, ...] = _field(
+        (-1.0,),
+        change=REBUILD,
+        description="lower bound of the continuous actions: one number for all of them, or a "
+        "list of ContinuousActions numbers",
+    )
+    action_high: tuple[float, ...] = _field(
+        (1.0,),
+        change=REBUILD,
+        description="upper bound of the continuous actions, above ActionLow: one number or a "
+        "list of ContinuousActions numbers",
+    )
+
+    @field_validator("action_low", "action_high", mode="before")
+    @classmethod
+    def _bounds(cls, value: Any) -> Any:
+        values = value if isinstance(value, (list, tuple)) else [value]
+        if not values or len(values) > MAX_CONTINUOUS_ACTIONS:
+            raise ValueError(f"must be a number or a list of 1 to {MAX_CONTINUOUS_ACTIONS} numbers")
+        for item in values:
+            if isinstance(item, bool) or not isinstance(item, (int, float)):
+                raise ValueError("must be a number or a list of numbers")
+            if not -MAX_BOUND <= item <= MAX_BOUND:  # NaN fails this too
+                raise ValueError(
+                    f"every bound must be finite, within -{MAX_BOUND:g}..{MAX_BOUND:g}"
+                )
+        return tuple(float(item) for item in values)
+
     activation: Activation = _field(
         Activation.ELU,
         change=REBUILD,
@@ -401,6 +447,17 @@ class Hyperparameters(WireModel):
     def samples_key(self) -> str:
         return "RolloutSteps" if self.algorithm is Algorithm.PPO else "BatchSize"
 
+    @property
+    def bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(low, high) of each continuous action: ActionLow and ActionHigh, a single number
+        given for all of them repeated."""
+        n = self.continuous_actions
+        return tuple(_each(self.action_low, n)), tuple(_each(self.action_high, n))
+
+
+def _each(bound: tuple[float, ...], n: int) -> tuple[float, ...]:
+    return bound * n if len(bound) == 1 else bound
+
 
 HYPERPARAMETER_KEYS = Hyperparameters.wire_keys()
 DEFAULT_HYPERPARAMETERS = Hyperparameters()
@@ -495,6 +552,7 @@ def resolve_hyperparameters(
         else:
             field = "BufferSize" if "BufferSize" in given else "BatchSize"
         problems.append(FieldProblem(field=field, problem=problem))
+    problems += _action_problems(resolved)
     # Asked for in this message with no target network: say so. (Where DoubleDqn is the
     # default and a game turns the target network off, it is plain DQN, as documented.) A
     # rule about what a message asks, so a brain's stored values never meet it: a brain made
@@ -562,6 +620,8 @@ def stored_hyperparameters(values: Any, limits: Limits) -> Hyperparameters:
     if problem := _batch_problem(hp):
         field = "RolloutSteps" if hp.algorithm is Algorithm.PPO else "BufferSize"
         raise _not_valid([FieldProblem(field=field, problem=problem)])
+    if problems := _action_problems(hp):
+        raise _not_valid(problems)
     excesses = _above_limits(hp, limits)
     if not excesses:
         return hp
@@ -712,3 +772,60 @@ def _batch_problem(hp: Hyperparameters) -> str | None:
         f"BufferSize {hp.buffer_size} is smaller than BatchSize {hp.batch_size}: the buffer "
         "must hold at least one batch"
     )
+
+
+def _action_problems(hp: Hyperparameters) -> list[FieldProblem]:
+    """The rules of the action space that every brain keeps (a client's call or a
+    checkpoint's): some action, continuous ones only where the algorithm learns them, and
+    bounds that fit them."""
+    n = hp.continuous_actions
+    if n == 0:
+        if hp.max_actions == 0:
+            return [
+                FieldProblem(
+                    field="MaxActions",
+                    problem="is 0 and ContinuousActions is 0: the agent has no action to take "
+                    "(MaxActions >= 1, or ContinuousActions for real-valued actions)",
+                )
+            ]
+        return [
+            FieldProblem(
+                field=key,
+                problem="bounds continuous actions, and this brain has none (ContinuousActions "
+                "0): leave it out, or send ContinuousActions",
+            )
+            for key, name in (("ActionLow", "action_low"), ("ActionHigh", "action_high"))
+            if getattr(hp, name) != getattr(DEFAULT_HYPERPARAMETERS, name)
+        ]
+    if hp.algorithm not in CONTINUOUS_ALGORITHMS:
+        can = ", ".join(a.value for a in CONTINUOUS_ALGORITHMS)
+        return [
+            FieldProblem(
+                field="ContinuousActions",
+                problem=f"Algorithm {hp.algorithm.value} learns discrete actions only "
+                f"(MaxActions); the algorithms that learn continuous actions: {can} (send "
+                "Algorithm with it)",
+            )
+        ]
+    problems = [
+        FieldProblem(
+            field=key,
+            problem=f"has {len(bound)} numbers; it takes one (for every action) or "
+            f"ContinuousActions {n}",
+        )
+        for key, bound in (("ActionLow", hp.action_low), ("ActionHigh", hp.action_high))
+        if len(bound) not in (1, n)
+    ]
+    if problems:
+        return problems
+    low, high = hp.bounds
+    below = [i + 1 for i in range(n) if not low[i] < high[i]]
+    if below:
+        return [
+            FieldProblem(
+                field="ActionHigh",
+                problem=f"must be above ActionLow for every continuous action; it is not for "
+                f"action(s) {', '.join(map(str, below[:8]))} (1-based)",
+            )
+        ]
+    return []

@@ -152,6 +152,17 @@ def _parse_vector(value: Any) -> tuple[float, ...] | None:
     return numbers
 
 
+def _parse_values(value: Any) -> tuple[float, ...]:
+    """Continuous action values: a list of finite numbers, or one number for one action."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        value = [value]
+    if isinstance(value, str) or not isinstance(value, (list, tuple)) or not value:
+        raise ValueError("must be a list of numbers, one per continuous action")
+    numbers = _parse_numbers(value)
+    assert isinstance(numbers, tuple)  # a list gives numbers, never digits
+    return numbers
+
+
 class ImageFields(WireModel):
     """The keys of protocol 1.1's pixel observations that travel with each message."""
 
@@ -235,7 +246,18 @@ class CallLearningEngine(ImageFields):
     agent: AgentName = Field(DEFAULT_AGENT, description="the brain this transition trains")
     instance: InstanceName | None = Field(None, description=INSTANCE_HELP)
     last_action: int = Field(0, ge=0, description="action before ActionSelected; 0 = none yet")
-    action_selected: int = Field(ge=1, description="the action just taken, 1..MaxActions")
+    action_selected: int | None = Field(
+        None,
+        ge=1,
+        description="the action just taken, 1..MaxActions (required unless MaxActions is 0: "
+        "then left out)",
+    )
+    continuous_action_selected: tuple[float, ...] | None = Field(
+        None,
+        description="the values the agent used for its ContinuousActions, within ActionLow.."
+        "ActionHigh: required where the call stores a transition (a call that starts an "
+        "episode may leave it out)",
+    )
     reward: float = Field(
         ge=-MAX_MAGNITUDE,
         le=MAX_MAGNITUDE,
@@ -261,6 +283,9 @@ class CallLearningEngine(ImageFields):
         lambda value, info: None if value is None else _parse_observation(value, info)
     )
     _previous_vector = field_validator("previous_vector_observations", mode="before")(_parse_vector)
+    _continuous = field_validator("continuous_action_selected", mode="before")(
+        lambda value: None if value is None else _parse_values(value)
+    )
 
 
 class Predict(ImageFields):
@@ -534,6 +559,7 @@ def resolve_previous(
         mismatch = None
     if mismatch:
         problems.append(FieldProblem(field="PreviousObservations", problem=mismatch))
+    problems += continuous_problems(call, hp, stores=previous is not None)
     raise_if(problems, call)
     return previous
 
@@ -552,17 +578,62 @@ def raise_if(problems: list[FieldProblem], message: WireModel) -> None:
 
 
 def action_problems(call: CallLearningEngine | Predict, hp: Hyperparameters) -> list:
+    """The discrete action keys of a call, against MaxActions."""
     actions = [("LastAction", call.last_action)]
+    problems = []
     if isinstance(call, CallLearningEngine):
-        actions.append(("ActionSelected", call.action_selected))
-    return [
-        FieldProblem(
-            field=key,
-            problem=f"{value} is above MaxActions {hp.max_actions} (keys are 1..MaxActions)",
-        )
-        for key, value in actions
-        if value > hp.max_actions
-    ]
+        if call.action_selected is not None:
+            actions.append(("ActionSelected", call.action_selected))
+        elif hp.max_actions:
+            problems.append(
+                FieldProblem(
+                    field="ActionSelected",
+                    problem=f"is required: the action just taken, 1..MaxActions {hp.max_actions}",
+                )
+            )
+    for key, value in actions:
+        if not hp.max_actions and value:
+            problem = "must be left out: this brain has no discrete actions (MaxActions 0)"
+            if key == "LastAction":
+                problem = "must be 0 or left out: this brain has no discrete actions (MaxActions 0)"
+            problems.append(FieldProblem(field=key, problem=problem))
+        elif value > hp.max_actions:
+            problem = f"{value} is above MaxActions {hp.max_actions} (keys are 1..MaxActions)"
+            problems.append(FieldProblem(field=key, problem=problem))
+    return problems
+
+
+def continuous_tolerance(value: float, low: float, high: float) -> float:
+    """How far a value the game reports may be from one the engine sent, or from a bound,
+    and still be that value: a game's float32 copy of an answer is not bit-exact."""
+    return 1e-5 * (high - low) + 1e-6 * abs(value)
+
+
+def continuous_problems(call: CallLearningEngine, hp: Hyperparameters, stores: bool) -> list:
+    """ContinuousActionSelected against ContinuousActions and the bounds; ``stores``: the
+    call stores a transition, so it must say what the agent did."""
+    values, n = call.continuous_action_selected, hp.continuous_actions
+    field = "ContinuousActionSelected"
+    if values is None:
+        if n and stores:
+            problem = f"is required: the {n} values the agent used, within ActionLow..ActionHigh"
+            return [FieldProblem(field=field, problem=problem)]
+        return []
+    if not n:
+        problem = "must be left out: this brain has no continuous actions (ContinuousActions 0)"
+        return [FieldProblem(field=field, problem=problem)]
+    if len(values) != n:
+        problem = f"has {len(values)} values; ContinuousActions is {n}"
+        return [FieldProblem(field=field, problem=problem)]
+    for i, (value, low, high) in enumerate(zip(values, *hp.bounds, strict=True)):
+        slack = continuous_tolerance(value, low, high)
+        if not low - slack <= value <= high + slack:
+            problem = (
+                f"value {i + 1} is {value:g}, outside its bounds {low:g}..{high:g} "
+                "(ActionLow..ActionHigh)"
+            )
+            return [FieldProblem(field=field, problem=problem)]
+    return []
 
 
 def _observation_problems(

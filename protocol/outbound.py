@@ -16,7 +16,15 @@ class Prediction(WireModel):
     instance: str = Field(
         "", description="the NPC this answer is for: the call's Instance, else the connection's id"
     )
-    action: int = Field(description="int key, 1..MaxActions")
+    action: int | None = Field(
+        None, description="int key, 1..MaxActions (absent: a brain of MaxActions 0)"
+    )
+    continuous_action: list[float] | None = Field(
+        None,
+        description="a brain with ContinuousActions: the value of each, within ActionLow.."
+        "ActionHigh (a CallLearningEngine's answer draws them from its policy; Predict's "
+        "are the policy's means); absent otherwise",
+    )
     q_values: list[float] = Field(
         description="Q-value of every action, key 1 first (a PPO brain: empty)"
     )
@@ -41,6 +49,10 @@ class Prediction(WireModel):
         description="Lockstep held this answer for LockstepWaitMs and training had still not "
         "caught up: it comes from the weights there were",
     )
+
+    def to_wire(self) -> dict:
+        """Without the kind of action the brain does not have (Action, ContinuousAction)."""
+        return self.model_dump(by_alias=True, mode="json", exclude_none=True)
 
 
 class Loss(WireModel):

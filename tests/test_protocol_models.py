@@ -225,8 +225,12 @@ def test_missing_fields_are_named_without_a_value() -> None:
     with pytest.raises(ProtocolError) as caught:
         decode(CallLearningEngine, {}, LIMITS)
     found = problems(caught.value)
-    assert set(found) == {"ActionSelected", "Reward", "Observations"}
+    assert set(found) == {"Reward", "Observations"}
     assert all(p == "Field required" for p in found.values())
+    # ActionSelected is the brain's to require: a brain of MaxActions 0 has none.
+    without = decode(CallLearningEngine, {"Reward": 0, "Observations": "1"}, LIMITS).message
+    found = refused(without)
+    assert found == {"ActionSelected": "is required: the action just taken, 1..MaxActions 8"}
 
 
 def test_long_values_are_cut_in_problems() -> None:
@@ -304,6 +308,9 @@ def test_hyperparameter_keys_and_defaults() -> None:
         "Nodes",
         "Layers",
         "MaxActions",
+        "ContinuousActions",
+        "ActionLow",
+        "ActionHigh",
         "ObsEncoding",
         "ActionEncoding",
         "Activation",
@@ -483,6 +490,11 @@ def test_resolve_previous_action_keys() -> None:
     assert list(refused(call(ActionSelected=4, PreviousObservations="0000"), small)) == [
         "ActionSelected"
     ]
+    continuous = Hyperparameters(algorithm="ppo", max_actions=0, continuous_actions=1)
+    assert refused(call(LastAction=2), continuous) == {
+        "LastAction": "must be 0 or left out: this brain has no discrete actions (MaxActions 0)",
+        "ActionSelected": "must be left out: this brain has no discrete actions (MaxActions 0)",
+    }
 
 
 def test_resolve_previous_observations() -> None:
@@ -572,6 +584,9 @@ def test_each_hyperparameter_declares_what_a_change_does() -> None:
         "Nodes",
         "Layers",
         "MaxActions",
+        "ContinuousActions",
+        "ActionLow",
+        "ActionHigh",
         "Activation",
         "Dueling",
         "NoisyNets",

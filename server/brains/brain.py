@@ -26,6 +26,7 @@ from protocol.outbound import BrainSecond, BrainStatus, Loss, Prediction
 from protocol.wire import ProtocolError
 from server.brains.instances import Instances, Trajectory
 from server.brains.metrics import Tally
+from server.common.continuous import from_bounds, same_values, to_bounds
 from server.common.encoding import encode_state, observation_features, observation_width
 from server.common.frames import Frame, FrameHistory, frame_room, frame_text
 from server.common.messages import (
@@ -66,6 +67,12 @@ def _softmax(logits: np.ndarray) -> np.ndarray:
         return np.full(len(logits), 1.0 / len(logits))
     shifted = np.exp(logits - logits.max(), dtype=np.float64)
     return shifted / shifted.sum()
+
+
+def _finite(values: np.ndarray) -> np.ndarray:
+    """Means or log deviations a failed round left non-finite, as 0 (the bounds' middle, a
+    deviation of 1): the brain must go on answering."""
+    return np.nan_to_num(np.asarray(values, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def _saved_instances(saved: Any) -> list[tuple[str, tuple[float, ...] | str]]:
@@ -286,12 +293,13 @@ class Brain:
         transition = Transition(
             old,
             call.last_action,
-            call.action_selected,
+            call.action_selected or 0,  # none: MaxActions 0, its actions all continuous
             call.reward,
             new,
             call.done,
             instance=trajectory.number,
             truncated=call.truncated,
+            continuous=self._continuous_played(call, trajectory),
         )
         ends = call.done or call.truncated
         cut = self.hp.n_step_cut and call.action_selected != trajectory.answered
@@ -305,6 +313,35 @@ class Brain:
         if ends:
             self.tally.episode(self.step, trajectory.episode_return, trajectory.episode_length)
             trajectory.episode_return, trajectory.episode_length = 0.0, 0
+
+    def _continuous_played(
+        self, call: CallLearningEngine, trajectory: Trajectory
+    ) -> tuple[float, ...]:
+        """The continuous values a transition learns from, in the policy's -1..1: the sample
+        behind the last answer where the game played that answer (the clip into the bounds
+        undone), else what it played."""
+        played = call.continuous_action_selected
+        if not self.hp.continuous_actions or played is None:
+            return ()
+        answered = trajectory.answered_values
+        if answered is not None and same_values(played, answered, self.hp):
+            return trajectory.proposed
+        return tuple(from_bounds(played, self.hp).tolist())
+
+    def departed(self, call: CallLearningEngine, trajectory: Trajectory) -> bool:
+        """Whether the game played another action than the one proposed to this NPC,
+        mid-episode (an episode's first action may come from anywhere: Predict, a script)."""
+        in_episode = trajectory.last_observations is not None or trajectory.history is not None
+        if not in_episode:
+            return False
+        answered, played = trajectory.answered_values, call.continuous_action_selected
+        if (
+            answered is not None
+            and played is not None
+            and not same_values(played, answered, self.hp)
+        ):
+            return True
+        return trajectory.answered is not None and call.action_selected != trajectory.answered
 
     def _store(self, transition: Transition, keep: bool) -> None:
         if self.failed is not None:
@@ -375,20 +412,41 @@ class Brain:
         self, features: np.ndarray, last_action: int, greedy: bool = False
     ) -> Prediction:
         """The answer for an observation already encoded (``newest_features`` after observe);
-        with noisy nets, through this round's noise unless ``greedy``."""
+        with noisy nets, through this round's noise unless ``greedy``. A PPO brain's is its
+        policy's most likely action and its continuous actions' means."""
+        return self._prediction(self._outputs(features, last_action, greedy))
+
+    def _outputs(self, features: np.ndarray, last_action: int, greedy: bool) -> np.ndarray:
+        """The network's outputs for a state: a DQN's Q-values; a PPO policy's logits, then
+        its continuous actions' means. Zeros until its learner's first weights arrive."""
+        hp = self.hp
         if self.snapshot is None:
-            q = np.zeros(self.hp.max_actions, np.float32)
-        else:
-            weights = self.snapshot.greedy if greedy else self.snapshot.weights
-            q = q_values(weights, encode_state(features, last_action, self.hp))[0]
-            if self.hp.algorithm is Algorithm.DQN:
-                self.tally.answered(float(q.max()))
-        ppo = self.hp.algorithm is Algorithm.PPO  # then q is its policy's logits
+            return np.zeros(hp.max_actions + hp.continuous_actions, np.float32)
+        weights = self.snapshot.greedy if greedy else self.snapshot.weights
+        out = q_values(weights, encode_state(features, last_action, hp))[0]
+        if hp.algorithm is Algorithm.DQN:
+            self.tally.answered(float(out.max()))
+        return out
+
+    def _prediction(
+        self, out: np.ndarray, action: int | None = None, continuous: np.ndarray | None = None
+    ) -> Prediction:
+        """An answer from the network's outputs: its most likely action and the means of its
+        continuous actions, unless ``action`` or ``continuous`` (the policy's, -1..1) say
+        which were drawn instead (Explored: the discrete action is not the most likely)."""
+        hp = self.hp
+        ppo = hp.algorithm is Algorithm.PPO  # then ``out`` is its policy's
+        logits, means = out[: hp.max_actions], out[hp.max_actions :]
+        best = int(np.argmax(logits)) + 1 if hp.max_actions else None
+        if hp.continuous_actions:
+            values = to_bounds(_finite(means) if continuous is None else continuous, hp)
         return Prediction(
             agent=self.name,
-            action=int(np.argmax(q)) + 1,
-            q_values=[] if ppo else q.tolist(),
-            probabilities=_softmax(q).tolist() if ppo else [],
+            action=best if action is None else action,
+            continuous_action=values.tolist() if hp.continuous_actions else None,
+            q_values=[] if ppo else logits.tolist(),
+            probabilities=_softmax(logits).tolist() if ppo and hp.max_actions else [],
+            explored=action is not None and action != best,
             model_version=self.model_version,
             step=self.step,
             pending_rounds=self.pending_rounds,
@@ -399,25 +457,37 @@ class Brain:
     ) -> Prediction:
         """A CallLearningEngine's answer for its NPC's new state: the policy's action,
         remembered so that the NPC's next transition tells whether the game followed it
-        (NStepCut), or the exploration schedule's random one."""
-        prediction = self.predict_features(features, last_action)
+        (NStepCut; a PPO brain's continuous sample), or the exploration schedule's random
+        one."""
+        out = self._outputs(features, last_action, greedy=False)
         if self.hp.algorithm is Algorithm.PPO:
-            prediction = self._sample(prediction)
+            prediction = self._sample(out, trajectory)
         else:
-            prediction = self.explore(prediction)
+            prediction = self.explore(self._prediction(out))
         trajectory.answered = prediction.action
         return prediction.model_copy(update={"instance": instance})
 
-    def _sample(self, prediction: Prediction) -> Prediction:
-        """An on-policy brain's answer: an action drawn from its policy (Explored: it was not
-        the most likely one). Its next transition learns from the action the game played."""
-        chosen = (
-            int(self._explore_rng.choice(len(prediction.probabilities), p=prediction.probabilities))
-            + 1
-        )
-        if chosen == prediction.action:
-            return prediction
-        return prediction.model_copy(update={"action": chosen, "explored": True})
+    def _sample(self, out: np.ndarray, trajectory: Trajectory) -> Prediction:
+        """An on-policy brain's answer, drawn from its policy: a discrete action by its
+        probabilities, continuous values from its Gaussian (the unclipped sample kept for
+        the NPC's next transition). That transition learns from what the game played."""
+        hp, rng = self.hp, self._explore_rng
+        logits = out[: hp.max_actions]
+        action = continuous = None
+        if hp.max_actions:
+            action = int(rng.choice(hp.max_actions, p=_softmax(logits))) + 1
+        if hp.continuous_actions:
+            weights = self.snapshot.weights if self.snapshot is not None else None
+            log_std = weights.log_std if weights is not None else None
+            std = np.exp(_finite(log_std)) if log_std is not None else 1.0
+            continuous = _finite(out[hp.max_actions :]) + std * rng.standard_normal(
+                hp.continuous_actions
+            )
+        prediction = self._prediction(out, action, continuous)
+        if continuous is not None:
+            trajectory.proposed = tuple(continuous.tolist())
+            trajectory.answered_values = tuple(prediction.continuous_action)
+        return prediction
 
     def epsilon(self) -> float:
         """The exploration schedule's chance of a random answer now (linear in transitions)."""

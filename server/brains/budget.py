@@ -68,7 +68,8 @@ def parameter_count(hp: Hyperparameters, obs_width: int, frame: Frame = None) ->
         total += (width + 1) * hp.nodes
         width = hp.nodes
     if hp.algorithm is Algorithm.PPO:  # an actor and a critic of the same shape
-        return convolutions + 2 * total + (width + 1) * (hp.max_actions + 1)
+        outputs = hp.max_actions + hp.continuous_actions + 1  # and the critic's value
+        return convolutions + 2 * total + (width + 1) * outputs + hp.continuous_actions
     outputs = hp.max_actions + (1 if hp.dueling else 0)  # a dueling head adds V(s)
     return convolutions + per_value * (total + (width + 1) * outputs)
 

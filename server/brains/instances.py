@@ -33,6 +33,10 @@ class Trajectory:
     history: FrameHistory | None = None  # an image brain's stack
     nstep: NStepAccumulator = field(default_factory=NStepAccumulator)
     answered: int | None = None  # the policy's action in its last answer, if any
+    # Its last answer's continuous values, as sent, and the policy's unclipped sample behind
+    # them (server/common/continuous.py): what the transition learns from if they are played.
+    answered_values: tuple[float, ...] | None = None
+    proposed: tuple[float, ...] | None = None
     episode_return: float = 0.0
     episode_length: int = 0
 
@@ -41,6 +45,7 @@ class Trajectory:
         self.nstep.clear()
         self.history = None
         self.answered = None
+        self.answered_values = self.proposed = None
 
 
 class Instances:

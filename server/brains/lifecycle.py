@@ -936,8 +936,13 @@ def describe_new(brain: Brain) -> str:
         learns = f"PPO: rollout {hp.rollout_steps}, minibatch {hp.mini_batch_size}"
     else:
         learns = f"DQN: buffer {hp.buffer_size}, batch {hp.batch_size}"
+    actions = [f"{hp.max_actions} actions"] if hp.max_actions else []
+    if hp.continuous_actions:
+        low, high = hp.bounds
+        spans = ", ".join(f"{lo:g}..{hi:g}" for lo, hi in zip(low, high, strict=True))
+        actions.append(f"{hp.continuous_actions} continuous ({spans})")
     return (
         f"new brain '{brain.name}': {hp.layers} x {hp.nodes} {hp.activation.upper()} -> "
-        f"{hp.max_actions} actions, {sees}, {learns}, {hp.epochs} epochs, "
+        f"{' and '.join(actions)}, {sees}, {learns}, {hp.epochs} epochs, "
         f"lr {hp.learning_rate}, gamma {hp.gamma}"
     )

@@ -191,7 +191,7 @@ class BrainRegistry:
         if (
             brain.hp.algorithm is Algorithm.PPO
             and not brain.said_departures
-            and _departs(trajectory, call.action_selected)
+            and brain.departed(call, trajectory)
         ):
             brain.said_departures = True
             logs.append(log_note(brain.name, _departure_note(brain.name, call, trajectory)))
@@ -219,7 +219,7 @@ class BrainRegistry:
             # Another call rebuilt the brain for observations of another width meanwhile:
             # this state cannot go through its network; its newest state's answer goes.
             features = brain.newest_features
-        prediction = brain.answer(features, call.action_selected, trajectory, instance)
+        prediction = brain.answer(features, call.action_selected or 0, trajectory, instance)
         if waited:
             behind = self.holds.behind(brain, lockstep)
             update = {"waited_ms": round(waited * 1000, 3), "training_behind": behind}
@@ -448,23 +448,21 @@ def _foreign_keys_ignored(brain: Brain, given: dict) -> list[Log]:
     return [Log(level="info", message=message, agent=brain.name)]
 
 
-def _departs(trajectory: Trajectory, played: int) -> bool:
-    """Whether the game played another action than the one proposed to this NPC, mid-episode
-    (an episode's first action may come from anywhere: Predict, a script)."""
-    in_episode = trajectory.last_observations is not None or trajectory.history is not None
-    return in_episode and trajectory.answered is not None and played != trajectory.answered
-
-
 def _departure_note(agent: str, call: CallLearningEngine, trajectory: Trajectory) -> Note:
+    if trajectory.answered is not None and call.action_selected != trajectory.answered:
+        what = f"action {trajectory.answered} and the game played {call.action_selected}"
+    else:
+        proposed = ", ".join(f"{v:.4g}" for v in trajectory.answered_values or ())
+        played = ", ".join(f"{v:.4g}" for v in call.continuous_action_selected or ())
+        what = f"continuous actions [{proposed}] and the game played [{played}]"
     return Note(
         "info",
-        f"brain '{agent}' (PPO) proposed action {trajectory.answered} and the game played "
-        f"{call.action_selected}: a PPO brain learns from the action played as if its policy "
-        "had drawn it (the update weighs it by its probability under the policy, and ClipRange "
-        "bounds how far one such step moves it). A few departures (a scripted override) cost "
-        "little; a game that explores on its own makes the update off-policy and slows "
-        "learning: play the proposed Action, which is already drawn from the policy (said "
-        "once)",
+        f"brain '{agent}' (PPO) proposed {what}: a PPO brain learns from the action played "
+        "as if its policy had drawn it (the update weighs it by its probability under the "
+        "policy, and ClipRange bounds how far one such step moves it). A few departures (a "
+        "scripted override) cost little; a game that explores on its own makes the update "
+        "off-policy and slows learning: play the proposed answer, which is already drawn "
+        "from the policy (said once)",
     )
 
 

@@ -29,11 +29,18 @@ def observation_features(obs: Observation, hp: Hyperparameters) -> np.ndarray:
     return np.frombuffer(obs.encode("ascii"), dtype=np.uint8).astype(np.float32) - ord("0")
 
 
+def last_action_encoding(hp: Hyperparameters) -> ActionEncoding:
+    """How the state holds the last discrete action: as ActionEncoding says, or not at all
+    for an agent that has none (MaxActions 0: its actions are continuous)."""
+    return hp.action_encoding if hp.max_actions else ActionEncoding.NONE
+
+
 def action_width(hp: Hyperparameters) -> int:
     """Network inputs that encode the last action."""
-    if hp.action_encoding is ActionEncoding.ONEHOT:
+    encoding = last_action_encoding(hp)
+    if encoding is ActionEncoding.ONEHOT:
         return hp.max_actions + 1
-    return 1 if hp.action_encoding is ActionEncoding.SCALAR else 0
+    return 1 if encoding is ActionEncoding.SCALAR else 0
 
 
 def encode_states(
@@ -41,9 +48,10 @@ def encode_states(
 ) -> np.ndarray:
     """Batch of states: observation features (n, W) joined with the encoded last actions (n,)."""
     n = features.shape[0]
-    if hp.action_encoding is ActionEncoding.NONE:
+    encoding = last_action_encoding(hp)
+    if encoding is ActionEncoding.NONE:
         return np.ascontiguousarray(features.reshape(n, -1), dtype=np.float32)
-    if hp.action_encoding is ActionEncoding.ONEHOT:
+    if encoding is ActionEncoding.ONEHOT:
         actions = np.zeros((n, hp.max_actions + 1), dtype=np.float32)
         actions[np.arange(n), last_actions] = 1.0
     else:
@@ -55,9 +63,10 @@ def encode_state(features: np.ndarray, last_action: int, hp: Hyperparameters) ->
     """One state as a (1, inputs) batch: ``encode_states`` for a single row, about 3x faster,
     which matters on the path of every answer."""
     width = features.shape[0]
-    if hp.action_encoding is ActionEncoding.NONE:
+    encoding = last_action_encoding(hp)
+    if encoding is ActionEncoding.NONE:
         return features.astype(np.float32).reshape(1, width)
-    if hp.action_encoding is ActionEncoding.ONEHOT:
+    if encoding is ActionEncoding.ONEHOT:
         state = np.zeros((1, width + hp.max_actions + 1), dtype=np.float32)
         state[0, width + last_action] = 1.0
     else:

@@ -51,6 +51,9 @@ class Transition(NamedTuple):
     # brain's Instance), and whether a time limit ended the episode here (bootstrap, then cut).
     instance: int = 0
     truncated: bool = False
+    # The continuous actions' values, in the policy's -1..1 (server/common/continuous.py):
+    # the unclipped sample behind an answer the game played, else what it played instead.
+    continuous: tuple[float, ...] = ()
 
     def packed(self) -> "Transition":
         """For the pipe: the observations as float32 bytes, which pickle in about a tenth of

@@ -29,9 +29,14 @@ class Weights(NamedTuple):
     kernel_biases: tuple[np.ndarray, ...] = ()
     strides: tuple[int, ...] = ()
     image: tuple[int, int, int] | None = None
+    # A policy with continuous actions: the log standard deviation of each (its outputs
+    # after the discrete logits are their means), state-independent.
+    log_std: np.ndarray | None = None
 
     def is_finite(self) -> bool:
         arrays = (*self.matrices, *self.biases, *self.kernels, *self.kernel_biases)
+        if self.log_std is not None:
+            arrays += (self.log_std,)
         return all(np.isfinite(a).all() for a in arrays)
 
 
@@ -102,6 +107,8 @@ def to_arrays(snapshot: Snapshot) -> dict[str, np.ndarray]:
             arrays[f"{part}.conv{i}.stride"] = np.array([stride], np.int64)
         if weights.image is not None:
             arrays[f"{part}.image"] = np.array(weights.image, np.int64)
+        if weights.log_std is not None:
+            arrays[f"{part}.log_std"] = weights.log_std
     return arrays
 
 
@@ -124,7 +131,10 @@ def from_arrays(arrays: dict[str, np.ndarray], activation: str) -> Snapshot:
         for i in range(1, layers):
             if matrices[i].shape[0] != matrices[i - 1].shape[1]:
                 raise ValueError(f"layer {i} of the weights does not follow layer {i - 1}")
-        parts[part] = Weights(matrices, biases, activation, *_convs_from(arrays, part))
+        log_std = arrays.get(f"{part}.log_std")
+        if log_std is not None:
+            log_std = np.asarray(log_std, np.float32)
+        parts[part] = Weights(matrices, biases, activation, *_convs_from(arrays, part), log_std)
     if "weights" not in parts or activation not in _NUMPY_ACTIVATIONS:
         raise ValueError("the arrays hold no weights to answer with")
     return Snapshot(parts["weights"], parts.get("greedy"))

@@ -35,7 +35,16 @@ from protocol.inbound import (
     decode,
 )
 from protocol.keys import shown_key
-from protocol.outbound import BrainSecond, Dashboard, EngineInfo, ErrorReply, Log, Loss, Status
+from protocol.outbound import (
+    BrainSecond,
+    Dashboard,
+    EngineInfo,
+    ErrorReply,
+    Log,
+    Loss,
+    Prediction,
+    Status,
+)
 from protocol.wire import FieldProblem, ProtocolError, WireModel
 from server import ENGINE_NAME, __version__
 from server.brains.lifecycle import STOPPING
@@ -730,17 +739,7 @@ class Engine:
             agents.add(agent)
             await self.sio.enter_room(sid, _room(agent))
         if self.settings.verbose:
-            p = observed.prediction
-            values = p.q_values or p.probabilities  # a PPO brain's: its policy's
-            log.info(
-                "%s step %d: predict %d (%s max %.4f, model v%d)",
-                agent,
-                p.step,
-                p.action,
-                "q" if p.q_values else "p",
-                max(values),
-                p.model_version,
-            )
+            log.info("%s", _verbose_line(observed.prediction))
         return await self._answer(sid, observed)
 
     async def _predict(self, sid: str, payload: Any) -> dict:
@@ -960,3 +959,14 @@ def _loop_factory(choice: str) -> Callable[[], asyncio.AbstractEventLoop] | None
             raise ValueError("--event-loop uvloop: uvloop is not installed") from None
         return None
     return uvloop.new_event_loop
+
+
+def _verbose_line(p: Prediction) -> str:
+    """A CallLearningEngine's answer as --verbose logs it, as NeuroStudio's verbose log did."""
+    said = [f"{p.agent} step {p.step}:"]
+    if p.action is not None:
+        values = p.q_values or p.probabilities  # a PPO brain's: its policy's
+        said.append(f"predict {p.action} ({'q' if p.q_values else 'p'} max {max(values):.4f})")
+    if p.continuous_action is not None:
+        said.append("continuous [" + ", ".join(f"{v:.4g}" for v in p.continuous_action) + "]")
+    return " ".join(said) + f" (model v{p.model_version})"

@@ -234,6 +234,7 @@ def encode(entries: list[Entry], counters: dict[str, int]) -> bytes:
                     len(t.next_obs),
                     int(t.instance),
                     bool(t.truncated),
+                    [float(value) for value in t.continuous],
                 ]
             )
             blobs += [bytes(t.obs), bytes(t.next_obs)]
@@ -269,7 +270,7 @@ def decode(data: bytes) -> tuple[list[Entry], dict[str, int]]:
                 _, number, last_action, action, reward, done, next_last, steps, n_obs, n_next = row[
                     :10
                 ]
-                instance, truncated = row[10:] or (0, False)  # absent: written before PPO
+                instance, truncated, continuous = _later_fields(row)
                 obs, next_obs = body[at : at + n_obs], body[at + n_obs : at + n_obs + n_next]
                 at += n_obs + n_next
                 transition = Transition(
@@ -283,6 +284,7 @@ def decode(data: bytes) -> tuple[list[Entry], dict[str, int]]:
                     steps,
                     int(instance),
                     bool(truncated),
+                    tuple(float(value) for value in continuous),
                 )
                 entries.append(Entry(int(number), Add(agent, 0, transition)))
     except (KeyError, TypeError, ValueError, IndexError) as error:
@@ -290,6 +292,15 @@ def decode(data: bytes) -> tuple[list[Entry], dict[str, int]]:
     if at != len(body):
         raise ValueError(f"its table names {at} bytes, it holds {len(body)}")
     return entries, {key: int(value) for key, value in counters.items()}
+
+
+def _later_fields(row: list) -> tuple[int, bool, list]:
+    """A transition row's fields added since the first format, or their defaults where the
+    row was written before them: (instance, truncated) came with PPO, then continuous
+    actions."""
+    defaults = (0, False, [])
+    later = tuple(row[10:13])
+    return later + defaults[len(later) :]
 
 
 # -- reading back -----------------------------------------------------------------------------

@@ -64,34 +64,70 @@ def _mlp(inputs: int, hp: Hyperparameters, outputs: int, last_gain: float) -> nn
 
 
 class ActorCritic(nn.Module):
+    """The actor's outputs: MaxActions logits, then the means of the ContinuousActions (in
+    the policy's -1..1, ``server/common/continuous.py``), whose log standard deviations are
+    parameters of their own, state-independent, starting at 0 (a standard deviation of 1:
+    half the bounds' width), as SB3's ``log_std_init``."""
+
     def __init__(self, inputs: int, hp: Hyperparameters):
         super().__init__()
-        self.actor = _mlp(inputs, hp, hp.max_actions, 0.01)
+        self.discrete = hp.max_actions
+        self.actor = _mlp(inputs, hp, hp.max_actions + hp.continuous_actions, 0.01)
         self.critic = _mlp(inputs, hp, 1, 1.0)
+        self.log_std = nn.Parameter(torch.zeros(hp.continuous_actions))
+
+    def policy(
+        self, states: torch.Tensor, actions: torch.Tensor, continuous: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Log probability of each (discrete action index, continuous values) under the
+        policy, and each state's entropy: the sums over the action's parts."""
+        out = self.actor(states)
+        log_prob = torch.zeros(len(states), device=states.device)
+        entropy = torch.zeros(len(states), device=states.device)
+        if self.discrete:
+            log_probs = torch.log_softmax(out[:, : self.discrete], dim=1)
+            log_prob = log_probs.gather(1, actions[:, None]).squeeze(1)
+            entropy = -(log_probs.exp() * log_probs).sum(1)
+        if len(self.log_std):
+            mean, log_std = out[:, self.discrete :], self.log_std
+            z = (continuous - mean) * torch.exp(-log_std)
+            log_prob = log_prob + (-0.5 * z * z - log_std - _HALF_LOG_2PI).sum(1)
+            entropy = entropy + (0.5 + _HALF_LOG_2PI + log_std).sum()
+        return log_prob, entropy
 
 
-def actor_weights(actor: nn.Sequential, activation: str) -> Weights:
-    """The actor as the serving process runs it (``server/common/weights.q_values``: logits)."""
-    linears = [m for m in actor if isinstance(m, nn.Linear)]
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def actor_weights(net: ActorCritic, activation: str) -> Weights:
+    """The actor as the serving process runs it (``server/common/weights.q_values``: logits,
+    then means), with its log standard deviations."""
+    linears = [m for m in net.actor if isinstance(m, nn.Linear)]
     with torch.no_grad():
+        log_std = net.log_std.detach().cpu().numpy().copy() if len(net.log_std) else None
         return Weights(
             tuple(m.weight.detach().cpu().numpy().T.copy() for m in linears),
             tuple(m.bias.detach().cpu().numpy().copy() for m in linears),
             activation,
+            log_std=log_std,
         )
 
 
-def load_actor(actor: nn.Sequential, weights: Weights) -> None:
-    """Make ``actor`` answer as ``weights`` do (a restore from the serving process's snapshot:
+def load_actor(net: ActorCritic, weights: Weights) -> None:
+    """Make the actor answer as ``weights`` do (a restore from the serving process's snapshot:
     the critic then starts afresh). ValueError if the shapes differ."""
-    linears = [m for m in actor if isinstance(m, nn.Linear)]
+    linears = [m for m in net.actor if isinstance(m, nn.Linear)]
     shapes = [m.weight.shape[::-1] for m in linears]
     if [tuple(w.shape) for w in weights.matrices] != [tuple(s) for s in shapes]:
         raise ValueError(f"weights of layers {[w.shape for w in weights.matrices]} for {shapes}")
+    log_std = weights.log_std if weights.log_std is not None else np.zeros(0, np.float32)
+    if log_std.shape != tuple(net.log_std.shape):
+        raise ValueError(f"{log_std.shape} log standard deviations for {tuple(net.log_std.shape)}")
     with torch.no_grad():
         for m, w, b in zip(linears, weights.matrices, weights.biases, strict=True):
             m.weight.copy_(torch.from_numpy(np.ascontiguousarray(w.T)))
             m.bias.copy_(torch.from_numpy(b))
+        net.log_std.copy_(torch.from_numpy(np.asarray(log_std, np.float32)))
 
 
 @dataclass
@@ -100,6 +136,7 @@ class Round:
 
     states: torch.Tensor
     actions: torch.Tensor
+    continuous: torch.Tensor  # (n, ContinuousActions): the policy's values, unclipped
     old_log_probs: torch.Tensor
     advantages: torch.Tensor
     returns: torch.Tensor
@@ -168,7 +205,7 @@ class PPOLearner:
             torch.manual_seed(seed)
             self.net = ActorCritic(obs_width + action_width(hp), hp)
         if weights is not None:
-            load_actor(self.net.actor, weights)
+            load_actor(self.net, weights)
         self.net.to(device)
         self.optimizer = _adam(self.net, hp.learning_rate)
         self.rollout: collections.deque[Transition] = collections.deque(maxlen=hp.rollout_steps)
@@ -219,12 +256,14 @@ class PPOLearner:
         instance = np.array([t.instance for t in taken], np.int64)
         states = torch.from_numpy(encode_states(obs, last_action, hp)).to(self.device)
         next_states = torch.from_numpy(encode_states(next_obs, next_last, hp)).to(self.device)
-        actions = torch.from_numpy(action - 1).to(self.device)
+        actions = torch.from_numpy(np.maximum(action - 1, 0)).to(self.device)
+        continuous = torch.from_numpy(
+            np.array([t.continuous for t in taken], np.float32).reshape(len(taken), -1)
+        ).to(self.device)
         with torch.no_grad():
             values = self.net.critic(states).squeeze(1).cpu().numpy()
             next_values = self.net.critic(next_states).squeeze(1).cpu().numpy()
-            log_probs = torch.log_softmax(self.net.actor(states), dim=1)
-            old_log_probs = log_probs.gather(1, actions[:, None]).squeeze(1)
+            old_log_probs, _ = self.net.policy(states, actions, continuous)
         follows = continuations(instance, obs, next_obs, ends)
         found = advantages(reward, values, next_values, done, follows, hp.gamma, hp.gae_lambda)
         rate = hp.learning_rate * hp.learning_rate_decay**self.rounds
@@ -240,6 +279,7 @@ class PPOLearner:
         return Round(
             states,
             actions,
+            continuous,
             old_log_probs,
             torch.from_numpy(found).to(self.device),
             torch.from_numpy(found + values).to(self.device),
@@ -256,8 +296,7 @@ class PPOLearner:
         advantage = round_.advantages[index]
         if len(advantage) > 1:
             advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)
-        log_probs = torch.log_softmax(self.net.actor(states), dim=1)
-        log_prob = log_probs.gather(1, actions[:, None]).squeeze(1)
+        log_prob, entropy = self.net.policy(states, actions, round_.continuous[index])
         ratio = torch.exp(log_prob - round_.old_log_probs[index])
         surrogate = torch.min(
             ratio * advantage, torch.clamp(ratio, 1 - hp.clip_range, 1 + hp.clip_range) * advantage
@@ -265,8 +304,7 @@ class PPOLearner:
         value_loss = torch.nn.functional.mse_loss(
             self.net.critic(states).squeeze(1), round_.returns[index]
         )
-        entropy = -(log_probs.exp() * log_probs).sum(1).mean()
-        loss = -surrogate.mean() + hp.value_coef * value_loss - hp.entropy_coef * entropy
+        loss = -surrogate.mean() + hp.value_coef * value_loss - hp.entropy_coef * entropy.mean()
         if not torch.isfinite(loss):
             self._keep_finite()  # an earlier step of the round may have left them so
             raise WeightsDiverged(
@@ -318,7 +356,7 @@ class PPOLearner:
 
     def weights(self) -> Snapshot:
         """The actor, for the serving process: its logits are what answers sample from."""
-        self._last_finite = Snapshot(actor_weights(self.net.actor, self.hp.activation))
+        self._last_finite = Snapshot(actor_weights(self.net, self.hp.activation))
         return self._last_finite
 
     def checkpoint(self, with_buffer: bool) -> tuple[dict, dict, dict | None, dict[str, Any]]:
