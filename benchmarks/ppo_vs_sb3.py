@@ -13,8 +13,11 @@ the engine, its training process and the bridge (or SB3) share its cores.
     python benchmarks/ppo_vs_sb3.py --env CartPole-v1 --seeds 1 --steps 20000
     python benchmarks/ppo_vs_sb3.py --env LunarLander-v3   # pip install "gymnasium[box2d]"
 
-Pendulum-v1 and LunarLanderContinuous-v3 need continuous actions, which the engine's PPO does
-not have yet (docs/PROTOCOL.md, "Algorithms").
+    python benchmarks/ppo_vs_sb3.py --env Pendulum-v1 --seeds 5           # continuous actions
+
+Pendulum-v1 and LunarLanderContinuous-v3 have continuous actions (ContinuousActions, protocol
+1.2). The zoo tunes SB3's Pendulum with gSDE (state-dependent exploration noise); the engine's
+Gaussian has state-independent deviations (SB3's default), and SB3 runs here as the zoo says.
 """
 
 import argparse
@@ -61,6 +64,23 @@ TASKS = {
         },
     },
 }
+TASKS["Pendulum-v1"] = {
+    "steps": 100_000,
+    "threshold": -200.0,
+    "n_envs": 4,
+    "sb3": {
+        "n_steps": 1024,
+        "gae_lambda": 0.95,
+        "gamma": 0.9,
+        "n_epochs": 10,
+        "ent_coef": 0.0,
+        "learning_rate": 1e-3,
+        "clip_range": 0.2,
+        "use_sde": True,
+        "sde_sample_freq": 4,
+    },
+}
+TASKS["LunarLanderContinuous-v3"] = {**TASKS["LunarLander-v3"]}
 for _task, _settings in PPO_ZOO_SETTINGS.items():  # one source of the zoo's n_envs
     assert TASKS[_task]["n_envs"] == _settings["envs"], _task
 
@@ -86,6 +106,7 @@ def run_sb3(env_id: str, seed: int, steps: int, eval_every: int, episodes: int) 
     torch.set_num_threads(1)
     task = TASKS[env_id]
     eval_env = gym.make(env_id)
+    boxed = isinstance(eval_env.action_space, gym.spaces.Box)
     curve: list[tuple[int, float]] = []
     eval_seconds = [0.0]
 
@@ -96,7 +117,9 @@ def run_sb3(env_id: str, seed: int, steps: int, eval_every: int, episodes: int) 
             total, finished = 0.0, False
             while not finished:
                 action, _ = model.predict(obs, deterministic=True)
-                obs, reward, terminated, truncated, _ = eval_env.step(int(action))
+                obs, reward, terminated, truncated, _ = eval_env.step(
+                    action if boxed else int(action)
+                )
                 total += float(reward)
                 finished = terminated or truncated
             returns.append(total)

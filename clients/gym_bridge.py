@@ -1,9 +1,11 @@
-"""Train any Gymnasium environment with a discrete action space through the engine.
+"""Train any Gymnasium environment with a discrete or continuous (Box) action space through
+the engine.
 
     neurostudio-gym CartPole-v1 --steps 50000 --seed 0 --embedded
 
 The environment is the game: each step is one CallLearningEngine (keys 1..n are the
-environment's actions 0..n-1; observations are sent as lists of numbers, and image
+environment's actions 0..n-1; a Box's values go as ContinuousAction(Selected) within its
+bounds, for Algorithm ppo; observations are sent as lists of numbers, and image
 observations, uint8 or boolean arrays of (H, W) or (H, W, C), as one binary frame a step:
 ``--obs-format raw`` or ``png``, booleans as 0/255), episodes end with
 ``Done`` (terminated) or ``Truncated`` (time limit), and every ``--eval-every`` steps a few
@@ -28,6 +30,7 @@ import numpy as np
 
 from clients.client import EngineClient, hyperparameter_payload
 from clients.embedded import EmbeddedEngine
+from protocol.outbound import Prediction
 
 # rl-baselines3-zoo's DQN settings for these tasks, in the engine's keys and units.
 # - CartPole's train_freq 256 / gradient_steps 128 is half a gradient step per environment
@@ -112,7 +115,21 @@ PPO_ZOO_SETTINGS: dict[str, dict[str, Any]] = {
         "EntropyCoef": 0.01,
         "LearningRate": 3e-4,
     },
+    # The zoo's Pendulum also uses gSDE (state-dependent exploration noise), which the
+    # engine does not have: its Gaussian's deviations are state-independent, as SB3's default.
+    "Pendulum-v1": {
+        "envs": 4,
+        "RolloutSteps": 1024 * 4,
+        "MiniBatchSize": 64,
+        "GaeLambda": 0.95,
+        "Gamma": 0.9,
+        "Epochs": 10,
+        "EntropyCoef": 0.0,
+        "LearningRate": 1e-3,
+        "ClipRange": 0.2,
+    },
 }
+PPO_ZOO_SETTINGS["LunarLanderContinuous-v3"] = PPO_ZOO_SETTINGS["LunarLander-v3"]
 PPO_BRIDGE_SETTINGS = {
     "Algorithm": "ppo",
     "Nodes": 64,
@@ -236,13 +253,72 @@ def _observation(obs: Any) -> list[float] | np.ndarray:
     return array.astype(np.float64).reshape(-1).tolist()
 
 
+@dataclass(frozen=True)
+class ActionKind:
+    """How the bridge speaks an environment's action space: a Discrete space as keys
+    1..MaxActions, a Box as ContinuousActions within its bounds (protocol 1.2)."""
+
+    discrete: int  # MaxActions; 0 for a Box
+    low: tuple[float, ...] = ()
+    high: tuple[float, ...] = ()
+
+    @classmethod
+    def of(cls, space: Any, env_id: str) -> "ActionKind":
+        import gymnasium as gym
+
+        if isinstance(space, gym.spaces.Discrete):
+            return cls(int(space.n))
+        if isinstance(space, gym.spaces.Box) and len(space.shape) == 1:
+            if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
+                raise ValueError(f"{env_id}'s Box action space is unbounded: it needs bounds")
+            return cls(0, tuple(map(float, space.low)), tuple(map(float, space.high)))
+        raise ValueError(
+            f"{env_id} has a {space} action space: the bridge takes Discrete and 1-D Box spaces"
+        )
+
+    @property
+    def keys(self) -> dict[str, Any]:
+        """The hyperparameter keys that give the brain this action space."""
+        if self.discrete:
+            return {"MaxActions": self.discrete}
+        return {
+            "MaxActions": 0,
+            "ContinuousActions": len(self.low),
+            "ActionLow": list(self.low),
+            "ActionHigh": list(self.high),
+        }
+
+    def random(self, rng: np.random.Generator) -> int | list[float]:
+        if self.discrete:
+            return int(rng.integers(1, self.discrete + 1))
+        return rng.uniform(self.low, self.high).tolist()
+
+    def answered(self, prediction: Prediction) -> int | list[float]:
+        return prediction.action if self.discrete else prediction.continuous_action
+
+    def for_env(self, action: int | list[float]) -> Any:
+        if self.discrete:
+            return action - 1
+        return np.asarray(action, np.float32)
+
+    def played(self, action: int | list[float]) -> dict[str, Any]:
+        """The call's keys that say what was played."""
+        if self.discrete:
+            return {"action_selected": action}
+        return {"continuous_action_selected": action}
+
+    def last(self, action: int | list[float]) -> int:
+        """The LastAction that ``action`` makes: none for continuous ones."""
+        return action if self.discrete else 0
+
+
 @dataclass
 class _EnvSlot:
     """One copy of the environment and where its episode stands."""
 
     env: Any
     instance: str | None  # its Instance; None: the connection's own
-    action: int  # the action it takes next
+    action: int | list[float]  # the action it takes next
     obs: Any = None
     last_action: int = 0
     episode_start: bool = True
@@ -258,6 +334,7 @@ async def evaluate(
 ) -> list:
     """Greedy episodes through Predict (no learning, no exploration). An image brain's
     frames are stacked by the engine for this connection, afresh at each LastAction 0."""
+    kind = ActionKind.of(env.action_space, str(env.spec.id if env.spec else env))
     returns = []
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
@@ -266,9 +343,10 @@ async def evaluate(
             prediction = await engine.predict(
                 _observation(obs), agent=agent, last_action=last_action, obs_format=obs_format
             )
-            obs, reward, terminated, truncated, _ = env.step(prediction.action - 1)
+            action = kind.answered(prediction)
+            obs, reward, terminated, truncated, _ = env.step(kind.for_env(action))
             total += float(reward)
-            last_action = prediction.action
+            last_action = kind.last(action)
             finished = terminated or truncated
         returns.append(total)
     return returns
@@ -305,8 +383,6 @@ async def train_gym(
     ``obs_format`` ``raw`` (the default) or ``png``, the previous one only where an episode
     starts (the engine stacks them: protocol 1.1).
     """
-    import gymnasium as gym
-
     if algorithm == "ppo" and client_exploration is not None:
         raise ValueError(
             "a PPO brain learns from the actions it proposes, drawn from its policy: the "
@@ -321,21 +397,24 @@ async def train_gym(
     if envs < 1:
         raise ValueError(f"envs is {envs}: at least 1 copy of the environment")
     env, eval_env = make_env(env_id), make_env(env_id)
-    if not isinstance(env.action_space, gym.spaces.Discrete):
-        raise ValueError(f"{env_id} has a {env.action_space} action space: only Discrete works")
+    kind = ActionKind.of(env.action_space, env_id)
+    if not kind.discrete and algorithm != "ppo":
+        raise ValueError(
+            f"{env_id} has continuous actions ({env.action_space}): a DQN brain learns "
+            "discrete ones only; use algorithm ppo (--algorithm ppo)"
+        )
     agent = agent or f"gym-{env_id.replace('/', '-')}-s{seed}"  # agent names have no slash
     if client_exploration is None:
         keys = {**bridge, **(settings or zoo)}
     else:
         keys = dict(settings or GAME_SETTINGS)
-    hp = hyperparameter_payload({**keys, **(overrides or {})}, MaxActions=int(env.action_space.n))
+    hp = hyperparameter_payload({**keys, **(overrides or {})}, **kind.keys)
     rng = np.random.default_rng(seed)
-    actions = int(env.action_space.n)
 
     def explored(step: int) -> int | None:
         """The game's own random action, when its epsilon says so (None: the engine's)."""
         if client_exploration and rng.random() < client_exploration.epsilon(step):
-            return int(rng.integers(1, actions + 1))
+            return kind.random(rng)
         return None
 
     images = is_image_space(env.observation_space)
@@ -347,7 +426,7 @@ async def train_gym(
         _EnvSlot(
             env if i == 0 else make_env(env_id),
             None if envs == 1 else f"env-{i}",
-            int(rng.integers(1, actions + 1)),
+            kind.random(rng),
         )
         for i in range(envs)
     ]
@@ -356,12 +435,12 @@ async def train_gym(
 
     async def advance(slot: _EnvSlot, step: int):
         """One step of one copy: sent, answered, and its next action chosen."""
-        new_obs, reward, terminated, truncated, _ = slot.env.step(slot.action - 1)
+        new_obs, reward, terminated, truncated, _ = slot.env.step(kind.for_env(slot.action))
         prediction = await engine.call_learning_engine(
             agent=agent,
             instance=slot.instance,
             last_action=slot.last_action,
-            action_selected=slot.action,
+            **kind.played(slot.action),
             reward=float(reward),
             done=bool(terminated),
             truncated=bool(truncated),
@@ -382,20 +461,17 @@ async def train_gym(
             slot.last_action, slot.episode_start = 0, True
             # The first action of an episode: the engine's greedy choice for the start state
             # (its exploration schedule applies to CallLearningEngine answers, every step after).
-            slot.action = (
-                explored(step)
-                or (
-                    await engine.predict(
-                        _observation(slot.obs),
-                        agent=agent,
-                        instance=slot.instance,
-                        obs_format=obs_format,
-                    )
-                ).action
+            slot.action = explored(step) or kind.answered(
+                await engine.predict(
+                    _observation(slot.obs),
+                    agent=agent,
+                    instance=slot.instance,
+                    obs_format=obs_format,
+                )
             )
         else:
-            slot.obs, slot.last_action = new_obs, slot.action
-            slot.action = explored(step) or prediction.action
+            slot.obs, slot.last_action = new_obs, kind.last(slot.action)
+            slot.action = explored(step) or kind.answered(prediction)
         return prediction
 
     step = 0
@@ -487,7 +563,7 @@ def progress_bar(total: int, out=sys.stderr) -> Callable[[int, GymResult], None]
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="neurostudio-gym",
-        description="Train a Gymnasium environment (discrete actions) through the engine.",
+        description="Train a Gymnasium environment (discrete or Box actions) through the engine.",
     )
     parser.add_argument(
         "env_id",

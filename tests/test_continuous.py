@@ -221,3 +221,31 @@ async def test_continuous_refusals_name_the_field_and_store_nothing(rec) -> None
         "CallLearningEngine", {**dqn, "Reward": 0.0, "Observations": "1"}, "ContinuousActions"
     )
     assert "continuous actions: ppo" in problem_of(ack, "ContinuousActions")
+
+
+async def test_the_bridge_drives_a_box_env_as_continuous_actions_of_several_instances(
+    client, rec
+) -> None:
+    from clients.gym_bridge import train_gym
+
+    agent = unique_agent("pendulum")
+    small = {"RolloutSteps": 64, "MiniBatchSize": 32, "Epochs": 2}
+    result = await train_gym(
+        client,
+        "Pendulum-v1",
+        steps=128,
+        eval_every=128,
+        eval_episodes=1,
+        agent=agent,
+        algorithm="ppo",
+        envs=2,
+        overrides=small,
+    )
+    assert result.curve and math.isfinite(result.final_return)
+    brain = await rec.brain(agent)
+    hp = brain["Hyperparameters"]
+    assert (hp["MaxActions"], hp["ContinuousActions"]) == (0, 1)
+    assert (hp["ActionLow"], hp["ActionHigh"]) == ([-2.0], [2.0])  # Pendulum's torque
+    assert brain["Step"] == 128 and brain["ModelVersion"] >= 1, brain
+    with pytest.raises(ValueError, match="use algorithm ppo"):
+        await train_gym(client, "Pendulum-v1", steps=1)
