@@ -89,6 +89,71 @@ async def test_an_exported_brain_answers_as_predict_does(tmp_path, options) -> N
             np.testing.assert_allclose(q[0], answer["QValues"], atol=1e-5)
 
 
+STEERING = {
+    "Algorithm": "ppo",
+    "MaxActions": 2,
+    "ContinuousActions": 2,
+    "ActionLow": [-30, 0],
+    "ActionHigh": [30, 1],
+    "RolloutSteps": 16,
+    "MiniBatchSize": 8,
+}
+
+
+async def test_an_exported_continuous_policy_answers_as_predict_does(tmp_path) -> None:
+    """Steering (degrees) and throttle beside two discrete actions (horn, none): the file's
+    continuous_action is Predict's ContinuousAction, its action Predict's Action."""
+    engine = EmbeddedEngine(["--state-dir", str(tmp_path / "state")])
+    engine.start()
+    agent = unique_agent("driver")
+    try:
+        rec = await Recorder(engine.url).connect()
+        await rec.trainers_running()
+        answer = None
+        for i in range(40):
+            played = answer["ContinuousAction"] if answer else [0.0, 0.5]
+            payload = {
+                "Agent": agent,
+                **STEERING,
+                "ActionSelected": i % 2 + 1,
+                "ContinuousActionSelected": played,
+                "Reward": float(i % 3),
+                "Observations": [i % 5, 1.0],
+                "PreviousObservations": [(i + 1) % 5, 0.0],
+            }
+            answer = await rec.learn(payload)
+        await steady(rec, agent, timeout=120)
+        await rec.call("SaveBrain", {"Agent": agent})
+        probes = [[float(a), float(b)] for a in range(5) for b in (0.0, 1.0)]
+        answers = [
+            await rec.call("Predict", {"Agent": agent, "Observations": obs, "LastAction": last})
+            for obs in probes
+            for last in (0, 2)
+        ]
+        await rec.disconnect()
+    finally:
+        stop_cleanly(engine)
+    assert answers[0]["ModelVersion"] >= 2, answers[0]  # trained, not its first weights
+    out = tmp_path / "driver.onnx"
+    from server.learning.export import export
+
+    said = export(tmp_path / "state", agent, out)
+    assert "on all of them" in said and "'continuous_action' [batch, 2]" in said
+    model = onnx.load(out)
+    assert [o.name for o in model.graph.output] == ["logits", "action", "continuous_action"]
+    session = onnxruntime.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    rows = [(obs, last) for obs in probes for last in (0, 2)]
+    for (obs, last), answer in zip(rows, answers, strict=True):
+        onehot = [0.0, 0.0, 0.0]
+        onehot[last] = 1.0
+        _, action, values = session.run(
+            None, {"observations": np.array([obs + onehot], np.float32)}
+        )
+        assert int(action[0]) == answer["Action"]
+        np.testing.assert_allclose(values[0], answer["ContinuousAction"], atol=1e-4)
+        assert -30 <= values[0][0] <= 30 and 0 <= values[0][1] <= 1
+
+
 # neurostudio-export, and the engine's own command line (the standalone program's way to it).
 @pytest.mark.parametrize(
     "command", [["server.learning.export"], ["server", "export"]], ids=" ".join

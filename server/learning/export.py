@@ -6,9 +6,11 @@
 The file has one input, ``observations`` (float32, batch x inputs: the brain's own encoding
 of an observation followed by its encoding of the last action, as docs/EXPORT.md spells out),
 and two outputs: ``q_values`` (batch x MaxActions; a PPO brain's: ``logits``, its policy's) and
-``action`` (int64, 1-based, as the engine answers: the most likely). It is the network the
-engine's Predict answers with: a dueling head folded into one layer, noisy layers as their
-means, a PPO brain's actor.
+``action`` (int64, 1-based, as the engine answers: the most likely); a brain with
+ContinuousActions has ``continuous_action`` (batch x ContinuousActions: the policy's means,
+clipped and scaled into ActionLow..ActionHigh), and none of the first two if MaxActions is 0.
+It is the network the engine's Predict answers with: a dueling head folded into one layer,
+noisy layers as their means, a PPO brain's actor.
 
 Why the graph is written here, layer by layer, rather than traced by ``torch.onnx.export``:
 PyTorch 2.9 and later export through the dynamo exporter, which needs onnxscript and traces
@@ -30,10 +32,12 @@ from onnx import TensorProto, helper, numpy_helper
 
 from protocol.hyperparameters import ActionEncoding, Algorithm, Hyperparameters, ObsEncoding
 from server import ENGINE_NAME, __version__
-from server.common.encoding import action_width, encode_states
+from server.common.continuous import to_bounds
+from server.common.encoding import action_width, encode_states, last_action_encoding
 from server.common.weights import Weights, from_arrays, q_values
 from server.storage import checkpoints, statedir
 
+CONTINUOUS = "continuous_action"  # the output of a policy's continuous actions
 OPSET = 15  # Unity Sentis reads opsets 7-15; these ops are unchanged since 13
 CHECK_STATES = 256
 TOLERANCE = 1e-5
@@ -63,33 +67,17 @@ def build_model(weights: Weights, hp: Hyperparameters, obs_width: int) -> onnx.M
         )
         x = _convolutions(weights, nodes, initializers, joined=inputs > 0)
     last = len(weights.matrices) - 1
-    for i, (matrix, bias) in enumerate(zip(weights.matrices, weights.biases, strict=True)):
+    hidden = zip(weights.matrices[:last], weights.biases[:last], strict=True)
+    for i, (matrix, bias) in enumerate(hidden):
         initializers += [
             numpy_helper.from_array(np.asarray(matrix, np.float32), f"W{i}"),
             numpy_helper.from_array(np.asarray(bias, np.float32), f"b{i}"),
         ]
-        out = scores_name(hp) if i == last else f"z{i}"
-        nodes.append(helper.make_node("Gemm", [x, f"W{i}", f"b{i}"], [out]))
-        if i < last:
-            x = f"h{i}"
-            nodes.append(_activation(weights.activation, out, x))
-    initializers.append(numpy_helper.from_array(np.array(1, np.int64), "one"))
-    nodes += [
-        helper.make_node("ArgMax", [scores_name(hp)], ["best"], axis=1, keepdims=0),
-        helper.make_node("Add", ["best", "one"], ["action"]),  # keys are 1..MaxActions
-    ]
-    graph = helper.make_graph(
-        nodes,
-        "neurostudio_policy",
-        graph_inputs,
-        [
-            helper.make_tensor_value_info(
-                scores_name(hp), TensorProto.FLOAT, ["batch", hp.max_actions]
-            ),
-            helper.make_tensor_value_info("action", TensorProto.INT64, ["batch"]),
-        ],
-        initializers,
-    )
+        nodes.append(helper.make_node("Gemm", [x, f"W{i}", f"b{i}"], [f"z{i}"]))
+        x = f"h{i}"
+        nodes.append(_activation(weights.activation, f"z{i}", x))
+    outputs = _heads(weights, hp, x, nodes, initializers)
+    graph = helper.make_graph(nodes, "neurostudio_policy", graph_inputs, outputs, initializers)
     model = helper.make_model(
         graph,
         producer_name=ENGINE_NAME,
@@ -104,6 +92,51 @@ def build_model(weights: Weights, hp: Hyperparameters, obs_width: int) -> onnx.M
     layout = input_layout(hp, obs_width, frame_shape)
     helper.set_model_props(model, {"neurostudio.input": json.dumps(layout)})
     return model
+
+
+def _heads(weights: Weights, hp: Hyperparameters, x: str, nodes: list, initializers: list) -> list:
+    """The last layer, split by what it answers: the scores of the discrete actions and the
+    ``action`` they give, and a policy's continuous actions, its means clipped and scaled
+    into ActionLow..ActionHigh as Predict answers them. Their graph outputs."""
+    matrix, bias = (np.asarray(a, np.float32) for a in (weights.matrices[-1], weights.biases[-1]))
+    discrete, outputs = hp.max_actions, []
+    if discrete:
+        initializers += [
+            numpy_helper.from_array(matrix[:, :discrete].copy(), "W_scores"),
+            numpy_helper.from_array(bias[:discrete].copy(), "b_scores"),
+            numpy_helper.from_array(np.array(1, np.int64), "one"),
+        ]
+        nodes += [
+            helper.make_node("Gemm", [x, "W_scores", "b_scores"], [scores_name(hp)]),
+            helper.make_node("ArgMax", [scores_name(hp)], ["best"], axis=1, keepdims=0),
+            helper.make_node("Add", ["best", "one"], ["action"]),  # keys are 1..MaxActions
+        ]
+        outputs += [
+            helper.make_tensor_value_info(scores_name(hp), TensorProto.FLOAT, ["batch", discrete]),
+            helper.make_tensor_value_info("action", TensorProto.INT64, ["batch"]),
+        ]
+    if hp.continuous_actions:
+        low, high = (np.array(bound, np.float32) for bound in hp.bounds)
+        initializers += [
+            numpy_helper.from_array(matrix[:, discrete:].copy(), "W_means"),
+            numpy_helper.from_array(bias[discrete:].copy(), "b_means"),
+            numpy_helper.from_array(np.array(-1, np.float32), "minus_one"),
+            numpy_helper.from_array(np.array(1, np.float32), "plus_one"),
+            numpy_helper.from_array((high - low) / 2, "half_span"),
+            numpy_helper.from_array((high + low) / 2, "middle"),
+        ]
+        nodes += [
+            helper.make_node("Gemm", [x, "W_means", "b_means"], ["means"]),
+            helper.make_node("Clip", ["means", "minus_one", "plus_one"], ["clipped"]),
+            helper.make_node("Mul", ["clipped", "half_span"], ["spread"]),
+            helper.make_node("Add", ["spread", "middle"], [CONTINUOUS]),
+        ]
+        outputs.append(
+            helper.make_tensor_value_info(
+                CONTINUOUS, TensorProto.FLOAT, ["batch", hp.continuous_actions]
+            )
+        )
+    return outputs
 
 
 def _convolutions(weights: Weights, nodes: list, initializers: list, joined: bool) -> str:
@@ -146,7 +179,7 @@ def input_layout(hp: Hyperparameters, obs_width: int, frame_shape: tuple | None 
         ActionEncoding.ONEHOT: f"{hp.max_actions + 1} inputs: 1 at LastAction (0 = none yet)",
         ActionEncoding.SCALAR: f"1 input: LastAction / {hp.max_actions}",
         ActionEncoding.NONE: "none",
-    }[hp.action_encoding]
+    }[last_action_encoding(hp)]
     layout = {
         "inputs": obs_width + action_width(hp),
         "observation": observation,
@@ -174,7 +207,7 @@ def check(model: onnx.ModelProto, weights: Weights, hp: Hyperparameters, obs_wid
     features = rng.integers(0, 10, (CHECK_STATES, obs_width)).astype(np.float32)
     if obs_width == 1 and hp.obs_encoding is ObsEncoding.REDUCED:
         features = rng.random((CHECK_STATES, 1), dtype=np.float32)
-    last_actions = rng.integers(0, hp.max_actions + 1, CHECK_STATES)
+    last_actions = rng.integers(0, hp.max_actions + 1, CHECK_STATES)  # MaxActions 0: all 0
     states = encode_states(features, last_actions, hp)
     session = onnxruntime.InferenceSession(
         model.SerializeToString(), providers=["CPUExecutionProvider"]
@@ -184,10 +217,39 @@ def check(model: onnx.ModelProto, weights: Weights, hp: Hyperparameters, obs_wid
         frames = rng.integers(0, 256, (CHECK_STATES, *weights.image)).astype(np.float32)
         feed["frames"] = frames
         states = np.concatenate([frames.reshape(CHECK_STATES, -1), states], axis=1)
-    q, action = session.run([scores_name(hp), "action"], feed)
+    found = dict(zip([o.name for o in session.get_outputs()], session.run(None, feed), strict=True))
     expected = q_values(weights, states)
-    differing = int(np.sum(action != np.argmax(expected, axis=1) + 1))
-    return CHECK_STATES, differing, float(np.max(np.abs(q - expected)))
+    differing, largest = 0, 0.0
+    if hp.max_actions:
+        scores = expected[:, : hp.max_actions]
+        differing = int(np.sum(found["action"] != np.argmax(scores, axis=1) + 1))
+        largest = float(np.max(np.abs(found[scores_name(hp)] - scores)))
+    if hp.continuous_actions:
+        values = to_bounds(expected[:, hp.max_actions :], hp)
+        largest = max(largest, float(np.max(np.abs(found[CONTINUOUS] - values) / _spans(hp))))
+    return CHECK_STATES, differing, largest
+
+
+def _spans(hp: Hyperparameters) -> np.ndarray:
+    """Each continuous action's width: the check compares values as fractions of it."""
+    low, high = hp.bounds
+    return np.array(high, np.float64) - np.array(low, np.float64)
+
+
+def outputs_text(hp: Hyperparameters) -> str:
+    """The file's outputs, in words."""
+    said = []
+    if hp.max_actions:
+        said.append(
+            f"'{scores_name(hp)}' [batch, {hp.max_actions}] and 'action' (int64, "
+            f"1..{hp.max_actions}: the most likely action)"
+        )
+    if hp.continuous_actions:
+        said.append(
+            f"'{CONTINUOUS}' [batch, {hp.continuous_actions}] (the policy's means, clipped "
+            "into ActionLow..ActionHigh, as Predict answers)"
+        )
+    return " and ".join(said)
 
 
 def export(state_dir: Path, agent: str, out: Path) -> str:
@@ -207,7 +269,7 @@ def export(state_dir: Path, agent: str, out: Path) -> str:
     if differing or largest > TOLERANCE:
         raise ValueError(
             f"the exported model does not match the engine: {differing} of {states} actions "
-            f"differ, Q-values by up to {largest:.2e}"
+            f"differ, outputs by up to {largest:.2e}"
         )
     out.parent.mkdir(parents=True, exist_ok=True)
     onnx.save(model, out)
@@ -217,13 +279,12 @@ def export(state_dir: Path, agent: str, out: Path) -> str:
     return (
         f"wrote {out} ({out.stat().st_size:,} bytes) from {checkpoint}: brain '{agent}', "
         f"Step {meta['step']}, ModelVersion {meta['model_version']}.\n"
-        f"checked: onnx.checker passed; on {states} states onnxruntime picks the engine's "
-        f"action on all of them, {scores_name(hp)} within {largest:.1e} (tolerance "
+        f"checked: onnx.checker passed; on {states} states onnxruntime answers as the engine "
+        f"on all of them, its outputs within {largest:.1e} (tolerance "
         f"{TOLERANCE:g}).\n"
         f"{frames}input 'observations': float32 [batch, {layout['inputs']}] = the observation "
         f"({layout['observation']}) then the last action ({layout['last_action']}); outputs "
-        f"'{scores_name(hp)}' [batch, {hp.max_actions}] and 'action' (int64, "
-        f"1..{hp.max_actions}: the most likely action)."
+        f"{outputs_text(hp)}."
     )
 
 
