@@ -5,7 +5,10 @@ send|receive -->``); these tests read those tables and check them against the pr
 models, and send the payloads its troubleshooting table quotes to a real engine.
 """
 
+import enum
 import re
+import types
+import typing
 from pathlib import Path
 
 import pytest
@@ -20,6 +23,7 @@ GUIDE = (Path(__file__).parents[1] / "docs" / "UNREAL.md").read_text()
 MODELS = {
     "CallLearningEngine": (inbound.CallLearningEngine, Hyperparameters),
     "CameraCall": (inbound.CallLearningEngine, Hyperparameters),
+    "DrivingCall": (inbound.CallLearningEngine, Hyperparameters),
     "Predict": (inbound.Predict,),
     "SaveBrain": (inbound.AgentRequest,),
     "ReceivePrediction": (outbound.Prediction,),
@@ -52,8 +56,21 @@ def annotation_of(models: tuple, key: str) -> str:
     for model in models:
         for wire, field in zip(model.wire_keys(), model.model_fields.values(), strict=True):
             if wire == key:
-                return str(getattr(field.annotation, "__name__", field.annotation))
+                annotation = _unwrapped(field.annotation)
+                if isinstance(annotation, type) and issubclass(annotation, enum.Enum):
+                    return "str"  # an enum's values, as text
+                return str(getattr(annotation, "__name__", annotation))
     raise AssertionError(f"{key} is not a key of {[m.__name__ for m in models]}")
+
+
+def _unwrapped(annotation):
+    """``X`` of ``X | None`` and of ``Annotated[X, ...]``: what a blueprint field holds."""
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType) and len(args) == 1:
+        annotation = args[0]
+    if typing.get_origin(annotation) is typing.Annotated:
+        annotation = typing.get_args(annotation)[0]
+    return annotation
 
 
 def test_every_marked_field_table_is_checked() -> None:
@@ -71,9 +88,9 @@ def test_every_field_in_the_guide_is_a_key_of_its_payload_with_its_blueprint_typ
         )
         if "bytes" in annotation and kind == "Array of Byte":
             continue  # an image observation: the struct's binary field
-        if "Format" in annotation or "Core" in annotation:  # the enums: their values as text
-            assert kind == "String", (key, annotation, kind)
-        elif expected == "Array":
+        if "tuple[float" in annotation and kind == "Array of Float":
+            continue  # Observations as numbers, where its type also takes a digit string
+        if expected == "Array":
             assert kind.startswith("Array"), (key, annotation, kind)
         else:
             assert kind == expected, (key, annotation, kind)
@@ -123,7 +140,9 @@ def bad_calls(agent: str) -> dict[str, dict]:
         "MaxActions": 8,
     }
     return {
-        "ActionSelected: Field required": {k: v for k, v in good.items() if k != "ActionSelected"},
+        "ActionSelected: is required: the action just taken, 1..MaxActions 8": {
+            k: v for k, v in good.items() if k != "ActionSelected"
+        },
         "Observations: must be a string of digits": {**good, "Observations": "10 1"},
         "ActionSelected: 9 is above MaxActions 8": {**good, "ActionSelected": 9},
     }
@@ -133,7 +152,8 @@ async def test_the_errors_the_guide_quotes_are_what_the_engine_answers(rec, agen
     quoted = set(re.findall(r"`ReceiveError`: `([^`]+)`", GUIDE))
     calls = bad_calls(agent)
     assert quoted == set(calls)
-    await rec.learn({**calls["ActionSelected: Field required"], "ActionSelected": 1})
+    missing = "ActionSelected: is required: the action just taken, 1..MaxActions 8"
+    await rec.learn({**calls[missing], "ActionSelected": 1})
     for text, payload in calls.items():
         field, problem = text.split(": ", 1)
         error = await rec.refused("CallLearningEngine", payload, field)
