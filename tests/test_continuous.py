@@ -249,3 +249,19 @@ async def test_the_bridge_drives_a_box_env_as_continuous_actions_of_several_inst
     assert brain["Step"] == 128 and brain["ModelVersion"] >= 1, brain
     with pytest.raises(ValueError, match="use algorithm ppo"):
         await train_gym(client, "Pendulum-v1", steps=1)
+
+
+def test_the_deviations_go_into_a_checkpoint_s_answer_and_come_back() -> None:
+    from server.common.weights import from_arrays, to_arrays
+
+    hp = hp_of(Algorithm="ppo", MaxActions=0, ContinuousActions=3, Nodes=4)
+    learner = PPOLearner(hp, 2, torch.device("cpu"), seed=0)
+    with torch.no_grad():
+        learner.net.log_std.copy_(torch.tensor([0.1, -0.2, 0.3]))
+    snapshot = learner.weights()
+    again = from_arrays(to_arrays(snapshot), "elu")
+    assert again.weights.log_std.tolist() == pytest.approx([0.1, -0.2, 0.3])
+    # A learner rebuilt from the serving process's snapshot (a lost training process)
+    # explores as the lost one did.
+    restored = PPOLearner(hp, 2, torch.device("cpu"), seed=5, weights=again.weights)
+    assert torch.allclose(restored.net.log_std, learner.net.log_std)

@@ -5,11 +5,17 @@ of the actor for the serving process, checkpoints.
 
 What it does, and why:
 
-- **Networks**: an actor (MaxActions logits) and a critic (one value), separate MLPs of
-  Layers x Nodes, as Stable-Baselines3's ``MlpPolicy`` (no shared layers: the two losses never
-  pull one trunk two ways), with its orthogonal initialisation (hidden gain sqrt 2, the
-  actor's last layer 0.01 so the first policy is near uniform, the critic's 1). The serving
+- **Networks**: an actor (MaxActions logits, then the means of ContinuousActions) and a
+  critic (one value), separate MLPs of Layers x Nodes, as Stable-Baselines3's ``MlpPolicy``
+  (no shared layers: the two losses never pull one trunk two ways), with its orthogonal
+  initialisation (hidden gain sqrt 2, the actor's last layer 0.01 so the first policy is
+  near uniform, the critic's 1). The serving
   process answers from the actor's snapshot: the same NumPy forward pass as a DQN's.
+- **Continuous actions**: a diagonal Gaussian in the policy's -1..1 (its bounds mapped there,
+  ``server/common/continuous.py``), its log standard deviations parameters of their own
+  (state-independent, from 0). A step's log probability is the sum of its discrete and its
+  continuous parts, and so is its entropy. Each transition carries the values it learns from:
+  the unclipped draw behind the answer the game played, or what the game played instead.
 - **Rollout**: the brain's transitions, at most RolloutSteps, of any number of instances
   (NPCs). A round (an update) is asked each time RolloutSteps have arrived. Its old log
   probabilities and values are the networks' at the round's start: those of the policy that
