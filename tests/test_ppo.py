@@ -249,13 +249,39 @@ async def test_a_ppo_brain_resumes_after_a_restart_and_predicts_as_before(
     assert (await steady(rec, agent, timeout=60))["ModelVersion"] > trained["ModelVersion"]
 
 
-async def test_an_image_call_to_a_ppo_brain_is_refused_naming_obs_format(rec) -> None:
+def frame_of(state: int) -> bytes:
+    """A 6 x 6 gray frame: its left half lit in state 0, its right half in state 1."""
+    pixels = np.zeros((6, 6), np.uint8)
+    lit = slice(0, 3) if state == 0 else slice(3, 6)
+    pixels[:, lit] = 255
+    return pixels.tobytes()
+
+
+async def test_a_ppo_brain_learns_from_camera_frames_through_the_cnn_core(rec) -> None:
+    """The bandit of the test above, seen as frames: the state is which half is lit."""
     agent = unique_agent("ppo-eyes")
-    payload = {**ppo_call(agent), "ObsFormat": "raw", "ObsShape": [4, 4], "Observations": bytes(16)}
-    payload.pop("PreviousObservations")
-    ack = await rec.refused("CallLearningEngine", payload, "ObsFormat")
-    assert "PPO brain takes numbers only" in problem_of(ack, "ObsFormat")
-    assert await rec.brain(agent) is None  # nothing was made of it
+    rng = np.random.default_rng(3)
+    keys = {**BANDIT, "ObsFormat": "raw", "ObsShape": [6, 6], "Agent": agent}
+    state, action = int(rng.integers(2)), 1
+    for _ in range(768):
+        nxt = int(rng.integers(2))
+        answer = await rec.learn(
+            {
+                **keys,
+                "ActionSelected": action,
+                "Reward": 1.0 if action == state + 1 else 0.0,
+                "Done": True,
+                "PreviousObservations": frame_of(state),
+                "Observations": frame_of(nxt),
+            }
+        )
+        state, action = nxt, answer["Action"]
+    brain = await rec.brain(agent)
+    assert brain["ObservationFrame"] == [6, 6, 1] and brain["ModelVersion"] >= 8, brain
+    for state in (0, 1):
+        probe = {"Agent": agent, "ObsFormat": "raw", "ObsShape": [6, 6]}
+        greedy = await rec.call("Predict", {**probe, "Observations": frame_of(state)})
+        assert greedy["Action"] == state + 1 and greedy["Probabilities"][state] > 0.8, greedy
 
 
 def test_a_diverged_update_puts_back_both_networks() -> None:

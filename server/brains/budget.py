@@ -18,7 +18,7 @@ from protocol.limits import Limits
 from protocol.wire import FieldProblem, ProtocolError
 from server.common import convspec
 from server.common.encoding import action_width, stacked_shape, uses_convolutions
-from server.common.frames import frame_room
+from server.common.frames import frame_room, rollout_frame_room
 from server.learning.dqn.replay import allocated_bytes
 
 Frame = tuple[int, int, int] | None  # an image brain's frames, (C, H, W); None for an MLP
@@ -81,7 +81,9 @@ def replay_bytes(hp: Hyperparameters, replay_room: int, obs_width: int, frame: F
     if frame is None:
         return allocated_bytes(replay_room, obs_width)
     refs = allocated_bytes(replay_room, hp.frame_stack, np.int64)
-    return refs + frame_room(replay_room) * frame_bytes(frame, obs_width)
+    on_policy = hp.algorithm is Algorithm.PPO  # its ring: two frames a rollout's transition
+    room = rollout_frame_room(replay_room) if on_policy else frame_room(replay_room)
+    return refs + room * frame_bytes(frame, obs_width)
 
 
 def journal_bytes(replay_room: int, obs_width: int, frame: Frame) -> int:

@@ -34,6 +34,7 @@ from protocol.inbound import (
     Predict,
     action_problems,
     check_predict,
+    continuous_problems,
     raise_if,
     resolve_previous,
 )
@@ -315,6 +316,8 @@ class BrainRegistry:
                     "starts (after Done or Truncated)",
                 )
             )
+        stores = previous is not None or held is not None  # else the call starts an episode
+        problems += continuous_problems(call, hp, stores)
         if problems:
             names = ", ".join(p.field for p in problems)
             raise ProtocolError(f"bad CallLearningEngine payload: {names}", problems)
@@ -521,13 +524,7 @@ def _pair_problems(previous: Frame, new: Frame) -> list[FieldProblem]:
 
 
 def _core_problems(hp: Hyperparameters, frame_shape: tuple[int, int, int]) -> list[FieldProblem]:
-    """Convolutions need frames of at least 3 x 3; a PPO brain takes no frames yet."""
-    if hp.algorithm is Algorithm.PPO:
-        problem = (
-            "is an image, and a PPO brain takes numbers only in this engine version: send "
-            "the observation as numbers, or use Algorithm dqn for images"
-        )
-        return [FieldProblem(field="ObsFormat", problem=problem)]
+    """Convolutions need frames of at least 3 x 3."""
     if not uses_convolutions(hp):
         return []
     try:

@@ -37,6 +37,12 @@ def frame_room(capacity: int) -> int:
     return capacity + capacity // FRAME_SLACK + FRAME_ROOM_EXTRA
 
 
+def rollout_frame_room(steps: int) -> int:
+    """Frames an on-policy learner keeps for a rollout of ``steps`` transitions: two each
+    (an episode's first call sends its previous frame too), and the stacks in progress."""
+    return 2 * steps + FRAME_ROOM_EXTRA
+
+
 class FrameHistory:
     """The frames of one episode's current stack, newest last, each with its serial. A new
     episode's stack is its first frame, repeated (as Atari agents start theirs)."""

@@ -17,10 +17,10 @@ import torch
 from torch import nn
 from torch.optim.adam import adam as adam_update
 
-from server.common import convspec
 from server.common.weights import Weights
 from server.learning.dqn import handgrad
 from server.learning.dqn.layers import DuelingHead, NoisyLinear
+from server.learning.shared import frames
 
 _TORCH_VERSION = tuple(int(part) for part in torch.__version__.split(".")[:2])
 
@@ -93,27 +93,11 @@ class ImageQNet(nn.Module):
     def __init__(self, image: tuple[int, int, int], convolutions: bool, rest: int, head: Callable):
         super().__init__()
         self.image = image
-        channels, height, width = image
-        layers: list[nn.Module] = []
-        if convolutions:
-            for layer in convspec.conv_layers(height, width):
-                layers += [
-                    nn.Conv2d(channels, layer.filters, layer.kernel, layer.stride),
-                    nn.ReLU(),
-                ]
-                channels = layer.filters
-            features = math.prod(convspec.output_shape(*image))
-        else:
-            features = math.prod(image)
-        self.convs = nn.Sequential(*layers)
+        self.convs, features = frames.convolutions(image, convolutions)
         self.head = head(features + rest)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        size = math.prod(self.image)
-        pixels = state[:, :size] * (1.0 / 255.0)
-        if len(self.convs):
-            pixels = self.convs(pixels.reshape(-1, *self.image)).flatten(1)
-        return self.head(torch.cat([pixels, state[:, size:]], dim=1))
+        return self.head(frames.features(self.convs, self.image, state))
 
 
 def adam(net: nn.Module, learning_rate: float) -> torch.optim.Adam:
@@ -329,14 +313,7 @@ def snapshot(net: nn.Module, greedy: bool = False) -> Weights:
     Noisy layers give their current noisy weights, or with ``greedy`` their means.
     """
     if isinstance(net, ImageQNet):
-        convs = [m for m in net.convs if isinstance(m, nn.Conv2d)]
-        with torch.no_grad():
-            return snapshot(net.head, greedy)._replace(
-                kernels=tuple(m.weight.detach().cpu().numpy().copy() for m in convs),
-                kernel_biases=tuple(m.bias.detach().cpu().numpy().copy() for m in convs),
-                strides=tuple(int(m.stride[0]) for m in convs),
-                image=tuple(net.image),
-            )
+        return snapshot(net.head, greedy)._replace(**frames.kernel_weights(net.convs, net.image))
     activation = next(
         (name for name, kind in _ACTIVATIONS.items() for m in net if isinstance(m, kind)), "relu"
     )
@@ -372,19 +349,7 @@ def load_snapshot(net: nn.Sequential, weights: Weights) -> None:
     back exactly V + A - mean A = W. Raises ValueError if the shapes differ.
     """
     if isinstance(net, ImageQNet):
-        convs = [m for m in net.convs if isinstance(m, nn.Conv2d)]
-        if len(convs) != len(weights.kernels) or tuple(net.image) != weights.image:
-            raise ValueError(
-                f"weights for frames {weights.image} with {len(weights.kernels)} convolutions, "
-                f"for a network of frames {net.image} with {len(convs)}"
-            )
-        with torch.no_grad():
-            for module, kernel, bias in zip(
-                convs, weights.kernels, weights.kernel_biases, strict=True
-            ):
-                _assign(
-                    module, torch.from_numpy(np.array(kernel)), torch.from_numpy(np.array(bias))
-                )
+        frames.load_kernels(net.convs, net.image, weights)
         return load_snapshot(net.head, weights)
     layers = [m for m in net if isinstance(m, nn.Linear | NoisyLinear | DuelingHead)]
     if len(layers) != len(weights.matrices):

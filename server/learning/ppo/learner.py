@@ -45,10 +45,12 @@ import torch
 from torch import nn
 
 from protocol.hyperparameters import Hyperparameters
-from server.common.encoding import action_width, encode_states
+from server.common.encoding import action_width, encode_states, stacked_shape, uses_convolutions
+from server.common.frames import FrameStore, rollout_frame_room
 from server.common.messages import Frame, Transition
 from server.common.rounds import RoundOutcome, WeightsDiverged
 from server.common.weights import Snapshot, Weights, to_arrays
+from server.learning.shared import frames
 from server.learning.shared.state import adam_arrays, load_adam_arrays, prefixed, unprefixed
 
 _ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh}
@@ -75,21 +77,35 @@ class ActorCritic(nn.Module):
     parameters of their own, state-independent, starting at 0 (a standard deviation of 1:
     half the bounds' width), as SB3's ``log_std_init``."""
 
-    def __init__(self, inputs: int, hp: Hyperparameters):
+    def __init__(self, inputs: int, hp: Hyperparameters, image: tuple[int, int, int] | None = None):
+        """``inputs``: the state's numbers; an image brain's (``image``: its stacked frames'
+        (C, H, W)) are those beside its frames, which go through convolutions that the actor
+        and the critic share (as SB3's CnnPolicy: one feature extractor)."""
         super().__init__()
         self.discrete = hp.max_actions
+        self.image = image
+        if image is not None:
+            self.convs, seen = frames.convolutions(image, uses_convolutions(hp))
+            inputs += seen
         self.actor = _mlp(inputs, hp, hp.max_actions + hp.continuous_actions, 0.01)
         self.critic = _mlp(inputs, hp, 1, 1.0)
         self.log_std = nn.Parameter(torch.zeros(hp.continuous_actions))
 
+    def features(self, states: torch.Tensor) -> torch.Tensor:
+        """What the actor and the critic take: the state, an image brain's frames through the
+        convolutions."""
+        if self.image is None:
+            return states
+        return frames.features(self.convs, self.image, states)
+
     def policy(
-        self, states: torch.Tensor, actions: torch.Tensor, continuous: torch.Tensor
+        self, features: torch.Tensor, actions: torch.Tensor, continuous: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Log probability of each (discrete action index, continuous values) under the
         policy, and each state's entropy: the sums over the action's parts."""
-        out = self.actor(states)
-        log_prob = torch.zeros(len(states), device=states.device)
-        entropy = torch.zeros(len(states), device=states.device)
+        out = self.actor(features)
+        log_prob = torch.zeros(len(features), device=features.device)
+        entropy = torch.zeros(len(features), device=features.device)
         if self.discrete:
             log_probs = torch.log_softmax(out[:, : self.discrete], dim=1)
             log_prob = log_probs.gather(1, actions[:, None]).squeeze(1)
@@ -109,6 +125,7 @@ def actor_weights(net: ActorCritic, activation: str) -> Weights:
     """The actor as the serving process runs it (``server/common/weights.q_values``: logits,
     then means), with its log standard deviations."""
     linears = [m for m in net.actor if isinstance(m, nn.Linear)]
+    convolutions = frames.kernel_weights(net.convs, net.image) if net.image else {}
     with torch.no_grad():
         log_std = net.log_std.detach().cpu().numpy().copy() if len(net.log_std) else None
         return Weights(
@@ -116,6 +133,7 @@ def actor_weights(net: ActorCritic, activation: str) -> Weights:
             tuple(m.bias.detach().cpu().numpy().copy() for m in linears),
             activation,
             log_std=log_std,
+            **convolutions,
         )
 
 
@@ -129,6 +147,8 @@ def load_actor(net: ActorCritic, weights: Weights) -> None:
     log_std = weights.log_std if weights.log_std is not None else np.zeros(0, np.float32)
     if log_std.shape != tuple(net.log_std.shape):
         raise ValueError(f"{log_std.shape} log standard deviations for {tuple(net.log_std.shape)}")
+    if net.image is not None:
+        frames.load_kernels(net.convs, net.image, weights)
     with torch.no_grad():
         for m, w, b in zip(linears, weights.matrices, weights.biases, strict=True):
             m.weight.copy_(torch.from_numpy(np.ascontiguousarray(w.T)))
@@ -202,14 +222,18 @@ class PPOLearner:
         weights: Weights | None = None,
         frame_shape: tuple[int, int, int] | None = None,
     ):
-        if frame_shape is not None:
-            raise ValueError("a PPO brain takes vector observations only (not yet images)")
         self.hp = hp
         self.device = device
         self.rng = np.random.default_rng(seed)
+        # An image brain's frames, kept once by serial; its transitions name them.
+        self.frames = None
+        image = None
+        if frame_shape is not None:
+            self.frames = FrameStore(rollout_frame_room(hp.rollout_steps), frame_shape, obs_width)
+            image = stacked_shape(frame_shape, hp)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            self.net = ActorCritic(obs_width + action_width(hp), hp)
+            self.net = ActorCritic(obs_width + action_width(hp), hp, image)
         if weights is not None:
             load_actor(self.net, weights)
         self.net.to(device)
@@ -225,17 +249,39 @@ class PPOLearner:
         """New tuning (never a new architecture): applies from the next round."""
         if hp.rollout_steps != self.rollout.maxlen:
             self.rollout = collections.deque(self.rollout, maxlen=hp.rollout_steps)
+        room = rollout_frame_room(hp.rollout_steps)
+        if self.frames is not None and room > self.frames.room:
+            self.frames = self.frames.resized(room)
         self.hp = hp
 
     def add(self, transition: Transition) -> None:
         """One transition of the rollout; past RolloutSteps (training fell behind), the
-        oldest leave: they are the furthest from the policy an update would learn."""
-        if isinstance(transition.obs, bytes):
-            transition = transition.unpacked()
-        self.rollout.append(transition)
+        oldest leave: they are the furthest from the policy an update would learn. An image
+        brain's names its states' frames: one whose frames never arrived (dropped while the
+        trainer was behind) is not kept."""
+        if self.frames is None:
+            if isinstance(transition.obs, bytes):
+                transition = transition.unpacked()
+            self.rollout.append(transition)
+            return
+        obs, next_obs = (
+            np.frombuffer(refs, np.int64) if isinstance(refs, bytes) else refs
+            for refs in (transition.obs, transition.next_obs)
+        )
+        if self.frames.holds(obs) and self.frames.holds(next_obs):
+            self.rollout.append(transition._replace(obs=obs, next_obs=next_obs))
 
     def add_frame(self, frame: Frame) -> None:
-        raise ValueError("a PPO brain takes vector observations only (not yet images)")
+        """Keep an image brain's new frame; transitions naming the one it overwrites leave
+        (the ring holds two frames a transition, more than a rollout needs)."""
+        self.frames.add(
+            frame.serial,
+            np.frombuffer(frame.pixels, np.uint8),
+            np.frombuffer(frame.vector, np.float32),
+        )
+        oldest = self.frames.oldest_held()
+        while self.rollout and self.rollout[0].obs.min() < oldest:
+            self.rollout.popleft()
 
     # -- rounds -----------------------------------------------------------------------------
 
@@ -260,6 +306,9 @@ class PPOLearner:
         done = np.array([t.done for t in taken], np.float32)
         ends = np.array([t.done or t.truncated for t in taken])
         instance = np.array([t.instance for t in taken], np.int64)
+        follows = continuations(instance, obs, next_obs, ends)  # on frame serials, if images
+        if self.frames is not None:
+            obs, next_obs = self.frames.states(obs), self.frames.states(next_obs)
         states = torch.from_numpy(encode_states(obs, last_action, hp)).to(self.device)
         next_states = torch.from_numpy(encode_states(next_obs, next_last, hp)).to(self.device)
         actions = torch.from_numpy(np.maximum(action - 1, 0)).to(self.device)
@@ -267,10 +316,10 @@ class PPOLearner:
             np.array([t.continuous for t in taken], np.float32).reshape(len(taken), -1)
         ).to(self.device)
         with torch.no_grad():
-            values = self.net.critic(states).squeeze(1).cpu().numpy()
-            next_values = self.net.critic(next_states).squeeze(1).cpu().numpy()
-            old_log_probs, _ = self.net.policy(states, actions, continuous)
-        follows = continuations(instance, obs, next_obs, ends)
+            seen = self.net.features(states)
+            values = self.net.critic(seen).squeeze(1).cpu().numpy()
+            next_values = self.net.critic(self.net.features(next_states)).squeeze(1).cpu().numpy()
+            old_log_probs, _ = self.net.policy(seen, actions, continuous)
         found = advantages(reward, values, next_values, done, follows, hp.gamma, hp.gae_lambda)
         rate = hp.learning_rate * hp.learning_rate_decay**self.rounds
         for group in self.optimizer.param_groups:
@@ -302,13 +351,14 @@ class PPOLearner:
         advantage = round_.advantages[index]
         if len(advantage) > 1:
             advantage = (advantage - advantage.mean()) / (advantage.std() + 1e-8)
-        log_prob, entropy = self.net.policy(states, actions, round_.continuous[index])
+        seen = self.net.features(states)
+        log_prob, entropy = self.net.policy(seen, actions, round_.continuous[index])
         ratio = torch.exp(log_prob - round_.old_log_probs[index])
         surrogate = torch.min(
             ratio * advantage, torch.clamp(ratio, 1 - hp.clip_range, 1 + hp.clip_range) * advantage
         )
         value_loss = torch.nn.functional.mse_loss(
-            self.net.critic(states).squeeze(1), round_.returns[index]
+            self.net.critic(seen).squeeze(1), round_.returns[index]
         )
         loss = -surrogate.mean() + hp.value_coef * value_loss - hp.entropy_coef * entropy.mean()
         if not torch.isfinite(loss):
