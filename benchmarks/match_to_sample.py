@@ -12,6 +12,7 @@ Prints three tables (one run, one machine, one engine):
     python benchmarks/match_to_sample.py --seeds 2 --explore 70 --budgets 70 --tabular-seeds 5
     python benchmarks/match_to_sample.py --no-curve --set NSteps=3   # one option, ablated
     python benchmarks/match_to_sample.py --brains-bar A B --seeds 20   # the 160-brain bar
+    python benchmarks/match_to_sample.py --ppo    # the curve for a PPO brain beside the DQN's
 
 A brain seeds its network from its agent name, so ``--brains-bar`` plays the bar on every world
 variant under each set of names it is given, and prints the count over all of them.
@@ -40,11 +41,23 @@ from clients.tabular import run_tabular  # noqa: E402
 from protocol.hyperparameters import (  # noqa: E402
     NEUROSTUDIO_PROFILE,
     ActionEncoding,
+    Algorithm,
     Hyperparameters,
     ObsEncoding,
 )
 
 SUCCESS = 14  # of the 15 rewards 30 exploitation steps can earn
+# A PPO brain for the curve's short budgets (--ppo): the blueprint's keys with Algorithm ppo,
+# an update every 32 moves, one minibatch of them, and a little entropy bonus; it explores by
+# playing its own answers (drawn from its policy), since it learns on-policy.
+PPO_CHANGES = {
+    "algorithm": Algorithm.PPO,
+    "rollout_steps": 32,
+    "mini_batch_size": 32,
+    "epochs": 10,
+    "learning_rate": 0.003,
+    "entropy_coef": 0.01,
+}
 
 
 async def engine_seeds(
@@ -54,6 +67,7 @@ async def engine_seeds(
     label: str,
     overrides: dict,
     variant: str = "cone",
+    policy_explores: bool = False,
     **hp_changes,
 ) -> list[int]:
     """Exploitation rewards per seed; the seeds play at once, each with a brain of its own.
@@ -72,6 +86,7 @@ async def engine_seeds(
                     agent=f"{label}-{variant}-e{explore}-s{seed}",
                     hyperparameters=hp,
                     variant=variant,
+                    policy_explores=policy_explores,
                 )
                 for seed in seeds
             )
@@ -121,6 +136,11 @@ def main() -> int:
     parser.add_argument("--budgets", type=int, nargs="+", default=[50, 100, 150, 200, 304])
     parser.add_argument("--no-curve", action="store_true", help="only the bar at 304")
     parser.add_argument("--encodings", action="store_true", help="also compare the encodings")
+    parser.add_argument(
+        "--ppo",
+        action="store_true",
+        help="the curve also for a PPO brain that explores by playing its own answers",
+    )
     parser.add_argument("--tabular-seeds", type=int, default=100)
     parser.add_argument(
         "--variant",
@@ -158,8 +178,10 @@ def main() -> int:
 
         if not args.no_curve:
             print("# Success rate against the exploration budget")
+            ppo_column = f" | PPO, its own exploration ({args.seeds} seeds)" if args.ppo else ""
             print(
-                f"explorations | engine ({args.seeds} seeds) | tabular ({args.tabular_seeds} seeds)"
+                f"explorations | engine ({args.seeds} seeds) | tabular ({args.tabular_seeds} "
+                f"seeds){ppo_column}"
             )
             for budget in args.budgets:
                 ours = bar if budget == args.explore else None
@@ -167,7 +189,22 @@ def main() -> int:
                     engine_seeds(engine.url, seeds, budget, "curve", overrides, args.variant)
                 )
                 theirs = tabular_seeds(range(args.tabular_seeds), budget)
-                print(f"{budget:12d} | {summary(ours)} | {summary(theirs)}")
+                row = f"{budget:12d} | {summary(ours)} | {summary(theirs)}"
+                if args.ppo:
+                    ppo = asyncio.run(
+                        engine_seeds(
+                            engine.url,
+                            seeds,
+                            budget,
+                            "ppo",
+                            overrides,
+                            args.variant,
+                            policy_explores=True,
+                            **PPO_CHANGES,
+                        )
+                    )
+                    row += f" | {summary(ppo)}"
+                print(row)
             print()
 
         if args.encodings:

@@ -69,9 +69,12 @@ async def run_match_to_sample(
     display: bool = False,
     out: Callable[[str], None] = print,
     variant: str = "cone",
+    policy_explores: bool = False,
 ) -> DemoResult:
     """Play one seed: ``explore_steps`` random moves, then ``exploit_steps`` predicted ones,
-    in the world ``variant`` (``clients.match_to_sample.VARIANTS``)."""
+    in the world ``variant`` (``clients.match_to_sample.VARIANTS``). ``policy_explores``:
+    the exploration plays the engine's answers instead (a PPO brain's, drawn from its
+    policy: it learns from its own actions), all but the first move."""
     agent = agent or f"MatchToSample-{seed}"
     hp = hyperparameters or blueprint_hyperparameters()
     world = MatchToSampleWorld(seed, variant)
@@ -81,7 +84,8 @@ async def run_match_to_sample(
     for i in range(explore_steps + exploit_steps):
         phase = "explore" if i < explore_steps else "exploit"
         if phase == "explore":
-            action = random_action(rng)
+            explores_itself = policy_explores and prediction is not None
+            action = prediction.action if explores_itself else random_action(rng)
         else:
             if lockstep and prediction is not None:
                 await engine.wait_for_training(prediction)
