@@ -110,6 +110,41 @@ async def test_an_engine_trains_on_ray_learners_and_its_restart_resumes_the_brai
     await rec.disconnect()
 
 
+async def test_a_ppo_brain_with_continuous_actions_trains_on_a_ray_learner(engines) -> None:
+    """A PPO brain's rollout, update and weights cross the cluster as a DQN brain's do."""
+    engine = engines()
+    rec = await Recorder(engine.url).connect()
+    agent = unique_agent("ray-ppo")
+    keys = {
+        "Agent": agent,
+        "Algorithm": "ppo",
+        "MaxActions": 0,
+        "ContinuousActions": 1,
+        "ActionLow": 0,
+        "ActionHigh": 10,
+        "RolloutSteps": 8,
+        "MiniBatchSize": 4,
+        "Instance": "Hero",
+    }
+    answer = await rec.learn({**keys, "Reward": 0.0, "Observations": [0.0]})
+    for i in range(8):
+        played = answer["ContinuousAction"]
+        answer = await rec.learn(
+            {
+                **keys,
+                "ContinuousActionSelected": played,
+                "Reward": -abs(played[0] - 7.0),
+                "Observations": [float(i % 3)],
+            }
+        )
+    loss = await rec.next("ReceiveLoss", timeout=LEARNER_S)
+    assert loss["Agent"] == agent and loss["ModelVersion"] == 1 and loss["Epochs"] >= 2
+    greedy = await rec.call("Predict", {"Agent": agent, "Observations": [1.0]})
+    assert greedy["ModelVersion"] == 1 and 0.0 <= greedy["ContinuousAction"][0] <= 10.0
+    assert "Action" not in greedy
+    await rec.disconnect()
+
+
 async def test_a_killed_learner_actor_is_restarted_and_its_brains_learn_again(
     engines, ray_head
 ) -> None:
