@@ -139,7 +139,8 @@ def main() -> int:
     parser.add_argument(
         "--ppo",
         action="store_true",
-        help="the curve also for a PPO brain that explores by playing its own answers",
+        help="the curve also for a PPO brain that explores by playing its own answers, and "
+        "for one that learns from the game's random exploration",
     )
     parser.add_argument("--tabular-seeds", type=int, default=100)
     parser.add_argument(
@@ -178,7 +179,12 @@ def main() -> int:
 
         if not args.no_curve:
             print("# Success rate against the exploration budget")
-            ppo_column = f" | PPO, its own exploration ({args.seeds} seeds)" if args.ppo else ""
+            ppo_column = (
+                f" | PPO, its own exploration ({args.seeds} seeds) | PPO, the game's random "
+                f"exploration ({args.seeds} seeds)"
+                if args.ppo
+                else ""
+            )
             print(
                 f"explorations | engine ({args.seeds} seeds) | tabular ({args.tabular_seeds} "
                 f"seeds){ppo_column}"
@@ -190,16 +196,17 @@ def main() -> int:
                 )
                 theirs = tabular_seeds(range(args.tabular_seeds), budget)
                 row = f"{budget:12d} | {summary(ours)} | {summary(theirs)}"
-                if args.ppo:
+                for own in (True, False) if args.ppo else ():
+                    # The game's random moves are all departures from the policy's answers.
                     ppo = asyncio.run(
                         engine_seeds(
                             engine.url,
                             seeds,
                             budget,
-                            "ppo",
+                            "ppo" if own else "ppo-random",
                             overrides,
                             args.variant,
-                            policy_explores=True,
+                            policy_explores=own,
                             **PPO_CHANGES,
                         )
                     )
