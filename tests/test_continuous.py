@@ -104,6 +104,9 @@ def test_a_clipped_answer_played_back_is_learnt_as_the_sample_behind_it() -> Non
         [add] = [m for m in brain.messages if isinstance(m, Add)]
         assert add.transition.continuous == pytest.approx(proposed)
         assert add.transition.action == 0  # no discrete action
+        # The answering policy's probability of it (no weights yet: mean 0, deviation 1).
+        gaussian = -0.5 * proposed[0] ** 2 - 0.5 * math.log(2 * math.pi)
+        assert add.transition.log_prob == pytest.approx(gaussian)
     assert clipped  # a standard deviation of 1 goes past the bounds about a third of the time
     # The game played something else (a scripted override): learnt as what it played.
     brain.answer(features, 0, trajectory, "npc")
@@ -111,6 +114,7 @@ def test_a_clipped_answer_played_back_is_learnt_as_the_sample_behind_it() -> Non
     brain.observe(call([3.0]), trajectory, features, features)
     [add] = [m for m in brain.messages if isinstance(m, Add)]
     assert add.transition.continuous == pytest.approx((0.5,))
+    assert add.transition.log_prob is None  # a departure: the learner's policy stands in
 
 
 # -- through a real engine ------------------------------------------------------------------

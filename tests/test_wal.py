@@ -5,11 +5,13 @@ process was up, and an image brain's training process killed after a checkpoint.
 
 import asyncio
 import contextlib
+import json
 import logging
 import os
 import signal
 import struct
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -371,3 +373,23 @@ def test_a_flush_that_ends_after_its_brain_was_deleted_leaves_nothing(store) -> 
 
     asyncio.run(flush_during_delete())
     assert not store.folder("v").exists() and not store.on_disk("v")
+
+
+def test_a_ppo_transition_s_fields_survive_a_segment_and_older_rows_read_as_before() -> None:
+    from server.common.messages import Add, Transition
+
+    obs = np.array([1.0, 2.0], np.float32).tobytes()
+    full = Transition(obs, 0, 0, 1.5, obs, False, None, 1, 7, True, (0.25, -1.5), -2.25)
+    entries, _ = wal.decode(wal.encode([wal.Entry(1, Add("b", 1, full))], {}))
+    assert entries[0].message.transition == full
+    # A row of a journal written before continuous actions (12 fields): their defaults.
+    data = wal.encode([wal.Entry(1, Add("b", 1, full))], {})
+    head_at = len(wal.MAGIC) + 4
+    (length,) = struct.unpack("<I", data[len(wal.MAGIC) : head_at])
+    head = json.loads(data[head_at : head_at + length])
+    head["entries"][0] = head["entries"][0][:12]
+    table = json.dumps(head).encode()
+    body = wal.MAGIC + struct.pack("<I", len(table)) + table + data[head_at + length : -4]
+    older = body + struct.pack("<I", zlib.crc32(body))
+    [entry], _ = wal.decode(older)
+    assert entry.message.transition == full._replace(continuous=(), log_prob=None)

@@ -12,6 +12,7 @@ process was lost) has a generation of its own; answers for an older one are igno
 """
 
 import collections
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -67,6 +68,9 @@ def _softmax(logits: np.ndarray) -> np.ndarray:
         return np.full(len(logits), 1.0 / len(logits))
     shifted = np.exp(logits - logits.max(), dtype=np.float64)
     return shifted / shifted.sum()
+
+
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
 def _finite(values: np.ndarray) -> np.ndarray:
@@ -300,6 +304,9 @@ class Brain:
             instance=trajectory.number,
             truncated=call.truncated,
             continuous=self._continuous_played(call, trajectory),
+            log_prob=trajectory.proposed_log_prob
+            if self._played_proposal(call, trajectory)
+            else None,
         )
         ends = call.done or call.truncated
         cut = self.hp.n_step_cut and call.action_selected != trajectory.answered
@@ -327,6 +334,15 @@ class Brain:
         if answered is not None and same_values(played, answered, self.hp):
             return trajectory.proposed
         return tuple(from_bounds(played, self.hp).tolist())
+
+    def _played_proposal(self, call: CallLearningEngine, trajectory: Trajectory) -> bool:
+        """Whether the game played, mid-episode, the action a PPO brain's last answer to this
+        NPC drew: its transition then carries the probability the answering policy gave it."""
+        if trajectory.proposed_log_prob is None:
+            return False
+        return not self.departed(call, trajectory) and (
+            trajectory.last_observations is not None or trajectory.history is not None
+        )
 
     def departed(self, call: CallLearningEngine, trajectory: Trajectory) -> bool:
         """Whether the game played another action than the one proposed to this NPC,
@@ -474,16 +490,20 @@ class Brain:
         hp, rng = self.hp, self._explore_rng
         logits = out[: hp.max_actions]
         action = continuous = None
+        log_prob = 0.0  # of the draw, under the policy that answers: its update's old one
         if hp.max_actions:
-            action = int(rng.choice(hp.max_actions, p=_softmax(logits))) + 1
+            probabilities = _softmax(logits)
+            action = int(rng.choice(hp.max_actions, p=probabilities)) + 1
+            log_prob += math.log(max(probabilities[action - 1], 1e-300))
         if hp.continuous_actions:
             weights = self.snapshot.weights if self.snapshot is not None else None
             log_std = weights.log_std if weights is not None else None
-            std = np.exp(_finite(log_std)) if log_std is not None else 1.0
-            continuous = _finite(out[hp.max_actions :]) + std * rng.standard_normal(
-                hp.continuous_actions
-            )
+            log_std = _finite(log_std) if log_std is not None else np.zeros(hp.continuous_actions)
+            noise = rng.standard_normal(hp.continuous_actions)
+            continuous = _finite(out[hp.max_actions :]) + np.exp(log_std) * noise
+            log_prob += float(np.sum(-0.5 * noise * noise - log_std - _HALF_LOG_2PI))
         prediction = self._prediction(out, action, continuous)
+        trajectory.proposed_log_prob = log_prob
         if continuous is not None:
             trajectory.proposed = tuple(continuous.tolist())
             trajectory.answered_values = tuple(prediction.continuous_action)

@@ -37,6 +37,8 @@ class Trajectory:
     # them (server/common/continuous.py): what the transition learns from if they are played.
     answered_values: tuple[float, ...] | None = None
     proposed: tuple[float, ...] | None = None
+    # A PPO brain's: the log probability its policy gave the whole of its last answer.
+    proposed_log_prob: float | None = None
     episode_return: float = 0.0
     episode_length: int = 0
 
@@ -45,7 +47,7 @@ class Trajectory:
         self.nstep.clear()
         self.history = None
         self.answered = None
-        self.answered_values = self.proposed = None
+        self.answered_values = self.proposed = self.proposed_log_prob = None
 
 
 class Instances:

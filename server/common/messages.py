@@ -54,6 +54,10 @@ class Transition(NamedTuple):
     # The continuous actions' values, in the policy's -1..1 (server/common/continuous.py):
     # the unclipped sample behind an answer the game played, else what it played instead.
     continuous: tuple[float, ...] = ()
+    # The log probability the answering policy gave the action played (an on-policy
+    # learner's old one), where the game played what that policy drew; None: the learner's
+    # own policy at its update's start stands in (a departure, a journal of before this).
+    log_prob: float | None = None
 
     def packed(self) -> "Transition":
         """For the pipe: the observations as float32 bytes, which pickle in about a tenth of

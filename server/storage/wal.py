@@ -235,6 +235,7 @@ def encode(entries: list[Entry], counters: dict[str, int]) -> bytes:
                     int(t.instance),
                     bool(t.truncated),
                     [float(value) for value in t.continuous],
+                    None if t.log_prob is None else float(t.log_prob),
                 ]
             )
             blobs += [bytes(t.obs), bytes(t.next_obs)]
@@ -270,7 +271,7 @@ def decode(data: bytes) -> tuple[list[Entry], dict[str, int]]:
                 _, number, last_action, action, reward, done, next_last, steps, n_obs, n_next = row[
                     :10
                 ]
-                instance, truncated, continuous = _later_fields(row)
+                instance, truncated, continuous, log_prob = _later_fields(row)
                 obs, next_obs = body[at : at + n_obs], body[at + n_obs : at + n_obs + n_next]
                 at += n_obs + n_next
                 transition = Transition(
@@ -285,6 +286,7 @@ def decode(data: bytes) -> tuple[list[Entry], dict[str, int]]:
                     int(instance),
                     bool(truncated),
                     tuple(float(value) for value in continuous),
+                    None if log_prob is None else float(log_prob),
                 )
                 entries.append(Entry(int(number), Add(agent, 0, transition)))
     except (KeyError, TypeError, ValueError, IndexError) as error:
@@ -294,12 +296,12 @@ def decode(data: bytes) -> tuple[list[Entry], dict[str, int]]:
     return entries, {key: int(value) for key, value in counters.items()}
 
 
-def _later_fields(row: list) -> tuple[int, bool, list]:
+def _later_fields(row: list) -> tuple[int, bool, list, float | None]:
     """A transition row's fields added since the first format, or their defaults where the
     row was written before them: (instance, truncated) came with PPO, then continuous
-    actions."""
-    defaults = (0, False, [])
-    later = tuple(row[10:13])
+    actions, then the answering policy's log probability."""
+    defaults = (0, False, [], None)
+    later = tuple(row[10:14])
     return later + defaults[len(later) :]
 
 

@@ -18,12 +18,13 @@ What it does, and why:
   the unclipped draw behind the answer the game played, or what the game played instead.
 - **Rollout**: the brain's transitions, at most RolloutSteps, of any number of instances
   (NPCs). A round (an update) is asked each time RolloutSteps have arrived. Its old log
-  probabilities and values are the networks' at the round's start: those of the policy that
-  answered while the game waits for each update (the Gym bridge, Lockstep). A real-time game
-  plays on during an update, with the policy before it, and the snapshot may skip an update
-  while another is queued: those transitions' ratios start away from 1, and PPO's clip
-  bounds what that costs. (Carrying the answering policy's probability with each
-  transition would make them exact: not done yet.)
+  probabilities are those of the policy that answered: each transition whose action the game
+  played as drawn carries the log probability the serving process's snapshot gave it, so a
+  real-time game that plays on during an update (with the policy before it, or one an
+  update behind) still has exact ratios. A departure (the game's own action) has none: the
+  learner's policy at the round's start stands in, as it does for every transition when the
+  game waits for each update (the Gym bridge, Lockstep: then the two are the same policy).
+  The values are the critic's at the round's start.
 - **GAE** (lambda) per instance, in arrival order: a transition's advantage takes the next
   one's only where that one continues its trajectory (the same instance, from the state this
   one reached, no Done or Truncated between). Done does not bootstrap; Truncated, or a
@@ -319,7 +320,15 @@ class PPOLearner:
             seen = self.net.features(states)
             values = self.net.critic(seen).squeeze(1).cpu().numpy()
             next_values = self.net.critic(self.net.features(next_states)).squeeze(1).cpu().numpy()
-            old_log_probs, _ = self.net.policy(seen, actions, continuous)
+            learners, _ = self.net.policy(seen, actions, continuous)
+        # The answering policy's, where the transition carries it (the game played its draw):
+        # PPO's ratio is then exact for a game that played on while an update ran.
+        carried = np.array([np.nan if t.log_prob is None else t.log_prob for t in taken])
+        old_log_probs = torch.where(
+            torch.from_numpy(np.isnan(carried)).to(self.device),
+            learners,
+            torch.from_numpy(carried.astype(np.float32)).to(self.device),
+        )
         found = advantages(reward, values, next_values, done, follows, hp.gamma, hp.gae_lambda)
         rate = hp.learning_rate * hp.learning_rate_decay**self.rounds
         for group in self.optimizer.param_groups:
