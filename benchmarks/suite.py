@@ -30,6 +30,11 @@ Each Gym task is played at one pace or both (``--pace``), a column each:
     python benchmarks/suite.py --tasks catch-raw catch-png --pace free
     python benchmarks/suite.py --quick              # a smoke run: every task, tiny budgets
     python benchmarks/suite.py --set TargetUpdate=100   # one engine key on every brain
+    python benchmarks/suite.py --tasks CartPole-v1 --algorithm ppo   # PPO brains, as a game
+
+With ``--algorithm ppo`` a Gym task's brain is a PPO brain, sent only the game's keys
+(clients/gym_bridge.py, PPO_GAME_SETTINGS: Algorithm, the task's gamma and a 2 x 64 network):
+the engine's PPO defaults do the rest, and the game plays the answers, drawn from the policy.
 
 A Gym task's seeds play one after another, each on an engine of its own (per pace), whose
 training process is ready before the game's first step (a smoke run shares one engine);
@@ -254,9 +259,11 @@ def gym_header(paces: tuple[str, ...]) -> str:
 async def gym_seed(url: str, task: GymTask, seed: int, pace: str, args, overrides: dict):
     """One seed at one pace: the result, and the brain's status after its last step."""
     budget = args.steps or task.steps
-    agent = f"suite-{task.name}-{pace}-s{seed}"
+    agent = f"suite-{args.algorithm}-{task.name}-{pace}-s{seed}"
     # Lockstep is the engine's: the game sends the key and never waits on its side.
     keys = {"Lockstep": args.lockstep, **overrides} if pace == "lockstep" else overrides
+    ppo = args.algorithm == "ppo"  # it plays the answers, drawn from its policy
+    exploring = ClientExploration(steps=min(CLIENT_EXPLORATION_STEPS, budget // 2))
     async with EngineClient(url, timeout=300) as engine:
         result = await train_gym(
             engine,
@@ -268,8 +275,11 @@ async def gym_seed(url: str, task: GymTask, seed: int, pace: str, args, override
             overrides=keys,
             agent=agent,
             lockstep=False,
-            client_exploration=ClientExploration(steps=min(CLIENT_EXPLORATION_STEPS, budget // 2)),
+            client_exploration=None if ppo else exploring,
             obs_format=task.obs_format,
+            algorithm=args.algorithm,
+            as_game=True,
+            envs=1,
         )
         [brain] = (await engine.status(agent)).brains
     return result, brain
@@ -380,6 +390,13 @@ def main() -> int:
         "its answer waits",
     )
     parser.add_argument("--quick", action="store_true", help="a smoke run: tiny budgets")
+    parser.add_argument(
+        "--algorithm",
+        choices=["dqn", "ppo"],
+        default="dqn",
+        help="the Gym tasks' brains: dqn (the game explores by itself, GAME_SETTINGS) or ppo "
+        "(the game plays the answers, PPO_GAME_SETTINGS: the engine's PPO defaults)",
+    )
     add_set_option(parser, "an engine key on top of every brain's, for ablations")
     args = parser.parse_args()
     args.paces = PACES if args.pace == "both" else (args.pace,)
@@ -391,7 +408,10 @@ def main() -> int:
     if unknown:
         parser.error(f"unknown tasks {sorted(unknown)}: {[MATCH_TO_SAMPLE, *GYM_TASKS]}")
     changed = ", ".join(f"{k}={v}" for k, v in overrides.items()) or "none"
-    print(f"suite.py: the engine's defaults; keys set on top: {changed}")
+    print(
+        f"suite.py: the engine's defaults, Gym tasks' brains {args.algorithm}; keys set on "
+        f"top: {changed}"
+    )
     lines = []
     if MATCH_TO_SAMPLE in args.tasks:
         print(MTS_HEADER)

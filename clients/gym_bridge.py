@@ -168,6 +168,12 @@ GAME_SETTINGS = {
 }
 
 
+# What a game would plausibly send a PPO brain for a control task of its own: the algorithm,
+# its task's gamma and network, nothing else (the engine's PPO defaults do the rest). It
+# plays the answers, which are drawn from the policy: no exploration of its own.
+PPO_GAME_SETTINGS = {"Algorithm": "ppo", "Gamma": 0.99, "Nodes": 64, "Layers": 2}
+
+
 @dataclass(frozen=True)
 class ClientExploration:
     """Epsilon-greedy on the game's side: a random action with probability epsilon, which
@@ -370,6 +376,7 @@ async def train_gym(
     obs_format: str | None = None,
     envs: int | None = None,
     algorithm: str = "dqn",
+    as_game: bool = False,
 ) -> GymResult:
     """Train ``env_id`` for ``steps`` environment steps; evaluate greedily along the way.
     ``envs`` copies of it step together, each an Instance of the one brain (steps count all
@@ -379,9 +386,10 @@ async def train_gym(
     The engine's keys are the bridge's, then ``settings`` (by default the zoo's for
     ``env_id``), then ``overrides`` on top of them. With ``client_exploration`` the client
     plays as a game would instead: it explores by itself and sends ``settings`` (by default
-    GAME_SETTINGS) and ``overrides`` only. An image environment's frames go one a step,
-    ``obs_format`` ``raw`` (the default) or ``png``, the previous one only where an episode
-    starts (the engine stacks them: protocol 1.1).
+    GAME_SETTINGS) and ``overrides`` only; ``as_game`` sends only those too, and plays the
+    engine's answers (a PPO brain's way: PPO_GAME_SETTINGS). An image environment's frames
+    go one a step, ``obs_format`` ``raw`` (the default) or ``png``, the previous one only
+    where an episode starts (the engine stacks them: protocol 1.1).
     """
     if algorithm == "ppo" and client_exploration is not None:
         raise ValueError(
@@ -404,10 +412,10 @@ async def train_gym(
             "discrete ones only; use algorithm ppo (--algorithm ppo)"
         )
     agent = agent or f"gym-{env_id.replace('/', '-')}-s{seed}"  # agent names have no slash
-    if client_exploration is None:
-        keys = {**bridge, **(settings or zoo)}
+    if as_game or client_exploration is not None:
+        keys = dict(settings or (PPO_GAME_SETTINGS if algorithm == "ppo" else GAME_SETTINGS))
     else:
-        keys = dict(settings or GAME_SETTINGS)
+        keys = {**bridge, **(settings or zoo)}
     hp = hyperparameter_payload({**keys, **(overrides or {})}, **kind.keys)
     rng = np.random.default_rng(seed)
 

@@ -439,13 +439,15 @@ class Hyperparameters(WireModel):
         return "RolloutSteps" if self.algorithm is Algorithm.PPO else "BufferSize"
 
     @property
-    def round_samples(self) -> int:
-        """Transitions one epoch of a round computes on: a batch, or a PPO brain's rollout."""
-        return self.rollout_steps if self.algorithm is Algorithm.PPO else self.batch_size
+    def step_samples(self) -> int:
+        """Transitions one gradient step computes on: a batch, or a PPO brain's minibatch
+        (its update takes RolloutSteps / MiniBatchSize of them a pass, a time slice at a
+        time between the other brains' work, so a step is what the round budget weighs)."""
+        return self.mini_batch_size if self.algorithm is Algorithm.PPO else self.batch_size
 
     @property
     def samples_key(self) -> str:
-        return "RolloutSteps" if self.algorithm is Algorithm.PPO else "BatchSize"
+        return "MiniBatchSize" if self.algorithm is Algorithm.PPO else "BatchSize"
 
     @property
     def bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:

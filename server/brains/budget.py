@@ -107,17 +107,20 @@ def cost_of(
     parameters = parameter_count(hp, obs_width, frame)
     replay = replay_bytes(hp, replay_room, obs_width, frame)
     inputs = obs_width + action_width(hp)
-    samples = hp.round_samples
+    samples = hp.step_samples
     round_cost = hp.epochs * samples * parameters
     # A round's batch: its observations and states, and each layer's activations and their
-    # gradients, forward and backward.
+    # gradients, forward and backward; a PPO brain's update holds its rollout's states too.
     batch = samples * (2 * (obs_width + inputs) + 4 * (hp.layers * hp.nodes + hp.max_actions))
+    held = hp.rollout_steps if hp.algorithm is Algorithm.PPO else 0
+    batch += held * 2 * inputs
     if frame is not None:
         _, multiply_adds, features = _convolutions(hp, frame)
         # Convolutions cost far more than their parameters: a round counts multiply-adds.
         round_cost = hp.epochs * samples * (multiply_adds + parameters)
         pixels = math.prod(stacked_shape(frame, hp))
         batch += samples * 2 * (3 * pixels + 4 * features)  # states, convs' activations
+        batch += held * 2 * pixels
     memory = (
         replay
         + (journal_bytes(replay_room, obs_width, frame) if journal else 0)
@@ -158,7 +161,7 @@ def check_brain(
             )
         )
     elif cost.round_cost > limits.max_round_cost:
-        samples, key = hp.round_samples, hp.samples_key
+        samples, key = hp.step_samples, hp.samples_key
         per_state = cost.round_cost // (hp.epochs * samples)
         epochs = limits.max_round_cost // (samples * per_state)
         room = (
