@@ -543,6 +543,14 @@ def resolve_hyperparameters(
         resolved = resolved.model_copy(
             update={n: getattr(DEFAULT_HYPERPARAMETERS, n) for n in owned}
         )
+    if resolved.continuous_actions == 0:
+        # Bounds of continuous actions no longer there: they go, unless this message sent
+        # them (then they are refused: they bound nothing).
+        sent = {_ALIASES.get(key) for key in given}
+        stale = [n for n in ("action_low", "action_high") if n not in sent]
+        resolved = resolved.model_copy(
+            update={n: getattr(DEFAULT_HYPERPARAMETERS, n) for n in stale}
+        )
     for excess in _above_limits(resolved, limits):
         problem = f"{excess.value} is above this engine's limit of {excess.bound}"
         if excess.unit:

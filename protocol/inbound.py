@@ -283,8 +283,10 @@ class CallLearningEngine(ImageFields):
         lambda value, info: None if value is None else _parse_observation(value, info)
     )
     _previous_vector = field_validator("previous_vector_observations", mode="before")(_parse_vector)
+    # Empty: none yet (a blueprint's struct always sends its array, empty on an episode's
+    # first call).
     _continuous = field_validator("continuous_action_selected", mode="before")(
-        lambda value: None if value is None else _parse_values(value)
+        lambda value: None if value is None or value in ([], ()) else _parse_values(value)
     )
 
 

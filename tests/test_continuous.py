@@ -269,3 +269,59 @@ def test_the_deviations_go_into_a_checkpoint_s_answer_and_come_back() -> None:
     # explores as the lost one did.
     restored = PPOLearner(hp, 2, torch.device("cpu"), seed=5, weights=again.weights)
     assert torch.allclose(restored.net.log_std, learner.net.log_std)
+
+
+def test_a_brain_turns_its_continuous_actions_off_and_its_bounds_go_with_them() -> None:
+    steering = hp_of(**STEER, ActionLow=[-2, -2], ActionHigh=3)
+    off = resolve_hyperparameters(steering, {"ContinuousActions": 0, "MaxActions": 4}, LIMITS)
+    assert (off.action_low, off.action_high) == ((-1.0,), (1.0,))  # the defaults again
+    # Sent with it, they bound nothing: refused by name.
+    found = refused(steering, {"ContinuousActions": 0, "MaxActions": 4, "ActionLow": 0})
+    assert "has none" in found["ActionLow"]
+
+
+def test_an_empty_continuous_action_selected_starts_an_episode_as_none_does() -> None:
+    assert call([]).continuous_action_selected is None
+
+
+def test_the_draw_is_learnt_from_only_where_the_transition_starts_from_its_answer() -> None:
+    hp = hp_of(Algorithm="ppo", MaxActions=0, ContinuousActions=1)
+    brain = Brain("b", hp, 1, 0, generations())
+    trajectory, _ = brain.trajectory("npc")
+    here, elsewhere = np.array([0.5], np.float32), np.array([0.9], np.float32)
+    brain.observe(call(None), trajectory, None, here)
+    [value] = brain.answer(here, 0, trajectory, "npc").continuous_action
+    brain.messages.clear()
+    # The game sends another previous state than the one it was answered in: what it
+    # played is learnt as played, with no probability of an answer that was not for it.
+    brain.observe(call([value]), trajectory, elsewhere, here)
+    [add] = [m for m in brain.messages if isinstance(m, Add)]
+    assert add.transition.log_prob is None
+    assert add.transition.continuous == pytest.approx(tuple(from_bounds((value,), hp)))
+
+
+def test_a_ppo_image_brain_drops_what_names_frames_its_ring_has_lost() -> None:
+    from server.common.messages import Frame, Transition
+
+    hp = hp_of(Algorithm="ppo", MaxActions=2, RolloutSteps=8, MiniBatchSize=4, Core="mlp")
+    learner = PPOLearner(hp, 0, torch.device("cpu"), 0, frame_shape=(1, 3, 3))
+    room = learner.frames.room
+
+    def step(serial: int) -> Transition:
+        refs = np.array([serial - 1]), np.array([serial])
+        return Transition(refs[0], 0, 1, 1.0, refs[1], False, instance=serial)
+
+    for serial in range(room - 10):
+        learner.add_frame(Frame("b", 1, serial, bytes([serial % 256]) * 9, b""))
+    learner.add(step(room - 11))  # a busy NPC's, first in the rollout
+    learner.add(step(1))  # an idle NPC's, naming frames 0 and 1: still held now
+    for serial in range(room - 10, room + 10):  # ... and no longer
+        learner.add_frame(Frame("b", 1, serial, bytes([serial % 256]) * 9, b""))
+    for serial in range(room + 7, room + 10):
+        learner.add(step(serial))
+    assert len(learner.rollout) == 5
+    round_ = learner.start_round()
+    assert round_ is not None and len(round_.states) == 4
+    # Every state's pixels are its own frame's, none read from a slot reused since.
+    pixels = sorted(int(row[0]) for row in round_.states.numpy())
+    assert pixels == [room - 12, room + 6, room + 7, room + 8], pixels

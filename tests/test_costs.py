@@ -465,3 +465,24 @@ def test_a_vector_brain_counts_its_journal_only_where_the_engine_keeps_one() -> 
     assert kept.memory_bytes - ray.memory_bytes == budget.journal_bytes(10_000, 16, None)
     assert budget.journal_bytes(10_000, 16, None) >= 10_000 * (2 * 4 * 16)  # its observations
     assert budget.journal_bytes(10_000, 0, (1, 84, 84)) == 0  # frames wait only for a tick
+
+
+def test_a_ppo_round_weighs_its_minibatch_steps_and_its_unsliced_start() -> None:
+    """A PPO update runs a minibatch step at a time between the other brains' work, but
+    starts with passes over its whole rollout at once: the budget weighs the larger."""
+    from protocol.hyperparameters import Hyperparameters
+    from protocol.wire import ProtocolError
+
+    limits = Limits()
+    catch = Hyperparameters(algorithm="ppo", max_actions=3)  # the PPO defaults, 12 x 12 frames
+    cost = budget.cost_of(catch, 0, catch.rollout_steps, (1, 12, 12))
+    budget.check_brain("catch", cost, catch, 0, limits, (1, 12, 12))  # fits
+    assert cost.round_cost == cost.round_cost // (3 * 2048) * 3 * 2048  # the start weighs most
+    huge = Hyperparameters(algorithm="ppo", max_actions=3, rollout_steps=200_000, nodes=512)
+    cost = budget.cost_of(huge, 64, huge.rollout_steps)
+    with pytest.raises(ProtocolError) as refused:
+        budget.check_brain("huge", cost, huge, 64, limits)
+    [problem] = refused.value.problems
+    assert problem.field == "RolloutSteps" and "passes over its RolloutSteps 200000" in (
+        problem.problem
+    )

@@ -27,7 +27,7 @@ from protocol.outbound import BrainSecond, BrainStatus, Loss, Prediction
 from protocol.wire import ProtocolError
 from server.brains.instances import Instances, Trajectory
 from server.brains.metrics import Tally
-from server.common.continuous import from_bounds, same_values, to_bounds
+from server.common.continuous import LOG_STD_RANGE, from_bounds, same_values, to_bounds
 from server.common.encoding import encode_state, observation_features, observation_width
 from server.common.frames import Frame, FrameHistory, frame_room, frame_text
 from server.common.messages import (
@@ -240,8 +240,15 @@ class Brain:
         are encoded (``old`` None: the call starts an episode, and stores nothing). ``keep``
         False: answer it, count it, but store nothing (the trainer is too far behind). True if
         it was a transition."""
+        # Whether the transition starts from the state this NPC was last answered in (the
+        # answer's draw is then the action it learns from, if the game played it).
+        answered_here = (
+            old is not None
+            and trajectory.last_observations is not None
+            and (old is trajectory.features or np.array_equal(old, trajectory.features))
+        )
         self.newest_features = trajectory.features = new
-        self._record(call, trajectory, old, new, keep)
+        self._record(call, trajectory, old, new, keep, answered_here)
         # After an episode ends, nothing carries over: the next call says where it starts.
         ended = call.done or call.truncated
         trajectory.last_observations = None if ended else call.observations
@@ -259,6 +266,9 @@ class Brain:
         goes on, or the call starts an episode). A previous frame that is not the stack's
         newest starts a new stack from it. Each new frame goes to the learner once."""
         history = trajectory.history
+        answered_here = history is not None and (
+            previous is None or history.newest.same_as(previous)
+        )
         if previous is not None and (history is None or not history.newest.same_as(previous)):
             history = FrameHistory(self.hp.frame_stack, self._send(previous, keep), previous)
         if history is None:  # the episode's first call: its first state, nothing stored
@@ -268,7 +278,7 @@ class Brain:
             old = history.refs()
             history.push(self._send(new, keep), new)
         self.newest_features = history.state()  # an image NPC's state is its stack
-        self._record(call, trajectory, old, history.refs(), keep)
+        self._record(call, trajectory, old, history.refs(), keep, answered_here)
         trajectory.history = None if call.done or call.truncated else history
         trajectory.last_observations = None  # the stack is what it remembers
         return old is not None
@@ -291,9 +301,14 @@ class Brain:
         old: np.ndarray | None,
         new: np.ndarray,
         keep: bool,
+        answered_here: bool,
     ) -> None:
+        """Store the transition (``old`` None: none, the call starts an episode).
+        ``answered_here``: it starts from the state of the NPC's last answer, whose draw it
+        learns from where the game played it."""
         if old is None:
             return
+        played_draw = answered_here and self._played_proposal(call, trajectory)
         transition = Transition(
             old,
             call.last_action,
@@ -303,10 +318,8 @@ class Brain:
             call.done,
             instance=trajectory.number,
             truncated=call.truncated,
-            continuous=self._continuous_played(call, trajectory),
-            log_prob=trajectory.proposed_log_prob
-            if self._played_proposal(call, trajectory)
-            else None,
+            continuous=self._continuous_played(call, trajectory, played_draw),
+            log_prob=trajectory.proposed_log_prob if played_draw else None,
         )
         ends = call.done or call.truncated
         cut = self.hp.n_step_cut and call.action_selected != trajectory.answered
@@ -322,27 +335,22 @@ class Brain:
             trajectory.episode_return, trajectory.episode_length = 0.0, 0
 
     def _continuous_played(
-        self, call: CallLearningEngine, trajectory: Trajectory
+        self, call: CallLearningEngine, trajectory: Trajectory, played_draw: bool
     ) -> tuple[float, ...]:
-        """The continuous values a transition learns from, in the policy's -1..1: the sample
-        behind the last answer where the game played that answer (the clip into the bounds
-        undone), else what it played."""
+        """The continuous values a transition learns from, in the policy's -1..1: the draw
+        behind the NPC's last answer where the game played it from that answer's state
+        (``played_draw``: the clip into the bounds undone), else what it played."""
         played = call.continuous_action_selected
         if not self.hp.continuous_actions or played is None:
             return ()
-        answered = trajectory.answered_values
-        if answered is not None and same_values(played, answered, self.hp):
+        if played_draw and trajectory.proposed is not None:
             return trajectory.proposed
         return tuple(from_bounds(played, self.hp).tolist())
 
     def _played_proposal(self, call: CallLearningEngine, trajectory: Trajectory) -> bool:
-        """Whether the game played, mid-episode, the action a PPO brain's last answer to this
-        NPC drew: its transition then carries the probability the answering policy gave it."""
-        if trajectory.proposed_log_prob is None:
-            return False
-        return not self.departed(call, trajectory) and (
-            trajectory.last_observations is not None or trajectory.history is not None
-        )
+        """Whether the game played what a PPO brain's last answer to this NPC drew (its
+        transition then carries the probability the answering policy gave it)."""
+        return trajectory.proposed_log_prob is not None and not self.departed(call, trajectory)
 
     def departed(self, call: CallLearningEngine, trajectory: Trajectory) -> bool:
         """Whether the game played another action than the one proposed to this NPC,
@@ -498,7 +506,10 @@ class Brain:
         if hp.continuous_actions:
             weights = self.snapshot.weights if self.snapshot is not None else None
             log_std = weights.log_std if weights is not None else None
-            log_std = _finite(log_std) if log_std is not None else np.zeros(hp.continuous_actions)
+            log_std = np.clip(
+                _finite(log_std) if log_std is not None else np.zeros(hp.continuous_actions),
+                *LOG_STD_RANGE,
+            )
             noise = rng.standard_normal(hp.continuous_actions)
             continuous = _finite(out[hp.max_actions :]) + np.exp(log_std) * noise
             log_prob += float(np.sum(-0.5 * noise * noise - log_std - _HALF_LOG_2PI))

@@ -39,7 +39,7 @@ JOURNAL_ENTRY_BYTES = 360
 
 class Cost(NamedTuple):
     parameters: int
-    round_cost: int  # Epochs x BatchSize x parameters
+    round_cost: int  # Epochs x BatchSize x parameters (or a PPO update's unsliced start)
     replay_bytes: int  # the buffer's whole allocation
     memory_bytes: int  # what the brain counts against the engine's memory budget
 
@@ -108,7 +108,7 @@ def cost_of(
     replay = replay_bytes(hp, replay_room, obs_width, frame)
     inputs = obs_width + action_width(hp)
     samples = hp.step_samples
-    round_cost = hp.epochs * samples * parameters
+    per_sample = parameters
     # A round's batch: its observations and states, and each layer's activations and their
     # gradients, forward and backward; a PPO brain's update holds its rollout's states too.
     batch = samples * (2 * (obs_width + inputs) + 4 * (hp.layers * hp.nodes + hp.max_actions))
@@ -117,10 +117,11 @@ def cost_of(
     if frame is not None:
         _, multiply_adds, features = _convolutions(hp, frame)
         # Convolutions cost far more than their parameters: a round counts multiply-adds.
-        round_cost = hp.epochs * samples * (multiply_adds + parameters)
+        per_sample = multiply_adds + parameters
         pixels = math.prod(stacked_shape(frame, hp))
         batch += samples * 2 * (3 * pixels + 4 * features)  # states, convs' activations
         batch += held * 2 * pixels
+    round_cost = max(hp.epochs * samples, update_start(hp)) * per_sample
     memory = (
         replay
         + (journal_bytes(replay_room, obs_width, frame) if journal else 0)
@@ -128,6 +129,17 @@ def cost_of(
         + FLOAT_BYTES * batch
     )
     return Cost(parameters, round_cost, replay, memory)
+
+
+# A PPO update's start goes over its whole rollout at once (not sliced): the critic on the
+# states and on the next states, the actor on the states.
+ROLLOUT_PASSES = 3
+
+
+def update_start(hp: Hyperparameters) -> int:
+    """States a round's unsliced start computes on (a PPO update's passes over its rollout;
+    a DQN round has none beyond its batch)."""
+    return ROLLOUT_PASSES * hp.rollout_steps if hp.algorithm is Algorithm.PPO else 0
 
 
 def check_brain(
@@ -161,24 +173,7 @@ def check_brain(
             )
         )
     elif cost.round_cost > limits.max_round_cost:
-        samples, key = hp.step_samples, hp.samples_key
-        per_state = cost.round_cost // (hp.epochs * samples)
-        epochs = limits.max_round_cost // (samples * per_state)
-        room = (
-            f"Epochs up to {epochs} at {key} {samples}"
-            if epochs
-            else f"{key} up to {limits.max_round_cost // per_state} at Epochs 1"
-        )
-        what = "parameters" if frame is None else "multiply-adds and parameters"
-        errors.append(
-            (
-                "Epochs",
-                f"a round of Epochs {hp.epochs} x {key} {samples} x "
-                f"{per_state:,} {what} costs {cost.round_cost:.3g}, above this "
-                f"engine's budget of {limits.max_round_cost:.3g} per round "
-                f"(--max-round-cost): {room} fit",
-            )
-        )
+        errors.append(_round_problem(cost, hp, limits, frame))
     if cost.replay_bytes > limits.max_replay_bytes:
         fits = _largest(
             lambda n: replay_bytes(hp, n, width, frame),
@@ -241,3 +236,33 @@ def _bytes(count: int) -> str:
         return f"{count} B"
     exponent = min(int(math.log(count, 1024)), 4)
     return f"{count / 1024**exponent:.1f} {('B', 'KiB', 'MiB', 'GiB', 'TiB')[exponent]}"
+
+
+def _round_problem(cost: Cost, hp: Hyperparameters, limits: Limits, frame: Frame) -> tuple:
+    """A round above --max-round-cost: which key to lower, by how much."""
+    samples, key = hp.step_samples, hp.samples_key
+    states = max(hp.epochs * samples, update_start(hp))
+    per_state = cost.round_cost // states
+    what = "parameters" if frame is None else "multiply-adds and parameters"
+    budget = (
+        f"above this engine's budget of {limits.max_round_cost:.3g} per round (--max-round-cost)"
+    )
+    if update_start(hp) > hp.epochs * samples:
+        fits = limits.max_round_cost // (ROLLOUT_PASSES * per_state)
+        return (
+            "RolloutSteps",
+            f"a PPO update starts with {ROLLOUT_PASSES} passes over its RolloutSteps "
+            f"{hp.rollout_steps} states x {per_state:,} {what}, {cost.round_cost:.3g}, "
+            f"{budget}: RolloutSteps up to {fits} fit",
+        )
+    epochs = limits.max_round_cost // (samples * per_state)
+    room = (
+        f"Epochs up to {epochs} at {key} {samples}"
+        if epochs
+        else f"{key} up to {limits.max_round_cost // per_state} at Epochs 1"
+    )
+    return (
+        "Epochs",
+        f"a round of Epochs {hp.epochs} x {key} {samples} x {per_state:,} {what} costs "
+        f"{cost.round_cost:.3g}, {budget}: {room} fit",
+    )

@@ -16,6 +16,11 @@ import numpy as np
 from protocol.hyperparameters import Hyperparameters
 from protocol.inbound import continuous_tolerance
 
+# Where a policy's log standard deviations are held, in the serving process and the learner
+# alike: from nearly none to e^2 (3.7 times the bounds' width, in the policy's -1..1), so that
+# a runaway update cannot make a draw infinite.
+LOG_STD_RANGE = (-20.0, 2.0)
+
 
 @functools.lru_cache(maxsize=256)
 def _arrays(low: tuple[float, ...], high: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:

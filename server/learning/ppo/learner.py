@@ -24,7 +24,9 @@ What it does, and why:
   update behind) still has exact ratios. A departure (the game's own action) has none: the
   learner's policy at the round's start stands in, as it does for every transition when the
   game waits for each update (the Gym bridge, Lockstep: then the two are the same policy).
-  The values are the critic's at the round's start.
+  The values are the critic's at the round's start. The ratio is clipped around that old
+  policy: a transition drawn by a policy an update or more behind may start outside the
+  clip and then gives no gradient (the update never moves far from what was played).
 - **GAE** (lambda) per instance, in arrival order: a transition's advantage takes the next
   one's only where that one continues its trajectory (the same instance, from the state this
   one reached, no Done or Truncated between). Done does not bootstrap; Truncated, or a
@@ -46,6 +48,7 @@ import torch
 from torch import nn
 
 from protocol.hyperparameters import Hyperparameters
+from server.common.continuous import LOG_STD_RANGE
 from server.common.encoding import action_width, encode_states, stacked_shape, uses_convolutions
 from server.common.frames import FrameStore, rollout_frame_room
 from server.common.messages import Frame, Transition
@@ -112,7 +115,7 @@ class ActorCritic(nn.Module):
             log_prob = log_probs.gather(1, actions[:, None]).squeeze(1)
             entropy = -(log_probs.exp() * log_probs).sum(1)
         if len(self.log_std):
-            mean, log_std = out[:, self.discrete :], self.log_std
+            mean, log_std = out[:, self.discrete :], self.log_std.clamp(*LOG_STD_RANGE)
             z = (continuous - mean) * torch.exp(-log_std)
             log_prob = log_prob + (-0.5 * z * z - log_std - _HALF_LOG_2PI).sum(1)
             entropy = entropy + (0.5 + _HALF_LOG_2PI + log_std).sum()
@@ -290,6 +293,11 @@ class PPOLearner:
         """An update on the rollout as it is (``batches`` is the DQN's folding: an update
         already takes every transition there is). None if it holds less than a minibatch."""
         hp = self.hp
+        if self.frames is not None:  # an NPC slow to send may name frames the ring lost
+            held = self.frames.holds
+            kept = [t for t in self.rollout if held(t.obs) and held(t.next_obs)]
+            if len(kept) < len(self.rollout):
+                self.rollout = collections.deque(kept, maxlen=self.rollout.maxlen)
         if len(self.rollout) < hp.mini_batch_size:
             return None
         started = time.perf_counter()

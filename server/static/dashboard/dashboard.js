@@ -142,10 +142,16 @@ function render() {
       counters.append(pair);
     }
     const hp = brain.Hyperparameters;
+    const actions = [
+      hp.MaxActions ? `${hp.MaxActions} actions` : "",
+      hp.ContinuousActions ? `${hp.ContinuousActions} continuous` : "",
+    ].filter(Boolean).join(" and ");
+    const learns = hp.Algorithm === "ppo"
+      ? `PPO: rollout ${hp.RolloutSteps}, minibatch ${hp.MiniBatchSize}`
+      : `buffer ${hp.BufferSize}, batch ${hp.BatchSize}`;
     element.querySelector(".hp").textContent =
-      `${hp.Layers} x ${hp.Nodes} ${hp.Activation}, ${hp.MaxActions} actions, ` +
-      `buffer ${hp.BufferSize}, batch ${hp.BatchSize}, ${hp.Epochs} epochs, ` +
-      `lr ${hp.LearningRate}, gamma ${hp.Gamma}`;
+      `${hp.Layers} x ${hp.Nodes} ${hp.Activation}, ${actions}, ${learns}, ` +
+      `${hp.Epochs} epochs, lr ${hp.LearningRate}, gamma ${hp.Gamma}`;
   }
   draw();
 }
