@@ -36,7 +36,8 @@ class Prediction(WireModel):
     explored: bool = Field(
         False,
         description="true when the answer is not the brain's most likely action: a DQN's "
-        "exploration schedule chose at random, or a PPO brain's draw from its policy",
+        "exploration schedule chose at random, or a PPO brain's draw from its policy (of its "
+        "discrete action: continuous values are always a draw, never exactly the means)",
     )
     model_version: int = Field(description="training rounds completed so far")
     step: int = Field(description="transitions seen")
