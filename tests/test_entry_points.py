@@ -33,6 +33,15 @@ def test_my_game_example_learns_to_open_the_gate(engine_url) -> None:
     assert earned >= 90, out
 
 
+def test_the_continuous_example_learns_to_stop_the_cart_on_its_target(engine_url) -> None:
+    out = run("examples/reach_target.py", engine_url, "0").stdout
+    assert "[engine info] new brain 'Cart'" in out and "1 continuous (-2..2)" in out
+    stopped = int(out.split("target in ")[1].split()[0])
+    # Seed 0 stopped 20 of 20 times. An untrained cart (its policy's means near 0: it barely
+    # moves) stops within 0.05 of a random target about 1 time in 20.
+    assert stopped >= 16, out
+
+
 def test_match_to_sample_command_against_a_running_engine(engine_url) -> None:
     out = run(
         "-m",
