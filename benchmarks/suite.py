@@ -385,9 +385,10 @@ def main() -> int:
     parser.add_argument(
         "--lockstep",
         type=int,
-        default=2,
+        default=None,
         help="the Lockstep key of the lockstep column: rounds a brain may have pending before "
-        "its answer waits",
+        "its answer waits (default 2; a PPO brain 1, which holds the answers until each "
+        "update is done: with 2 its game may run a rollout ahead of its update)",
     )
     parser.add_argument("--quick", action="store_true", help="a smoke run: tiny budgets")
     parser.add_argument(
@@ -400,6 +401,8 @@ def main() -> int:
     add_set_option(parser, "an engine key on top of every brain's, for ablations")
     args = parser.parse_args()
     args.paces = PACES if args.pace == "both" else (args.pace,)
+    if args.lockstep is None:
+        args.lockstep = 1 if args.algorithm == "ppo" else 2
     if args.quick:
         args.mts_seeds, args.explore, args.gym_seeds = 2, 70, 1
         args.steps, args.eval_every, args.eval_episodes = 300, 150, 10
