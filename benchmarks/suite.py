@@ -23,8 +23,8 @@ Each Gym task is played at one pace or both (``--pace``), a column each:
   headless simulation); what training cannot keep up with is folded into later rounds
   (RoundsFolded) or, past that, skipped (RoundsSkipped), and the table says how many.
 - lockstep: the engine's own Lockstep key (--lockstep, 2: the most rounds a brain may have
-  pending before its answer waits for training), which any client gets with one key; the
-  game does not wait on its side.
+  pending before its answer waits for training; a PPO brain's 1: each update), which any
+  client gets with one key; the game does not wait on its side.
 
     python benchmarks/suite.py                      # everything (hours on 2 cores)
     python benchmarks/suite.py --tasks catch-raw catch-png --pace free
