@@ -382,9 +382,11 @@ class Hyperparameters(WireModel):
         "Done or Truncated starts a new stack, filled with the episode's first frame",
     )
     # PPO's own (Schulman et al., 2017). Defaults: Stable-Baselines3's PPO defaults, the
-    # most used starting point (docs/LEARNING.md says what was measured with them).
+    # most used starting point, but for RolloutSteps: 512 against SB3's 2048 took the suite's
+    # CartPole from a median 30000 steps to 475 down to 7500 (free-running; lockstep 25000 to
+    # 5000) and its catch game from 7500 to 5000 steps to 80% (docs/LEARNING.md).
     rollout_steps: int = _field(
-        2048,
+        512,
         owner=PPO,
         limit="max_buffer_size",
         ge=2,

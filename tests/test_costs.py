@@ -474,7 +474,8 @@ def test_a_ppo_round_weighs_its_minibatch_steps_and_its_unsliced_start() -> None
     from protocol.wire import ProtocolError
 
     limits = Limits()
-    catch = Hyperparameters(algorithm="ppo", max_actions=3)  # the PPO defaults, 12 x 12 frames
+    # SB3's RolloutSteps 2048 (the engine's default before it was measured), 12 x 12 frames.
+    catch = Hyperparameters(algorithm="ppo", max_actions=3, rollout_steps=2048)
     cost = budget.cost_of(catch, 0, catch.rollout_steps, (1, 12, 12))
     budget.check_brain("catch", cost, catch, 0, limits, (1, 12, 12))  # fits
     assert cost.round_cost == cost.round_cost // (3 * 2048) * 3 * 2048  # the start weighs most
