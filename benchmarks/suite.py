@@ -9,7 +9,8 @@ sizes and network, nothing of the engine's options, and the game's own explorati
   of seeds meeting it at 150 and 200 explorations, against the information limit (the share
   of seeds whose explorations hold a rewarded example for both states of the green light).
   Its demo waits for every round on the client's side: the pace does not apply to it.
-- CartPole-v1, Acrobot-v1, LunarLander-v3, and the 12 x 12 catch game (clients/catch.py) as
+- CartPole-v1, Acrobot-v1, LunarLander-v3, Pendulum-v1 (continuous actions: with
+  --algorithm ppo only), and the 12 x 12 catch game (clients/catch.py) as
   raw frames (catch-raw) and as 48 x 48 PNG frames (catch-png): the client explores
   epsilon-greedily by itself (1.0 to 0.05 over its first 10k steps, or half its budget where
   that is shorter), sends Done and Truncated, and evaluates greedily through Predict (every
@@ -95,6 +96,7 @@ class GymTask:
     obs_format: str | None = None  # an image task's frames: raw or png
     eval_episodes: int = 5
     catch: bool = False  # scored by the share of balls caught, not by the return
+    continuous: bool = False  # continuous actions: a PPO brain's task only
 
     def score(self, mean_return: float) -> float:
         return catch_rate(mean_return) if self.catch else mean_return
@@ -119,6 +121,7 @@ GYM_TASKS = {
         GymTask("CartPole-v1", "CartPole-v1", 50_000, same_bar(475.0), 5),
         GymTask("Acrobot-v1", "Acrobot-v1", 100_000, same_bar(-100.0), 5),
         GymTask("LunarLander-v3", "LunarLander-v3", 200_000, same_bar(200.0), 4),
+        GymTask("Pendulum-v1", "Pendulum-v1", 100_000, same_bar(-200.0), 5, continuous=True),
         # Issue 26's bars; 100 balls an evaluation, so that a share is a share.
         GymTask(
             "catch-raw", "Catch-v0", 10_000, {"free": 0.8, "lockstep": 0.9}, 5, "raw", 100, True
@@ -420,6 +423,11 @@ def main() -> int:
         print(MTS_HEADER)
         lines += [MTS_HEADER, *(row.line() for row in match_to_sample_rows(args, overrides))]
     gym_tasks = [GYM_TASKS[name] for name in args.tasks if name in GYM_TASKS]
+    if args.algorithm == "dqn":  # a DQN brain learns discrete actions only
+        skipped = [t.name for t in gym_tasks if t.continuous]
+        if skipped:
+            print(f"(skipped for DQN brains, continuous actions: {', '.join(skipped)})")
+        gym_tasks = [t for t in gym_tasks if not t.continuous]
     if gym_tasks:
         print(gym_header(args.paces))
         lines.append(gym_header(args.paces))
