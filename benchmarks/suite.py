@@ -262,7 +262,9 @@ def gym_header(paces: tuple[str, ...]) -> str:
 async def gym_seed(url: str, task: GymTask, seed: int, pace: str, args, overrides: dict):
     """One seed at one pace: the result, and the brain's status after its last step."""
     budget = args.steps or task.steps
-    agent = f"suite-{args.algorithm}-{task.name}-{pace}-s{seed}"
+    # A brain's network seeds from its name: a DQN brain keeps the name its figures had.
+    kind = "" if args.algorithm == "dqn" else f"{args.algorithm}-"
+    agent = f"suite-{kind}{task.name}-{pace}-s{seed}"
     # Lockstep is the engine's: the game sends the key and never waits on its side.
     keys = {"Lockstep": args.lockstep, **overrides} if pace == "lockstep" else overrides
     ppo = args.algorithm == "ppo"  # it plays the answers, drawn from its policy

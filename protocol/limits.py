@@ -159,8 +159,9 @@ class Limits(WireModel):
         description="most Epochs x BatchSize x parameters in one training round (about its "
         "multiply-adds per forward pass): bounds how long one brain's round keeps the "
         "trainer from the others (about 0.25 s at the default on one core). A PPO brain's "
-        "counts Epochs x MiniBatchSize: its update runs a minibatch step at a time, between "
-        "the other brains' work",
+        "counts the larger of Epochs x MiniBatchSize (its update runs a minibatch step at a "
+        "time, between the other brains' work) and 3 x RolloutSteps (the update's start, "
+        "over its whole rollout at once)",
     )
     max_replay_bytes: ByteSize = Field(
         ByteSize(1 << 30),

@@ -325,3 +325,25 @@ def test_a_ppo_image_brain_drops_what_names_frames_its_ring_has_lost() -> None:
     # Every state's pixels are its own frame's, none read from a slot reused since.
     pixels = sorted(int(row[0]) for row in round_.states.numpy())
     assert pixels == [room - 12, room + 6, room + 7, room + 8], pixels
+
+
+def test_the_answer_s_probability_is_carried_only_for_the_last_action_it_answered() -> None:
+    hp = hp_of(Algorithm="ppo", MaxActions=3)
+    brain = Brain("b", hp, 1, 0, generations())
+    trajectory, _ = brain.trajectory("npc")
+    features = np.array([0.5], np.float32)
+
+    def played(action: int, last: int) -> CallLearningEngine:
+        payload = {"Reward": 0.0, "Observations": [0.5], "ActionSelected": action}
+        payload["LastAction"] = last
+        return CallLearningEngine.model_validate(payload, context={"limits": LIMITS})
+
+    brain.observe(played(2, 0), trajectory, None, features)
+    carried = []
+    for last in (2, 1):  # the answer was for LastAction 2: then a game that says 1
+        answer = brain.answer(features, 2, trajectory, "npc")
+        brain.messages.clear()
+        brain.observe(played(answer.action, last), trajectory, features, features)
+        [add] = [m for m in brain.messages if isinstance(m, Add)]
+        carried.append(add.transition.log_prob)
+    assert carried[0] == pytest.approx(math.log(1 / 3), abs=1e-6) and carried[1] is None

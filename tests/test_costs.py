@@ -487,3 +487,25 @@ def test_a_ppo_round_weighs_its_minibatch_steps_and_its_unsliced_start() -> None
     assert problem.field == "RolloutSteps" and "passes over its RolloutSteps 200000" in (
         problem.problem
     )
+
+
+def test_a_ppo_brain_over_the_round_budget_is_told_what_fits_under_both_of_its_terms() -> None:
+    from protocol.hyperparameters import Hyperparameters
+    from protocol.wire import ProtocolError
+
+    hp = Hyperparameters(
+        algorithm="ppo", max_actions=4, frame_stack=4, rollout_steps=2048, mini_batch_size=64
+    )
+    frame = (1, 84, 84)
+    cost = budget.cost_of(hp, 0, hp.rollout_steps, frame)
+    with pytest.raises(ProtocolError) as refused:
+        budget.check_brain("eyes", cost, hp, 0, Limits(), frame)
+    [problem] = refused.value.problems
+    # Both terms are over: the update's start and its Epochs steps, each said with its room.
+    assert problem.field == "RolloutSteps"
+    assert "RolloutSteps up to" in problem.problem and "Epochs up to" in problem.problem
+    fits = int(problem.problem.split("RolloutSteps up to ")[1].split()[0])
+    epochs = int(problem.problem.split("Epochs up to ")[1].split()[0])
+    smaller = hp.model_copy(update={"rollout_steps": max(fits, 64), "epochs": epochs})
+    cost = budget.cost_of(smaller, 0, smaller.rollout_steps, frame)
+    budget.check_brain("eyes", cost, smaller, 0, Limits(), frame)  # what it said fits

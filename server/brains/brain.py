@@ -308,6 +308,8 @@ class Brain:
         learns from where the game played it."""
         if old is None:
             return
+        # The answer was for the state of these features and its LastAction.
+        answered_here = answered_here and call.last_action == trajectory.answered_with
         played_draw = answered_here and self._played_proposal(call, trajectory)
         transition = Transition(
             old,
@@ -488,7 +490,7 @@ class Brain:
             prediction = self._sample(out, trajectory)
         else:
             prediction = self.explore(self._prediction(out))
-        trajectory.answered = prediction.action
+        trajectory.answered, trajectory.answered_with = prediction.action, last_action
         return prediction.model_copy(update={"instance": instance})
 
     def _sample(self, out: np.ndarray, trajectory: Trajectory) -> Prediction:

@@ -120,7 +120,7 @@ def cost_of(
         per_sample = multiply_adds + parameters
         pixels = math.prod(stacked_shape(frame, hp))
         batch += samples * 2 * (3 * pixels + 4 * features)  # states, convs' activations
-        batch += held * 2 * pixels
+        batch += held * 2 * (pixels + features)  # the update's start: its rollout at once
     round_cost = max(hp.epochs * samples, update_start(hp)) * per_sample
     memory = (
         replay
@@ -239,30 +239,35 @@ def _bytes(count: int) -> str:
 
 
 def _round_problem(cost: Cost, hp: Hyperparameters, limits: Limits, frame: Frame) -> tuple:
-    """A round above --max-round-cost: which key to lower, by how much."""
+    """A round above --max-round-cost: which keys to lower, to what. The cost is the larger of
+    its Epochs steps and (a PPO brain's) its update's start: each over the budget is said."""
     samples, key = hp.step_samples, hp.samples_key
-    states = max(hp.epochs * samples, update_start(hp))
-    per_state = cost.round_cost // states
+    per_state = cost.round_cost // max(hp.epochs * samples, update_start(hp))
     what = "parameters" if frame is None else "multiply-adds and parameters"
-    budget = (
-        f"above this engine's budget of {limits.max_round_cost:.3g} per round (--max-round-cost)"
-    )
-    if update_start(hp) > hp.epochs * samples:
-        fits = limits.max_round_cost // (ROLLOUT_PASSES * per_state)
-        return (
-            "RolloutSteps",
+    budget = limits.max_round_cost
+    said, field = [], "Epochs"
+    if update_start(hp) * per_state > budget:
+        field = "RolloutSteps"
+        fits = budget // (ROLLOUT_PASSES * per_state)
+        said.append(
             f"a PPO update starts with {ROLLOUT_PASSES} passes over its RolloutSteps "
-            f"{hp.rollout_steps} states x {per_state:,} {what}, {cost.round_cost:.3g}, "
-            f"{budget}: RolloutSteps up to {fits} fit",
+            f"{hp.rollout_steps} states x {per_state:,} {what}, "
+            f"{update_start(hp) * per_state:.3g}: RolloutSteps up to {fits} fit"
+            + (" (and MiniBatchSize at most that)" if fits < hp.mini_batch_size else "")
         )
-    epochs = limits.max_round_cost // (samples * per_state)
-    room = (
-        f"Epochs up to {epochs} at {key} {samples}"
-        if epochs
-        else f"{key} up to {limits.max_round_cost // per_state} at Epochs 1"
-    )
+    if hp.epochs * samples * per_state > budget:
+        epochs = budget // (samples * per_state)
+        room = (
+            f"Epochs up to {epochs} at {key} {samples}"
+            if epochs
+            else f"{key} up to {budget // per_state} at Epochs 1"
+        )
+        said.append(
+            f"a round of Epochs {hp.epochs} x {key} {samples} x {per_state:,} {what} costs "
+            f"{hp.epochs * samples * per_state:.3g}: {room} fit"
+        )
     return (
-        "Epochs",
-        f"a round of Epochs {hp.epochs} x {key} {samples} x {per_state:,} {what} costs "
-        f"{cost.round_cost:.3g}, {budget}: {room} fit",
+        field,
+        "; ".join(said) + f"; above this engine's budget of {budget:.3g} per round "
+        "(--max-round-cost)",
     )

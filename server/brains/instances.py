@@ -37,8 +37,10 @@ class Trajectory:
     # them (server/common/continuous.py): what the transition learns from if they are played.
     answered_values: tuple[float, ...] | None = None
     proposed: tuple[float, ...] | None = None
-    # A PPO brain's: the log probability its policy gave the whole of its last answer.
+    # A PPO brain's: the log probability its policy gave the whole of its last answer, and
+    # the LastAction of the state it answered (the state is its features and that action).
     proposed_log_prob: float | None = None
+    answered_with: int | None = None
     episode_return: float = 0.0
     episode_length: int = 0
 
@@ -48,6 +50,7 @@ class Trajectory:
         self.history = None
         self.answered = None
         self.answered_values = self.proposed = self.proposed_log_prob = None
+        self.answered_with = None
 
 
 class Instances:

@@ -115,7 +115,7 @@ class ActorCritic(nn.Module):
             log_prob = log_probs.gather(1, actions[:, None]).squeeze(1)
             entropy = -(log_probs.exp() * log_probs).sum(1)
         if len(self.log_std):
-            mean, log_std = out[:, self.discrete :], self.log_std.clamp(*LOG_STD_RANGE)
+            mean, log_std = out[:, self.discrete :], self.log_std
             z = (continuous - mean) * torch.exp(-log_std)
             log_prob = log_prob + (-0.5 * z * z - log_std - _HALF_LOG_2PI).sum(1)
             entropy = entropy + (0.5 + _HALF_LOG_2PI + log_std).sum()
@@ -389,6 +389,8 @@ class PPOLearner:
         if hp.max_grad_norm > 0:
             nn.utils.clip_grad_norm_(self.net.parameters(), hp.max_grad_norm)
         self.optimizer.step()
+        with torch.no_grad():  # held in range as a parameter, so its gradient never stops
+            self.net.log_std.clamp_(*LOG_STD_RANGE)
         round_.losses.append(float(loss.detach()))
         round_.seconds += time.perf_counter() - started
 

@@ -59,6 +59,9 @@ def load_kernels(convs: nn.Sequential, image: tuple[int, int, int], weights) -> 
             f"weights for frames {weights.image} with {len(weights.kernels)} convolutions, "
             f"for a network of frames {image} with {len(layers)}"
         )
+    for module, kernel in zip(layers, weights.kernels, strict=True):
+        if tuple(module.weight.shape) != tuple(np.shape(kernel)):
+            raise ValueError(f"a kernel of {np.shape(kernel)} for a layer of {module.weight.shape}")
     with torch.no_grad():
         for module, kernel, bias in zip(
             layers, weights.kernels, weights.kernel_biases, strict=True
