@@ -156,7 +156,7 @@ def _parse_values(value: Any) -> tuple[float, ...]:
     """Continuous action values: a list of finite numbers, or one number for one action."""
     if isinstance(value, (int, float)) and not isinstance(value, bool):
         value = [value]
-    if isinstance(value, str) or not isinstance(value, (list, tuple)) or not value:
+    if isinstance(value, str) or not isinstance(value, (list, tuple)):
         raise ValueError("must be a list of numbers, one per continuous action")
     numbers = _parse_numbers(value)
     assert isinstance(numbers, tuple)  # a list gives numbers, never digits

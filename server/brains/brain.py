@@ -27,7 +27,13 @@ from protocol.outbound import BrainSecond, BrainStatus, Loss, Prediction
 from protocol.wire import ProtocolError
 from server.brains.instances import Instances, Trajectory
 from server.brains.metrics import Tally
-from server.common.continuous import LOG_STD_RANGE, from_bounds, same_values, to_bounds
+from server.common.continuous import (
+    HALF_LOG_2PI,
+    LOG_STD_RANGE,
+    from_bounds,
+    same_values,
+    to_bounds,
+)
 from server.common.encoding import encode_state, observation_features, observation_width
 from server.common.frames import Frame, FrameHistory, frame_room, frame_text
 from server.common.messages import (
@@ -68,9 +74,6 @@ def _softmax(logits: np.ndarray) -> np.ndarray:
         return np.full(len(logits), 1.0 / len(logits))
     shifted = np.exp(logits - logits.max(), dtype=np.float64)
     return shifted / shifted.sum()
-
-
-_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
 def _finite(values: np.ndarray) -> np.ndarray:
@@ -455,11 +458,16 @@ class Brain:
         return out
 
     def _prediction(
-        self, out: np.ndarray, action: int | None = None, continuous: np.ndarray | None = None
+        self,
+        out: np.ndarray,
+        action: int | None = None,
+        continuous: np.ndarray | None = None,
+        probabilities: np.ndarray | None = None,
     ) -> Prediction:
         """An answer from the network's outputs: its most likely action and the means of its
         continuous actions, unless ``action`` or ``continuous`` (the policy's, -1..1) say
-        which were drawn instead (Explored: the discrete action is not the most likely)."""
+        which were drawn instead (Explored: the discrete action is not the most likely).
+        ``probabilities``: a PPO policy's, where the draw computed them already."""
         hp = self.hp
         ppo = hp.algorithm is Algorithm.PPO  # then ``out`` is its policy's
         logits, means = out[: hp.max_actions], out[hp.max_actions :]
@@ -471,7 +479,11 @@ class Brain:
             action=best if action is None else action,
             continuous_action=values.tolist() if hp.continuous_actions else None,
             q_values=[] if ppo else logits.tolist(),
-            probabilities=_softmax(logits).tolist() if ppo and hp.max_actions else [],
+            probabilities=(
+                (_softmax(logits) if probabilities is None else probabilities).tolist()
+                if ppo and hp.max_actions
+                else []
+            ),
             explored=action is not None and action != best,
             model_version=self.model_version,
             step=self.step,
@@ -499,7 +511,7 @@ class Brain:
         the NPC's next transition). That transition learns from what the game played."""
         hp, rng = self.hp, self._explore_rng
         logits = out[: hp.max_actions]
-        action = continuous = None
+        action = continuous = probabilities = None
         log_prob = 0.0  # of the draw, under the policy that answers: its update's old one
         if hp.max_actions:
             probabilities = _softmax(logits)
@@ -514,8 +526,8 @@ class Brain:
             )
             noise = rng.standard_normal(hp.continuous_actions)
             continuous = _finite(out[hp.max_actions :]) + np.exp(log_std) * noise
-            log_prob += float(np.sum(-0.5 * noise * noise - log_std - _HALF_LOG_2PI))
-        prediction = self._prediction(out, action, continuous)
+            log_prob += float(np.sum(-0.5 * noise * noise - log_std - HALF_LOG_2PI))
+        prediction = self._prediction(out, action, continuous, probabilities)
         trajectory.proposed_log_prob = log_prob
         if continuous is not None:
             trajectory.proposed = tuple(continuous.tolist())

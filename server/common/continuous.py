@@ -10,6 +10,7 @@ where tanh's inverse would be infinite there.
 """
 
 import functools
+import math
 
 import numpy as np
 
@@ -20,6 +21,7 @@ from protocol.inbound import continuous_tolerance
 # alike: from nearly none to e^2 (3.7 times the bounds' width, in the policy's -1..1), so that
 # a runaway update cannot make a draw infinite.
 LOG_STD_RANGE = (-20.0, 2.0)
+HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)  # of a Gaussian's log density, per dimension
 
 
 @functools.lru_cache(maxsize=256)

@@ -96,6 +96,15 @@ class FrameStore:
     def holds(self, refs: np.ndarray) -> bool:
         return bool((self.serials[refs % self.room] == refs).all())
 
+    def held_refs(self, obs, next_obs) -> tuple[np.ndarray, np.ndarray] | None:
+        """A transition's two states as serial arrays (from the pipe's bytes, or as they
+        are), if the ring holds all their frames; None: some never arrived or left it."""
+        obs, next_obs = (
+            np.frombuffer(refs, np.int64) if isinstance(refs, bytes) else refs
+            for refs in (obs, next_obs)
+        )
+        return (obs, next_obs) if self.holds(obs) and self.holds(next_obs) else None
+
     def oldest_held(self) -> int:
         """The oldest serial the ring can still hold."""
         return self.newest - self.room + 1

@@ -135,12 +135,9 @@ class Learner:
                 transition = transition.unpacked()
             self.buffer.add(*transition[:8])  # a replay buffer keeps no trajectories
             return
-        obs, next_obs = (
-            np.frombuffer(refs, np.int64) if isinstance(refs, bytes) else refs
-            for refs in (transition.obs, transition.next_obs)
-        )
-        if self.frames.holds(obs) and self.frames.holds(next_obs):
-            self.buffer.add(*transition._replace(obs=obs, next_obs=next_obs)[:8])
+        refs = self.frames.held_refs(transition.obs, transition.next_obs)
+        if refs is not None:
+            self.buffer.add(*transition._replace(obs=refs[0], next_obs=refs[1])[:8])
 
     def add_frame(self, frame: Frame) -> None:
         """Keep an image brain's new frame; transitions naming the one it overwrites leave."""

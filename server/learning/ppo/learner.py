@@ -48,7 +48,7 @@ import torch
 from torch import nn
 
 from protocol.hyperparameters import Hyperparameters
-from server.common.continuous import LOG_STD_RANGE
+from server.common.continuous import HALF_LOG_2PI, LOG_STD_RANGE
 from server.common.encoding import action_width, encode_states, stacked_shape, uses_convolutions
 from server.common.frames import FrameStore, rollout_frame_room
 from server.common.messages import Frame, Transition
@@ -117,12 +117,9 @@ class ActorCritic(nn.Module):
         if len(self.log_std):
             mean, log_std = out[:, self.discrete :], self.log_std
             z = (continuous - mean) * torch.exp(-log_std)
-            log_prob = log_prob + (-0.5 * z * z - log_std - _HALF_LOG_2PI).sum(1)
-            entropy = entropy + (0.5 + _HALF_LOG_2PI + log_std).sum()
+            log_prob = log_prob + (-0.5 * z * z - log_std - HALF_LOG_2PI).sum(1)
+            entropy = entropy + (0.5 + HALF_LOG_2PI + log_std).sum()
         return log_prob, entropy
-
-
-_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
 def actor_weights(net: ActorCritic, activation: str) -> Weights:
@@ -268,12 +265,9 @@ class PPOLearner:
                 transition = transition.unpacked()
             self.rollout.append(transition)
             return
-        obs, next_obs = (
-            np.frombuffer(refs, np.int64) if isinstance(refs, bytes) else refs
-            for refs in (transition.obs, transition.next_obs)
-        )
-        if self.frames.holds(obs) and self.frames.holds(next_obs):
-            self.rollout.append(transition._replace(obs=obs, next_obs=next_obs))
+        refs = self.frames.held_refs(transition.obs, transition.next_obs)
+        if refs is not None:
+            self.rollout.append(transition._replace(obs=refs[0], next_obs=refs[1]))
 
     def add_frame(self, frame: Frame) -> None:
         """Keep an image brain's new frame; transitions naming the one it overwrites leave
@@ -294,8 +288,8 @@ class PPOLearner:
         already takes every transition there is). None if it holds less than a minibatch."""
         hp = self.hp
         if self.frames is not None:  # an NPC slow to send may name frames the ring lost
-            held = self.frames.holds
-            kept = [t for t in self.rollout if held(t.obs) and held(t.next_obs)]
+            held = self.frames.held_refs
+            kept = [t for t in self.rollout if held(t.obs, t.next_obs) is not None]
             if len(kept) < len(self.rollout):
                 self.rollout = collections.deque(kept, maxlen=self.rollout.maxlen)
         if len(self.rollout) < hp.mini_batch_size:
