@@ -13,15 +13,18 @@ the Unreal SocketIO Client plugin: brains live in the engine, not in the connect
 """
 
 import asyncio
+import contextlib
 import copy
 import threading
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable, Coroutine, Iterator
+from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
 import pydantic
 import socketio
 
+from clients.demonstrations import DemonstrationWriter, read_demonstrations
 from protocol import events
 from protocol.hyperparameters import HYPERPARAMETER_KEYS, Hyperparameters
 from protocol.inbound import ANSWERS_KEY, DEFAULT_AGENT, Answers
@@ -143,9 +146,12 @@ class EngineClient:
         transports: list[str] | None = None,
         timeout: float = 30.0,
         serializer: str = "json",
+        record: str | Path | None = None,
     ):
         """``serializer``: ``json``, or ``msgpack`` for an engine started with
-        ``--serializer msgpack`` (both sides must choose the same)."""
+        ``--serializer msgpack`` (both sides must choose the same). ``record``: a
+        demonstration file (``clients/demonstrations.py``) that every CallLearningEngine of
+        this client goes into, each sent as a demonstration, until it disconnects."""
         if serializer not in ("json", "msgpack"):
             raise ValueError(f"serializer must be 'json' or 'msgpack', not {serializer!r}")
         self.url = url
@@ -164,6 +170,8 @@ class EngineClient:
         self._loss_handlers: list[Callable[[Loss], Any]] = []
         self._log_handlers: list[Callable[[Log], Any]] = []
         self._error_handlers: list[Callable[[ErrorReply], Any]] = []
+        self._record_to = record
+        self.recorder: DemonstrationWriter | None = None  # while recording
         self._sio.on(events.RECEIVE_ENGINE_INFO, self._on_engine_info)
         self._sio.on(events.RECEIVE_LOSS, self._on_loss)
         self._sio.on(events.RECEIVE_LOG, self._on_log)
@@ -180,10 +188,48 @@ class EngineClient:
             self.url, auth=auth, transports=self.transports, wait_timeout=self.timeout
         )
         await asyncio.wait_for(self._info_received.wait(), self.timeout)
+        if self._record_to is not None and self.recorder is None:
+            self.recorder = DemonstrationWriter(self._record_to)
         return self
 
     async def disconnect(self) -> None:
         await self._sio.disconnect()
+        if self._record_to is not None and self.recorder is not None:
+            self.recorder.close()
+            self.recorder = None
+
+    @contextlib.contextmanager
+    def recording(self, path: str | Path, agent: str = "") -> Iterator[DemonstrationWriter]:
+        """``with engine.recording("guard.jsonl"):`` every CallLearningEngine inside goes to
+        the engine as a demonstration (a person or a script plays) and into that file (added
+        to, if it is one already), for ``send_demonstrations`` to teach a brain later."""
+        if self.recorder is not None:
+            raise RuntimeError(f"already recording into {self.recorder.path}")
+        self.recorder = DemonstrationWriter(path, agent)
+        try:
+            yield self.recorder
+        finally:
+            self.recorder.close()
+            self.recorder = None
+
+    async def send_demonstrations(
+        self,
+        path: str | Path,
+        *,
+        agent: str = DEFAULT_AGENT,
+        hyperparameters: Hyperparameters | dict[str, Any] | None = None,
+        **more_hyperparameters: Any,
+    ) -> int:
+        """Teach brain ``agent`` a demonstration file: each transition, checked first (the
+        whole file: DemonstrationFileError names a bad line, and nothing is sent), goes as a
+        CallLearningEngine with Demonstration true and these hyperparameters. Returns how many
+        were sent; EngineError if the engine refuses one (those before it are stored)."""
+        keys = hyperparameter_payload(hyperparameters, **more_hyperparameters)
+        payloads = read_demonstrations(path)
+        for payload in payloads:
+            message = {**payload, "Agent": agent, "Demonstration": True, **keys}
+            self._seen(await self._call(events.CALL_LEARNING_ENGINE, message, Prediction))
+        return len(payloads)
 
     async def __aenter__(self) -> "EngineClient":
         return await self.connect()
@@ -224,6 +270,7 @@ class EngineClient:
         truncated: bool = False,
         vector_observations: list[float] | None = None,
         obs_format: str | None = None,
+        demonstration: bool = False,
         hyperparameters: Hyperparameters | dict[str, Any] | None = None,
         **more_hyperparameters: Any,
     ) -> Prediction:
@@ -232,7 +279,9 @@ class EngineClient:
         ``previous_observations`` only on an episode's first call. ``instance``: which NPC of
         the brain this is (protocol 1.2), so several share it; None: this connection's own.
         A brain with ContinuousActions takes the values played in
-        ``continuous_action_selected`` (and no ``action_selected`` if MaxActions is 0)."""
+        ``continuous_action_selected`` (and no ``action_selected`` if MaxActions is 0).
+        ``demonstration``: a person or a script chose the action (protocol 1.2); so is every
+        call while ``recording``, which also writes it down."""
         payload = {
             "Agent": agent,
             **({"Instance": instance} if instance is not None else {}),
@@ -249,9 +298,16 @@ class EngineClient:
             **observation_keys(
                 observations, previous_observations, vector_observations, obs_format
             ),
-            **hyperparameter_payload(hyperparameters, **more_hyperparameters),
         }
-        return self._seen(await self._call(events.CALL_LEARNING_ENGINE, payload, Prediction))
+        if demonstration or self.recorder is not None:
+            payload["Demonstration"] = True
+        keys = hyperparameter_payload(hyperparameters, **more_hyperparameters)
+        answer = self._seen(
+            await self._call(events.CALL_LEARNING_ENGINE, {**payload, **keys}, Prediction)
+        )
+        if self.recorder is not None:  # what the engine took: a refused call is not kept
+            self.recorder.write(payload)
+        return answer
 
     async def predict(
         self,

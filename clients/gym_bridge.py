@@ -377,6 +377,7 @@ async def train_gym(
     envs: int | None = None,
     algorithm: str = "dqn",
     as_game: bool = False,
+    demonstrations: Path | None = None,
 ) -> GymResult:
     """Train ``env_id`` for ``steps`` environment steps; evaluate greedily along the way.
     ``envs`` copies of it step together, each an Instance of the one brain (steps count all
@@ -389,7 +390,9 @@ async def train_gym(
     GAME_SETTINGS) and ``overrides`` only; ``as_game`` sends only those too, and plays the
     engine's answers (a PPO brain's way: PPO_GAME_SETTINGS). An image environment's frames
     go one a step, ``obs_format`` ``raw`` (the default) or ``png``, the previous one only
-    where an episode starts (the engine stacks them: protocol 1.1).
+    where an episode starts (the engine stacks them: protocol 1.1). ``demonstrations``: a
+    demonstration file (``clients/demonstrations.py``) the brain is taught first, under
+    the same keys; its steps do not count in ``steps``.
     """
     if algorithm == "ppo" and client_exploration is not None:
         raise ValueError(
@@ -418,6 +421,8 @@ async def train_gym(
         keys = {**bridge, **(settings or zoo)}
     hp = hyperparameter_payload({**keys, **(overrides or {})}, **kind.keys)
     rng = np.random.default_rng(seed)
+    if demonstrations is not None:
+        await engine.send_demonstrations(demonstrations, agent=agent, hyperparameters=hp)
 
     def explored(step: int) -> int | None:
         """The game's own random action, when its epsilon says so (None: the engine's)."""
@@ -609,6 +614,21 @@ def _parser() -> argparse.ArgumentParser:
         default="dqn",
         help="the brain's Algorithm, with the zoo's settings for it",
     )
+    parser.add_argument(
+        "--demonstrations",
+        type=Path,
+        metavar="FILE",
+        help="a demonstration file (from --record, or a game's recording) the brain is taught "
+        "before it trains",
+    )
+    parser.add_argument(
+        "--record",
+        type=Path,
+        metavar="FILE",
+        help="no training: the task's scripted expert (CartPole-v1, LunarLander-v3) plays "
+        "--record-episodes episodes into this demonstration file",
+    )
+    parser.add_argument("--record-episodes", type=int, default=20, metavar="N")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument(
         "--obs-format",
@@ -664,11 +684,25 @@ async def _run(url: str, args: argparse.Namespace) -> GymResult:
             obs_format=args.obs_format,
             envs=args.envs,
             algorithm=args.algorithm,
+            demonstrations=args.demonstrations,
         )
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if args.record is not None:
+        from clients.experts import record_expert
+
+        try:
+            returns = record_expert(args.env_id, args.record, args.record_episodes, args.seed)
+        except ValueError as error:
+            print(error, file=sys.stderr)
+            return 2
+        print(
+            f"{args.env_id}: {len(returns)} expert episodes (returns {min(returns):.0f}.."
+            f"{max(returns):.0f}) added to {args.record}"
+        )
+        return 0
     if args.embedded:
         with EmbeddedEngine() as engine:
             result = asyncio.run(_run(engine.url, args))

@@ -225,3 +225,20 @@ class MatchToSampleWorld:
             self._rng.random() < 0.5,
             self._rng.random() < 0.5,
         )
+
+
+def expert_moves(
+    count: int, seed: int | str, variant: str | WorldVariant = "cone"
+) -> list[StepResult]:
+    """``count`` moves of the optimal policy in a world of its own (``seed``): a teacher's
+    demonstration. Where ``count`` allows (4 or more) its Bowl3 moves show both states of the
+    green light: the first such stretch of optimal play is taken."""
+    world = MatchToSampleWorld(seed, variant)
+    played = [world.step(world.optimal_action()) for _ in range(count)]
+    while count >= 4 and len({_green_shown(m) for m in played if m.reward}) < 2:
+        played = played[1:] + [world.step(world.optimal_action())]
+    return played
+
+
+def _green_shown(move: StepResult) -> bool:
+    return body_of(move.action) == "Jump"

@@ -27,6 +27,7 @@ from clients.match_to_sample import (
     OPTIMAL_REWARD_RATE,
     VARIANTS,
     MatchToSampleWorld,
+    expert_moves,
     random_action,
 )
 from protocol.hyperparameters import DEFAULT_HYPERPARAMETERS, Hyperparameters
@@ -70,13 +71,29 @@ async def run_match_to_sample(
     out: Callable[[str], None] = print,
     variant: str = "cone",
     policy_explores: bool = False,
+    demonstrations: int = 0,
 ) -> DemoResult:
     """Play one seed: ``explore_steps`` random moves, then ``exploit_steps`` predicted ones,
     in the world ``variant`` (``clients.match_to_sample.VARIANTS``). ``policy_explores``:
     the exploration plays the engine's answers instead (a PPO brain's, drawn from its
-    policy: it learns from its own actions), all but the first move."""
+    policy: it learns from its own actions), all but the first move. ``demonstrations``:
+    first, that many moves of a teacher who plays the task perfectly, in a world of its own
+    (``expert_moves``), each sent with Demonstration true."""
     agent = agent or f"MatchToSample-{seed}"
     hp = hyperparameters or blueprint_hyperparameters()
+    for move in expert_moves(demonstrations, f"demo-{seed}", variant) if demonstrations else ():
+        shown = await engine.call_learning_engine(
+            agent=agent,
+            last_action=move.last_action,
+            action_selected=move.action,
+            reward=move.reward,
+            observations=move.observations,
+            previous_observations=move.previous_observations,
+            demonstration=True,
+            hyperparameters=hp,
+        )
+        if lockstep:
+            await engine.wait_for_training(shown)
     world = MatchToSampleWorld(seed, variant)
     rng = random.Random(f"explore-{seed}")
     rewards = {"explore": 0, "exploit": 0}
@@ -89,6 +106,7 @@ async def run_match_to_sample(
         else:
             if lockstep and prediction is not None:
                 await engine.wait_for_training(prediction)
+            if lockstep or prediction is None:  # None: no exploration before
                 prediction = await engine.predict(
                     world.observations, agent=agent, last_action=world.last_action
                 )
@@ -134,6 +152,14 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--explore", type=int, default=EXPLORE_STEPS, help="exploration steps")
     parser.add_argument("--exploit", type=int, default=EXPLOIT_STEPS, help="exploitation steps")
     parser.add_argument(
+        "--demonstrations",
+        type=int,
+        default=0,
+        metavar="K",
+        help="first, K moves of a perfect teacher sent as demonstrations (try 16 with "
+        "--explore 50)",
+    )
+    parser.add_argument(
         "--variant",
         choices=sorted(VARIANTS),
         default="cone",
@@ -170,6 +196,7 @@ async def _play(url: str, args: argparse.Namespace) -> list[DemoResult]:
                 lockstep=not args.no_lockstep,
                 display=args.display,
                 variant=args.variant,
+                demonstrations=args.demonstrations,
             )
             results.append(r)
             print(

@@ -21,7 +21,12 @@ from pydantic import (
 from pydantic.alias_generators import to_pascal
 
 from protocol import codec
-from protocol.hyperparameters import HYPERPARAMETER_KEYS, Hyperparameters, ObsEncoding
+from protocol.hyperparameters import (
+    HYPERPARAMETER_KEYS,
+    Algorithm,
+    Hyperparameters,
+    ObsEncoding,
+)
 from protocol.keys import (
     MAX_KEY_LENGTH,
     auth_problem,
@@ -265,6 +270,12 @@ class CallLearningEngine(ImageFields):
     )
     done: bool = Field(False, description="the episode ended with this action (no bootstrap)")
     truncated: bool = Field(False, description="cut by a time limit (bootstrap, then afresh)")
+    demonstration: bool = Field(
+        False,
+        description="a person or a scripted expert played ActionSelected, not the engine: the "
+        "transition is kept apart and imitated (a dqn brain of vector observations; refused "
+        "elsewhere, by name)",
+    )
     observations: Observation = Field(description="what the agent observes after the action")
     previous_observations: Observation | None = Field(
         None,
@@ -562,6 +573,7 @@ def resolve_previous(
     if mismatch:
         problems.append(FieldProblem(field="PreviousObservations", problem=mismatch))
     problems += continuous_problems(call, hp, stores=previous is not None)
+    problems += demonstration_problems(call, hp, images=False)
     raise_if(problems, call)
     return previous
 
@@ -636,6 +648,23 @@ def continuous_problems(call: CallLearningEngine, hp: Hyperparameters, stores: b
             )
             return [FieldProblem(field=field, problem=problem)]
     return []
+
+
+def demonstration_problems(call: CallLearningEngine, hp: Hyperparameters, images: bool) -> list:
+    """Demonstration, on a brain that can learn from it: a dqn brain of vector observations
+    (``images``: the call's are camera frames)."""
+    if not call.demonstration:
+        return []
+    if hp.algorithm is not Algorithm.DQN:
+        problem = (
+            f"is learnt by dqn brains; this brain's Algorithm is {hp.algorithm.value} "
+            "(send it without Demonstration, or to a dqn brain)"
+        )
+    elif images:
+        problem = "is learnt from vector observations; this brain's are images (ObsFormat)"
+    else:
+        return []
+    return [FieldProblem(field="Demonstration", problem=problem)]
 
 
 def _observation_problems(

@@ -94,6 +94,11 @@ class BrainStatus(WireModel):
     model_version: int = Field(description="training rounds completed")
     last_loss: float | None
     buffer_fill: int
+    demonstrations: int = Field(
+        0,
+        description="demonstrations its learner keeps apart from the replay buffer (calls "
+        "sent with Demonstration, up to DemoBufferSize)",
+    )
     pending_rounds: int
     rounds_skipped: int = Field(
         description="rounds dropped because training fell behind, past what could be folded"

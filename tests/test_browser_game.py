@@ -276,3 +276,48 @@ async def test_the_game_waits_out_a_lost_engine_and_goes_on(tmp_path) -> None:
         first.stop()
         if second is not None:
             stop_cleanly(second)
+
+
+# A teacher's moves, then the few explorations they save (benchmarks/demonstrations.py: after
+# 16 of them 50 explorations teach the NPC, where without them it takes about 304).
+TAUGHT_MOVES = 16
+
+
+@chromium
+async def test_a_player_teaches_the_npc_with_the_keyboard_and_hands_it_over(engine) -> None:
+    agent = "browser-taught"
+    async with browser_page() as page:
+        await page.goto(f"{engine.url}{PAGE}?teach=1&stepMs=0&seed={SEED}&agent={agent}")
+        await page.wait_for_function("window.matchToSample.phase === 'teach'", timeout=30_000)
+        await page.keyboard.press("Enter")  # nothing shown yet: it asks for a move first
+        await page.wait_for_function(
+            "document.getElementById('status').textContent.includes('at least one move')",
+            timeout=10_000,
+        )
+        # The scripted player plays as a person who knows the task: the cone, then Bowl3,
+        # jumping there when the green light (the observation's first digit) is on.
+        for move in range(TAUGHT_MOVES):
+            state = await game_state(page)
+            if move % 2 == 0:
+                key = "c"
+            else:
+                key = "Shift+Digit3" if state["observations"][0] == "1" else "Digit3"
+            await page.keyboard.press(key)
+            await page.wait_for_function(
+                f"window.matchToSample.demonstrations === {move + 1}", timeout=30_000
+            )
+        taught = await game_state(page)
+        assert taught["phase"] == "teach" and taught["teachRewards"] == TAUGHT_MOVES // 2
+        await page.keyboard.press("Enter")
+        state = await until_over(page, 240_000)
+        assert state["phase"] == "done", state["error"]
+        result = await page.inner_text("#result")
+    assert (state["explore"], state["exploit"]) == (50, 30)  # the default after teaching
+    assert state["step"] == 80 and state["demonstrations"] == TAUGHT_MOVES
+    assert f"demonstrations sent {TAUGHT_MOVES} (rewards {TAUGHT_MOVES // 2})" in result
+    assert state["finalLine"].startswith(f"seed {SEED}: taught {TAUGHT_MOVES} moves (8 rewards)")
+    assert state["exploitRewards"] >= LEARNED, state
+    rec = await Recorder(engine.url).connect()
+    brain = await rec.brain(agent)
+    await rec.disconnect()
+    assert (brain["Demonstrations"], brain["Step"]) == (TAUGHT_MOVES, TAUGHT_MOVES + 80)

@@ -118,6 +118,7 @@ def shown(brain: dict) -> dict[str, str]:
         "TrainStep": str(brain["TrainStep"]),
         "LastLoss": "–" if brain["LastLoss"] is None else "(a number)",  # compared below
         "BufferFill": str(brain["BufferFill"]),
+        "Demonstrations": str(brain["Demonstrations"]),
         "PendingRounds": str(brain["PendingRounds"]),
         "Clients": str(brain["Clients"]),
         "Saved": f"{saved}{' (changed since)' if brain['Unsaved'] else ''}" if saved else "not yet",
@@ -202,9 +203,12 @@ async def test_the_dashboard_shows_a_brain_train_and_saves_it(tmp_path) -> None:
             await page.wait_for_function(f"{points} >= 1", timeout=20_000)
             first = await page.evaluate(points)
             await play(rec, agent, 40, epochs=2)
+            for _ in range(3):  # a player's moves, counted apart (protocol 1.2)
+                await rec.learn(transition(agent, BatchSize=8, Epochs=2, Demonstration=True))
             await page.wait_for_function(f"{points} > {first}", timeout=20_000)
             trained = await settled(rec, agent)
             assert trained["Step"] > brain["Step"]  # (a call after each Done stores nothing)
+            assert trained["Demonstrations"] == 3
             await shows(card, trained)
             # The Save button writes a checkpoint, and the page says so and shows when.
             await card.locator("button[data-event=SaveBrain]").click()

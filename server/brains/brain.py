@@ -180,6 +180,7 @@ class Brain:
         self.checkpoint: Path | None = None  # that checkpoint, while it is of this network
         self.unsaved = True  # it changed since its last checkpoint was asked for
         self._checkpoint_fill = 0  # what its checkpoint holds of its buffer
+        self._checkpoint_demos = 0  # and of its demonstrations
         self._checkpoint_counters = (0, 0, 0)  # its (ModelVersion, TrainStep, stored_since_build)
         # The Adds its checkpoint does not hold yet, each with its number since the build (a
         # vector brain's, on local training processes): a training process that is lost takes
@@ -188,6 +189,8 @@ class Brain:
         self._journals = journal
         self._disk_journal = journal and disk_journal
         self._journal: collections.deque[Entry] = collections.deque(maxlen=hp.buffer_capacity)
+        # Its demonstrations no checkpoint holds yet, apart: own transitions never push one out.
+        self._demo_journal: collections.deque[Entry] = collections.deque(maxlen=hp.demo_buffer_size)
         # What the journal on disk does not hold yet (Adds, and an image brain's Frames), and
         # the batch being written: an image brain keeps its entries only until they are
         # written (frames are large), a vector brain keeps them in ``_journal`` too.
@@ -327,10 +330,14 @@ class Brain:
             log_prob=trajectory.proposed_log_prob if played_draw else None,
         )
         ends = call.done or call.truncated
-        cut = self.hp.n_step_cut and call.action_selected != trajectory.answered
         chain = trajectory.nstep
-        for stored in chain.push(transition, self.hp.n_steps, self.hp.gamma, ends, cut):
-            self._store(stored, keep)
+        if call.demonstration:  # one-step: its learner builds a demonstration's n-step returns
+            self._end_chain(trajectory)  # a person took over: the agent's own chain ends here
+            self._store(transition._replace(demonstration=True), keep)
+        else:
+            cut = self.hp.n_step_cut and call.action_selected != trajectory.answered
+            for stored in chain.push(transition, self.hp.n_steps, self.hp.gamma, ends, cut):
+                self._store(stored, keep)
         self.step += 1
         self.tally.transition(call.reward)
         trajectory.episode_return += call.reward
@@ -380,7 +387,7 @@ class Brain:
             return
         add = Add(self.name, self.generation, transition.packed())
         self.messages.append(add)
-        self.buffer_fill = min(self.buffer_fill + 1, self.hp.buffer_capacity)
+        self._count_stored([add])
         self._rollout_fill += 1
         self.stored_since_build += 1
         if self._journals:
@@ -388,8 +395,17 @@ class Brain:
             if self._disk_journal:
                 self._unflushed.append(entry)
             if self.frame_shape is None:
-                self._journal.append(entry)
+                self._journal_of(add).append(entry)
         self.unsaved = True
+
+    def _count_stored(self, adds: list[Add]) -> None:
+        """What its learner holds after ``adds``: its buffer, and its demonstrations apart."""
+        shown = sum(add.transition.demonstration for add in adds)
+        self.demonstrations = min(self.demonstrations + shown, self.hp.demo_buffer_size)
+        self.buffer_fill = min(self.buffer_fill + len(adds) - shown, self.hp.buffer_capacity)
+
+    def _journal_of(self, add: Add) -> collections.deque[Entry]:
+        return self._demo_journal if add.transition.demonstration else self._journal
 
     def check_observation(self, obs: Observation, field: str = "Observations") -> None:
         """Refuse an observation this brain's network cannot take."""
@@ -561,7 +577,8 @@ class Brain:
             return False
         if hp.algorithm is Algorithm.PPO:  # an update once a rollout is full
             return self._rollout_fill >= hp.rollout_steps
-        return self.buffer_fill >= hp.batch_size and self.stored_since_build >= hp.learning_starts
+        held = self.buffer_fill + self.demonstrations
+        return held >= hp.batch_size and self.stored_since_build >= hp.learning_starts
 
     def rounds_due(self) -> int:
         """Rounds this transition schedules: one, or as many as ReplayRatio has built up (a
@@ -686,9 +703,10 @@ class Brain:
         is the one a restore of this network loads."""
         self.checkpoint = checkpoint
         self._checkpoint_fill = min(buffer_fill, self.hp.buffer_capacity)
+        self._checkpoint_demos = int(meta.get("learner", {}).get("demonstrations", 0))
         held = int(meta["stored_since_build"])
         self._checkpoint_counters = (int(meta["model_version"]), int(meta["train_step"]), held)
-        for entries in (self._journal, self._unflushed):
+        for entries in (self._journal, self._demo_journal, self._unflushed):
             while entries and entries[0].number <= held:
                 entries.popleft()
 
@@ -698,7 +716,10 @@ class Brain:
         brain's (Frames too) are those its journal on disk holds (``written``, its build's
         segments, read by the caller), the batch being written, and those not written yet."""
         image = self.frame_shape is not None
-        entries = self.journal_entries(written) if image else list(self._journal)
+        if image:
+            entries = self.journal_entries(written)
+        else:  # in the order they were stored
+            entries = sorted([*self._journal, *self._demo_journal], key=lambda entry: entry.number)
         return self._resend([entry for entry in entries if entry.number > held])
 
     def journal_entries(self, written: list[Segment]) -> list[Entry]:
@@ -718,7 +739,7 @@ class Brain:
             self.messages.append(message._replace(generation=self.generation))
             if isinstance(message, Add):
                 again.append(message)
-        self.buffer_fill = min(self.buffer_fill + len(again), self.hp.buffer_capacity)
+        self._count_stored(again)
         if again:  # what its learner holds now, no checkpoint does yet
             self.unsaved = True
         return again
@@ -794,7 +815,8 @@ class Brain:
         numbers = [e.number for e in entries if isinstance(e.message, Add)]
         self.stored_since_build = max(self.stored_since_build, *numbers, 0)
         if self.frame_shape is None:
-            self._journal.extend(entries)
+            for entry in entries:
+                self._journal_of(entry.message).append(entry)
         self.journal_build, self.journal_seq = journal.builds, journal.next_seq
         if journal.builds == self.builds:
             self._journal_header = {key: journal.header.get(key) for key in IDENTITY}
@@ -923,6 +945,8 @@ class Brain:
             self.buffer_fill = min(self.buffer_fill, hp.buffer_capacity)
             self.replay_room = max(self.replay_room, hp.buffer_capacity)
             self._journal = collections.deque(self._journal, maxlen=self.replay_room)
+            self._demo_journal = collections.deque(self._demo_journal, maxlen=hp.demo_buffer_size)
+            self.demonstrations = min(self.demonstrations, hp.demo_buffer_size)
             self._unflushed = collections.deque(
                 self._unflushed, maxlen=self._journal_room(self.replay_room)
             )
@@ -953,6 +977,7 @@ class Brain:
             self.model_version, self.train_step, held = self._checkpoint_counters
             self._learner(self.obs_width, None, checkpoint)
             self.buffer_fill = self._checkpoint_fill
+            self.demonstrations = self._checkpoint_demos
             since = (
                 f"its learner goes on from its checkpoint of {saved_at} (buffer, optimizer and "
                 "weights as they were then; the rounds trained since are lost), and it answers "
@@ -1038,6 +1063,8 @@ class Brain:
             self.saved_at = str(meta["saved_at"])
             self.buffer_fill = min(int(meta["learner"]["buffer_fill"]), self.hp.buffer_capacity)
             self._checkpoint_fill = self.buffer_fill
+            self.demonstrations = int(meta["learner"].get("demonstrations", 0))
+            self._checkpoint_demos = self.demonstrations
             self._checkpoint_counters = (
                 self.model_version,
                 self.train_step,
@@ -1061,6 +1088,7 @@ class Brain:
             model_version=self.model_version,
             last_loss=self.last_loss,
             buffer_fill=self.buffer_fill,
+            demonstrations=self.demonstrations,
             pending_rounds=self.pending_rounds,
             rounds_skipped=self.rounds_skipped,
             rounds_folded=self.rounds_folded,
@@ -1085,6 +1113,7 @@ class Brain:
         self.builds_seen = self.builds
         self.stored_since_build = 0  # LearningStarts counts for each new network
         self._journal = collections.deque(maxlen=self.hp.buffer_capacity)
+        self._demo_journal = collections.deque(maxlen=self.hp.demo_buffer_size)
         self._unflushed = collections.deque(maxlen=self._journal_room(self.hp.buffer_capacity))
         self.snapshot, self.weights_lag = None, 0  # another network's cannot answer for it
         self._learner(obs_width, None)
@@ -1106,7 +1135,7 @@ class Brain:
         self.reported_foreign.clear()  # a new algorithm's keys are others'
 
         self.obs_width = obs_width
-        self.buffer_fill = 0
+        self.buffer_fill = self.demonstrations = 0
         self.replay_room = self.hp.buffer_capacity
         self.pending_rounds = self._owed_rounds = 0
         self.failed: str | None = None

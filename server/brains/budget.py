@@ -19,6 +19,7 @@ from protocol.wire import FieldProblem, ProtocolError
 from server.common import convspec
 from server.common.encoding import action_width, stacked_shape, uses_convolutions
 from server.common.frames import frame_room, rollout_frame_room
+from server.learning.dqn.demos import demo_bytes
 from server.learning.dqn.replay import allocated_bytes
 
 Frame = tuple[int, int, int] | None  # an image brain's frames, (C, H, W); None for an MLP
@@ -42,6 +43,7 @@ class Cost(NamedTuple):
     round_cost: int  # Epochs x BatchSize x parameters (or a PPO update's unsliced start)
     replay_bytes: int  # the buffer's whole allocation
     memory_bytes: int  # what the brain counts against the engine's memory budget
+    demo_bytes: int = 0  # its demonstrations' store, whole (checkpoints always hold them)
 
 
 def _convolutions(hp: Hyperparameters, frame: Frame) -> tuple[int, int, int]:
@@ -99,11 +101,17 @@ def frame_bytes(frame: tuple[int, int, int], obs_width: int) -> int:
 
 
 def cost_of(
-    hp: Hyperparameters, obs_width: int, replay_room: int, frame: Frame = None, journal: bool = True
+    hp: Hyperparameters,
+    obs_width: int,
+    replay_room: int,
+    frame: Frame = None,
+    journal: bool = True,
+    demos: bool = False,
 ) -> Cost:
     """``replay_room``: the transitions its buffer's arrays hold (the largest BufferSize asked
     for since the buffer was made: a smaller one does not give memory back). ``journal``:
-    whether the engine keeps its transitions for a lost training process (not with --ray)."""
+    whether the engine keeps its transitions for a lost training process (not with --ray).
+    ``demos``: it holds demonstrations, or the call being checked brings its first."""
     parameters = parameter_count(hp, obs_width, frame)
     replay = replay_bytes(hp, replay_room, obs_width, frame)
     inputs = obs_width + action_width(hp)
@@ -121,14 +129,21 @@ def cost_of(
         pixels = math.prod(stacked_shape(frame, hp))
         batch += samples * 2 * (3 * pixels + 4 * features)  # states, convs' activations
         batch += held * 2 * (pixels + features)  # the update's start: its rollout at once
+    # A round of DemoPretrainSteps is not weighed: each of its steps is a batch, and the
+    # trainer runs them a time slice at a time between other brains' work.
     round_cost = max(hp.epochs * samples, update_start(hp)) * per_sample
+    # Demonstrations: a store apart, allocated by the first one and counted whole from then
+    # on (as a buffer is), with their journal.
+    demo_room = hp.demo_buffer_size if demos else 0
+    demo = demo_bytes(demo_room, obs_width)
     memory = (
         replay
-        + (journal_bytes(replay_room, obs_width, frame) if journal else 0)
+        + demo
+        + (journal_bytes(replay_room + demo_room, obs_width, frame) if journal else 0)
         + PARAMETER_COPIES * FLOAT_BYTES * parameters
         + FLOAT_BYTES * batch
     )
-    return Cost(parameters, round_cost, replay, memory)
+    return Cost(parameters, round_cost, replay, memory, demo)
 
 
 # A PPO update's start goes over its whole rollout at once (not sliced): the critic on the

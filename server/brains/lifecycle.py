@@ -436,7 +436,12 @@ class Lifecycle:
         # No await from the checks to the brain's place in memory: the budgets hold on every
         # path into it. A refusal keeps the checkpoint; a later call may find room.
         cost = self.check_new(
-            agent, brain.hp, brain.obs_width, brain.frame_shape, "resume (its checkpoint is kept)"
+            agent,
+            brain.hp,
+            brain.obs_width,
+            brain.frame_shape,
+            "resume (its checkpoint is kept)",
+            demos=brain.demonstrations > 0,
         )
         brain.snapshot = snapshot
         self.brains[agent] = brain
@@ -487,6 +492,7 @@ class Lifecycle:
         width: int,
         frame_shape: tuple | None = None,
         doing: str = "create",
+        demos: bool = False,
     ) -> budget.Cost:
         """What a brain that comes into memory (``doing``: created, or resumed from its
         checkpoint) would cost; ProtocolError if --max-brains or a budget has no room."""
@@ -498,16 +504,30 @@ class Lifecycle:
                 "(each is driven by a connected client): DeleteBrain removes one",
             )
         return self._check_budgets(
-            name, hp, width, hp.buffer_capacity, self.memory_used, len(self.brains), frame_shape
+            name,
+            hp,
+            width,
+            hp.buffer_capacity,
+            self.memory_used,
+            len(self.brains),
+            frame_shape,
+            demos,
         )
 
     def check_change(
-        self, brain: Brain, hp: Hyperparameters, width: int, frame_shape: tuple | None = None
+        self,
+        brain: Brain,
+        hp: Hyperparameters,
+        width: int,
+        frame_shape: tuple | None = None,
+        demonstration: bool = False,
     ) -> budget.Cost:
-        _, room = brain.plan(hp, width, frame_shape)
+        """``demonstration``: the call brings one (a rebuild forgets those it held)."""
+        rebuilds, room = brain.plan(hp, width, frame_shape)
+        demos = demonstration or (brain.demonstrations > 0 and not rebuilds)
         others = self.memory_used - self.costs[brain.name].memory_bytes
         return self._check_budgets(
-            brain.name, hp, width, room, others, len(self.brains) - 1, frame_shape
+            brain.name, hp, width, room, others, len(self.brains) - 1, frame_shape, demos
         )
 
     def _check_budgets(
@@ -519,10 +539,11 @@ class Lifecycle:
         others: int,
         count: int,
         frame_shape: tuple | None = None,
+        demos: bool = False,
     ) -> budget.Cost:
         """What the brain would cost; ProtocolError if that is over a budget. ``others``:
         what the ``count`` other brains hold."""
-        cost = budget.cost_of(hp, width, room, frame_shape, self.journal)
+        cost = budget.cost_of(hp, width, room, frame_shape, self.journal, demos)
         budget.check_brain(name, cost, hp, width, self.limits, frame_shape)
         budget.check_engine(name, cost.memory_bytes, others, count, self.limits)
         return cost
@@ -590,7 +611,7 @@ class Lifecycle:
         brain, _ = await self.resident(agent, Event.RESET)
         self.refuse_if_stopping()  # its resume may have outlasted the stop's wait
         brain.reset()
-        self.costs[agent] = budget.cost_of(
+        self.costs[agent] = budget.cost_of(  # its demonstrations went with the rest
             brain.hp, brain.obs_width, brain.replay_room, brain.frame_shape, self.journal
         )
         self.flush(brain)
@@ -918,8 +939,9 @@ def log_note(agent: str, note: Note) -> Log:
 
 def checkpoint_bound(cost: budget.Cost, with_buffer: bool) -> int:
     """The most bytes a brain's checkpoint holds: its weights as it answers (1x), its online
-    and target networks and Adam's two moments (4x), float32; and its whole replay buffer."""
-    return 20 * cost.parameters + (cost.replay_bytes if with_buffer else 0)
+    and target networks and Adam's two moments (4x), float32; its demonstrations, and its
+    whole replay buffer."""
+    return 20 * cost.parameters + cost.demo_bytes + (cost.replay_bytes if with_buffer else 0)
 
 
 def describe_new(brain: Brain) -> str:

@@ -35,6 +35,7 @@ from protocol.inbound import (
     action_problems,
     check_predict,
     continuous_problems,
+    demonstration_problems,
     raise_if,
     resolve_previous,
 )
@@ -161,13 +162,16 @@ class BrainRegistry:
             width, frame_shape = len(frames[1].vector), frames[1].pixels.shape
         cost = None
         if brain is None:
-            cost = self.lives.check_new(call.agent, hp, width, frame_shape)
+            cost = self.lives.check_new(
+                call.agent, hp, width, frame_shape, demos=call.demonstration
+            )
         elif (
             width != brain.obs_width
             or frame_shape != brain.frame_shape
             or (hp is not brain.hp and hp != brain.hp)
+            or (call.demonstration and not brain.demonstrations)  # its store is counted now
         ):
-            cost = self.lives.check_change(brain, hp, width, frame_shape)
+            cost = self.lives.check_change(brain, hp, width, frame_shape, call.demonstration)
         self.lives.refuse_if_stopping()
         # Everything is checked: from here on, state changes (with no await until the answer).
         if brain is None:
@@ -318,6 +322,7 @@ class BrainRegistry:
             )
         stores = previous is not None or held is not None  # else the call starts an episode
         problems += continuous_problems(call, hp, stores)
+        problems += demonstration_problems(call, hp, images=True)
         if problems:
             names = ", ".join(p.field for p in problems)
             raise ProtocolError(f"bad CallLearningEngine payload: {names}", problems)

@@ -58,6 +58,9 @@ class Transition(NamedTuple):
     # learner's old one), where the game played what that policy drew; None: the learner's
     # own policy at its update's start stands in (a departure, a journal of before this).
     log_prob: float | None = None
+    # Played by a person or a scripted expert (protocol 1.2): kept apart from the agent's own
+    # (server/learning/dqn/demos.py), always one-step.
+    demonstration: bool = False
 
     def packed(self) -> "Transition":
         """For the pipe: the observations as float32 bytes, which pickle in about a tenth of

@@ -236,6 +236,7 @@ def encode(entries: list[Entry], counters: dict[str, int]) -> bytes:
                     bool(t.truncated),
                     [float(value) for value in t.continuous],
                     None if t.log_prob is None else float(t.log_prob),
+                    bool(t.demonstration),
                 ]
             )
             blobs += [bytes(t.obs), bytes(t.next_obs)]
@@ -271,7 +272,7 @@ def decode(data: bytes) -> tuple[list[Entry], dict[str, int]]:
                 _, number, last_action, action, reward, done, next_last, steps, n_obs, n_next = row[
                     :10
                 ]
-                instance, truncated, continuous, log_prob = _later_fields(row)
+                instance, truncated, continuous, log_prob, demonstration = _later_fields(row)
                 obs, next_obs = body[at : at + n_obs], body[at + n_obs : at + n_obs + n_next]
                 at += n_obs + n_next
                 transition = Transition(
@@ -287,6 +288,7 @@ def decode(data: bytes) -> tuple[list[Entry], dict[str, int]]:
                     bool(truncated),
                     tuple(float(value) for value in continuous),
                     None if log_prob is None else float(log_prob),
+                    bool(demonstration),
                 )
                 entries.append(Entry(int(number), Add(agent, 0, transition)))
     except (KeyError, TypeError, ValueError, IndexError) as error:
@@ -296,12 +298,12 @@ def decode(data: bytes) -> tuple[list[Entry], dict[str, int]]:
     return entries, {key: int(value) for key, value in counters.items()}
 
 
-def _later_fields(row: list) -> tuple[int, bool, list, float | None]:
+def _later_fields(row: list) -> tuple[int, bool, list, float | None, bool]:
     """A transition row's fields added since the first format, or their defaults where the
     row was written before them: (instance, truncated) came with PPO, then continuous
-    actions, then the answering policy's log probability."""
-    defaults = (0, False, [], None)
-    later = tuple(row[10:14])
+    actions, then the answering policy's log probability, then demonstrations."""
+    defaults = (0, False, [], None, False)
+    later = tuple(row[10:15])
     return later + defaults[len(later) :]
 
 

@@ -64,11 +64,19 @@ _KEYS: "weakref.WeakKeyDictionary[Learner, tuple[tuple, Hashable | None]]" = (
 
 def group_key(learner: Learner) -> Hashable | None:
     """Equal for learners whose rounds ``train_together`` runs as one step; None for one it
-    cannot batch (an image brain, noisy nets, an optimizer other than qnet.adam's). Computed
-    again when the learner's tuning, networks, optimizer or frame store are new objects."""
+    cannot batch (an image brain, one with demonstrations, noisy nets, an optimizer other
+    than qnet.adam's). Computed again when the learner's tuning, networks, optimizer, frame
+    store or demonstrations are new objects."""
     if not isinstance(learner, Learner):
         return None  # another algorithm's: its update is its own
-    sources = (learner.hp, learner.net, learner.target_net, learner.optimizer, learner.frames)
+    sources = (
+        learner.hp,
+        learner.net,
+        learner.target_net,
+        learner.optimizer,
+        learner.frames,
+        learner.demos,
+    )
     known = _KEYS.get(learner)
     if known is not None and all(a is b for a, b in zip(known[0], sources, strict=True)):
         return known[1]
@@ -79,6 +87,8 @@ def group_key(learner: Learner) -> Hashable | None:
 
 def _group_key(learner: Learner) -> Hashable | None:
     hp = learner.hp
+    if learner.demos is not None:  # its large-margin term and demonstrations: its own step
+        return None
     plan = handgrad.plan(learner.net) if learner.frames is None else None
     if plan is None:
         return None

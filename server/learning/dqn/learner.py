@@ -22,7 +22,8 @@ from server.common.messages import Frame, Transition
 from server.common.rounds import RoundOutcome, WeightsDiverged
 from server.common.weights import Snapshot, Weights, to_arrays
 from server.learning.dqn import qnet
-from server.learning.dqn.replay import ReplayBuffer
+from server.learning.dqn.demos import DemoStore
+from server.learning.dqn.replay import Batch, ReplayBuffer
 from server.learning.shared.state import adam_arrays, load_adam_arrays, prefixed, unprefixed
 
 
@@ -37,6 +38,8 @@ class Round:
     seconds: float  # the round's own compute so far, whatever ran between its epochs
     losses: list[float] = field(default_factory=list)
     td_error: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    # DemoPretrainSteps on the demonstrations alone: each epoch draws a sample of its own
+    pretraining: bool = False
 
     @property
     def finished(self) -> bool:
@@ -97,6 +100,12 @@ class Learner:
         else:
             self.frames = FrameStore(frame_room(hp.buffer_size), frame_shape, obs_width)
             self.buffer = ReplayBuffer(hp.buffer_size, hp.frame_stack, np.int64)
+        self.obs_width = obs_width
+        self.demos: DemoStore | None = None  # made by the first demonstration
+        # Whether its pre-training on demonstrations is due (at the first own transition
+        # after them), and whether it has run or its chance passed: own transitions came first.
+        self.pretrain_due = False
+        self.pretrained = False
         self.rng = np.random.default_rng(seed)
         self.noise = torch.Generator().manual_seed(seed)  # noisy nets' noise, its own
         self.net = build_network(hp, obs_width, seed, frame_shape)
@@ -115,6 +124,8 @@ class Learner:
             self.buffer.resize(hp.buffer_size)
             if self.frames is not None and frame_room(hp.buffer_size) > self.frames.room:
                 self.frames = self.frames.resized(frame_room(hp.buffer_size))
+        if self.demos is not None and hp.demo_buffer_size != self.demos.capacity:
+            self.demos = self.demos.resized(hp.demo_buffer_size)
         self.hp = hp
         self._sync_target_network()
 
@@ -133,6 +144,14 @@ class Learner:
         if self.frames is None:
             if isinstance(transition.obs, bytes):
                 transition = transition.unpacked()
+            if transition.demonstration:
+                if self.demos is None:
+                    self.demos = DemoStore(self.hp.demo_buffer_size, self.obs_width)
+                self.demos.add(transition)
+                return
+            if not self.pretrained:
+                self.pretrained = True  # its first own transition: pre-training now or never
+                self.pretrain_due = self.demos is not None and self.hp.demo_pretrain_steps > 0
             self.buffer.add(*transition[:8])  # a replay buffer keeps no trajectories
             return
         refs = self.frames.held_refs(transition.obs, transition.next_obs)
@@ -170,11 +189,22 @@ class Learner:
         at once): the round's learning rate and sample; None if the buffer holds fewer
         transitions than a batch."""
         hp = self.hp
-        if len(self.buffer) < hp.batch_size:
+        if len(self.buffer) + self.demonstrations < hp.batch_size:
             return None
+        if self.pretrain_due:  # one round of DemoPretrainSteps, each on demonstrations alone
+            self.pretrain_due = False
+            self.set_round_learning_rate(1)
+            batch, index = self._sample(hp.batch_size, demos_only=True)
+            return Round(
+                batch, index, torch.empty(0), hp.demo_pretrain_steps, 0.0, pretraining=True
+            )
         self.set_round_learning_rate(batches)
         batch, index = self._sample(batches * hp.batch_size)
         return Round(batch, index, torch.empty(0), hp.epochs, 0.0)
+
+    @property
+    def demonstrations(self) -> int:
+        return len(self.demos) if self.demos is not None else 0
 
     def set_round_learning_rate(self, batches: int) -> None:
         """LearningRate for the next round: decayed by its rounds so far (LearningRateDecay),
@@ -193,6 +223,11 @@ class Learner:
         step is not applied), and WeightsDiverged as ``finish_round`` does."""
         hp = self.hp
         started = time.perf_counter()
+        if round_.pretraining and round_.losses:  # a sample and targets of its own
+            round_.batch, _ = self._sample(hp.batch_size, demos_only=True)
+            round_.targets = qnet.td_targets(
+                self.net, round_.batch, hp.gamma, self.target_net, hp.double_dqn, self.noise
+            )
         try:
             loss, errors = qnet.gradient_step(
                 self.net,
@@ -203,6 +238,7 @@ class Learner:
                 grad_clip=hp.grad_clip,
                 td_error=not round_.losses,
                 noise=self.noise,
+                margin=(hp.demo_margin, hp.demo_weight),
             )
         except qnet.TrainingDiverged:
             self._keep_finite()
@@ -210,6 +246,8 @@ class Learner:
         if errors is not None:
             round_.td_error = errors
         round_.losses.append(loss)
+        if round_.pretraining and self.target_net is not None and not hp.target_update:
+            qnet.polyak(self.target_net, self.net, hp.tau)  # its targets move as it learns
         round_.seconds += time.perf_counter() - started
 
     def finish_round(self, round_: "Round") -> RoundOutcome:
@@ -220,7 +258,7 @@ class Learner:
         qnet.reset_noise(self.net, self.noise)  # answers until the next round: unused noise
         self._keep_finite()
         outcome = self.count_round(round_)
-        if self.target_net is not None:
+        if self.target_net is not None and not (round_.pretraining and not self.hp.target_update):
             copy, tau = self.target_rule(len(round_.losses))
             if copy:
                 self.target_net.load_state_dict(self.net.state_dict())
@@ -231,8 +269,8 @@ class Learner:
     def count_round(self, round_: "Round") -> RoundOutcome:
         """A finished round counted, its priorities updated: its outcome (``seconds`` 0)."""
         self.rounds += 1
-        if self.hp.prioritized_replay:
-            self.buffer.update_priorities(round_.index, round_.td_error)
+        if self.hp.prioritized_replay and len(round_.index):  # its own transitions come first
+            self.buffer.update_priorities(round_.index, round_.td_error[: len(round_.index)])
         return RoundOutcome(
             loss=sum(round_.losses) / len(round_.losses),
             epochs=len(round_.losses),
@@ -280,10 +318,15 @@ class Learner:
             learner.update(prefixed("target", self.target_net.state_dict()))
         learner.update(adam_arrays(self.net, self.optimizer))
         learner["noise"] = self.noise.get_state().numpy()
+        if self.demos is not None:  # with or without the buffer: a person's time went into them
+            learner.update({f"demos.{k}": v for k, v in self.demos.to_arrays().items()})
         facts = {
             "rounds": self.rounds,
+            "pretrained": self.pretrained,
+            "pretrain_due": self.pretrain_due,
             "rng": self.rng.bit_generator.state,
             "buffer_fill": len(self.buffer) if with_buffer else 0,
+            "demonstrations": self.demonstrations,
         }
         buffer = self.buffer.to_arrays() if with_buffer else None
         if buffer is not None and self.frames is not None:
@@ -314,6 +357,12 @@ class Learner:
         made.rng.bit_generator.state = facts["rng"]
         if "noise" in learner:
             made.noise.set_state(torch.tensor(learner["noise"]))
+        demos = {k[6:]: v for k, v in learner.items() if k.startswith("demos.")}
+        if demos:
+            made.demos = DemoStore(hp.demo_buffer_size, obs_width)
+            made.demos.load_arrays(demos)
+        made.pretrained = bool(facts.get("pretrained", True))  # older: never due
+        made.pretrain_due = bool(facts.get("pretrain_due", False))
         if buffer is not None:
             if made.frames is not None:
                 frames = {k[7:]: v for k, v in buffer.items() if k.startswith("frames.")}
@@ -337,26 +386,51 @@ class Learner:
         fraction = min(1.0, self.rounds / hp.priority_beta_rounds)
         return hp.priority_beta + (1.0 - hp.priority_beta) * fraction
 
-    def _sample(self, size: int | None = None) -> tuple[qnet.TensorBatch, np.ndarray]:
-        """``size`` transitions (BatchSize by default) as tensors, and where they are kept."""
+    def _sample(
+        self, size: int | None = None, demos_only: bool = False
+    ) -> tuple[qnet.TensorBatch, np.ndarray]:
+        """``size`` transitions (BatchSize by default) as tensors, and where the buffer keeps
+        those of its own (they come first). With demonstrations, DemoFraction of them are
+        drawn from those (all before the brain has its own, or ``demos_only``), each twice:
+        its one-step transition, with the large-margin term, and its n-step return."""
         hp = self.hp
-        alpha = hp.priority_alpha if hp.prioritized_replay else None
-        drawn = self.buffer.sample(size or hp.batch_size, self.rng, alpha, self.priority_beta())
-        b = drawn.batch
+        size = size or hp.batch_size
+        demos = 0
+        if self.demonstrations:
+            own = 0 if demos_only else len(self.buffer)
+            demos = size if not own else min(size, round(size * hp.demo_fraction))
+        batches, weights, index = [], [], np.zeros(0, np.int64)
+        if size > demos:
+            alpha = hp.priority_alpha if hp.prioritized_replay else None
+            drawn = self.buffer.sample(size - demos, self.rng, alpha, self.priority_beta())
+            batches.append(drawn.batch)
+            weights.append(drawn.weight)
+            index = drawn.index
+        if demos:
+            shown = self.demos.sample(demos, self.rng, hp.gamma, hp.demo_n_steps)
+            batches += [shown.one_step, shown.n_step]
+            weights.append(np.ones(2 * demos, np.float32))
+        b = batches[0]
+        if len(batches) > 1:
+            b = Batch(*(np.concatenate(column) for column in zip(*batches, strict=True)))
         obs, next_obs = b.obs, b.next_obs
         if self.frames is not None:  # frame serials to the stacked pixels and vectors
             obs, next_obs = self.frames.states(obs), self.frames.states(next_obs)
-        parts = (
+        parts = [
             encode_states(obs, b.last_action, hp),
             b.action.astype(np.int64) - 1,
             b.reward,
             encode_states(next_obs, b.next_last_action, hp),
             b.done.astype(np.float32),
-            drawn.weight,
+            weights[0] if len(weights) == 1 else np.concatenate(weights),
             b.steps.astype(np.float32),
-        )
+        ]
+        if demos:  # the margin on each demonstrated step once: its one-step row
+            marked = np.zeros(len(b.reward), np.float32)
+            marked[size - demos : size] = 1.0
+            parts.append(marked)
         tensors = qnet.TensorBatch(*(torch.from_numpy(p).to(self.device) for p in parts))
-        return tensors, drawn.index
+        return tensors, index
 
 
 def warm_up(device: torch.device) -> None:

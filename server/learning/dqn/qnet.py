@@ -123,6 +123,8 @@ class TensorBatch(NamedTuple):
     done: torch.Tensor
     weight: torch.Tensor
     steps: torch.Tensor | None = None  # n of an n-step return; None: all one-step
+    # 1 where the row is a demonstrated step the large-margin term applies to; None: none is
+    demonstrated: torch.Tensor | None = None
 
 
 def td_targets(
@@ -175,15 +177,18 @@ def gradient_step(
     grad_clip: float = 0.0,
     td_error: bool = False,
     noise: torch.Generator | None = None,
+    margin: tuple[float, float] = (0.0, 0.0),
 ) -> tuple[float, np.ndarray | None]:
-    """One epoch of a round: a step of weighted MSE (or Huber) towards fixed ``targets``.
+    """One epoch of a round: a step of weighted MSE (or Huber) towards fixed ``targets``,
+    plus ``margin``'s (margin, weight) large-margin term on the batch's demonstrated rows.
 
     Returns the loss and, with ``td_error``, the TD errors Q(s, a) - y before the step (the
     new priorities of prioritized replay). Raises TrainingDiverged, without stepping, if the
     loss is not finite.
     """
     reset_noise(net, noise)  # noisy nets: new noise for every gradient step
-    by_hand = handgrad.plan(net)
+    supervised = batch.demonstrated is not None and margin[1] > 0
+    by_hand = None if supervised else handgrad.plan(net)
     weights = list(by_hand.parameters) if by_hand is not None else parameters(net)
     if by_hand is not None:  # a plain MLP: its gradient by hand, without autograd's graph
         with torch.no_grad():
@@ -191,13 +196,18 @@ def gradient_step(
                 by_hand.layers, weights, batch.state, batch.action, targets, batch.weight, huber
             )
     else:
-        q_taken = net(batch.state).gather(1, batch.action.unsqueeze(1)).squeeze(1)
+        q_all = net(batch.state)
+        q_taken = q_all.gather(1, batch.action.unsqueeze(1)).squeeze(1)
         difference = (q_taken - targets).detach()
         if huber:
             per_item = nn.functional.smooth_l1_loss(q_taken, targets, reduction="none")
         else:
             per_item = (q_taken - targets) ** 2
         loss = (batch.weight * per_item).mean()
+        if supervised:
+            loss = loss + margin[1] * margin_loss(
+                q_all, batch.action, batch.demonstrated, margin[0]
+            )
     errors = difference.cpu().numpy() if td_error else None
     value = loss.item()
     if not math.isfinite(value):
@@ -213,6 +223,19 @@ def gradient_step(
         clip_gradients(weights, grad_clip)
     adam_step(optimizer)
     return value, errors
+
+
+def margin_loss(
+    q_all: torch.Tensor, action: torch.Tensor, demonstrated: torch.Tensor, margin: float
+) -> torch.Tensor:
+    """DQfD's supervised term, max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E) with l = ``margin``
+    but 0 for the demonstrated action a_E: zero once a_E leads every other action by the
+    margin. Its mean over the ``demonstrated`` rows (a 0/1 mask)."""
+    penalty = torch.full_like(q_all, margin)
+    penalty.scatter_(1, action.unsqueeze(1), 0.0)
+    best = (q_all + penalty).max(dim=1).values
+    taken = q_all.gather(1, action.unsqueeze(1)).squeeze(1)
+    return (demonstrated * (best - taken)).sum() / demonstrated.sum().clamp(min=1.0)
 
 
 # torch.nn.utils.clip_grad_norm_'s: the gradients are scaled by max / (norm + this), at most 1.

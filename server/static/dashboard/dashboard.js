@@ -131,6 +131,7 @@ function render() {
       TrainStep: brain.TrainStep,
       LastLoss: brain.LastLoss === null ? "–" : brain.LastLoss.toPrecision(4),
       BufferFill: brain.BufferFill,
+      Demonstrations: brain.Demonstrations ?? 0,
       PendingRounds: brain.PendingRounds,
       Clients: brain.Clients,
       Saved: brain.SavedAt ? `${brain.SavedAt}${brain.Unsaved ? " (changed since)" : ""}` : "not yet",

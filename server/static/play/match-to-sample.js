@@ -13,10 +13,15 @@
 // stepMs=0 the NPC has the training a slower game would have given it. The engine never
 // waits; the page does.
 //
-// Query parameters: explore (304), exploit (30), seed (2), stepMs (150: the least time a
-// step takes, so it can be watched; 0 = as fast as the engine answers), agent
-// (browser-match-to-sample-<seed>). Its state is window.matchToSample, for tests and curious
-// people: phase is "explore", "exploit", "done", or "error" (then error says why).
+// * teach (with teach=1, first): the player moves the NPC with the keyboard for as many
+//   moves as they like (1, 2, 3: a bowl; C: the cone; with Shift it jumps there), each move
+//   sent with Demonstration true (protocol 1.2); Enter hands the NPC over to the engine.
+//
+// Query parameters: teach (0; 1 = the player teaches first), explore (304; 50 after
+// teaching), exploit (30), seed (2), stepMs (150: the least time a step takes, so it can be
+// watched; 0 = as fast as the engine answers), agent (browser-match-to-sample-<seed>). Its
+// state is window.matchToSample, for tests and curious people: phase is "teach", "explore",
+// "exploit", "done", or "error" (then error says why).
 // Plain ES2017, no build step, no dependencies but the vendored client.
 "use strict";
 
@@ -31,7 +36,15 @@
   // the NPC can learn both. Seed 0's earn 3, all with it off: no learner can know what to do
   // when it is on (tests/test_browser_game.py, SEED), and the first game a newcomer sees
   // should be one that can be learnt. Any seed can be asked for.
-  const DEFAULTS = { explore: 304, exploit: 30, seed: 2, stepMs: 150 };
+  const DEFAULTS = { explore: 304, exploit: 30, seed: 2, stepMs: 150, teach: 0 };
+  // After a teacher's moves far fewer explorations do (benchmarks/demonstrations.py:
+  // 16 moves, then 50 explorations, docs/LEARNING.md).
+  const EXPLORE_AFTER_TEACHING = 50;
+  // The keys a teacher plays with (KeyboardEvent.code): a place each; Shift jumps.
+  const TEACH_KEYS = {
+    Digit1: "Bowl1", Digit2: "Bowl2", Digit3: "Bowl3", KeyC: "Cone",
+    Numpad1: "Bowl1", Numpad2: "Bowl2", Numpad3: "Bowl3",
+  };
   const MAX_STEPS = 1000000;
   // protocol/inbound.py's AgentName; tests/test_browser_game.py checks that the two agree.
   const AGENT_NAME = /^[A-Za-z0-9 _.\-]{1,64}$/;
@@ -42,6 +55,10 @@
     exploreRewards: 0,
     exploitRewards: 0,
     optimalExploitRewards: 0,
+    teach: 0,
+    demonstrations: 0, // moves the player sent as demonstrations
+    teachRewards: 0, // and the rewards they earned
+    observations: "", // what the NPC sees now (the lights)
     explore: DEFAULTS.explore,
     exploit: DEFAULTS.exploit,
     seed: DEFAULTS.seed,
@@ -74,7 +91,7 @@
 
   function readParameters(search) {
     const query = new URLSearchParams(search);
-    const known = ["explore", "exploit", "seed", "stepMs", "agent"];
+    const known = ["teach", "explore", "exploit", "seed", "stepMs", "agent"];
     for (const name of query.keys()) {
       if (known.indexOf(name) < 0) {
         throw new BadParameter(
@@ -85,9 +102,13 @@
         throw new BadParameter(`${name} is given ${query.getAll(name).length} times: give it once`);
       }
     }
+    const teach = wholeNumber(query, "teach", 0, 1);
+    if (teach && !query.has("explore")) DEFAULTS.explore = EXPLORE_AFTER_TEACHING;
     const params = {
-      // At least one random step: the first prediction needs a brain, and a brain needs one.
-      explore: wholeNumber(query, "explore", 1, MAX_STEPS),
+      teach,
+      // At least one random step without a teacher: the first prediction needs a brain, and
+      // a brain needs one (a teacher's first move makes it).
+      explore: wholeNumber(query, "explore", teach ? 0 : 1, MAX_STEPS),
       exploit: wholeNumber(query, "exploit", 0, MAX_STEPS),
       seed: wholeNumber(query, "seed", 0, 4294967295),
       stepMs: wholeNumber(query, "stepMs", 0, 10000),
@@ -131,7 +152,11 @@
   }
 
   function showResult() {
+    const taught = state.teach
+      ? `demonstrations sent ${state.demonstrations} (rewards ${state.teachRewards}) · `
+      : "";
     let text =
+      taught +
       `phase ${state.phase} · step ${state.step} of ${state.explore + state.exploit} · ` +
       `explore rewards ${state.exploreRewards} · exploit rewards ${state.exploitRewards} ` +
       `(optimal ${state.optimalExploitRewards})`;
@@ -344,6 +369,8 @@
     const world = new Rules.World(params.seed);
     const explorer = Rules.seededRandom(`explore-${params.seed}`);
     scene.place(world);
+    state.observations = world.observations;
+    if (params.teach) await teach(world, hyperparameters, params.stepMs);
     const total = params.explore + params.exploit;
     let answer = null;
     for (let i = 0; i < total; i++) {
@@ -363,6 +390,7 @@
       }
       const started = performance.now();
       const result = world.step(action);
+      state.observations = result.observations;
       if (result.reward > 0) state[`${phase}Rewards`] += 1;
       state.step = i + 1;
       state.rewards.push([state.step, state.exploreRewards + state.exploitRewards]);
@@ -397,12 +425,87 @@
       if (left > 0) await sleep(left);
     }
     state.phase = "done";
+    const taught = params.teach
+      ? `taught ${state.demonstrations} moves (${state.teachRewards} rewards), then `
+      : "";
     state.finalLine =
-      `seed ${params.seed}: ${phaseLine("explore", state.exploreRewards, params.explore)}, ` +
+      `seed ${params.seed}: ${taught}` +
+      `${phaseLine("explore", state.exploreRewards, params.explore)}, ` +
       phaseLine("exploit", state.exploitRewards, params.exploit);
     show("status", `done: ${total} steps, every transition sent`, "ok");
     showResult();
     scene.dirty = true;
+  }
+
+  // -- teaching -------------------------------------------------------------------------------
+
+  // The next key the teacher pressed: an action (1..8), or "hand over" for Enter.
+  const pressed = [];
+  let wakeTeacher = null;
+  document.addEventListener("keydown", (event) => {
+    if (state.phase !== "teach") return;
+    let key = null;
+    if (event.code === "Enter") key = "hand over";
+    else if (TEACH_KEYS[event.code]) {
+      const location = Rules.LOCATIONS.indexOf(TEACH_KEYS[event.code]);
+      key = location * 2 + (event.shiftKey ? 2 : 1); // ACTION_SPACE's numbering
+    }
+    if (key === null) return;
+    event.preventDefault();
+    pressed.push(key);
+    if (wakeTeacher) wakeTeacher();
+  });
+
+  async function nextKey() {
+    while (!pressed.length) await new Promise((resolve) => (wakeTeacher = resolve));
+    wakeTeacher = null;
+    return pressed.shift();
+  }
+
+  // The player's moves, each a demonstration, until Enter (after one at least).
+  async function teach(world, hyperparameters, stepMs) {
+    state.phase = "teach";
+    scene.dirty = true;
+    const prompt =
+      "teach: 1, 2, 3 walk to a bowl, C to the cone, with Shift the NPC jumps there; " +
+      "Enter hands it over to the engine";
+    show("status", prompt);
+    for (;;) {
+      const key = await nextKey();
+      if (key === "hand over") {
+        if (state.demonstrations) break;
+        show("status", `show at least one move first. ${prompt}`, "warn");
+        continue;
+      }
+      const result = world.step(key);
+      state.observations = result.observations;
+      if (result.reward > 0) state.teachRewards += 1;
+      scene.move(result, stepMs);
+      const answer = await request(
+        "CallLearningEngine",
+        Object.assign(
+          {
+            Agent: state.agent,
+            LastAction: result.lastAction,
+            ActionSelected: key,
+            Reward: result.reward,
+            Observations: result.observations,
+            PreviousObservations: result.previousObservations,
+            Demonstration: true,
+          },
+          hyperparameters
+        )
+      );
+      state.demonstrations += 1;
+      showResult();
+      show(
+        "status",
+        `you showed ${Rules.describe(key)} with the green light ` +
+          `${result.previousObservations[0] === "1" ? "on" : "off"}, reward ${result.reward} · ` +
+          `${state.demonstrations} demonstrations sent. ${prompt}`
+      );
+      await waitForTraining(answer);
+    }
   }
 
   // -- drawing --------------------------------------------------------------------------------
@@ -624,11 +727,13 @@
     ctx.fillStyle = "#1d2330";
     ctx.font = "bold 16px system-ui, sans-serif";
     const inPhase =
-      state.phase === "exploit"
-        ? `exploit ${state.step - state.explore} of ${state.exploit}`
-        : state.phase === "explore"
-          ? `explore ${state.step} of ${state.explore}`
-          : state.phase;
+      state.phase === "teach"
+        ? `teaching: ${state.demonstrations} moves shown`
+        : state.phase === "exploit"
+          ? `exploit ${state.step - state.explore} of ${state.exploit}`
+          : state.phase === "explore"
+            ? `explore ${state.step} of ${state.explore}`
+            : state.phase;
     ctx.fillText(inPhase, WIDTH - 24, 40);
     ctx.font = "13px system-ui, sans-serif";
     ctx.fillStyle = "#40506b";

@@ -1,0 +1,155 @@
+"""Demonstrations kept apart from the replay buffer, with their n-step returns (DQfD).
+
+Hester et al., "Deep Q-learning from Demonstrations" (AAAI 2018) keep an expert's transitions
+for good, sample them beside the agent's own, and learn from each both its one-step and its
+n-step return, plus a large-margin term (``qnet.margin_loss``). This store is that memory: a
+ring of its own, so the agent's transitions never push a demonstration out (only a newer
+demonstration does, beyond its capacity).
+
+Each demonstrated step is stored once, one-step, as it arrives. Its n-step return is built when
+it is drawn, by following each row's link to the demonstration that came next in the same
+episode (the same instance, starting where it ended): a demonstration whose successor has not
+arrived yet, or left the ring, bootstraps sooner, from fewer steps. Links only point forward in
+time, and the ring overwrites its oldest row, so no link ever points at a reused row.
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+
+from server.common.messages import Transition
+from server.learning.dqn.replay import Batch, _allocate, allocated_bytes
+
+NO_SUCCESSOR = -1
+
+
+class Drawn(NamedTuple):
+    """Demonstrations as drawn: their one-step transitions, and from the same states and
+    actions their n-step returns (``steps`` rewards summed, bootstrapped after them)."""
+
+    one_step: Batch
+    n_step: Batch
+
+
+class DemoStore:
+    """Only the trainer process touches it, from one thread."""
+
+    def __init__(self, capacity: int, obs_width: int):
+        self.capacity = capacity
+        self.obs_width = obs_width
+        self._rows = _allocate(capacity, obs_width)
+        self._truncated = np.zeros(capacity, np.bool_)
+        self._successor = np.full(capacity, NO_SUCCESSOR, np.int64)
+        self._newest_of: dict[int, int] = {}  # each instance's episode in progress: its row
+        self._next = 0
+        self._size = 0
+
+    def __len__(self) -> int:
+        return self._size
+
+    def window(self) -> np.ndarray:
+        """Where the held demonstrations are, oldest first."""
+        return (np.arange(self._size) + self._next - self._size) % self.capacity
+
+    def add(self, t: Transition) -> None:
+        """A one-step demonstration (unpacked: its observations arrays)."""
+        i = self._next
+        if self._size == self.capacity:  # the oldest leaves; nothing links to it
+            self._newest_of = {k: v for k, v in self._newest_of.items() if v != i}
+        r = self._rows
+        r.obs[i], r.last_action[i], r.action[i], r.reward[i] = (
+            t.obs,
+            t.last_action,
+            t.action,
+            t.reward,
+        )
+        r.next_obs[i], r.done[i], r.steps[i] = t.next_obs, t.done, 1
+        r.next_last_action[i] = t.action if t.next_last_action is None else t.next_last_action
+        self._truncated[i] = t.truncated
+        self._successor[i] = NO_SUCCESSOR
+        before = self._newest_of.pop(t.instance, None)
+        if before is not None and self._continues(before, i):
+            self._successor[before] = i
+        if not (t.done or t.truncated):
+            self._newest_of[t.instance] = i
+        self._next = (i + 1) % self.capacity
+        self._size = min(self._size + 1, self.capacity)
+
+    def _continues(self, before: int, row: int) -> bool:
+        r = self._rows
+        return bool(
+            r.next_last_action[before] == r.last_action[row]
+            and np.array_equal(r.next_obs[before], r.obs[row])
+        )
+
+    def sample(self, count: int, rng: np.random.Generator, gamma: float, n: int) -> Drawn:
+        """``count`` demonstrations drawn uniformly with replacement, with n-step returns."""
+        k = rng.integers(0, self._size, size=count)
+        index = (self._next - self._size + k) % self.capacity
+        r = self._rows
+        one_step = Batch(*(array[index] for array in r))
+        reward = r.reward[index].astype(np.float64)
+        last, steps = index.copy(), np.ones(count, np.int64)
+        for j in range(1, n):
+            successor = self._successor[last]
+            going = (successor != NO_SUCCESSOR) & ~r.done[last] & ~self._truncated[last]
+            if not going.any():
+                break
+            last = np.where(going, successor, last)
+            reward += np.where(going, gamma**j * r.reward[last], 0.0)
+            steps += going
+        n_step = Batch(
+            one_step.obs,
+            one_step.last_action,
+            one_step.action,
+            reward.astype(np.float32),
+            r.next_obs[last],
+            r.done[last],
+            r.next_last_action[last],
+            steps.astype(np.int16),
+        )
+        return Drawn(one_step, n_step)
+
+    def resized(self, capacity: int) -> "DemoStore":
+        """A store of ``capacity`` holding the newest demonstrations that fit."""
+        made = DemoStore(capacity, self.obs_width)
+        made.load_arrays(self.to_arrays())
+        return made
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The demonstrations oldest first, each link as a position in that order: for a
+        checkpoint (episodes in progress start afresh when it is loaded)."""
+        order = self.window()
+        position = np.full(self.capacity, NO_SUCCESSOR, np.int64)
+        position[order] = np.arange(len(order))
+        successor = self._successor[order]
+        arrays = {name: array[order] for name, array in self._rows._asdict().items()}
+        arrays["truncated"] = self._truncated[order]
+        arrays["successor"] = np.where(successor == NO_SUCCESSOR, NO_SUCCESSOR, position[successor])
+        return arrays
+
+    def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Refill an empty store from ``to_arrays``: the newest that fit. ValueError if they
+        are not demonstrations of this width."""
+        try:
+            length = len(arrays["reward"])
+            keep = min(length, self.capacity)
+            first = length - keep
+            for name, array in self._rows._asdict().items():
+                source = arrays[name]
+                if source.shape[1:] != array.shape[1:] or len(source) != length:
+                    raise ValueError(f"its {name} has shape {source.shape}")
+                array[:keep] = source[first:]
+            self._truncated[:keep] = arrays["truncated"][first:]
+            successor = arrays["successor"][first:].astype(np.int64) - first
+            self._successor[:keep] = np.where(successor < 0, NO_SUCCESSOR, successor)
+            if keep and self._successor[:keep].max() >= keep:
+                raise ValueError("a link points past the demonstrations")
+        except (KeyError, IndexError, TypeError) as error:
+            raise ValueError(f"not demonstrations: {error!r}") from None
+        self._size, self._next = keep, keep % self.capacity
+
+
+def demo_bytes(capacity: int, obs_width: int) -> int:
+    """What a store of ``capacity`` allocates (its rows, as a replay buffer's, and its links)."""
+    return allocated_bytes(capacity, obs_width) + capacity * 9
