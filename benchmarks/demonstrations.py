@@ -9,16 +9,19 @@ Prints one table per task (one run, one machine, one engine per table):
    at which 9 of 10 seeds do. Blueprint-style messages: every hyperparameter, every call.
 2. CartPole-v1 (--gym): 5 and 20 episodes of a scripted expert (clients/experts.py, recorded
    into a demonstration file as ``neurostudio-gym --record`` does, from seeds of their own),
-   sent before training with ``--demonstrations``; then the bridge's DQN training (its zoo
-   settings, lockstep): the steps until a greedy evaluation reaches 475, against none.
+   sent before training with ``--demonstrations``; then the bridge's training (its zoo
+   settings, lockstep): the steps until a greedy evaluation reaches 475, against none. For
+   DQN, DQfD; for PPO, pure behavioural cloning (the cloned policy before any reinforcement),
+   cloning then PPO (DemoDecay 0), and cloning with the decaying term during PPO (defaults).
 
     python benchmarks/demonstrations.py                      # match-to-sample (minutes)
-    python benchmarks/demonstrations.py --gym --seeds 5      # and CartPole (an hour)
+    python benchmarks/demonstrations.py --gym --seeds 5 --no-match   # CartPole (an hour)
     python benchmarks/demonstrations.py --set DemoPretrainSteps=0 --moves 16 --budgets 0 50
 """
 
 import argparse
 import asyncio
+import re
 import statistics
 import sys
 import tempfile
@@ -88,50 +91,93 @@ def match_table(args: argparse.Namespace, overrides: dict) -> None:
     print()
 
 
-async def cartpole_seed(url: str, seed: int, demos: Path | None, args, overrides: dict) -> int:
+# The rows of the CartPole table: (label, algorithm, expert episodes, keys on top, steps).
+# "pure BC": the cloned policy as it is, one own step after the demonstrations (the step
+# that starts the cloning), evaluated before any reinforcement.
+def gym_rows(args: argparse.Namespace) -> list[tuple[str, str, int, dict, int | None]]:
+    rows = []
+    for algorithm in args.algorithms:
+        for episodes in args.episodes:
+            if algorithm == "dqn" or not episodes:
+                label = "none" if not episodes else "DQfD"
+                rows.append((label, algorithm, episodes, {}, None))
+                continue
+            rows.append(("pure BC", algorithm, episodes, {}, 1))
+            rows.append(("BC, then PPO", algorithm, episodes, {"DemoDecay": 0}, None))
+            rows.append(("BC + decaying term", algorithm, episodes, {}, None))
+    return rows
+
+
+async def cartpole_seed(url: str, seed: int, row, demos: Path | None, args, overrides) -> tuple:
+    label, algorithm, _, keys, steps = row
     async with EngineClient(url, timeout=300) as engine:
         result = await train_gym(
             engine,
             CARTPOLE,
-            steps=args.gym_steps,
+            steps=steps or args.gym_steps,
             seed=seed,
             eval_every=args.eval_every,
-            overrides=overrides,
-            agent=f"cartpole-{demos.stem if demos else 'none'}-s{seed}",
+            eval_episodes=args.eval_episodes,
+            overrides={**overrides, **keys},  # the row's own keys are what it measures
+            agent=f"cartpole-{algorithm}-{re.sub('[^a-z]', '', label.lower())}-"
+            f"{demos.stem if demos else 'none'}-s{seed}",
             demonstrations=demos,
+            algorithm=algorithm,
+            stop_at=None if args.keep_training else CARTPOLE_BAR,
         )
-    return result.first_step_reaching(CARTPOLE_BAR)
+    first = result.first_step_reaching(CARTPOLE_BAR)
+    after = [p.mean_return for p in result.curve if first is not None and p.step >= first]
+    return first, result.final_return, result.wall_s, min(after, default=float("nan"))
 
 
 def gym_table(args: argparse.Namespace, overrides: dict) -> None:
     seeds = range(args.seeds)
-    print(
-        f"# {CARTPOLE}: expert episodes sent first, then the bridge's DQN (lockstep, "
-        f"{args.gym_steps} steps); steps until a greedy evaluation reaches {CARTPOLE_BAR:g}"
+    until = (
+        f"all {args.gym_steps} steps"
+        if args.keep_training
+        else f"up to {args.gym_steps} "
+        f"steps, stopped at the first greedy evaluation reaching {CARTPOLE_BAR:g}"
     )
-    print("expert episodes | demonstrations | seeds at 475 | median steps | per seed")
+    print(
+        f"# {CARTPOLE}: expert episodes sent first, then the bridge's training (its zoo "
+        f"settings, lockstep, {until}; evaluations of {args.eval_episodes} greedy episodes "
+        f"every {args.eval_every} steps); seeds {seeds.start}-{seeds.stop - 1}"
+    )
+    print(
+        "algorithm | expert episodes | demonstrations | variant | seeds at 475 | median steps "
+        "(x of none) | median last return | median lowest return from 475 on | median wall s "
+        "| steps per seed"
+    )
     with tempfile.TemporaryDirectory() as folder, EmbeddedEngine() as engine:
-        baseline = None
-        for episodes in args.episodes:
-            demos, count = None, 0
-            if episodes:
-                demos = Path(folder) / f"expert{episodes}.jsonl"
-                returns = record_expert(CARTPOLE, demos, episodes, seed=EXPERT_SEED)
-                count = sum(1 for _ in demos.open()) - 1
+        files, baselines = {}, {}
+        for row in gym_rows(args):
+            label, algorithm, episodes, _, _ = row
+            if episodes and episodes not in files:
+                path = Path(folder) / f"expert{episodes}.jsonl"
+                returns = record_expert(CARTPOLE, path, episodes, seed=EXPERT_SEED)
                 assert min(returns) >= CARTPOLE_BAR, returns
-            steps = [
-                asyncio.run(cartpole_seed(engine.url, seed, demos, args, overrides))
+                files[episodes] = path
+            demos = files.get(episodes)
+            count = sum(1 for _ in demos.open()) - 1 if demos else 0
+            runs = [
+                asyncio.run(cartpole_seed(engine.url, seed, row, demos, args, overrides))
                 for seed in seeds
             ]
-            reached = [s for s in steps if s is not None]
+            steps = [r[0] for r in runs]
             # A seed that never reached the bar counts as past the budget.
             median = statistics.median(s if s is not None else args.gym_steps + 1 for s in steps)
-            baseline = median if not episodes else baseline
-            ratio = f" ({median / baseline:.2f}x of none)" if episodes and baseline else ""
+            if not episodes:
+                baselines[algorithm] = median
+            base = baselines.get(algorithm)
+            ratio = f" ({median / base:.2f}x)" if episodes and base else ""
+            reached = sum(s is not None for s in steps)
+            last = statistics.median(r[1] for r in runs)
+            wall = statistics.median(r[2] for r in runs)
+            lowest = statistics.median(r[3] for r in runs)
             shown = ", ".join("-" if s is None else str(s) for s in steps)
             print(
-                f"{episodes:15d} | {count:14d} | {len(reached)}/{len(steps)} | "
-                f"{median:>12g}{ratio} | {shown}"
+                f"{algorithm} | {episodes} | {count} | {label} | {reached}/{len(steps)} | "
+                f"{median:g}{ratio} | {last:.0f} | {lowest:.0f} | {wall:.0f} | {shown}"
             )
     print()
 
@@ -146,6 +192,13 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, nargs="+", default=[0, 5, 20])
     parser.add_argument("--gym-steps", type=int, default=50_000)
     parser.add_argument("--eval-every", type=int, default=2_500)
+    parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument(
+        "--keep-training",
+        action="store_true",
+        help="train every --gym-steps step (no stop at 475): whether what was reached lasts",
+    )
+    parser.add_argument("--algorithms", nargs="+", choices=["dqn", "ppo"], default=["dqn", "ppo"])
     add_set_option(parser, "an engine key on top of every brain's, for ablations")
     args = parser.parse_args()
     overrides = dict(args.overrides)

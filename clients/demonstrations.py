@@ -19,12 +19,12 @@ clients send them; demonstrations are learnt from vector observations for now.
 
 A file is read whole and checked before anything is sent: each line against the protocol's
 own models, so a bad line is named (line number, key, what is allowed) and nothing of the file
-reaches a brain.
+reaches a brain. A last line without its newline that does not read is a write a crash cut
+short: it is left out (and a recording that adds to the file writes over it).
 """
 
 import json
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -60,6 +60,7 @@ class DemonstrationWriter:
         adding = self.path.exists() and self.path.stat().st_size > 0
         if adding:
             read_header(self.path)  # DemonstrationFileError if it is not one of ours
+            _drop_torn_line(self.path)
         self._file: TextIO = self.path.open("a", encoding="utf-8")
         if not adding:
             header = {
@@ -112,14 +113,28 @@ def read_demonstrations(path: str | Path, limits: Limits | None = None) -> list[
         _header(path, first)
         payloads = []
         for number, text in enumerate(lines, start=2):
-            if text.strip():
+            if not text.strip():
+                continue
+            try:
                 payloads.append(_transition(path, number, text, limits))
+            except DemonstrationFileError:
+                if text.endswith("\n"):
+                    raise
+                break  # the last line, cut short by a crash as it was written
     if not payloads:
         raise DemonstrationFileError(f"{path}: holds a header and no transition")
     return payloads
 
 
-def _opened(path: Path) -> Iterator[str]:
+def _drop_torn_line(path: Path) -> None:
+    """Cut a last line that has no newline (a write a crash cut short) off the file."""
+    data = path.read_bytes()
+    if data and not data.endswith(b"\n"):
+        with path.open("r+b") as file:
+            file.truncate(data.rfind(b"\n") + 1)
+
+
+def _opened(path: Path) -> TextIO:
     try:
         return path.open(encoding="utf-8")
     except OSError as error:

@@ -378,6 +378,7 @@ async def train_gym(
     algorithm: str = "dqn",
     as_game: bool = False,
     demonstrations: Path | None = None,
+    stop_at: float | None = None,
 ) -> GymResult:
     """Train ``env_id`` for ``steps`` environment steps; evaluate greedily along the way.
     ``envs`` copies of it step together, each an Instance of the one brain (steps count all
@@ -392,7 +393,8 @@ async def train_gym(
     go one a step, ``obs_format`` ``raw`` (the default) or ``png``, the previous one only
     where an episode starts (the engine stacks them: protocol 1.1). ``demonstrations``: a
     demonstration file (``clients/demonstrations.py``) the brain is taught first, under
-    the same keys; its steps do not count in ``steps``.
+    the same keys; its steps do not count in ``steps``. ``stop_at``: training ends at the
+    first evaluation whose mean return reaches it.
     """
     if algorithm == "ppo" and client_exploration is not None:
         raise ValueError(
@@ -506,6 +508,9 @@ async def train_gym(
             std = statistics.pstdev(returns) if len(returns) > 1 else 0.0
             wall = time.perf_counter() - started
             result.curve.append(EvalPoint(step, statistics.mean(returns), std, wall))
+            if stop_at is not None and result.curve[-1].mean_return >= stop_at:
+                result.steps = step
+                break
         if progress:
             progress(step, result)
     for slot in slots[1:]:

@@ -314,17 +314,34 @@ class Hyperparameters(WireModel):
     grad_clip: float = _field(
         10.0, owner=DQN, ge=0, description="largest gradient norm per step; 0 = no clipping"
     )
-    # Learning from demonstrations (protocol 1.2): DQfD (Hester et al., 2018), whose values
-    # these start from, but for the pre-training (theirs is 750,000 steps on Atari).
+    # Learning from demonstrations (protocol 1.2). DQN: DQfD (Hester et al., 2018), whose
+    # values these start from, but for the pre-training (theirs is 750,000 steps on Atari).
+    # PPO: behavioural cloning first, then a cloning term whose weight decays per update.
     # Not bounded by --max-buffer-size (a brain that never sees a demonstration allocates
     # nothing for them): the memory budget counts the store once the first one comes.
     demo_buffer_size: int = _field(
         10000,
-        owner=DQN,
         ge=1,
         le=1_000_000,
-        description="demonstrations kept, apart from the replay buffer: the agent's own "
-        "transitions never push one out (beyond this many, the oldest demonstration leaves)",
+        description="demonstrations kept, apart from the replay buffer or rollout: the agent's "
+        "own transitions never push one out (beyond this many, the oldest demonstration "
+        "leaves)",
+    )
+    demo_pretrain_steps: int = _field(
+        500,
+        ge=0,
+        le=100000,
+        description="gradient steps on the demonstrations alone (DQN: their TD and margin "
+        "terms; PPO: behavioural cloning, MiniBatchSize each), as one round when the brain's "
+        "first own transition arrives after them (0 = none)",
+    )
+    demo_weight: float = _field(
+        1.0,
+        ge=0,
+        le=100,
+        description="weight of the supervised term on demonstrations in the loss (DQN: the "
+        "large margin, in its pre-training too; PPO: cloning's negative log-likelihood after "
+        "its pre-training, times DemoDecay per update); 0 = none",
     )
     demo_fraction: float = _field(
         0.25,
@@ -342,14 +359,6 @@ class Hyperparameters(WireModel):
         description="the large-margin term's margin: on a demonstrated state, every other "
         "action's value is pushed this far below the demonstrated one's",
     )
-    demo_weight: float = _field(
-        1.0,
-        owner=DQN,
-        ge=0,
-        le=100,
-        description="weight of the large-margin term in the loss (0 = demonstrations are "
-        "replayed as transitions, nothing more)",
-    )
     demo_n_steps: int = _field(
         10,
         owner=DQN,
@@ -358,13 +367,14 @@ class Hyperparameters(WireModel):
         description="each demonstrated step is also learnt as an n-step return of this many "
         "demonstrated rewards (1 = one-step only)",
     )
-    demo_pretrain_steps: int = _field(
-        500,
-        owner=DQN,
+    demo_decay: float = _field(
+        0.9,
+        owner=PPO,
         ge=0,
-        le=100000,
-        description="gradient steps on the demonstrations alone, as one round when the "
-        "brain's first own transition arrives after them (0 = none)",
+        le=1,
+        description="factor on DemoWeight at every update (the first weighs DemoWeight x "
+        "DemoDecay): the cloning term fades as reinforcement takes over (1 = it stays, 0 = "
+        "the pre-training alone)",
     )
     learning_rate_decay: float = _field(
         1.0,

@@ -21,12 +21,7 @@ from pydantic import (
 from pydantic.alias_generators import to_pascal
 
 from protocol import codec
-from protocol.hyperparameters import (
-    HYPERPARAMETER_KEYS,
-    Algorithm,
-    Hyperparameters,
-    ObsEncoding,
-)
+from protocol.hyperparameters import HYPERPARAMETER_KEYS, Hyperparameters, ObsEncoding
 from protocol.keys import (
     MAX_KEY_LENGTH,
     auth_problem,
@@ -273,8 +268,8 @@ class CallLearningEngine(ImageFields):
     demonstration: bool = Field(
         False,
         description="a person or a scripted expert played ActionSelected, not the engine: the "
-        "transition is kept apart and imitated (a dqn brain of vector observations; refused "
-        "elsewhere, by name)",
+        "transition is kept apart and imitated (a brain of vector observations; refused by "
+        "an image brain)",
     )
     observations: Observation = Field(description="what the agent observes after the action")
     previous_observations: Observation | None = Field(
@@ -573,7 +568,6 @@ def resolve_previous(
     if mismatch:
         problems.append(FieldProblem(field="PreviousObservations", problem=mismatch))
     problems += continuous_problems(call, hp, stores=previous is not None)
-    problems += demonstration_problems(call, hp, images=False)
     raise_if(problems, call)
     return previous
 
@@ -650,20 +644,15 @@ def continuous_problems(call: CallLearningEngine, hp: Hyperparameters, stores: b
     return []
 
 
-def demonstration_problems(call: CallLearningEngine, hp: Hyperparameters, images: bool) -> list:
-    """Demonstration, on a brain that can learn from it: a dqn brain of vector observations
-    (``images``: the call's are camera frames)."""
+def image_demonstration_problems(call: CallLearningEngine) -> list:
+    """Demonstration on a call of camera frames: not learnt from yet (vector observations
+    are), so refused rather than ignored."""
     if not call.demonstration:
         return []
-    if hp.algorithm is not Algorithm.DQN:
-        problem = (
-            f"is learnt by dqn brains; this brain's Algorithm is {hp.algorithm.value} "
-            "(send it without Demonstration, or to a dqn brain)"
-        )
-    elif images:
-        problem = "is learnt from vector observations; this brain's are images (ObsFormat)"
-    else:
-        return []
+    problem = (
+        "is learnt from vector observations; this brain's are images (ObsFormat): send the "
+        "call without Demonstration, or teach a brain of numbers"
+    )
     return [FieldProblem(field="Demonstration", problem=problem)]
 
 

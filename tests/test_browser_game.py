@@ -321,3 +321,20 @@ async def test_a_player_teaches_the_npc_with_the_keyboard_and_hands_it_over(engi
     brain = await rec.brain(agent)
     await rec.disconnect()
     assert (brain["Demonstrations"], brain["Step"]) == (TAUGHT_MOVES, TAUGHT_MOVES + 80)
+
+
+@chromium
+async def test_a_teacher_may_hand_over_straight_to_the_engines_moves(engine) -> None:
+    async with browser_page() as page:
+        await page.goto(f"{engine.url}{PAGE}?teach=1&explore=0&exploit=4&stepMs=0&agent=handed")
+        await page.wait_for_function("window.matchToSample.phase === 'teach'", timeout=30_000)
+        await page.keyboard.down("KeyC")
+        await page.keyboard.down("KeyC")  # held: the key repeats, and that is no new move
+        await page.keyboard.up("KeyC")
+        await page.keyboard.press("Control+KeyC")  # the browser's, not a move
+        await page.keyboard.press("Shift+Digit3")
+        await page.wait_for_function("window.matchToSample.demonstrations === 2", timeout=30_000)
+        await page.keyboard.press("NumpadEnter")
+        state = await until_over(page, 60_000)
+    assert state["phase"] == "done", state["error"]
+    assert (state["demonstrations"], state["step"], state["explore"]) == (2, 4, 0)

@@ -24,8 +24,9 @@ from clients.experts import record_expert
 from protocol.hyperparameters import Hyperparameters
 from server.common.messages import Add, Create, Transition
 from server.learning.dqn import qnet
-from server.learning.dqn.demos import DemoStore
 from server.learning.dqn.learner import Learner
+from server.learning.ppo.learner import PPOLearner
+from server.learning.shared.demos import DemoStore
 from server.storage import wal
 
 CPU = torch.device("cpu")
@@ -208,19 +209,22 @@ def test_a_lost_training_process_gets_the_demonstrations_again_however_many_own_
 # -- through a real engine ------------------------------------------------------------------
 
 
-async def demonstrate(rec: Recorder, agent: str, **keys) -> None:
+def call_of(agent: str, keys: dict, **fields) -> dict:
+    """A transition under ``keys`` alone (a PPO brain refuses the harness's DQN sizes)."""
+    payload = transition(agent, **fields)
+    del payload["BatchSize"], payload["BufferSize"]
+    return {**payload, **keys}
+
+
+async def demonstrate(rec: Recorder, agent: str, keys: dict = SMALL) -> None:
+    """Four demonstrations of each taught state's action."""
     for obs, action in TAUGHT.items():
         for _ in range(4):
-            await rec.learn(
-                transition(
-                    agent,
-                    ActionSelected=action,
-                    Observations=list(obs),
-                    PreviousObservations=list(obs),
-                    Demonstration=True,
-                    **{**SMALL, **keys},
-                )
+            shown = list(obs)
+            payload = call_of(
+                agent, keys, ActionSelected=action, Observations=shown, PreviousObservations=shown
             )
+            await rec.learn({**payload, "Demonstration": True})
 
 
 async def test_an_engine_keeps_demonstrations_apart_counts_them_and_imitates_them(rec) -> None:
@@ -241,16 +245,8 @@ async def test_an_engine_keeps_demonstrations_apart_counts_them_and_imitates_the
 
 
 async def test_demonstration_is_refused_by_name_where_the_brain_cannot_learn_from_it(rec) -> None:
-    agent = unique_agent("ppo-demo")
-    ppo = {"Algorithm": "ppo", "MaxActions": 3}
+    agent = unique_agent("image-demo")
     bad = {"Agent": agent, "ActionSelected": 1, "Reward": 0, "Observations": LEFT}
-    error = await rec.refused(
-        "CallLearningEngine",
-        {**bad, "PreviousObservations": LEFT, "Demonstration": True, **ppo},
-        "Demonstration",
-    )
-    assert "learnt by dqn brains" in problem_of(error, "Demonstration")
-    assert await rec.brain(agent) is None  # nothing was made or stored from it
     pixels = base64.b64encode(bytes(16 * 16)).decode()
     frame = {"ObsFormat": "raw", "ObsShape": [16, 16], "Observations": pixels, **SMALL}
     error = await rec.refused(
@@ -260,11 +256,31 @@ async def test_demonstration_is_refused_by_name_where_the_brain_cannot_learn_fro
     )
     assert "vector observations" in problem_of(error, "Demonstration")
     assert fields_of(error) == ["Demonstration"]
+    assert await rec.brain(agent) is None  # nothing was made or stored from it
     error = await rec.refused(
         "CallLearningEngine", {**bad, "Demonstration": "yes please", **SMALL}, "Demonstration"
     )
+    assert "boolean" in problem_of(error, "Demonstration")
     # And the engine goes on serving: the same NPC's valid call is answered.
     await rec.learn(transition(agent, Observations=LEFT, PreviousObservations=LEFT, **SMALL))
+
+
+async def test_a_ppo_brain_clones_its_demonstrations_before_its_first_update(rec) -> None:
+    agent = unique_agent("ppo-taught")
+    ppo = {"Algorithm": "ppo", "MaxActions": 3, "RolloutSteps": 64, "MiniBatchSize": 8}
+    await demonstrate(rec, agent, ppo)
+    status = await rec.brain(agent)
+    assert (status["Demonstrations"], status["BufferFill"], status["ModelVersion"]) == (8, 0, 0)
+    ack = await rec.learn(
+        call_of(agent, ppo, ActionSelected=1, Observations=RIGHT, PreviousObservations=LEFT)
+    )
+    assert ack["PendingRounds"] == 1  # its cloning, long before a rollout of 64 is full
+    status = await steady(rec, agent, timeout=60)
+    assert (status["ModelVersion"], status["TrainStep"]) == (1, 500)
+    rec.pending("ReceivePrediction")
+    for obs, action in TAUGHT.items():
+        answer = await rec.call("Predict", {"Agent": agent, "Observations": list(obs)})
+        assert answer["Action"] == action and answer["Probabilities"][action - 1] > 0.9, answer
 
 
 async def test_demonstrations_survive_a_restart_with_the_checkpoint(
@@ -399,3 +415,102 @@ async def test_the_gym_bridge_teaches_a_recorded_file_before_it_trains(tmp_path:
             [status] = (await client.status(agent)).brains
     assert status.demonstrations == 500 and status.step == 500 + 64
     asyncio.get_running_loop()  # the test ran on the loop it started with
+
+
+# -- a PPO learner --------------------------------------------------------------------------
+
+PPO_HP = Hyperparameters(
+    algorithm="ppo", max_actions=3, rollout_steps=16, mini_batch_size=8, epochs=4,
+    demo_pretrain_steps=50,
+)  # fmt: skip
+
+
+def ppo_learner(**update) -> PPOLearner:
+    return PPOLearner(PPO_HP.model_copy(update=update), 2, CPU, seed=0)
+
+
+def probability(learner: PPOLearner, obs, action: int) -> float:
+    state = torch.tensor([[*obs, 1.0, 0.0, 0.0, 0.0]])  # LastAction 0, one-hot
+    with torch.no_grad():
+        logits = learner.net.actor(state)[0]
+    return float(torch.softmax(logits, 0)[action - 1])
+
+
+def test_a_ppo_learner_clones_first_and_keeps_its_rollout_for_the_update() -> None:
+    learner = ppo_learner()
+    for _ in range(4):
+        learner.add(demo(LEFT, 2))
+    assert learner.start_round() is None  # demonstrations are no rollout
+    learner.add(Transition(features(*LEFT), 0, 1, 0.0, features(*RIGHT), False))
+    before = probability(learner, LEFT, 2)
+    cloning = learner.train_round()
+    assert cloning.epochs == 50 and cloning.buffer_fill == 1 and learner.rounds == 0
+    assert probability(learner, LEFT, 2) > max(0.9, before + 0.5)
+    assert learner.train_round() is None  # once: now it waits for a minibatch of its own
+
+
+@pytest.mark.parametrize(("decay", "pulled"), [(1.0, True), (0.0, False)])
+def test_the_cloning_term_pulls_an_update_towards_the_teacher_while_it_lasts(decay, pulled):
+    learner = ppo_learner(
+        demo_pretrain_steps=0, demo_weight=5.0, demo_decay=decay, learning_rate=0.01
+    )
+    learner.add(demo(LEFT, 2))
+    for i in range(16):  # rewards that say nothing: the update's surrogate has no direction
+        learner.add(Transition(features(*LEFT), 0, 1 + i % 3, 0.0, features(*LEFT), False))
+    before = probability(learner, LEFT, 2)
+    assert learner.imitation_weight == (5.0 if pulled else 0.0)
+    learner.train_round()
+    moved = probability(learner, LEFT, 2) - before
+    assert (moved > 0.3) is pulled, moved
+    assert learner.imitation_weight == (5.0 if pulled else 0.0)  # decay^2 of 1 or 0
+
+
+def test_a_ppo_learners_demonstrations_go_into_its_checkpoint_with_their_continuous_values():
+    hp = PPO_HP.model_copy(update={"max_actions": 0, "continuous_actions": 2})
+    learner = PPOLearner(hp, 2, CPU, seed=0)
+    shown = demo(LEFT, 0)._replace(continuous=(0.5, -0.25))
+    learner.add(shown)
+    _, arrays, _, facts = learner.checkpoint(with_buffer=True)
+    made = PPOLearner.from_checkpoint(hp, 2, CPU, 0, arrays, None, facts)
+    assert made.demonstrations == 1 and facts["demonstrations"] == 1
+    assert made.demos.shown(1, np.random.default_rng(0)).continuous.tolist() == [[0.5, -0.25]]
+
+
+def test_a_recording_cut_short_loses_its_last_line_only_and_adding_to_it_writes_over_it(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "torn.jsonl"
+    line = {"ActionSelected": 2, "Reward": 0, "Observations": LEFT, "PreviousObservations": LEFT}
+    with DemonstrationWriter(path) as writer:
+        writer.write(line)
+        writer.write(line)
+    whole = path.read_text()
+    path.write_text(whole[: -len(json.dumps(line)) // 2])  # the last write, half done
+    assert len(read_demonstrations(path)) == 1
+    with DemonstrationWriter(path) as writer:
+        writer.write({**line, "ActionSelected": 3})
+    assert [d["ActionSelected"] for d in read_demonstrations(path)] == [2, 3]
+    path.write_text(path.read_text().replace('"Reward":0', '"Reward":', 1))  # mid-file: named
+    with pytest.raises(DemonstrationFileError, match="line 2: is not JSON"):
+        read_demonstrations(path)
+
+
+def test_a_few_own_transitions_are_not_drawn_many_times_over_beside_demonstrations() -> None:
+    learner = Learner(
+        HP.model_copy(update={"batch_size": 8, "prioritized_replay": False}), 2, CPU, 0
+    )
+    for _ in range(7):
+        learner.add(demo(LEFT, 2))
+    learner.add(Transition(features(*RIGHT), 0, 1, 0.0, features(*RIGHT), False))
+    batch, index = learner._sample()
+    assert len(index) == 1  # its one own transition, once; the rest demonstrations
+    assert int(batch.demonstrated.sum()) == 7 and len(batch.reward) == 1 + 2 * 7
+
+
+def test_pre_training_tuned_away_after_it_was_due_runs_no_empty_round() -> None:
+    learner = Learner(HP.model_copy(update={"batch_size": 2}), 2, CPU, 0)
+    learner.add(demo(LEFT, 2))
+    learner.add(Transition(features(*RIGHT), 0, 1, 0.0, features(*RIGHT), False))
+    assert learner.pretrain_due
+    learner.configure(learner.hp.model_copy(update={"demo_pretrain_steps": 0}))
+    assert learner.train_round().epochs == 1  # an ordinary round

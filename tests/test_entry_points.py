@@ -120,6 +120,32 @@ def test_match_to_sample_benchmark_smoke() -> None:
     assert "NeuroStudio's learner, its encodings" in out
 
 
+def test_demonstrations_benchmark_smoke() -> None:
+    out = run(
+        "benchmarks/demonstrations.py",
+        *("--seeds", "1", "--moves", "0", "16", "--budgets", "0", "50"),
+        *("--gym", "--episodes", "0", "1", "--gym-steps", "600", "--eval-every", "300"),
+        *("--eval-episodes", "1"),
+        timeout=400,
+    ).stdout
+    assert "# match-to-sample: K teacher moves" in out
+    rows = [line.split(" | ") for line in out.splitlines() if re.match(r" +\d+ \| ", line)]
+    assert [(row[0].strip(), row[1].strip()) for row in rows] == [("0", "-"), ("16", "0/1")]
+    assert re.match(r"[01]/1", rows[1][2].strip()) and rows[1][3].strip() in ("50", "> 50")
+    assert f"# {'CartPole-v1'}: expert episodes sent first" in out
+    variants = [
+        line.split(" | ")[:4] for line in out.splitlines() if line.startswith(("dqn |", "ppo |"))
+    ]
+    assert variants == [
+        ["dqn", "0", "0", "none"],
+        ["dqn", "1", "500", "DQfD"],
+        ["ppo", "0", "0", "none"],
+        ["ppo", "1", "500", "pure BC"],
+        ["ppo", "1", "500", "BC, then PPO"],
+        ["ppo", "1", "500", "BC + decaying term"],
+    ]
+
+
 def test_match_to_sample_brains_bar_smoke() -> None:
     out = run(
         "benchmarks/match_to_sample.py", "--brains-bar", "A", "B", "--seeds", "1", "--explore", "40"

@@ -358,7 +358,7 @@ async def test_a_stray_rebuild_keeps_the_trained_network_for_loadbrain(engines, 
     assert stop_engine(engine) == 0
     engine, rec = await engines("--autosave-seconds", "0")
     again = await rec.call("Predict", {"Agent": agent, **PROBE})  # resumes it
-    assert again["QValues"] == pytest.approx(answer["QValues"], abs=1e-6)
+    assert again.get("QValues") == pytest.approx(answer["QValues"], abs=1e-6), again
     brain = await rec.brain(agent)
     assert brain["ObservationWidth"] == 4 and brain["Step"] == trained_one["Step"]
     # A reset now numbers its network past the rebuilt one's, so nothing of that one (its

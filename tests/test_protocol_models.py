@@ -329,6 +329,13 @@ def test_hyperparameter_keys_and_defaults() -> None:
         "DoubleDqn",
         "LossFunction",
         "GradClip",
+        "DemoBufferSize",
+        "DemoPretrainSteps",
+        "DemoWeight",
+        "DemoFraction",
+        "DemoMargin",
+        "DemoNSteps",
+        "DemoDecay",
         "LearningRateDecay",
         "EpsilonStart",
         "EpsilonEnd",
@@ -343,6 +350,13 @@ def test_hyperparameter_keys_and_defaults() -> None:
     assert (hp.gamma, hp.buffer_size, hp.batch_size, hp.epochs) == (0.8, 10000, 64, 10)
     assert (hp.learning_rate, hp.nodes, hp.layers, hp.max_actions) == (0.001, 64, 2, 8)
     assert hp.obs_reducer == 10000
+    assert (hp.demo_buffer_size, hp.demo_pretrain_steps, hp.demo_weight) == (10000, 500, 1.0)
+    assert (hp.demo_fraction, hp.demo_margin, hp.demo_n_steps, hp.demo_decay) == (
+        0.25,
+        0.8,
+        10,
+        0.9,
+    )
     assert (hp.obs_encoding, hp.action_encoding) == (ObsEncoding.DIGITS, ActionEncoding.ONEHOT)
     assert (hp.activation, hp.prioritized_replay) == ("elu", True)
     assert (hp.priority_alpha, hp.priority_beta) == (0.6, 0.4)

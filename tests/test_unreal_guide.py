@@ -24,6 +24,7 @@ MODELS = {
     "CallLearningEngine": (inbound.CallLearningEngine, Hyperparameters),
     "CameraCall": (inbound.CallLearningEngine, Hyperparameters),
     "DrivingCall": (inbound.CallLearningEngine, Hyperparameters),
+    "TeachingCall": (inbound.CallLearningEngine, Hyperparameters),
     "Predict": (inbound.Predict,),
     "SaveBrain": (inbound.AgentRequest,),
     "ReceivePrediction": (outbound.Prediction,),

@@ -176,6 +176,10 @@ class Brain:
         self._explore_rng = np.random.default_rng(seed)
         self._step_credit = 0.0  # gradient steps owed under ReplayRatio
         self._rollout_fill = 0  # a PPO brain's transitions since it last asked for an update
+        # Whether this network stored an own transition yet (a DQN learner pre-trains on its
+        # demonstrations at its next round then; a PPO brain asks for a round of cloning).
+        self._own_stored = False
+        self._cloning_due = False
         self.saved_at: str | None = None  # when its newest checkpoint was written (UTC)
         self.checkpoint: Path | None = None  # that checkpoint, while it is of this network
         self.unsaved = True  # it changed since its last checkpoint was asked for
@@ -316,7 +320,10 @@ class Brain:
             return
         # The answer was for the state of these features and its LastAction.
         answered_here = answered_here and call.last_action == trajectory.answered_with
-        played_draw = answered_here and self._played_proposal(call, trajectory)
+        # A teacher's move is learnt as played, whatever the engine proposed.
+        played_draw = (
+            answered_here and not call.demonstration and self._played_proposal(call, trajectory)
+        )
         transition = Transition(
             old,
             call.last_action,
@@ -388,7 +395,15 @@ class Brain:
         add = Add(self.name, self.generation, transition.packed())
         self.messages.append(add)
         self._count_stored([add])
-        self._rollout_fill += 1
+        if not transition.demonstration:
+            self._rollout_fill += 1
+            if not self._own_stored:  # its first own transition: a PPO brain's cloning is due
+                self._own_stored = True
+                self._cloning_due = (
+                    self.hp.algorithm is Algorithm.PPO
+                    and self.demonstrations > 0
+                    and self.hp.demo_pretrain_steps > 0
+                )
         self.stored_since_build += 1
         if self._journals:
             entry = Entry(self.stored_since_build, add)
@@ -576,7 +591,7 @@ class Brain:
         if self.failed is not None:
             return False
         if hp.algorithm is Algorithm.PPO:  # an update once a rollout is full
-            return self._rollout_fill >= hp.rollout_steps
+            return self._rollout_fill >= hp.rollout_steps or self._cloning_due
         held = self.buffer_fill + self.demonstrations
         return held >= hp.batch_size and self.stored_since_build >= hp.learning_starts
 
@@ -585,6 +600,9 @@ class Brain:
         PPO brain: the update of the rollout just filled)."""
         hp = self.hp
         if hp.algorithm is Algorithm.PPO:
+            if self._cloning_due:  # its behavioural cloning, before the first update
+                self._cloning_due = False
+                return 1
             self._rollout_fill = self.buffer_fill = 0  # the update takes its rollout
             return 1
         if hp.replay_ratio == 0:
@@ -683,7 +701,8 @@ class Brain:
         """Its learner is gone. It answers from its last weights until a rebuild or reset."""
         if message.generation != self.generation:
             return None
-        self.pending_rounds = self.buffer_fill = 0  # its buffer went with it
+        # Its buffer and demonstrations went with it.
+        self.pending_rounds = self.buffer_fill = self.demonstrations = 0
         self._restoring = False
         self.failed = self.problem = f"its learner failed: {message.problem}"
         return Note(
@@ -823,8 +842,11 @@ class Brain:
         return len(again)
 
     def _journal_room(self, room: int) -> int:
-        """Entries kept for the journal: a vector brain's buffer; an image brain's frames too."""
-        return room + (frame_room(room) if self.frame_shape is not None else 0)
+        """Entries kept for the journal: a vector brain's buffer and demonstrations (its own
+        transitions must not push unwritten demonstrations out); an image brain's frames."""
+        if self.frame_shape is not None:
+            return room + frame_room(room)
+        return room + self.hp.demo_buffer_size
 
     def consider_checkpoint(self, checkpoint: Path, meta: dict[str, Any]) -> None:
         """A checkpoint found on disk, for a restore: taken if it is of this network (its
@@ -1063,8 +1085,15 @@ class Brain:
             self.saved_at = str(meta["saved_at"])
             self.buffer_fill = min(int(meta["learner"]["buffer_fill"]), self.hp.buffer_capacity)
             self._checkpoint_fill = self.buffer_fill
-            self.demonstrations = int(meta["learner"].get("demonstrations", 0))
+            learner = meta["learner"]
+            self.demonstrations = int(learner.get("demonstrations", 0))
             self._checkpoint_demos = self.demonstrations
+            # As its learner knows it: whether its own first transition came, and whether a
+            # PPO brain's cloning is still due (older checkpoints: both settled).
+            self._own_stored = bool(learner.get("pretrained", True))
+            self._cloning_due = self.hp.algorithm is Algorithm.PPO and bool(
+                learner.get("pretrain_due", False)
+            )
             self._checkpoint_counters = (
                 self.model_version,
                 self.train_step,
@@ -1112,6 +1141,7 @@ class Brain:
         self.builds = max(self.builds, self.builds_seen) + 1
         self.builds_seen = self.builds
         self.stored_since_build = 0  # LearningStarts counts for each new network
+        self._own_stored = self._cloning_due = False
         self._journal = collections.deque(maxlen=self.hp.buffer_capacity)
         self._demo_journal = collections.deque(maxlen=self.hp.demo_buffer_size)
         self._unflushed = collections.deque(maxlen=self._journal_room(self.hp.buffer_capacity))

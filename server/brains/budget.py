@@ -19,8 +19,8 @@ from protocol.wire import FieldProblem, ProtocolError
 from server.common import convspec
 from server.common.encoding import action_width, stacked_shape, uses_convolutions
 from server.common.frames import frame_room, rollout_frame_room
-from server.learning.dqn.demos import demo_bytes
 from server.learning.dqn.replay import allocated_bytes
+from server.learning.shared.demos import demo_bytes
 
 Frame = tuple[int, int, int] | None  # an image brain's frames, (C, H, W); None for an MLP
 
@@ -135,7 +135,7 @@ def cost_of(
     # Demonstrations: a store apart, allocated by the first one and counted whole from then
     # on (as a buffer is), with their journal.
     demo_room = hp.demo_buffer_size if demos else 0
-    demo = demo_bytes(demo_room, obs_width)
+    demo = demo_bytes(demo_room, obs_width, hp.continuous_actions)
     memory = (
         replay
         + demo
@@ -225,8 +225,9 @@ def check_engine(name: str, needed: int, others: int, count: int, limits: Limits
         "Agent",
         f"brain '{name}' needs {_bytes(needed)}, and the engine's memory budget of "
         f"{_bytes(budget)} (--memory-budget) has {_bytes(left)} left ({count} other brains "
-        "hold the rest): make it smaller (BufferSize, Nodes, Layers) or delete brains that "
-        "are no longer needed (DeleteBrain)",
+        "hold the rest): make it smaller (BufferSize, DemoBufferSize where it has "
+        "demonstrations, Nodes, Layers) or delete brains that are no longer needed "
+        "(DeleteBrain)",
     )
 
 

@@ -35,7 +35,7 @@ from protocol.inbound import (
     action_problems,
     check_predict,
     continuous_problems,
-    demonstration_problems,
+    image_demonstration_problems,
     raise_if,
     resolve_previous,
 )
@@ -196,6 +196,7 @@ class BrainRegistry:
         if (
             brain.hp.algorithm is Algorithm.PPO
             and not brain.said_departures
+            and not call.demonstration  # a teacher's move is no departure: it is imitated
             and brain.departed(call, trajectory)
         ):
             brain.said_departures = True
@@ -322,7 +323,7 @@ class BrainRegistry:
             )
         stores = previous is not None or held is not None  # else the call starts an episode
         problems += continuous_problems(call, hp, stores)
-        problems += demonstration_problems(call, hp, images=True)
+        problems += image_demonstration_problems(call)
         if problems:
             names = ", ".join(p.field for p in problems)
             raise ProtocolError(f"bad CallLearningEngine payload: {names}", problems)

@@ -59,7 +59,7 @@ class Transition(NamedTuple):
     # own policy at its update's start stands in (a departure, a journal of before this).
     log_prob: float | None = None
     # Played by a person or a scripted expert (protocol 1.2): kept apart from the agent's own
-    # (server/learning/dqn/demos.py), always one-step.
+    # (server/learning/shared/demos.py), always one-step.
     demonstration: bool = False
 
     def packed(self) -> "Transition":

@@ -22,8 +22,8 @@ from server.common.messages import Frame, Transition
 from server.common.rounds import RoundOutcome, WeightsDiverged
 from server.common.weights import Snapshot, Weights, to_arrays
 from server.learning.dqn import qnet
-from server.learning.dqn.demos import DemoStore
 from server.learning.dqn.replay import Batch, ReplayBuffer
+from server.learning.shared.demos import DemoStore, checkpoint_arrays, load_demos
 from server.learning.shared.state import adam_arrays, load_adam_arrays, prefixed, unprefixed
 
 
@@ -191,7 +191,7 @@ class Learner:
         hp = self.hp
         if len(self.buffer) + self.demonstrations < hp.batch_size:
             return None
-        if self.pretrain_due:  # one round of DemoPretrainSteps, each on demonstrations alone
+        if self.pretrain_due and hp.demo_pretrain_steps:  # on demonstrations alone, each step
             self.pretrain_due = False
             self.set_round_learning_rate(1)
             batch, index = self._sample(hp.batch_size, demos_only=True)
@@ -318,8 +318,7 @@ class Learner:
             learner.update(prefixed("target", self.target_net.state_dict()))
         learner.update(adam_arrays(self.net, self.optimizer))
         learner["noise"] = self.noise.get_state().numpy()
-        if self.demos is not None:  # with or without the buffer: a person's time went into them
-            learner.update({f"demos.{k}": v for k, v in self.demos.to_arrays().items()})
+        learner.update(checkpoint_arrays(self.demos))
         facts = {
             "rounds": self.rounds,
             "pretrained": self.pretrained,
@@ -357,10 +356,7 @@ class Learner:
         made.rng.bit_generator.state = facts["rng"]
         if "noise" in learner:
             made.noise.set_state(torch.tensor(learner["noise"]))
-        demos = {k[6:]: v for k, v in learner.items() if k.startswith("demos.")}
-        if demos:
-            made.demos = DemoStore(hp.demo_buffer_size, obs_width)
-            made.demos.load_arrays(demos)
+        made.demos = load_demos(learner, hp, obs_width)
         made.pretrained = bool(facts.get("pretrained", True))  # older: never due
         made.pretrain_due = bool(facts.get("pretrain_due", False))
         if buffer is not None:
@@ -398,7 +394,9 @@ class Learner:
         demos = 0
         if self.demonstrations:
             own = 0 if demos_only else len(self.buffer)
-            demos = size if not own else min(size, round(size * hp.demo_fraction))
+            # DemoFraction of them, or more while the brain has fewer transitions of its own
+            # than the rest (a few would be drawn many times over).
+            demos = min(size, max(round(size * hp.demo_fraction), size - own))
         batches, weights, index = [], [], np.zeros(0, np.int64)
         if size > demos:
             alpha = hp.priority_alpha if hp.prioritized_replay else None
@@ -408,7 +406,7 @@ class Learner:
             index = drawn.index
         if demos:
             shown = self.demos.sample(demos, self.rng, hp.gamma, hp.demo_n_steps)
-            batches += [shown.one_step, shown.n_step]
+            batches += [Batch(*shown.one_step), Batch(*shown.n_step)]
             weights.append(np.ones(2 * demos, np.float32))
         b = batches[0]
         if len(batches) > 1:

@@ -34,6 +34,14 @@ What it does, and why:
 - **Update**: Epochs passes over the rollout in shuffled minibatches of MiniBatchSize;
   advantages normalised per minibatch; clipped surrogate, value MSE (ValueCoef), entropy bonus
   (EntropyCoef), gradients clipped to MaxGradNorm, Adam (eps 1e-5, as SB3's PPO).
+- **Demonstrations** (protocol 1.2), kept apart (``server/learning/shared/demos.py``), never
+  in a rollout: behavioural cloning first, DemoPretrainSteps steps of the actor's negative
+  log-likelihood of what the teacher did (a minibatch each), as one round when the brain's
+  first own transition arrives after them; then every update's loss adds that term on a
+  minibatch of demonstrations, weighted DemoWeight x DemoDecay^updates: DAPG's decaying
+  schedule (Rajeswaran et al., 2018) without its advantage scaling, so the policy starts
+  where the teacher is and reinforcement takes over as the term fades. The critic learns from
+  rollouts only: a teacher's rewards come from another policy's play.
 """
 
 import collections
@@ -55,6 +63,7 @@ from server.common.messages import Frame, Transition
 from server.common.rounds import RoundOutcome, WeightsDiverged
 from server.common.weights import Snapshot, Weights, to_arrays
 from server.learning.shared import frames
+from server.learning.shared.demos import DemoStore, checkpoint_arrays, load_demos
 from server.learning.shared.state import adam_arrays, load_adam_arrays, prefixed, unprefixed
 
 _ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh}
@@ -176,6 +185,20 @@ class Round:
         return len(self.losses) >= len(self.minibatches)
 
 
+@dataclass
+class CloningRound:
+    """Behavioural cloning on the demonstrations alone: ``steps`` minibatches, each drawn
+    afresh."""
+
+    steps: int
+    seconds: float = 0.0
+    losses: list[float] = field(default_factory=list)
+
+    @property
+    def finished(self) -> bool:
+        return len(self.losses) >= self.steps
+
+
 def advantages(
     rewards: np.ndarray,
     values: np.ndarray,
@@ -240,6 +263,11 @@ class PPOLearner:
         self.net.to(device)
         self.optimizer = _adam(self.net, hp.learning_rate)
         self.rollout: collections.deque[Transition] = collections.deque(maxlen=hp.rollout_steps)
+        self.obs_width = obs_width
+        self.demos: DemoStore | None = None  # made by the first demonstration
+        # As the DQN learner's: its cloning is due at the first own transition after them.
+        self.pretrain_due = False
+        self.pretrained = False
         self.rounds = 0
         self._finite_state = _copied(self.net)  # both networks, for a round that diverges
         self._last_finite = self.weights()
@@ -253,6 +281,8 @@ class PPOLearner:
         room = rollout_frame_room(hp.rollout_steps)
         if self.frames is not None and room > self.frames.room:
             self.frames = self.frames.resized(room)
+        if self.demos is not None and hp.demo_buffer_size != self.demos.capacity:
+            self.demos = self.demos.resized(hp.demo_buffer_size)
         self.hp = hp
 
     def add(self, transition: Transition) -> None:
@@ -263,6 +293,17 @@ class PPOLearner:
         if self.frames is None:
             if isinstance(transition.obs, bytes):
                 transition = transition.unpacked()
+            if transition.demonstration:
+                if self.demos is None:
+                    hp = self.hp
+                    self.demos = DemoStore(
+                        hp.demo_buffer_size, self.obs_width, hp.continuous_actions
+                    )
+                self.demos.add(transition)
+                return
+            if not self.pretrained:
+                self.pretrained = True  # its first own transition: cloning now or never
+                self.pretrain_due = self.demos is not None and self.hp.demo_pretrain_steps > 0
             self.rollout.append(transition)
             return
         refs = self.frames.held_refs(transition.obs, transition.next_obs)
@@ -283,10 +324,18 @@ class PPOLearner:
 
     # -- rounds -----------------------------------------------------------------------------
 
-    def start_round(self, batches: int = 1) -> Round | None:
+    @property
+    def demonstrations(self) -> int:
+        return len(self.demos) if self.demos is not None else 0
+
+    def start_round(self, batches: int = 1) -> Round | CloningRound | None:
         """An update on the rollout as it is (``batches`` is the DQN's folding: an update
-        already takes every transition there is). None if it holds less than a minibatch."""
+        already takes every transition there is), or the cloning that is due before it (the
+        rollout then waits for the next). None if it holds less than a minibatch."""
         hp = self.hp
+        if self.pretrain_due and hp.demo_pretrain_steps:
+            self.pretrain_due = False
+            return CloningRound(hp.demo_pretrain_steps)
         if self.frames is not None:  # an NPC slow to send may name frames the ring lost
             held = self.frames.held_refs
             kept = [t for t in self.rollout if held(t.obs, t.next_obs) is not None]
@@ -353,10 +402,16 @@ class PPOLearner:
             time.perf_counter() - started,
         )
 
-    def step_round(self, round_: Round) -> None:
+    def step_round(self, round_: Round | CloningRound) -> None:
         """The update's next minibatch: one gradient step."""
         hp = self.hp
         started = time.perf_counter()
+        if isinstance(round_, CloningRound):
+            loss = self._cloning_loss()
+            self._step(loss, "the cloning loss")
+            round_.losses.append(float(loss.detach()))
+            round_.seconds += time.perf_counter() - started
+            return
         index = torch.from_numpy(round_.minibatches[len(round_.losses)]).to(self.device)
         states, actions = round_.states[index], round_.actions[index]
         advantage = round_.advantages[index]
@@ -372,25 +427,50 @@ class PPOLearner:
             self.net.critic(seen).squeeze(1), round_.returns[index]
         )
         loss = -surrogate.mean() + hp.value_coef * value_loss - hp.entropy_coef * entropy.mean()
+        if self.demos is not None and self.imitation_weight > 0:
+            loss = loss + self.imitation_weight * self._cloning_loss()
+        self._step(loss, "the PPO loss")
+        round_.losses.append(float(loss.detach()))
+        round_.seconds += time.perf_counter() - started
+
+    @property
+    def imitation_weight(self) -> float:
+        """The cloning term's weight in this update: DemoWeight x DemoDecay^(updates so far
+        + 1), so DemoDecay 0 leaves the pre-training alone."""
+        return self.hp.demo_weight * self.hp.demo_decay ** (self.rounds + 1)
+
+    def _cloning_loss(self) -> torch.Tensor:
+        """The actor's negative log-likelihood of a minibatch of demonstrated actions."""
+        hp = self.hp
+        shown = self.demos.shown(hp.mini_batch_size, self.rng)
+        states = torch.from_numpy(encode_states(shown.obs, shown.last_action, hp)).to(self.device)
+        actions = torch.from_numpy(np.maximum(shown.action.astype(np.int64) - 1, 0))
+        continuous = torch.from_numpy(shown.continuous).to(self.device)
+        log_prob, _ = self.net.policy(
+            self.net.features(states), actions.to(self.device), continuous
+        )
+        return -log_prob.mean()
+
+    def _step(self, loss: torch.Tensor, what: str) -> None:
+        """One gradient step of ``loss`` (WeightsDiverged, not applied, if it is not finite)."""
         if not torch.isfinite(loss):
             self._keep_finite()  # an earlier step of the round may have left them so
             raise WeightsDiverged(
-                "the PPO loss was not finite (rewards far too large, or a learning rate too "
+                f"{what} was not finite (rewards far too large, or a learning rate too "
                 "high?): this step was not applied"
             )
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if hp.max_grad_norm > 0:
-            nn.utils.clip_grad_norm_(self.net.parameters(), hp.max_grad_norm)
+        if self.hp.max_grad_norm > 0:
+            nn.utils.clip_grad_norm_(self.net.parameters(), self.hp.max_grad_norm)
         self.optimizer.step()
         with torch.no_grad():  # held in range as a parameter, so its gradient never stops
             self.net.log_std.clamp_(*LOG_STD_RANGE)
-        round_.losses.append(float(loss.detach()))
-        round_.seconds += time.perf_counter() - started
 
-    def finish_round(self, round_: Round) -> RoundOutcome:
+    def finish_round(self, round_: Round | CloningRound) -> RoundOutcome:
         started = time.perf_counter()
-        self.rounds += 1
+        if isinstance(round_, Round):  # updates count (LearningRateDecay, DemoDecay)
+            self.rounds += 1
         self._keep_finite()
         return RoundOutcome(
             loss=sum(round_.losses) / max(1, len(round_.losses)),
@@ -437,7 +517,15 @@ class PPOLearner:
             **prefixed("net", self.net.state_dict()),
             **adam_arrays(self.net, self.optimizer),
         }
-        facts = {"rounds": self.rounds, "rng": self.rng.bit_generator.state, "buffer_fill": 0}
+        learner.update(checkpoint_arrays(self.demos))
+        facts = {
+            "rounds": self.rounds,
+            "rng": self.rng.bit_generator.state,
+            "buffer_fill": 0,
+            "demonstrations": self.demonstrations,
+            "pretrained": self.pretrained,
+            "pretrain_due": self.pretrain_due,
+        }
         return to_arrays(self.weights()), learner, None, facts
 
     @classmethod
@@ -459,6 +547,9 @@ class PPOLearner:
         load_adam_arrays(made.net, made.optimizer, learner)
         made.rounds = int(facts["rounds"])
         made.rng.bit_generator.state = facts["rng"]
+        made.demos = load_demos(learner, hp, obs_width)
+        made.pretrained = bool(facts.get("pretrained", True))  # older: never due
+        made.pretrain_due = bool(facts.get("pretrain_due", False))
         made._finite_state = _copied(made.net)
         made._last_finite = made.weights()
         return made

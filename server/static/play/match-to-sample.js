@@ -370,9 +370,9 @@
     const explorer = Rules.seededRandom(`explore-${params.seed}`);
     scene.place(world);
     state.observations = world.observations;
-    if (params.teach) await teach(world, hyperparameters, params.stepMs);
+    // After teaching, the exploitation's first wait is for the rounds the last move asked for.
+    let answer = params.teach ? await teach(world, hyperparameters, params.stepMs) : null;
     const total = params.explore + params.exploit;
-    let answer = null;
     for (let i = 0; i < total; i++) {
       const phase = i < params.explore ? "explore" : "exploit";
       state.phase = phase;
@@ -443,9 +443,12 @@
   const pressed = [];
   let wakeTeacher = null;
   document.addEventListener("keydown", (event) => {
-    if (state.phase !== "teach") return;
+    // A held key repeats: one move per press. Ctrl, Alt and Meta are the browser's.
+    if (state.phase !== "teach" || event.repeat || event.ctrlKey || event.altKey || event.metaKey) {
+      return;
+    }
     let key = null;
-    if (event.code === "Enter") key = "hand over";
+    if (event.code === "Enter" || event.code === "NumpadEnter") key = "hand over";
     else if (TEACH_KEYS[event.code]) {
       const location = Rules.LOCATIONS.indexOf(TEACH_KEYS[event.code]);
       key = location * 2 + (event.shiftKey ? 2 : 1); // ACTION_SPACE's numbering
@@ -462,7 +465,8 @@
     return pressed.shift();
   }
 
-  // The player's moves, each a demonstration, until Enter (after one at least).
+  // The player's moves, each a demonstration, until Enter (after one at least); the last
+  // move's answer.
   async function teach(world, hyperparameters, stepMs) {
     state.phase = "teach";
     scene.dirty = true;
@@ -470,10 +474,11 @@
       "teach: 1, 2, 3 walk to a bowl, C to the cone, with Shift the NPC jumps there; " +
       "Enter hands it over to the engine";
     show("status", prompt);
+    let answer = null;
     for (;;) {
       const key = await nextKey();
       if (key === "hand over") {
-        if (state.demonstrations) break;
+        if (answer) return answer;
         show("status", `show at least one move first. ${prompt}`, "warn");
         continue;
       }
@@ -481,7 +486,7 @@
       state.observations = result.observations;
       if (result.reward > 0) state.teachRewards += 1;
       scene.move(result, stepMs);
-      const answer = await request(
+      answer = await request(
         "CallLearningEngine",
         Object.assign(
           {

@@ -1,10 +1,11 @@
-"""Demonstrations kept apart from the replay buffer, with their n-step returns (DQfD).
+"""Demonstrations kept apart from what the agent learns from on its own, for either algorithm.
 
 Hester et al., "Deep Q-learning from Demonstrations" (AAAI 2018) keep an expert's transitions
 for good, sample them beside the agent's own, and learn from each both its one-step and its
-n-step return, plus a large-margin term (``qnet.margin_loss``). This store is that memory: a
-ring of its own, so the agent's transitions never push a demonstration out (only a newer
-demonstration does, beyond its capacity).
+n-step return, plus a large-margin term (``qnet.margin_loss``); a PPO brain clones them
+(``server/learning/ppo/learner.py``). This store is that memory: a ring of its own, so the
+agent's transitions never push a demonstration out (only a newer demonstration does, beyond
+its capacity). It keeps the continuous actions' values too (in the policy's -1..1).
 
 Each demonstrated step is stored once, one-step, as it arrives. Its n-step return is built when
 it is drawn, by following each row's link to the demonstration that came next in the same
@@ -17,27 +18,65 @@ from typing import NamedTuple
 
 import numpy as np
 
+from protocol.hyperparameters import Hyperparameters
 from server.common.messages import Transition
-from server.learning.dqn.replay import Batch, _allocate, allocated_bytes
 
 NO_SUCCESSOR = -1
+
+
+class Rows(NamedTuple):
+    """Transitions (s, a, r, s', done), the fields of the DQN's ``replay.Batch`` in its order
+    (this module is both learners', so it keeps its own): s = (obs, last_action), s' =
+    (next_obs, next_last_action), ``steps`` rewards summed in ``reward``."""
+
+    obs: np.ndarray
+    last_action: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    done: np.ndarray
+    next_last_action: np.ndarray
+    steps: np.ndarray
+
+
+def _allocate(capacity: int, width: int) -> Rows:
+    return Rows(
+        obs=np.zeros((capacity, width), np.float32),
+        last_action=np.zeros(capacity, np.int32),
+        action=np.zeros(capacity, np.int32),
+        reward=np.zeros(capacity, np.float32),
+        next_obs=np.zeros((capacity, width), np.float32),
+        done=np.zeros(capacity, np.bool_),
+        next_last_action=np.zeros(capacity, np.int32),
+        steps=np.zeros(capacity, np.int16),
+    )
+
+
+class Shown(NamedTuple):
+    """Demonstrated steps for imitation: the states and what the teacher did in them."""
+
+    obs: np.ndarray
+    last_action: np.ndarray
+    action: np.ndarray
+    continuous: np.ndarray  # (n, ContinuousActions)
 
 
 class Drawn(NamedTuple):
     """Demonstrations as drawn: their one-step transitions, and from the same states and
     actions their n-step returns (``steps`` rewards summed, bootstrapped after them)."""
 
-    one_step: Batch
-    n_step: Batch
+    one_step: Rows
+    n_step: Rows
 
 
 class DemoStore:
     """Only the trainer process touches it, from one thread."""
 
-    def __init__(self, capacity: int, obs_width: int):
+    def __init__(self, capacity: int, obs_width: int, continuous: int = 0):
         self.capacity = capacity
         self.obs_width = obs_width
         self._rows = _allocate(capacity, obs_width)
+        self._continuous = np.zeros((capacity, continuous), np.float32)
         self._truncated = np.zeros(capacity, np.bool_)
         self._successor = np.full(capacity, NO_SUCCESSOR, np.int64)
         self._newest_of: dict[int, int] = {}  # each instance's episode in progress: its row
@@ -66,6 +105,7 @@ class DemoStore:
         r.next_obs[i], r.done[i], r.steps[i] = t.next_obs, t.done, 1
         r.next_last_action[i] = t.action if t.next_last_action is None else t.next_last_action
         self._truncated[i] = t.truncated
+        self._continuous[i] = t.continuous
         self._successor[i] = NO_SUCCESSOR
         before = self._newest_of.pop(t.instance, None)
         if before is not None and self._continues(before, i):
@@ -82,12 +122,20 @@ class DemoStore:
             and np.array_equal(r.next_obs[before], r.obs[row])
         )
 
+    def _draw(self, count: int, rng: np.random.Generator) -> np.ndarray:
+        k = rng.integers(0, self._size, size=count)
+        return (self._next - self._size + k) % self.capacity
+
+    def shown(self, count: int, rng: np.random.Generator) -> Shown:
+        """``count`` demonstrated steps drawn uniformly with replacement, for imitation."""
+        index, r = self._draw(count, rng), self._rows
+        return Shown(r.obs[index], r.last_action[index], r.action[index], self._continuous[index])
+
     def sample(self, count: int, rng: np.random.Generator, gamma: float, n: int) -> Drawn:
         """``count`` demonstrations drawn uniformly with replacement, with n-step returns."""
-        k = rng.integers(0, self._size, size=count)
-        index = (self._next - self._size + k) % self.capacity
+        index = self._draw(count, rng)
         r = self._rows
-        one_step = Batch(*(array[index] for array in r))
+        one_step = Rows(*(array[index] for array in r))
         reward = r.reward[index].astype(np.float64)
         last, steps = index.copy(), np.ones(count, np.int64)
         for j in range(1, n):
@@ -98,7 +146,7 @@ class DemoStore:
             last = np.where(going, successor, last)
             reward += np.where(going, gamma**j * r.reward[last], 0.0)
             steps += going
-        n_step = Batch(
+        n_step = Rows(
             one_step.obs,
             one_step.last_action,
             one_step.action,
@@ -112,7 +160,7 @@ class DemoStore:
 
     def resized(self, capacity: int) -> "DemoStore":
         """A store of ``capacity`` holding the newest demonstrations that fit."""
-        made = DemoStore(capacity, self.obs_width)
+        made = DemoStore(capacity, self.obs_width, self._continuous.shape[1])
         made.load_arrays(self.to_arrays())
         return made
 
@@ -125,6 +173,7 @@ class DemoStore:
         successor = self._successor[order]
         arrays = {name: array[order] for name, array in self._rows._asdict().items()}
         arrays["truncated"] = self._truncated[order]
+        arrays["continuous"] = self._continuous[order]
         arrays["successor"] = np.where(successor == NO_SUCCESSOR, NO_SUCCESSOR, position[successor])
         return arrays
 
@@ -141,6 +190,10 @@ class DemoStore:
                     raise ValueError(f"its {name} has shape {source.shape}")
                 array[:keep] = source[first:]
             self._truncated[:keep] = arrays["truncated"][first:]
+            continuous = arrays.get("continuous", np.zeros((length, 0), np.float32))
+            if continuous.shape != (length, self._continuous.shape[1]):
+                raise ValueError(f"its continuous values have shape {continuous.shape}")
+            self._continuous[:keep] = continuous[first:]
             successor = arrays["successor"][first:].astype(np.int64) - first
             self._successor[:keep] = np.where(successor < 0, NO_SUCCESSOR, successor)
             if keep and self._successor[:keep].max() >= keep:
@@ -150,6 +203,33 @@ class DemoStore:
         self._size, self._next = keep, keep % self.capacity
 
 
-def demo_bytes(capacity: int, obs_width: int) -> int:
-    """What a store of ``capacity`` allocates (its rows, as a replay buffer's, and its links)."""
-    return allocated_bytes(capacity, obs_width) + capacity * 9
+def demo_bytes(capacity: int, obs_width: int, continuous: int = 0) -> int:
+    """What a store of ``capacity`` allocates: its rows, its truncation flags and links, and
+    its continuous values."""
+    row = sum(a.itemsize * (a.size or 1) for a in _allocate(1, obs_width))
+    return capacity * (row + 9 + 4 * continuous)
+
+
+# A checkpoint's learner arrays hold a store's as "demos.<name>" (server/storage/checkpoints.py).
+_PREFIX = "demos."
+
+
+def checkpoint_arrays(store: DemoStore | None) -> dict[str, np.ndarray]:
+    """What a learner's checkpoint holds of its demonstrations (always: with or without its
+    buffer, for a person's time went into them)."""
+    if store is None:
+        return {}
+    return {_PREFIX + name: array for name, array in store.to_arrays().items()}
+
+
+def load_demos(
+    arrays: dict[str, np.ndarray], hp: Hyperparameters, obs_width: int
+) -> DemoStore | None:
+    """The demonstrations a checkpoint's learner arrays hold (None: none). ValueError if they
+    do not fit a brain of ``obs_width`` and ``hp``'s continuous actions."""
+    held = {k[len(_PREFIX) :]: v for k, v in arrays.items() if k.startswith(_PREFIX)}
+    if not held:
+        return None
+    store = DemoStore(hp.demo_buffer_size, obs_width, hp.continuous_actions)
+    store.load_arrays(held)
+    return store
