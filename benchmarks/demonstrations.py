@@ -7,10 +7,11 @@ Prints one table per task (one run, one machine, one engine per table):
    explorations and 30 exploitation steps (clients/match_to_sample_demo.py, lockstep): per
    exploration budget, the seeds that earn >= 14 of 15 rewards, and the fewest explorations
    at which 9 of 10 seeds do. Blueprint-style messages: every hyperparameter, every call.
-2. CartPole-v1 (--gym): 5 and 20 episodes of a scripted expert (clients/experts.py, recorded
-   into a demonstration file as ``neurostudio-gym --record`` does, from seeds of their own),
-   sent before training with ``--demonstrations``; then the bridge's training (its zoo
-   settings, lockstep): the steps until a greedy evaluation reaches 475, against none. For
+2. CartPole-v1 or LunarLander-v3 (--gym, --env): 5 and 20 episodes of a scripted expert
+   (clients/experts.py, recorded into a demonstration file as ``neurostudio-gym --record``
+   does, from seeds of their own), sent before training with ``--demonstrations``; then the
+   bridge's training (its zoo settings, lockstep): the steps until a greedy evaluation reaches
+   the task's bar (475; LunarLander 200), against none. For
    DQN, DQfD; for PPO, pure behavioural cloning (the cloned policy before any reinforcement),
    cloning then PPO (DemoDecay 0), and cloning with the decaying term during PPO (defaults).
 
@@ -42,8 +43,8 @@ from protocol.hyperparameters import Hyperparameters  # noqa: E402
 
 SUCCESS = 14  # of the 15 rewards 30 exploitation steps can earn
 BAR = 0.9  # of the seeds
-CARTPOLE = "CartPole-v1"
-CARTPOLE_BAR = 475.0
+# The Gym tasks with a scripted expert (clients/experts.py), and the bar each is measured at.
+BARS = {"CartPole-v1": 475.0, "LunarLander-v3": 200.0}
 EXPERT_SEED = 1000  # the expert's episodes: seeds no training or evaluation plays
 
 
@@ -91,7 +92,7 @@ def match_table(args: argparse.Namespace, overrides: dict) -> None:
     print()
 
 
-# The rows of the CartPole table: (label, algorithm, expert episodes, keys on top, steps).
+# The rows of the Gym table: (label, algorithm, expert episodes, keys on top, steps).
 # "pure BC": the cloned policy as it is, one own step after the demonstrations (the step
 # that starts the cloning), evaluated before any reinforcement.
 def gym_rows(args: argparse.Namespace) -> list[tuple[str, str, int, dict, int | None]]:
@@ -108,24 +109,24 @@ def gym_rows(args: argparse.Namespace) -> list[tuple[str, str, int, dict, int | 
     return rows
 
 
-async def cartpole_seed(url: str, seed: int, row, demos: Path | None, args, overrides) -> tuple:
+async def gym_seed(url: str, seed: int, row, demos: Path | None, args, overrides) -> tuple:
     label, algorithm, _, keys, steps = row
+    task, variant = args.env.split("-")[0].lower(), re.sub("[^a-z]", "", label.lower())
     async with EngineClient(url, timeout=300) as engine:
         result = await train_gym(
             engine,
-            CARTPOLE,
+            args.env,
             steps=steps or args.gym_steps,
             seed=seed,
             eval_every=args.eval_every,
             eval_episodes=args.eval_episodes,
             overrides={**overrides, **keys},  # the row's own keys are what it measures
-            agent=f"cartpole-{algorithm}-{re.sub('[^a-z]', '', label.lower())}-"
-            f"{demos.stem if demos else 'none'}-s{seed}",
+            agent=f"{task}-{algorithm}-{variant}-{demos.stem if demos else 'none'}-s{seed}",
             demonstrations=demos,
             algorithm=algorithm,
-            stop_at=None if args.keep_training else CARTPOLE_BAR,
+            stop_at=None if args.keep_training else BARS[args.env],
         )
-    first = result.first_step_reaching(CARTPOLE_BAR)
+    first = result.first_step_reaching(BARS[args.env])
     after = [p.mean_return for p in result.curve if first is not None and p.step >= first]
     return first, result.final_return, result.wall_s, min(after, default=float("nan"))
 
@@ -136,17 +137,17 @@ def gym_table(args: argparse.Namespace, overrides: dict) -> None:
         f"all {args.gym_steps} steps"
         if args.keep_training
         else f"up to {args.gym_steps} "
-        f"steps, stopped at the first greedy evaluation reaching {CARTPOLE_BAR:g}"
+        f"steps, stopped at the first greedy evaluation reaching {BARS[args.env]:g}"
     )
     print(
-        f"# {CARTPOLE}: expert episodes sent first, then the bridge's training (its zoo "
+        f"# {args.env}: expert episodes sent first, then the bridge's training (its zoo "
         f"settings, lockstep, {until}; evaluations of {args.eval_episodes} greedy episodes "
         f"every {args.eval_every} steps); seeds {seeds.start}-{seeds.stop - 1}"
     )
     print(
-        "algorithm | expert episodes | demonstrations | variant | seeds at 475 | median steps "
-        "(x of none) | median last return | median lowest return from 475 on | median wall s "
-        "| steps per seed"
+        "algorithm | expert episodes | demonstrations | variant | seeds at the bar | median "
+        "steps (x of none) | median last return | median lowest return from the bar on | "
+        "median wall s | steps per seed"
     )
     with tempfile.TemporaryDirectory() as folder, EmbeddedEngine() as engine:
         files, baselines = {}, {}
@@ -154,13 +155,15 @@ def gym_table(args: argparse.Namespace, overrides: dict) -> None:
             label, algorithm, episodes, _, _ = row
             if episodes and episodes not in files:
                 path = Path(folder) / f"expert{episodes}.jsonl"
-                returns = record_expert(CARTPOLE, path, episodes, seed=EXPERT_SEED)
-                assert min(returns) >= CARTPOLE_BAR, returns
+                returns = record_expert(args.env, path, episodes, seed=EXPERT_SEED)
+                print(
+                    f"(expert: {episodes} episodes, returns {min(returns):.0f}..{max(returns):.0f})"
+                )
                 files[episodes] = path
             demos = files.get(episodes)
             count = sum(1 for _ in demos.open()) - 1 if demos else 0
             runs = [
-                asyncio.run(cartpole_seed(engine.url, seed, row, demos, args, overrides))
+                asyncio.run(gym_seed(engine.url, seed, row, demos, args, overrides))
                 for seed in seeds
             ]
             steps = [r[0] for r in runs]
@@ -187,7 +190,8 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--moves", type=int, nargs="+", default=[0, 4, 8, 16])
     parser.add_argument("--budgets", type=int, nargs="+", default=[0, 25, 50, 100, 200, 304])
-    parser.add_argument("--gym", action="store_true", help=f"also {CARTPOLE}")
+    parser.add_argument("--gym", action="store_true", help="also a Gym task (--env)")
+    parser.add_argument("--env", choices=sorted(BARS), default="CartPole-v1")
     parser.add_argument("--no-match", action="store_true", help="leave match-to-sample out")
     parser.add_argument("--episodes", type=int, nargs="+", default=[0, 5, 20])
     parser.add_argument("--gym-steps", type=int, default=50_000)
@@ -196,7 +200,7 @@ def main() -> int:
     parser.add_argument(
         "--keep-training",
         action="store_true",
-        help="train every --gym-steps step (no stop at 475): whether what was reached lasts",
+        help="train every --gym-steps step (no stop at the bar): whether what was reached lasts",
     )
     parser.add_argument("--algorithms", nargs="+", choices=["dqn", "ppo"], default=["dqn", "ppo"])
     add_set_option(parser, "an engine key on top of every brain's, for ablations")

@@ -367,8 +367,11 @@ class Hyperparameters(WireModel):
         description="each demonstrated step is also learnt as an n-step return of this many "
         "demonstrated rewards (1 = one-step only)",
     )
+    # 0.99 (docs/LEARNING.md): kept training on CartPole after 5 expert episodes, the cloned
+    # policy's last and lowest evaluations were 500 and 500 with it, 477 and 359 with 0.9,
+    # 422 and 299 without the term; 1 held as well, but never fades for reinforcement.
     demo_decay: float = _field(
-        0.9,
+        0.99,
         owner=PPO,
         ge=0,
         le=1,

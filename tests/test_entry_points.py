@@ -132,7 +132,7 @@ def test_demonstrations_benchmark_smoke() -> None:
     rows = [line.split(" | ") for line in out.splitlines() if re.match(r" +\d+ \| ", line)]
     assert [(row[0].strip(), row[1].strip()) for row in rows] == [("0", "-"), ("16", "0/1")]
     assert re.match(r"[01]/1", rows[1][2].strip()) and rows[1][3].strip() in ("50", "> 50")
-    assert f"# {'CartPole-v1'}: expert episodes sent first" in out
+    assert "# CartPole-v1: expert episodes sent first" in out
     variants = [
         line.split(" | ")[:4] for line in out.splitlines() if line.startswith(("dqn |", "ppo |"))
     ]

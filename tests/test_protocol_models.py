@@ -355,7 +355,7 @@ def test_hyperparameter_keys_and_defaults() -> None:
         0.25,
         0.8,
         10,
-        0.9,
+        0.99,
     )
     assert (hp.obs_encoding, hp.action_encoding) == (ObsEncoding.DIGITS, ActionEncoding.ONEHOT)
     assert (hp.activation, hp.prioritized_replay) == ("elu", True)
