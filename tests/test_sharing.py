@@ -110,6 +110,19 @@ def test_a_second_engine_joins_the_learner_and_both_hear_every_round(brains) -> 
     assert brains.totals() == []  # told once, until they change again
 
 
+def test_every_engine_of_a_shared_brain_counts_the_demonstrations_any_of_them_stored(
+    brains,
+) -> None:
+    joined(brains)
+    shown = add(5)
+    brains.accept("A", shown._replace(transition=shown.transition._replace(demonstration=True)))
+    brains.accept("B", add(9))
+    drain(brains)
+    assert brains.trainer.slots["Guard"].learner.demonstrations == 1
+    totals = {whom: t.counters for whom, t in brains.totals() if isinstance(t, Totals)}
+    assert totals["A"] == totals["B"] == Counters(2, 0, 0, 1, 2, demonstrations=1)
+
+
 def test_a_joiner_goes_on_from_the_counters_its_creator_brought(brains) -> None:
     brains.accept("A", create(1, counters=Counters(40, 12, 12, 30, 30)))
     drain(brains)

@@ -889,6 +889,9 @@ class Brain:
         self.train_step = max(self.train_step, counters.train_step)
         self.buffer_fill = min(max(self.buffer_fill, counters.buffer_fill), self.hp.buffer_capacity)
         self.stored_since_build = max(self.stored_since_build, counters.stored)
+        self.demonstrations = min(
+            max(self.demonstrations, counters.demonstrations), self.hp.demo_buffer_size
+        )
 
     def counters(self) -> Counters:
         return Counters(
@@ -897,6 +900,7 @@ class Brain:
             self.train_step,
             self.buffer_fill,
             self.stored_since_build,
+            self.demonstrations,
         )
 
     def _settle(self, message: Trained | Untrained | RoundFailed) -> bool:

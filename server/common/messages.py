@@ -34,6 +34,7 @@ class Counters(NamedTuple):
     train_step: int = 0
     buffer_fill: int = 0
     stored: int = 0  # transitions stored since its network was built (for LearningStarts)
+    demonstrations: int = 0  # those its learner keeps apart (protocol 1.2)
 
 
 class Transition(NamedTuple):

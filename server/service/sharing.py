@@ -142,8 +142,9 @@ class SharedBrains:
                 ]
             return []
         match message:
-            case Add():
-                shared.counters = _more(shared.counters, shared.build, stored=1)
+            case Add(transition=transition):
+                shown = int(transition.demonstration)
+                shared.counters = _more(shared.counters, shared.build, stored=1, shown=shown)
             case Train():
                 shared.asked.append(engine)
             case Save(request=request, generation=generation):
@@ -337,14 +338,21 @@ def _more(
     rounds: int = 0,
     epochs: int = 0,
     fill: int | None = None,
+    shown: int = 0,
 ) -> Counters:
+    """``counters`` after ``stored`` more transitions (``shown`` of them demonstrations, kept
+    apart from the buffer) and ``rounds`` more rounds of ``epochs`` (``fill``: the buffer's
+    fill after them, as the learner said)."""
     given = build.hyperparameters  # wire form: a PPO brain's rollout is its buffer
     key = "RolloutSteps" if given.get("Algorithm") == Algorithm.PPO.value else "BufferSize"
-    buffer_size = int(given.get(key, counters.buffer_fill + stored))
+    own = stored - shown
+    buffer_size = int(given.get(key, counters.buffer_fill + own))
+    demo_size = int(given.get("DemoBufferSize", counters.demonstrations + shown))
     return Counters(
         step=counters.step + stored,
         model_version=counters.model_version + rounds,
         train_step=counters.train_step + epochs,
-        buffer_fill=min(counters.buffer_fill + stored, buffer_size) if fill is None else fill,
+        buffer_fill=min(counters.buffer_fill + own, buffer_size) if fill is None else fill,
         stored=counters.stored + stored,
+        demonstrations=min(counters.demonstrations + shown, demo_size),
     )
