@@ -13,8 +13,8 @@ without its Agent and hyperparameter keys (the brain it is sent to has its own),
 
 Why JSON lines: the lines are the protocol's own payloads, so a blueprint, a browser or a
 script in any language writes them with what it already has; a recording that stops half-way
-(a crash, a closed editor) loses at most its last line; files append and concatenate; and
-reading one evaluates nothing (no pickle). Images would go as base64 text, as JSON-only
+(a crash, a closed editor) loses at most its last line; a later recording adds to a file;
+and reading one evaluates nothing (no pickle). Images would go as base64 text, as JSON-only
 clients send them; demonstrations are learnt from vector observations for now.
 
 A file is read whole and checked before anything is sent: each line against the protocol's
