@@ -38,7 +38,7 @@ class Counters(NamedTuple):
 
 
 class Transition(NamedTuple):
-    """One stored transition, encoded (the fields of ``replay.Batch``, one row)."""
+    """One stored transition, encoded (the fields of ``rows.Batch``, one row)."""
 
     obs: np.ndarray
     last_action: int

@@ -406,7 +406,7 @@ class Learner:
             index = drawn.index
         if demos:
             shown = self.demos.sample(demos, self.rng, hp.gamma, hp.demo_n_steps)
-            batches += [Batch(*shown.one_step), Batch(*shown.n_step)]
+            batches += [shown.one_step, shown.n_step]
             weights.append(np.ones(2 * demos, np.float32))
         b = batches[0]
         if len(batches) > 1:

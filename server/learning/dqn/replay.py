@@ -25,25 +25,9 @@ import numpy as np
 
 from server.learning.dqn import sumtree
 from server.learning.dqn.sumtree import SumTree
+from server.learning.shared.rows import Batch, allocate, row_bytes
 
 PRIORITY_EPSILON = 0.01  # keeps every transition drawable once its TD error is ~0
-
-
-class Batch(NamedTuple):
-    """Transitions (s, a, r, s', done): s = (obs, last_action), s' = (next_obs, next_last_action).
-
-    For one-step transitions next_last_action is the action; an n-step transition sums
-    ``steps`` discounted rewards and bootstraps from the state ``steps`` actions later.
-    """
-
-    obs: np.ndarray
-    last_action: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    next_obs: np.ndarray
-    done: np.ndarray
-    next_last_action: np.ndarray
-    steps: np.ndarray
 
 
 class Sample(NamedTuple):
@@ -74,7 +58,7 @@ class ReplayBuffer:
 
     def _allocate(self, room: int) -> None:
         self.room = room
-        self._arrays = _allocate(room, self.obs_width, self.obs_dtype)
+        self._arrays = allocate(room, self.obs_width, self.obs_dtype)
         self._priority = np.zeros(room, dtype=np.float64)
         self._tree = SumTree(room)
         self._next = 0  # where the next transition goes
@@ -241,27 +225,10 @@ def bytes_per_transition(
     arrays, its priority, and with prioritized sampling its leaf of the sum tree (8 bytes
     each; the tree's inner nodes add about a thirty-second of a leaf). An image brain's frames
     come on top (``frame_bytes``)."""
-    return _array_bytes(obs_width, obs_dtype) + 8 + (8 if prioritized else 0)
+    return row_bytes(obs_width, obs_dtype) + 8 + (8 if prioritized else 0)
 
 
 def allocated_bytes(room: int, obs_width: int, obs_dtype: type = np.float32) -> int:
     """Bytes a buffer of ``room`` allocates, all of which it may come to use: the arrays, the
     priorities and the sum tree."""
-    return room * (_array_bytes(obs_width, obs_dtype) + 8) + sumtree.allocated_bytes(room)
-
-
-def _array_bytes(obs_width: int, obs_dtype: type = np.float32) -> int:
-    return sum(a.itemsize * (a.size or 1) for a in _allocate(1, obs_width, obs_dtype))
-
-
-def _allocate(capacity: int, width: int, obs_dtype: type = np.float32) -> Batch:
-    return Batch(
-        obs=np.zeros((capacity, width), dtype=obs_dtype),
-        last_action=np.zeros(capacity, dtype=np.int32),
-        action=np.zeros(capacity, dtype=np.int32),
-        reward=np.zeros(capacity, dtype=np.float32),
-        next_obs=np.zeros((capacity, width), dtype=obs_dtype),
-        done=np.zeros(capacity, dtype=np.bool_),
-        next_last_action=np.zeros(capacity, dtype=np.int32),
-        steps=np.zeros(capacity, dtype=np.int16),
-    )
+    return room * (row_bytes(obs_width, obs_dtype) + 8) + sumtree.allocated_bytes(room)

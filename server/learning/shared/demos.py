@@ -20,36 +20,9 @@ import numpy as np
 
 from protocol.hyperparameters import Hyperparameters
 from server.common.messages import Transition
+from server.learning.shared.rows import Batch, allocate, row_bytes
 
 NO_SUCCESSOR = -1
-
-
-class Rows(NamedTuple):
-    """Transitions (s, a, r, s', done), the fields of the DQN's ``replay.Batch`` in its order
-    (this module is both learners', so it keeps its own): s = (obs, last_action), s' =
-    (next_obs, next_last_action), ``steps`` rewards summed in ``reward``."""
-
-    obs: np.ndarray
-    last_action: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    next_obs: np.ndarray
-    done: np.ndarray
-    next_last_action: np.ndarray
-    steps: np.ndarray
-
-
-def _allocate(capacity: int, width: int) -> Rows:
-    return Rows(
-        obs=np.zeros((capacity, width), np.float32),
-        last_action=np.zeros(capacity, np.int32),
-        action=np.zeros(capacity, np.int32),
-        reward=np.zeros(capacity, np.float32),
-        next_obs=np.zeros((capacity, width), np.float32),
-        done=np.zeros(capacity, np.bool_),
-        next_last_action=np.zeros(capacity, np.int32),
-        steps=np.zeros(capacity, np.int16),
-    )
 
 
 class Shown(NamedTuple):
@@ -65,8 +38,8 @@ class Drawn(NamedTuple):
     """Demonstrations as drawn: their one-step transitions, and from the same states and
     actions their n-step returns (``steps`` rewards summed, bootstrapped after them)."""
 
-    one_step: Rows
-    n_step: Rows
+    one_step: Batch
+    n_step: Batch
 
 
 class DemoStore:
@@ -75,7 +48,7 @@ class DemoStore:
     def __init__(self, capacity: int, obs_width: int, continuous: int = 0):
         self.capacity = capacity
         self.obs_width = obs_width
-        self._rows = _allocate(capacity, obs_width)
+        self._rows = allocate(capacity, obs_width)
         self._continuous = np.zeros((capacity, continuous), np.float32)
         self._truncated = np.zeros(capacity, np.bool_)
         self._successor = np.full(capacity, NO_SUCCESSOR, np.int64)
@@ -135,7 +108,7 @@ class DemoStore:
         """``count`` demonstrations drawn uniformly with replacement, with n-step returns."""
         index = self._draw(count, rng)
         r = self._rows
-        one_step = Rows(*(array[index] for array in r))
+        one_step = Batch(*(array[index] for array in r))
         reward = r.reward[index].astype(np.float64)
         last, steps = index.copy(), np.ones(count, np.int64)
         for j in range(1, n):
@@ -146,7 +119,7 @@ class DemoStore:
             last = np.where(going, successor, last)
             reward += np.where(going, gamma**j * r.reward[last], 0.0)
             steps += going
-        n_step = Rows(
+        n_step = Batch(
             one_step.obs,
             one_step.last_action,
             one_step.action,
@@ -206,8 +179,7 @@ class DemoStore:
 def demo_bytes(capacity: int, obs_width: int, continuous: int = 0) -> int:
     """What a store of ``capacity`` allocates: its rows, its truncation flags and links, and
     its continuous values."""
-    row = sum(a.itemsize * (a.size or 1) for a in _allocate(1, obs_width))
-    return capacity * (row + 9 + 4 * continuous)
+    return capacity * (row_bytes(obs_width) + 9 + 4 * continuous)
 
 
 # A checkpoint's learner arrays hold a store's as "demos.<name>" (server/storage/checkpoints.py).
