@@ -129,7 +129,7 @@ def test_own_transitions_never_push_a_demonstration_out() -> None:
         learner.add(demo(LEFT, 2))
     for i in range(100):
         learner.add(Transition(features(i, 0), 0, 1, 0.0, features(i, 0), False))
-    assert len(learner.buffer) == 8 and learner.demonstrations == 5
+    assert len(learner.buffer) == 8 and len(learner.demos) == 5
 
 
 def test_demonstrations_alone_teach_their_actions_before_the_first_own_transition() -> None:
@@ -156,8 +156,8 @@ def test_a_learners_demonstrations_and_pretraining_state_go_into_its_checkpoint(
     _, arrays, _, facts = learner.checkpoint(with_buffer=False)  # demonstrations all the same
     assert facts["demonstrations"] == 3
     made = Learner.from_checkpoint(HP, 2, CPU, 0, arrays, None, facts)
-    assert made.demonstrations == 3 and not made.pretrained
-    drawn = made.demos.sample(50, np.random.default_rng(0), 1.0, 5)
+    assert len(made.demos) == 3 and not made.demos.pretrained
+    drawn = made.demos.store.sample(50, np.random.default_rng(0), 1.0, 5)
     assert max(drawn.n_step.steps.tolist()) == 3  # the episode's links came back
 
 
@@ -472,8 +472,8 @@ def test_a_ppo_learners_demonstrations_go_into_its_checkpoint_with_their_continu
     learner.add(shown)
     _, arrays, _, facts = learner.checkpoint(with_buffer=True)
     made = PPOLearner.from_checkpoint(hp, 2, CPU, 0, arrays, None, facts)
-    assert made.demonstrations == 1 and facts["demonstrations"] == 1
-    assert made.demos.shown(1, np.random.default_rng(0)).continuous.tolist() == [[0.5, -0.25]]
+    assert len(made.demos) == 1 and facts["demonstrations"] == 1
+    assert made.demos.store.shown(1, np.random.default_rng(0)).continuous.tolist() == [[0.5, -0.25]]
 
 
 def test_a_recording_cut_short_loses_its_last_line_only_and_adding_to_it_writes_over_it(
@@ -511,6 +511,6 @@ def test_pre_training_tuned_away_after_it_was_due_runs_no_empty_round() -> None:
     learner = Learner(HP.model_copy(update={"batch_size": 2}), 2, CPU, 0)
     learner.add(demo(LEFT, 2))
     learner.add(Transition(features(*RIGHT), 0, 1, 0.0, features(*RIGHT), False))
-    assert learner.pretrain_due
+    assert learner.demos.pretrain_due
     learner.configure(learner.hp.model_copy(update={"demo_pretrain_steps": 0}))
     assert learner.train_round().epochs == 1  # an ordinary round

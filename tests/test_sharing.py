@@ -118,7 +118,7 @@ def test_every_engine_of_a_shared_brain_counts_the_demonstrations_any_of_them_st
     brains.accept("A", shown._replace(transition=shown.transition._replace(demonstration=True)))
     brains.accept("B", add(9))
     drain(brains)
-    assert brains.trainer.slots["Guard"].learner.demonstrations == 1
+    assert len(brains.trainer.slots["Guard"].learner.demos) == 1
     totals = {whom: t.counters for whom, t in brains.totals() if isinstance(t, Totals)}
     assert totals["A"] == totals["B"] == Counters(2, 0, 0, 1, 2, demonstrations=1)
 

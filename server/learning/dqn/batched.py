@@ -75,7 +75,7 @@ def group_key(learner: Learner) -> Hashable | None:
         learner.target_net,
         learner.optimizer,
         learner.frames,
-        learner.demos,
+        learner.demos.store,
     )
     known = _KEYS.get(learner)
     if known is not None and all(a is b for a, b in zip(known[0], sources, strict=True)):
@@ -87,7 +87,7 @@ def group_key(learner: Learner) -> Hashable | None:
 
 def _group_key(learner: Learner) -> Hashable | None:
     hp = learner.hp
-    if learner.demos is not None:  # its large-margin term and demonstrations: its own step
+    if learner.demos.store is not None:  # its large-margin term and demonstrations: its own step
         return None
     plan = handgrad.plan(learner.net) if learner.frames is None else None
     if plan is None:

@@ -23,7 +23,7 @@ from server.common.rounds import RoundOutcome, WeightsDiverged
 from server.common.weights import Snapshot, Weights, to_arrays
 from server.learning.dqn import qnet
 from server.learning.dqn.replay import Batch, ReplayBuffer
-from server.learning.shared.demos import DemoStore, checkpoint_arrays, load_demos
+from server.learning.shared.demos import Demonstrations
 from server.learning.shared.state import adam_arrays, load_adam_arrays, prefixed, unprefixed
 
 
@@ -100,12 +100,7 @@ class Learner:
         else:
             self.frames = FrameStore(frame_room(hp.buffer_size), frame_shape, obs_width)
             self.buffer = ReplayBuffer(hp.buffer_size, hp.frame_stack, np.int64)
-        self.obs_width = obs_width
-        self.demos: DemoStore | None = None  # made by the first demonstration
-        # Whether its pre-training on demonstrations is due (at the first own transition
-        # after them), and whether it has run or its chance passed: own transitions came first.
-        self.pretrain_due = False
-        self.pretrained = False
+        self.demos = Demonstrations(obs_width)
         self.rng = np.random.default_rng(seed)
         self.noise = torch.Generator().manual_seed(seed)  # noisy nets' noise, its own
         self.net = build_network(hp, obs_width, seed, frame_shape)
@@ -124,8 +119,7 @@ class Learner:
             self.buffer.resize(hp.buffer_size)
             if self.frames is not None and frame_room(hp.buffer_size) > self.frames.room:
                 self.frames = self.frames.resized(frame_room(hp.buffer_size))
-        if self.demos is not None and hp.demo_buffer_size != self.demos.capacity:
-            self.demos = self.demos.resized(hp.demo_buffer_size)
+        self.demos.configure(hp)
         self.hp = hp
         self._sync_target_network()
 
@@ -144,15 +138,8 @@ class Learner:
         if self.frames is None:
             if isinstance(transition.obs, bytes):
                 transition = transition.unpacked()
-            if transition.demonstration:
-                if self.demos is None:
-                    self.demos = DemoStore(self.hp.demo_buffer_size, self.obs_width)
-                self.demos.add(transition)
-                return
-            if not self.pretrained:
-                self.pretrained = True  # its first own transition: pre-training now or never
-                self.pretrain_due = self.demos is not None and self.hp.demo_pretrain_steps > 0
-            self.buffer.add(*transition[:8])  # a replay buffer keeps no trajectories
+            if not self.demos.take(transition, self.hp):
+                self.buffer.add(*transition[:8])  # a replay buffer keeps no trajectories
             return
         refs = self.frames.held_refs(transition.obs, transition.next_obs)
         if refs is not None:
@@ -189,10 +176,9 @@ class Learner:
         at once): the round's learning rate and sample; None if the buffer holds fewer
         transitions than a batch."""
         hp = self.hp
-        if len(self.buffer) + self.demonstrations < hp.batch_size:
+        if len(self.buffer) + len(self.demos) < hp.batch_size:
             return None
-        if self.pretrain_due and hp.demo_pretrain_steps:  # on demonstrations alone, each step
-            self.pretrain_due = False
+        if self.demos.pretraining(hp):  # on demonstrations alone, a sample each step
             self.set_round_learning_rate(1)
             batch, index = self._sample(hp.batch_size, demos_only=True)
             return Round(
@@ -201,10 +187,6 @@ class Learner:
         self.set_round_learning_rate(batches)
         batch, index = self._sample(batches * hp.batch_size)
         return Round(batch, index, torch.empty(0), hp.epochs, 0.0)
-
-    @property
-    def demonstrations(self) -> int:
-        return len(self.demos) if self.demos is not None else 0
 
     def set_round_learning_rate(self, batches: int) -> None:
         """LearningRate for the next round: decayed by its rounds so far (LearningRateDecay),
@@ -318,14 +300,13 @@ class Learner:
             learner.update(prefixed("target", self.target_net.state_dict()))
         learner.update(adam_arrays(self.net, self.optimizer))
         learner["noise"] = self.noise.get_state().numpy()
-        learner.update(checkpoint_arrays(self.demos))
+        demo_arrays, demo_facts = self.demos.checkpoint()
+        learner.update(demo_arrays)
         facts = {
             "rounds": self.rounds,
-            "pretrained": self.pretrained,
-            "pretrain_due": self.pretrain_due,
             "rng": self.rng.bit_generator.state,
             "buffer_fill": len(self.buffer) if with_buffer else 0,
-            "demonstrations": self.demonstrations,
+            **demo_facts,
         }
         buffer = self.buffer.to_arrays() if with_buffer else None
         if buffer is not None and self.frames is not None:
@@ -356,9 +337,7 @@ class Learner:
         made.rng.bit_generator.state = facts["rng"]
         if "noise" in learner:
             made.noise.set_state(torch.tensor(learner["noise"]))
-        made.demos = load_demos(learner, hp, obs_width)
-        made.pretrained = bool(facts.get("pretrained", True))  # older: never due
-        made.pretrain_due = bool(facts.get("pretrain_due", False))
+        made.demos = Demonstrations.from_checkpoint(hp, obs_width, learner, facts)
         if buffer is not None:
             if made.frames is not None:
                 frames = {k[7:]: v for k, v in buffer.items() if k.startswith("frames.")}
@@ -392,7 +371,7 @@ class Learner:
         hp = self.hp
         size = size or hp.batch_size
         demos = 0
-        if self.demonstrations:
+        if len(self.demos):
             own = 0 if demos_only else len(self.buffer)
             # DemoFraction of them, or more while the brain has fewer transitions of its own
             # than the rest (a few would be drawn many times over).
@@ -405,7 +384,7 @@ class Learner:
             weights.append(drawn.weight)
             index = drawn.index
         if demos:
-            shown = self.demos.sample(demos, self.rng, hp.gamma, hp.demo_n_steps)
+            shown = self.demos.store.sample(demos, self.rng, hp.gamma, hp.demo_n_steps)
             batches += [shown.one_step, shown.n_step]
             weights.append(np.ones(2 * demos, np.float32))
         b = batches[0]

@@ -38,7 +38,7 @@ What it does, and why:
   in a rollout: behavioural cloning first, DemoPretrainSteps steps of the actor's negative
   log-likelihood of what the teacher did (a minibatch each), as one round when the brain's
   first own transition arrives after them; then every update's loss adds that term on a
-  minibatch of demonstrations, weighted DemoWeight x DemoDecay^updates: DAPG's decaying
+  minibatch of demonstrations, weighted DemoWeight x DemoDecay^(updates + 1): DAPG's decaying
   schedule (Rajeswaran et al., 2018) without its advantage scaling, so the policy starts
   where the teacher is and reinforcement takes over as the term fades. The critic learns from
   rollouts only: a teacher's rewards come from another policy's play.
@@ -63,7 +63,7 @@ from server.common.messages import Frame, Transition
 from server.common.rounds import RoundOutcome, WeightsDiverged
 from server.common.weights import Snapshot, Weights, to_arrays
 from server.learning.shared import frames
-from server.learning.shared.demos import DemoStore, checkpoint_arrays, load_demos
+from server.learning.shared.demos import Demonstrations
 from server.learning.shared.state import adam_arrays, load_adam_arrays, prefixed, unprefixed
 
 _ACTIVATIONS = {"relu": nn.ReLU, "elu": nn.ELU, "tanh": nn.Tanh}
@@ -263,11 +263,7 @@ class PPOLearner:
         self.net.to(device)
         self.optimizer = _adam(self.net, hp.learning_rate)
         self.rollout: collections.deque[Transition] = collections.deque(maxlen=hp.rollout_steps)
-        self.obs_width = obs_width
-        self.demos: DemoStore | None = None  # made by the first demonstration
-        # As the DQN learner's: its cloning is due at the first own transition after them.
-        self.pretrain_due = False
-        self.pretrained = False
+        self.demos = Demonstrations(obs_width)  # its cloning is their pre-training
         self.rounds = 0
         self._finite_state = _copied(self.net)  # both networks, for a round that diverges
         self._last_finite = self.weights()
@@ -281,8 +277,7 @@ class PPOLearner:
         room = rollout_frame_room(hp.rollout_steps)
         if self.frames is not None and room > self.frames.room:
             self.frames = self.frames.resized(room)
-        if self.demos is not None and hp.demo_buffer_size != self.demos.capacity:
-            self.demos = self.demos.resized(hp.demo_buffer_size)
+        self.demos.configure(hp)
         self.hp = hp
 
     def add(self, transition: Transition) -> None:
@@ -293,18 +288,8 @@ class PPOLearner:
         if self.frames is None:
             if isinstance(transition.obs, bytes):
                 transition = transition.unpacked()
-            if transition.demonstration:
-                if self.demos is None:
-                    hp = self.hp
-                    self.demos = DemoStore(
-                        hp.demo_buffer_size, self.obs_width, hp.continuous_actions
-                    )
-                self.demos.add(transition)
-                return
-            if not self.pretrained:
-                self.pretrained = True  # its first own transition: cloning now or never
-                self.pretrain_due = self.demos is not None and self.hp.demo_pretrain_steps > 0
-            self.rollout.append(transition)
+            if not self.demos.take(transition, self.hp):
+                self.rollout.append(transition)
             return
         refs = self.frames.held_refs(transition.obs, transition.next_obs)
         if refs is not None:
@@ -324,17 +309,12 @@ class PPOLearner:
 
     # -- rounds -----------------------------------------------------------------------------
 
-    @property
-    def demonstrations(self) -> int:
-        return len(self.demos) if self.demos is not None else 0
-
     def start_round(self, batches: int = 1) -> Round | CloningRound | None:
         """An update on the rollout as it is (``batches`` is the DQN's folding: an update
         already takes every transition there is), or the cloning that is due before it (the
         rollout then waits for the next). None if it holds less than a minibatch."""
         hp = self.hp
-        if self.pretrain_due and hp.demo_pretrain_steps:
-            self.pretrain_due = False
+        if self.demos.pretraining(hp):
             return CloningRound(hp.demo_pretrain_steps)
         if self.frames is not None:  # an NPC slow to send may name frames the ring lost
             held = self.frames.held_refs
@@ -427,7 +407,7 @@ class PPOLearner:
             self.net.critic(seen).squeeze(1), round_.returns[index]
         )
         loss = -surrogate.mean() + hp.value_coef * value_loss - hp.entropy_coef * entropy.mean()
-        if self.demos is not None and self.imitation_weight > 0:
+        if len(self.demos) and self.imitation_weight > 0:
             loss = loss + self.imitation_weight * self._cloning_loss()
         self._step(loss, "the PPO loss")
         round_.losses.append(float(loss.detach()))
@@ -442,7 +422,7 @@ class PPOLearner:
     def _cloning_loss(self) -> torch.Tensor:
         """The actor's negative log-likelihood of a minibatch of demonstrated actions."""
         hp = self.hp
-        shown = self.demos.shown(hp.mini_batch_size, self.rng)
+        shown = self.demos.store.shown(hp.mini_batch_size, self.rng)
         states = torch.from_numpy(encode_states(shown.obs, shown.last_action, hp)).to(self.device)
         actions = torch.from_numpy(np.maximum(shown.action.astype(np.int64) - 1, 0))
         continuous = torch.from_numpy(shown.continuous).to(self.device)
@@ -517,14 +497,13 @@ class PPOLearner:
             **prefixed("net", self.net.state_dict()),
             **adam_arrays(self.net, self.optimizer),
         }
-        learner.update(checkpoint_arrays(self.demos))
+        demo_arrays, demo_facts = self.demos.checkpoint()
+        learner.update(demo_arrays)
         facts = {
             "rounds": self.rounds,
             "rng": self.rng.bit_generator.state,
             "buffer_fill": 0,
-            "demonstrations": self.demonstrations,
-            "pretrained": self.pretrained,
-            "pretrain_due": self.pretrain_due,
+            **demo_facts,
         }
         return to_arrays(self.weights()), learner, None, facts
 
@@ -547,9 +526,7 @@ class PPOLearner:
         load_adam_arrays(made.net, made.optimizer, learner)
         made.rounds = int(facts["rounds"])
         made.rng.bit_generator.state = facts["rng"]
-        made.demos = load_demos(learner, hp, obs_width)
-        made.pretrained = bool(facts.get("pretrained", True))  # older: never due
-        made.pretrain_due = bool(facts.get("pretrain_due", False))
+        made.demos = Demonstrations.from_checkpoint(hp, obs_width, learner, facts)
         made._finite_state = _copied(made.net)
         made._last_finite = made.weights()
         return made

@@ -14,7 +14,7 @@ arrived yet, or left the ring, bootstraps sooner, from fewer steps. Links only p
 time, and the ring overwrites its oldest row, so no link ever points at a reused row.
 """
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -186,22 +186,73 @@ def demo_bytes(capacity: int, obs_width: int, continuous: int = 0) -> int:
 _PREFIX = "demos."
 
 
-def checkpoint_arrays(store: DemoStore | None) -> dict[str, np.ndarray]:
-    """What a learner's checkpoint holds of its demonstrations (always: with or without its
-    buffer, for a person's time went into them)."""
-    if store is None:
-        return {}
-    return {_PREFIX + name: array for name, array in store.to_arrays().items()}
+class Demonstrations:
+    """A learner's demonstrations, and whether its pre-training on them is due: what both
+    learners keep of them, in one place. The store is made by the first demonstration."""
 
+    def __init__(self, obs_width: int):
+        self.obs_width = obs_width
+        self.store: DemoStore | None = None
+        # Due at the learner's first own transition after demonstrations; ``pretrained``:
+        # that transition came, so the chance has been taken or has passed.
+        self.pretrain_due = False
+        self.pretrained = False
 
-def load_demos(
-    arrays: dict[str, np.ndarray], hp: Hyperparameters, obs_width: int
-) -> DemoStore | None:
-    """The demonstrations a checkpoint's learner arrays hold (None: none). ValueError if they
-    do not fit a brain of ``obs_width`` and ``hp``'s continuous actions."""
-    held = {k[len(_PREFIX) :]: v for k, v in arrays.items() if k.startswith(_PREFIX)}
-    if not held:
-        return None
-    store = DemoStore(hp.demo_buffer_size, obs_width, hp.continuous_actions)
-    store.load_arrays(held)
-    return store
+    def __len__(self) -> int:
+        return len(self.store) if self.store is not None else 0
+
+    def take(self, transition: Transition, hp: Hyperparameters) -> bool:
+        """Keep ``transition`` if it is a demonstration (True); else it is the learner's
+        own, and the first of those makes the pre-training due if demonstrations came first."""
+        if transition.demonstration:
+            if self.store is None:
+                self.store = DemoStore(hp.demo_buffer_size, self.obs_width, hp.continuous_actions)
+            self.store.add(transition)
+            return True
+        if not self.pretrained:
+            self.pretrained = True
+            self.pretrain_due = self.store is not None and hp.demo_pretrain_steps > 0
+        return False
+
+    def configure(self, hp: Hyperparameters) -> None:
+        if self.store is not None and hp.demo_buffer_size != self.store.capacity:
+            self.store = self.store.resized(hp.demo_buffer_size)
+
+    def pretraining(self, hp: Hyperparameters) -> bool:
+        """Whether the learner's next round is its pre-training (then no longer due)."""
+        if not (self.pretrain_due and hp.demo_pretrain_steps):
+            return False
+        self.pretrain_due = False
+        return True
+
+    def checkpoint(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """The arrays a learner's checkpoint holds of them (always: with or without its
+        buffer, for a person's time went into them) and the facts for its meta.json."""
+        arrays = {}
+        if self.store is not None:
+            arrays = {_PREFIX + name: a for name, a in self.store.to_arrays().items()}
+        facts = {
+            "demonstrations": len(self),
+            "pretrained": self.pretrained,
+            "pretrain_due": self.pretrain_due,
+        }
+        return arrays, facts
+
+    @classmethod
+    def from_checkpoint(
+        cls,
+        hp: Hyperparameters,
+        obs_width: int,
+        arrays: dict[str, np.ndarray],
+        facts: dict[str, Any],
+    ) -> "Demonstrations":
+        """What a checkpoint holds (older ones: none, and no pre-training due). ValueError if
+        its arrays do not fit a brain of ``obs_width`` and ``hp``'s continuous actions."""
+        made = cls(obs_width)
+        held = {k[len(_PREFIX) :]: v for k, v in arrays.items() if k.startswith(_PREFIX)}
+        if held:
+            made.store = DemoStore(hp.demo_buffer_size, obs_width, hp.continuous_actions)
+            made.store.load_arrays(held)
+        made.pretrained = bool(facts.get("pretrained", True))
+        made.pretrain_due = bool(facts.get("pretrain_due", False))
+        return made
